@@ -1,0 +1,45 @@
+# morfeo_calib — two commands on a fresh machine: `make run` and `make test`.
+# Both create .venv when missing and install the project (and, for tests, the
+# test-only extras) into it.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+CONFIG ?= data/configs/mini.yaml
+STORE  ?= store
+PYTEST_ARGS ?=
+
+.PHONY: run test bench schemas lint clean venv
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,plot]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## The main job on the default configuration: build every product into ./store and
+## end with the closed-loop validation (as the stages land).
+run: $(STAMP)
+	$(BIN)/morfeo-calib run --config $(CONFIG) --store $(STORE)
+
+## The test suite (default markers: everything but full-scale runs).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not fullscale" $(PYTEST_ARGS)
+
+## Benchmarks: JSON figures under bench/results/.
+bench: $(STAMP)
+	$(BIN)/python -m bench.run
+
+## Regenerate the JSON Schemas from the models (a test checks they are current).
+schemas: $(STAMP)
+	$(BIN)/morfeo-calib config schema --out schemas
+
+lint: $(STAMP)
+	$(BIN)/ruff check morfeo_calib cli tests bench
+	$(BIN)/ruff format --check morfeo_calib cli tests bench
+
+clean:
+	rm -rf $(VENV) $(STORE) .pytest_cache build *.egg-info

@@ -1,0 +1,1 @@
+"""Command-line interface (typer): parses, calls :mod:`morfeo_calib`, prints; no maths."""

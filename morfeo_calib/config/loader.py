@@ -1,0 +1,157 @@
+"""Load a YAML configuration into a :class:`SystemConfig`, with precise error reports.
+
+Every problem — malformed YAML, duplicate key, wrong type, unknown key, missing field,
+unphysical value — becomes a :class:`~morfeo_calib.errors.ConfigProblem` naming its
+YAML path, the offending value and the line in the file; all of them are raised
+together as one :class:`~morfeo_calib.errors.ConfigError`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.errors import ConfigError, ConfigProblem
+
+
+class _Loader(yaml.SafeLoader):
+    """Safe loader that refuses duplicate keys."""
+
+
+def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None,
+                None,
+                f"duplicate key {key!r} (first at line {seen[key]})",
+                key_node.start_mark,
+            )
+        seen[key] = key_node.start_mark.line + 1
+    return loader.construct_mapping(node, deep=deep)
+
+
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _line_index(node: yaml.Node | None, loc: tuple = (), out: dict | None = None) -> dict:
+    """Map every location tuple of the document to its 1-based line."""
+    out = {} if out is None else out
+    if node is None:
+        return out
+    out[loc] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            key = k.value
+            out[loc + (key,)] = k.start_mark.line + 1
+            _line_index(v, loc + (key,), out)
+            out[loc + (key,)] = k.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _line_index(v, loc + (i,), out)
+    return out
+
+
+def _line_for(lines: dict, loc: tuple) -> int | None:
+    while loc:
+        if loc in lines:
+            return lines[loc]
+        loc = loc[:-1]
+    return lines.get(())
+
+
+def _value_at(data: Any, loc: tuple) -> tuple[bool, Any]:
+    cur = data
+    for part in loc:
+        try:
+            cur = cur[part]
+        except (KeyError, IndexError, TypeError):
+            return False, None
+    return True, cur
+
+
+def _pydantic_problems(exc: ValidationError, data: Any, lines: dict) -> list[ConfigProblem]:
+    out = []
+    for err in exc.errors(include_url=False):
+        # Drop pydantic's union/discriminator tags ("integrator", "function-after[...]").
+        loc = tuple(
+            p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in _TAGS))
+        )
+        msg = err["msg"]
+        if err["type"] == "missing":
+            prob = ConfigProblem(loc, "required field is missing", has_value=False)
+        elif err["type"] == "extra_forbidden":
+            prob = ConfigProblem(loc, "unknown key (not part of the schema)", has_value=False)
+        else:
+            found, val = _value_at(data, loc)
+            prob = ConfigProblem(loc, msg, val if found else err.get("input"))
+        out.append(
+            ConfigProblem(prob.loc, prob.message, prob.value, prob.has_value, _line_for(lines, loc))
+        )
+    return out
+
+
+_TAGS = {"integrator", "iir"}
+
+
+def parse_config(text: str, source: str = "<string>") -> SystemConfig:
+    """Parse YAML text into a validated configuration; raises :class:`ConfigError`."""
+    try:
+        node = yaml.compose(text, Loader=_Loader)
+        data = yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = mark.line + 1 if mark is not None else None
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(
+            [ConfigProblem((), f"malformed YAML: {problem}", has_value=False, line=line)],
+            source,
+        ) from None
+    if not isinstance(data, dict):
+        raise ConfigError(
+            [ConfigProblem((), "the file must hold a YAML mapping", type(data).__name__)],
+            source,
+        )
+    lines = _line_index(node)
+    try:
+        return SystemConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_pydantic_problems(exc, data, lines), source) from None
+    except ConfigError as exc:
+        probs = [
+            ConfigProblem(p.loc, p.message, p.value, p.has_value, _line_for(lines, p.loc))
+            for p in exc.problems
+        ]
+        raise ConfigError(probs, source) from None
+
+
+def load_config(path: str | Path) -> SystemConfig:
+    """Read and validate a YAML configuration file; raises :class:`ConfigError`."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([ConfigProblem((), "file not found", has_value=False)], str(p)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(
+            [ConfigProblem((), f"cannot read the file: {exc}", has_value=False)], str(p)
+        ) from None
+    return parse_config(text, str(p))
+
+
+def canonical_json(obj: Any) -> str:
+    """Deterministic JSON (sorted keys, no spaces) used for hashing."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def config_sha256(cfg: SystemConfig) -> str:
+    """SHA-256 of the configuration's resolved values (defaults included)."""
+    return hashlib.sha256(canonical_json(cfg.model_dump(mode="json")).encode()).hexdigest()

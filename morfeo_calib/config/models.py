@@ -1,0 +1,317 @@
+"""The system configuration: frozen pydantic v2 models with units in the field names.
+
+Every model forbids unknown keys and is immutable once built. Quantities a user types
+are physical inputs; everything that follows from them (airmass, LGS range, footprints,
+valid subapertures, actuator counts, normalised projection weights) is computed in
+:mod:`morfeo_calib.config.derived` and never typed by hand.
+
+Conventions used by the fields:
+
+* Distances of reconstruction layers and DMs are *along the line of sight* (seed Sec.
+  "Reconstruction Reference System"); turbulence and sodium altitudes are *vertical*
+  above the site.
+* Sky positions are polar: ``radius_arcsec`` and ``position_angle_deg`` with
+  (θx, θy) = r·(cos PA, sin PA), x along array axis 1, y along axis 0.
+* Mode indices are Noll-like and 1-based in a basis ordered by spatial frequency:
+  1 piston, 2–3 tip/tilt, 4 focus, 5–6 astigmatism, 7–10 third radial order.
+  ``first_mode`` is the index of the first controlled mode, ``n_modes`` how many follow.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+Band = Literal["V", "R", "I", "J", "H", "K", "Na"]
+
+
+class Frozen(BaseModel):
+    """Base of every configuration model: immutable, unknown keys refused."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+# --------------------------------------------------------------------------- telescope
+
+
+class Telescope(Frozen):
+    """Telescope pupil and fields (ELT defaults: seed and REFERENCES.md)."""
+
+    diameter_m: PositiveFloat = 38.5
+    obstruction_ratio: Annotated[float, Field(ge=0, lt=1)] = 0.283
+    n_spiders: Annotated[int, Field(ge=0, le=12)] = 6
+    spider_width_m: NonNegFloat = 0.5
+    spider_angle_deg: Finite = 0.0
+    pupil_samples: Annotated[int, Field(ge=16, le=8192)] = 480
+    technical_fov_arcsec: PositiveFloat = 160.0
+    science_fov_arcsec: PositiveFloat = 60.0
+
+
+class Site(Frozen):
+    latitude_deg: Annotated[float, Field(ge=-90, le=90)] = -24.59
+
+
+# -------------------------------------------------------------------------- atmosphere
+
+
+class Atmosphere(Frozen):
+    """Turbulence profile and observing conditions.
+
+    Give exactly one of ``seeing_arcsec`` (FWHM at ``reference_wavelength_nm``, at
+    zenith) or ``r0_m`` (Fried parameter at the reference wavelength, at zenith); they
+    relate by seeing = 0.98 λ / r0. Layer heights are vertical above the site; the four
+    per-layer sequences have one entry per layer.
+    """
+
+    seeing_arcsec: PositiveFloat | None = None
+    r0_m: PositiveFloat | None = None
+    reference_wavelength_nm: PositiveFloat = 500.0
+    outer_scale_m: PositiveFloat = 25.0
+    zenith_angle_deg: Annotated[float, Field(ge=0, lt=80)] = 30.0
+    heights_m: tuple[NonNegFloat, ...]
+    cn2_fractions: tuple[NonNegFloat, ...]
+    wind_speed_m_s: tuple[NonNegFloat, ...]
+    wind_direction_deg: tuple[Finite, ...]
+
+
+# ---------------------------------------------------------------- reconstruction layers
+
+
+class ReconstructionLayer(Frozen):
+    """A reconstruction layer at a fixed distance along the line of sight.
+
+    Its modes are built on a zonal grid of pitch ``pitch_m`` over the layer's meta-pupil;
+    the grid must carry ``first_mode + n_modes − 1`` modes.
+    """
+
+    distance_m: NonNegFloat
+    n_modes: Annotated[int, Field(ge=1)]
+    first_mode: Annotated[int, Field(ge=1)] = 5
+    pitch_m: PositiveFloat
+
+
+# ------------------------------------------------------------------------ guide stars
+
+
+class LGSAsterism(Frozen):
+    """Sodium laser guide stars on a circle; LGS ``k`` is named ``LGS{k+1}``.
+
+    ``launch_position_angles_deg`` defaults to the beacons' own position angles (side
+    launch behind each beacon); launch positions lie on the circle ``launch_radius_m``
+    in the pupil plane.
+    """
+
+    radius_arcsec: PositiveFloat = 45.0
+    position_angles_deg: tuple[Finite, ...] = (30.0, 90.0, 150.0, 210.0, 270.0, 330.0)
+    sodium_altitude_m: PositiveFloat = 90000.0
+    sodium_thickness_m: PositiveFloat = 10000.0
+    wavelength_nm: PositiveFloat = 589.0
+    launch_radius_m: NonNegFloat = 22.0
+    launch_position_angles_deg: tuple[Finite, ...] | None = None
+    photons_per_m2_per_s: PositiveFloat = 5.0e6
+
+
+class NaturalGuideStar(Frozen):
+    """A natural guide star: polar position and magnitudes per photometric band."""
+
+    name: Annotated[str, Field(min_length=1)]
+    radius_arcsec: NonNegFloat
+    position_angle_deg: Finite = 0.0
+    magnitudes: dict[Band, Finite]
+
+
+# ---------------------------------------------------------------------------- sensors
+
+
+class WavefrontSensor(Frozen):
+    """A Shack-Hartmann (or full-aperture, ``n_subap`` = 1) wavefront sensor.
+
+    ``source`` names the guide star: ``LGS1``… for the asterism's beacons (kind
+    ``lgs``), or an NGS name (kinds ``lo`` and ``ref``). The field stop ``fov_arcsec``
+    cannot exceed the pixel window ``pixels_per_subap × pixel_scale_arcsec``.
+    """
+
+    name: Annotated[str, Field(min_length=1)]
+    kind: Literal["lgs", "lo", "ref"]
+    source: Annotated[str, Field(min_length=1)]
+    n_subap: Annotated[int, Field(ge=1, le=256)]
+    fov_arcsec: PositiveFloat
+    pixels_per_subap: Annotated[int, Field(ge=1)]
+    pixel_scale_arcsec: PositiveFloat
+    wavelength_nm: PositiveFloat
+    band: Band
+    frame_rate_hz: PositiveFloat
+    lenslet_rotation_deg: Finite = 0.0
+    illumination_threshold: Annotated[float, Field(gt=0, le=1)] = 0.5
+    read_noise_e: NonNegFloat = 0.5
+    throughput: Annotated[float, Field(gt=0, le=1)] = 0.3
+
+
+# ------------------------------------------------------------------------------- DMs
+
+
+class InfluenceFunction(Frozen):
+    """Actuator influence function.
+
+    ``gaussian``: exp(−ln(1/c)·r²/p²), whose value at the neighbouring actuator (distance
+    one pitch ``p``) is the mechanical coupling ``c``. ``file``: an HDF5 file holding
+    the influence functions on the DM grid (see docs).
+    """
+
+    kind: Literal["gaussian", "file"] = "gaussian"
+    coupling: Annotated[float, Field(gt=0, lt=1)] = 0.3
+    path: str | None = None
+
+    @model_validator(mode="after")
+    def _file_needs_path(self) -> InfluenceFunction:
+        if self.kind == "file" and not self.path:
+            raise ValueError("kind 'file' needs 'path'")
+        return self
+
+
+class DeformableMirror(Frozen):
+    """A DM conjugated at ``conjugation_m`` along the line of sight.
+
+    Actuators lie on a square grid of pitch ``pitch_m`` (projected on the conjugate
+    plane) over the meta-pupil of the technical field; the usable actuator count is
+    derived (actuators seen by at least one direction of the technical field).
+    """
+
+    name: Annotated[str, Field(min_length=1)]
+    conjugation_m: NonNegFloat
+    pitch_m: PositiveFloat
+    influence: InfluenceFunction = InfluenceFunction()
+    n_modes: Annotated[int, Field(ge=1)]
+    first_mode: Annotated[int, Field(ge=1)] = 2
+    modal_basis: Literal["kl", "zonal", "zernike"] = "kl"
+
+
+# ------------------------------------------------------------------------ projection
+
+
+class DirectionRing(Frozen):
+    """``n_directions`` directions uniformly on a circle of ``radius_arcsec``."""
+
+    radius_arcsec: NonNegFloat
+    n_directions: Annotated[int, Field(ge=1)]
+    weight_per_direction: PositiveFloat
+    start_angle_deg: Finite = 0.0
+
+
+class Projection(Frozen):
+    """Directions and regularisation of the projection operator (seed Table 4).
+
+    ``field`` picks one of the seed's two configurations, or ``custom`` with ``rings``.
+    Weights must sum to 1 within 1e-3 (the seed's printed weights sum to 1.0002); they
+    are renormalised exactly where used. ``tikhonov_relative`` scales the Tikhonov term
+    relative to the largest eigenvalue of the normal matrix.
+    """
+
+    field: Literal["large_science_fov", "small_science_fov", "custom"] = "large_science_fov"
+    rings: tuple[DirectionRing, ...] | None = None
+    tikhonov_relative: NonNegFloat = 1e-3
+
+
+# ------------------------------------------------------------------------------ loops
+
+
+class Integrator(Frozen):
+    """Leaky integrator c[k] = leak·c[k−1] + gain·e[k]."""
+
+    kind: Literal["integrator"] = "integrator"
+    gain: Annotated[float, Field(gt=0, le=2)]
+    leak: Annotated[float, Field(gt=0, le=1)] = 1.0
+
+
+class IIRFilter(Frozen):
+    """H(z) = gain · Π(z − zᵢ) / Π(z − pᵢ) (seed Appendix A)."""
+
+    kind: Literal["iir"] = "iir"
+    gain: Annotated[float, Field(gt=0, le=2)]
+    zeros: tuple[Finite, ...] = (0.85, 0.45)
+    poles: tuple[Finite, ...] = (1.0, 0.995)
+
+
+Controller = Annotated[Integrator | IIRFilter, Field(discriminator="kind")]
+
+
+class Loop(Frozen):
+    """A control loop: rate, total latency in frames of that rate, and controllers."""
+
+    rate_hz: PositiveFloat
+    delay_frames: Annotated[float, Field(ge=0, le=10)]
+    controller: Controller
+
+
+class HOLoop(Loop):
+    law: Literal["integrator", "polc"] = "polc"
+
+
+class LOLoop(Loop):
+    """LO loop: ``controller`` drives tip-tilt; ``focus_controller`` the other LO modes."""
+
+    focus_controller: Controller
+
+
+class Loops(Frozen):
+    ho: HOLoop = HOLoop(
+        rate_hz=500.0, delay_frames=3.0, controller=Integrator(gain=0.25), law="polc"
+    )
+    lo: LOLoop = LOLoop(
+        rate_hz=500.0,
+        delay_frames=2.0,
+        controller=IIRFilter(gain=0.4),
+        focus_controller=Integrator(gain=0.3),
+    )
+    ref: Loop = Loop(rate_hz=100.0, delay_frames=2.0, controller=Integrator(gain=6e-4))
+
+
+# ---------------------------------------------------------------------------- compute
+
+
+class Compute(Frozen):
+    """Numerical precision and dask execution options."""
+
+    dtype: Literal["float32", "float64"] = "float64"
+    scheduler_address: str | None = None
+    n_workers: Annotated[int, Field(ge=1, le=1024)] = 2
+    threads_per_worker: Annotated[int, Field(ge=1, le=256)] = 1
+    memory_limit_gib: PositiveFloat | None = None
+
+
+# ------------------------------------------------------------------------ the system
+
+
+class SystemConfig(Frozen):
+    """One MORFEO system description; the root of a YAML configuration file."""
+
+    name: Annotated[str, Field(min_length=1)]
+    description: str = ""
+    telescope: Telescope = Telescope()
+    site: Site = Site()
+    atmosphere: Atmosphere
+    reconstruction: tuple[ReconstructionLayer, ...] = Field(min_length=1)
+    lgs: LGSAsterism = LGSAsterism()
+    ngs: tuple[NaturalGuideStar, ...] = ()
+    wfs: tuple[WavefrontSensor, ...] = Field(min_length=1)
+    dms: tuple[DeformableMirror, ...] = Field(min_length=1)
+    projection: Projection = Projection()
+    loops: Loops = Loops()
+    compute: Compute = Compute()
+
+    @model_validator(mode="after")
+    def _physical(self) -> SystemConfig:
+        # Imported here: the checks use derived geometry, which imports these models.
+        from morfeo_calib.config.validators import physical_problems
+        from morfeo_calib.errors import ConfigError
+
+        problems = physical_problems(self)
+        if problems:
+            # Not a ValueError: pydantic lets it through unchanged, with its paths.
+            raise ConfigError(problems)
+        return self

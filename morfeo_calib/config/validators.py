@@ -1,0 +1,277 @@
+"""Physical and cross-field checks of a structurally valid :class:`SystemConfig`.
+
+Each check returns :class:`~morfeo_calib.errors.ConfigProblem` objects whose ``loc``
+names the YAML path of the offending field, so that the CLI can print one line per
+problem with the file's line number. Structural checks (types, signs, unknown keys) are
+pydantic's; the ones here need several fields at once or the derived geometry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+from morfeo_calib.config import derived
+from morfeo_calib.config.models import Controller, IIRFilter, SystemConfig
+from morfeo_calib.errors import ConfigProblem
+
+#: Tolerances of the checks, stated once.
+CN2_SUM_TOL = 1e-6
+PROJECTION_WEIGHT_TOL = 1e-3
+RATE_RATIO_TOL = 1e-6
+
+
+def is_multiple_or_submultiple(t: float, cycle: float, tol: float = RATE_RATIO_TOL) -> bool:
+    """True when ``t/cycle`` or ``cycle/t`` is a positive integer (to ``tol`` relative)."""
+    for r in (t / cycle, cycle / t):
+        if r >= 1 - tol and abs(r - round(r)) <= tol * r:
+            return True
+    return False
+
+
+def _atmosphere(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    atm = cfg.atmosphere
+    loc = ("atmosphere",)
+    if (atm.seeing_arcsec is None) == (atm.r0_m is None):
+        yield ConfigProblem(
+            loc, "give exactly one of 'seeing_arcsec' or 'r0_m'", has_value=False
+        )
+    n = len(atm.heights_m)
+    if n == 0:
+        yield ConfigProblem(loc + ("heights_m",), "the profile needs at least one layer", ())
+    for key in ("cn2_fractions", "wind_speed_m_s", "wind_direction_deg"):
+        seq = getattr(atm, key)
+        if len(seq) != n:
+            yield ConfigProblem(
+                loc + (key,),
+                f"has {len(seq)} entries but heights_m has {n}",
+                list(seq),
+            )
+    s = sum(atm.cn2_fractions)
+    if abs(s - 1.0) > CN2_SUM_TOL:
+        yield ConfigProblem(
+            loc + ("cn2_fractions",),
+            f"Cn² fractions must sum to 1 within {CN2_SUM_TOL:g}; they sum to {s:.9g}",
+            list(atm.cn2_fractions),
+        )
+    if atm.heights_m and max(atm.heights_m) >= cfg.lgs.sodium_altitude_m:
+        yield ConfigProblem(
+            loc + ("heights_m",),
+            "turbulence above the sodium layer (lgs.sodium_altitude_m = "
+            f"{cfg.lgs.sodium_altitude_m:g} m)",
+            max(atm.heights_m),
+        )
+
+
+def _lgs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    lgs = cfg.lgs
+    if not lgs.position_angles_deg:
+        yield ConfigProblem(("lgs", "position_angles_deg"), "needs at least one LGS", ())
+    if lgs.launch_position_angles_deg is not None and len(lgs.launch_position_angles_deg) != len(
+        lgs.position_angles_deg
+    ):
+        yield ConfigProblem(
+            ("lgs", "launch_position_angles_deg"),
+            f"needs one entry per LGS ({len(lgs.position_angles_deg)})",
+            list(lgs.launch_position_angles_deg),
+        )
+    fov = 0.5 * cfg.telescope.technical_fov_arcsec
+    if lgs.radius_arcsec > fov:
+        yield ConfigProblem(
+            ("lgs", "radius_arcsec"), f"outside the technical field (radius {fov:g}″)",
+            lgs.radius_arcsec,
+        )
+    # The range is smallest at zenith: check there, so every elevation is safe.
+    h_na = lgs.sodium_altitude_m
+    for i, layer in enumerate(cfg.reconstruction):
+        if layer.distance_m >= h_na:
+            yield ConfigProblem(
+                ("reconstruction", i, "distance_m"),
+                f"beyond the LGS range at zenith ({h_na:g} m)",
+                layer.distance_m,
+            )
+    for i, dm in enumerate(cfg.dms):
+        if dm.conjugation_m >= h_na:
+            yield ConfigProblem(
+                ("dms", i, "conjugation_m"),
+                f"beyond the LGS range at zenith ({h_na:g} m)",
+                dm.conjugation_m,
+            )
+
+
+def _ngs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    fov = 0.5 * cfg.telescope.technical_fov_arcsec
+    seen: set[str] = set()
+    lgs_names = {f"LGS{k + 1}" for k in range(len(cfg.lgs.position_angles_deg))}
+    for i, s in enumerate(cfg.ngs):
+        if s.name in seen or s.name in lgs_names:
+            yield ConfigProblem(("ngs", i, "name"), "duplicate guide-star name", s.name)
+        seen.add(s.name)
+        if s.radius_arcsec > fov:
+            yield ConfigProblem(
+                ("ngs", i, "radius_arcsec"),
+                f"outside the technical field (radius {fov:g}″)",
+                s.radius_arcsec,
+            )
+
+
+def _wfs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    srcs = {f"LGS{k + 1}": "lgs" for k in range(len(cfg.lgs.position_angles_deg))}
+    ngs_bands = {s.name: s.magnitudes for s in cfg.ngs}
+    srcs.update({s.name: "ngs" for s in cfg.ngs})
+    cycle = 1.0 / cfg.loops.ho.rate_hz
+    names: set[str] = set()
+    for i, w in enumerate(cfg.wfs):
+        loc = ("wfs", i)
+        if w.name in names:
+            yield ConfigProblem(loc + ("name",), "duplicate WFS name", w.name)
+        names.add(w.name)
+        kind = srcs.get(w.source)
+        if kind is None:
+            yield ConfigProblem(
+                loc + ("source",), f"unknown guide star; known: {sorted(srcs)}", w.source
+            )
+        elif (w.kind == "lgs") != (kind == "lgs"):
+            want = "an LGS" if w.kind == "lgs" else "a natural guide star"
+            yield ConfigProblem(loc + ("source",), f"a '{w.kind}' WFS needs {want}", w.source)
+        elif kind == "ngs" and w.band not in ngs_bands[w.source]:
+            yield ConfigProblem(
+                loc + ("band",),
+                f"guide star '{w.source}' has no magnitude in this band "
+                f"(has {sorted(ngs_bands[w.source])})",
+                w.band,
+            )
+        window = w.pixels_per_subap * w.pixel_scale_arcsec
+        if w.fov_arcsec > window * (1 + 1e-9):
+            yield ConfigProblem(
+                loc + ("fov_arcsec",),
+                f"field stop larger than the pixel window ({w.pixels_per_subap} px × "
+                f"{w.pixel_scale_arcsec:g}″ = {window:g}″)",
+                w.fov_arcsec,
+            )
+        t = 1.0 / w.frame_rate_hz
+        if not is_multiple_or_submultiple(t, cycle):
+            yield ConfigProblem(
+                loc + ("frame_rate_hz",),
+                f"integration time {t * 1e3:g} ms is not an integer multiple or "
+                f"sub-multiple of the HO cycle ({cycle * 1e3:g} ms)",
+                w.frame_rate_hz,
+            )
+        if w.kind == "lgs" and abs(w.frame_rate_hz - cfg.loops.ho.rate_hz) > 1e-9:
+            yield ConfigProblem(
+                loc + ("frame_rate_hz",),
+                f"an LGS WFS runs at the HO loop rate ({cfg.loops.ho.rate_hz:g} Hz)",
+                w.frame_rate_hz,
+            )
+        if kind is not None and derived.n_valid_subapertures(cfg, w) == 0:
+            yield ConfigProblem(
+                loc + ("illumination_threshold",),
+                "no subaperture is valid with this threshold",
+                w.illumination_threshold,
+            )
+
+
+def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    names: set[str] = set()
+    for i, dm in enumerate(cfg.dms):
+        if dm.name in names:
+            yield ConfigProblem(("dms", i, "name"), "duplicate DM name", dm.name)
+        names.add(dm.name)
+        n_act = len(derived.dm_actuator_positions(cfg, dm))
+        last = dm.first_mode + dm.n_modes - 1
+        # n actuators carry n modes: piston (mode 1) and n − 1 piston-free modes.
+        if last > n_act:
+            yield ConfigProblem(
+                ("dms", i, "n_modes"),
+                f"modes {dm.first_mode}…{last} exceed what {n_act} actuators can carry "
+                f"(last mode ≤ {n_act})",
+                dm.n_modes,
+            )
+    for i, layer in enumerate(cfg.reconstruction):
+        n_el = len(derived.layer_grid_positions(cfg, layer))
+        last = layer.first_mode + layer.n_modes - 1
+        if last > n_el:
+            yield ConfigProblem(
+                ("reconstruction", i, "n_modes"),
+                f"modes {layer.first_mode}…{last} exceed what the layer grid of {n_el} "
+                f"elements (pitch {layer.pitch_m:g} m) can carry",
+                layer.n_modes,
+            )
+    dists = [ly.distance_m for ly in cfg.reconstruction]
+    if len(set(dists)) != len(dists):
+        yield ConfigProblem(("reconstruction",), "two layers at the same distance", dists)
+
+
+def _projection(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    p = cfg.projection
+    if p.field == "custom" and not p.rings:
+        yield ConfigProblem(("projection", "rings"), "field 'custom' needs rings", None)
+        return
+    if p.field != "custom" and p.rings is not None:
+        yield ConfigProblem(
+            ("projection", "rings"),
+            f"rings are given but field is '{p.field}' (a seed Table 4 preset); "
+            "set field: custom to use them",
+            has_value=False,
+        )
+        return
+    s = derived.raw_projection_weight_sum(cfg)
+    if abs(s - 1.0) > PROJECTION_WEIGHT_TOL:
+        yield ConfigProblem(
+            ("projection", "rings"),
+            f"weights must sum to 1 within {PROJECTION_WEIGHT_TOL:g}; they sum to {s:.6g}",
+            s,
+        )
+    fov = 0.5 * cfg.telescope.technical_fov_arcsec
+    for i, ring in enumerate(derived.projection_rings(cfg)):
+        if ring.radius_arcsec > fov:
+            yield ConfigProblem(
+                ("projection", "rings", i, "radius_arcsec"),
+                f"outside the technical field (radius {fov:g}″)",
+                ring.radius_arcsec,
+            )
+
+
+def _controller(loc: tuple, c: Controller) -> Iterator[ConfigProblem]:
+    if isinstance(c, IIRFilter):
+        if len(c.zeros) > len(c.poles):
+            yield ConfigProblem(
+                loc + ("zeros",), "more zeros than poles: the filter is not causal",
+                list(c.zeros),
+            )
+        for j, p in enumerate(c.poles):
+            if abs(p) > 1 + 1e-12:
+                yield ConfigProblem(loc + ("poles", j), "pole outside the unit circle", p)
+
+
+def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    cycle = 1.0 / cfg.loops.ho.rate_hz
+    for name in ("lo", "ref"):
+        loop = getattr(cfg.loops, name)
+        if not is_multiple_or_submultiple(1.0 / loop.rate_hz, cycle):
+            yield ConfigProblem(
+                ("loops", name, "rate_hz"),
+                f"loop period is not an integer multiple or sub-multiple of the HO cycle "
+                f"({cycle * 1e3:g} ms)",
+                loop.rate_hz,
+            )
+    yield from _controller(("loops", "ho", "controller"), cfg.loops.ho.controller)
+    yield from _controller(("loops", "lo", "controller"), cfg.loops.lo.controller)
+    yield from _controller(("loops", "lo", "focus_controller"), cfg.loops.lo.focus_controller)
+    yield from _controller(("loops", "ref", "controller"), cfg.loops.ref.controller)
+
+
+CHECKS = (_atmosphere, _lgs, _ngs, _wfs, _modes, _projection, _loops)
+
+
+def physical_problems(cfg: SystemConfig) -> list[ConfigProblem]:
+    """Every physical / cross-field problem of ``cfg`` (empty when it is consistent)."""
+    out: list[ConfigProblem] = []
+    for check in CHECKS:
+        try:
+            out.extend(check(cfg))
+        except (ValueError, ZeroDivisionError, OverflowError) as exc:  # pragma: no cover
+            out.append(ConfigProblem((), f"{check.__name__[1:]}: {exc}", has_value=False))
+    if not math.isfinite(derived.airmass(cfg)):  # pragma: no cover - zenith < 80° enforced
+        out.append(ConfigProblem(("atmosphere", "zenith_angle_deg"), "airmass is infinite"))
+    return out

@@ -1,0 +1,1 @@
+"""Pupil, coordinate frames, sources and footprints (pure geometry, SI units)."""

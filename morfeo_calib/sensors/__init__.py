@@ -1,0 +1,1 @@
+"""Shack-Hartmann geometry, valid subapertures, slope model and noise."""
