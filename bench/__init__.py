@@ -1,0 +1,1 @@
+"""Benchmarks (``make bench``): each ``bench/bench_*.py`` writes ``bench/results/*.json``."""

@@ -1,0 +1,81 @@
+"""Shared benchmark helpers: machine description, peak memory, JSON output.
+
+Every result file carries the date, the machine's cores and the library versions, so
+that figures can be compared only with baselines measured in the same run.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def machine() -> dict:
+    import numpy as np
+
+    info = {
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+    }
+    try:
+        from threadpoolctl import threadpool_info
+
+        info["blas"] = [
+            {k: d.get(k) for k in ("internal_api", "version", "num_threads", "architecture")}
+            for d in threadpool_info()
+        ]
+    except ImportError:  # pragma: no cover
+        pass
+    return info
+
+
+def peak_rss_mib() -> float:
+    """Peak resident set size of this process so far [MiB] (Linux: ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_isolated(code: str, timeout: float = 3600.0) -> dict:
+    """Run ``code`` in a fresh interpreter; it must print one JSON object last.
+
+    A fresh process gives a clean peak-RSS figure for each measured step.
+    """
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@contextmanager
+def timer():
+    t = {"s": 0.0}
+    t0 = time.perf_counter()
+    try:
+        yield t
+    finally:
+        t["s"] = time.perf_counter() - t0
+
+
+def write_result(name: str, figures: dict) -> Path:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    doc = {"benchmark": name, "machine": machine(), **figures}
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
+    return path

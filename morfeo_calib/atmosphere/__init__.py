@@ -1,0 +1,1 @@
+"""Cn² profiles, layer compression, von Kármán covariances and phase screens."""

@@ -1,0 +1,1 @@
+"""Temporal controllers and closed-loop transfer-function analysis."""

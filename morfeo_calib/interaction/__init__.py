@@ -1,0 +1,1 @@
+"""Synthetic interaction matrices (stage interaction)."""

@@ -1,0 +1,1 @@
+"""SPRINT-style mis-registration estimation (stage misregistration)."""

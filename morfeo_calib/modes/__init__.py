@@ -1,0 +1,1 @@
+"""Influence functions, actuator grids and modal bases (KL, Zernike, low-order sets)."""

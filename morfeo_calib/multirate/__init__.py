@@ -1,0 +1,1 @@
+"""Sensor-validity look-up tables and multirate fusion."""

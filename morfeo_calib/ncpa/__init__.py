@@ -1,0 +1,1 @@
+"""NCPA look-up tables and truth-sensing modal offsets."""

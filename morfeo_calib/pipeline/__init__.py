@@ -1,0 +1,1 @@
+"""Stage registry, content-hash keys, incremental builds and dask execution."""

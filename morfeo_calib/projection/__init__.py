@@ -1,0 +1,1 @@
+"""Projection onto the DMs, virtual-to-physical DM matrix and command matrix."""

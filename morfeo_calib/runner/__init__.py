@@ -1,0 +1,1 @@
+"""Embedded closed-loop reference runner and the validation gate."""

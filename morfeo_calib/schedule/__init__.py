@@ -1,0 +1,1 @@
+"""Elevation-indexed update planning."""

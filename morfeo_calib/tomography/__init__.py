@@ -1,0 +1,1 @@
+"""MMSE tomography, split-tomography filters, LO and Ref reconstructors."""
