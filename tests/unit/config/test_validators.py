@@ -1,0 +1,176 @@
+"""Every physical validator, and the path each error names."""
+
+from __future__ import annotations
+
+import pytest
+
+from morfeo_calib.config import parse_config
+from morfeo_calib.config.validators import is_multiple_or_submultiple
+from morfeo_calib.errors import ConfigError
+from tests.conftest import MINI, mutated_yaml
+
+
+def problems_after(mutate) -> list:
+    text = mutated_yaml(MINI, mutate)
+    with pytest.raises(ConfigError) as exc:
+        parse_config(text, "mini.yaml")
+    return exc.value.problems
+
+
+def paths(mutate) -> list[str]:
+    return [p.path for p in problems_after(mutate)]
+
+
+def test_mini_is_valid():
+    parse_config(MINI.read_text(), "mini.yaml")
+
+
+def _set(*keys_and_value):
+    *keys, value = keys_and_value
+
+    def mutate(d):
+        cur = d
+        for k in keys[:-1]:
+            cur = cur[k]
+        cur[keys[-1]] = value
+
+    return mutate
+
+
+def _custom_rings(rings):
+    def mutate(d):
+        d["projection"].update(field="custom", rings=rings)
+
+    return mutate
+
+
+CASES = [
+    # (mutation, expected path, words in the message)
+    (_set("atmosphere", "cn2_fractions", [0.5, 0.2, 0.15, 0.1]), "atmosphere.cn2_fractions",
+     "sum to 1"),
+    (_set("atmosphere", "wind_speed_m_s", [1.0, 2.0]), "atmosphere.wind_speed_m_s", "entries"),
+    (_set("atmosphere", "r0_m", 0.15), "atmosphere", "exactly one"),
+    (_set("atmosphere", "heights_m", [0, 2000, 8000, 95000]), "atmosphere.heights_m",
+     "sodium"),
+    (_set("lgs", "radius_arcsec", 90.0), "lgs.radius_arcsec", "technical field"),
+    (_set("lgs", "launch_position_angles_deg", [0, 60]), "lgs.launch_position_angles_deg",
+     "one entry per LGS"),
+    (_set("lgs", "sodium_altitude_m", 15000.0), "reconstruction[2].distance_m", "LGS range"),
+    (_set("dms", 2, "conjugation_m", 95000.0), "dms[2].conjugation_m", "LGS range"),
+    (_set("ngs", 1, "name", "NGS1"), "ngs[1].name", "duplicate"),
+    (_set("ngs", 0, "radius_arcsec", 85.0), "ngs[0].radius_arcsec", "technical field"),
+    (_set("wfs", 0, "source", "LGS9"), "wfs[0].source", "unknown guide star"),
+    (_set("wfs", 6, "source", "LGS1"), "wfs[6].source", "natural guide star"),
+    (_set("wfs", 0, "source", "NGS1"), "wfs[0].source", "needs an LGS"),
+    (_set("wfs", 7, "band", "K"), "wfs[7].band", "no magnitude"),
+    (_set("wfs", 1, "name", "LGSWFS1"), "wfs[1].name", "duplicate"),
+    (_set("wfs", 9, "fov_arcsec", 9.0), "wfs[9].fov_arcsec", "pixel window"),
+    (_set("wfs", 9, "frame_rate_hz", 70.0), "wfs[9].frame_rate_hz", "sub-multiple"),
+    (_set("wfs", 2, "frame_rate_hz", 1000.0), "wfs[2].frame_rate_hz", "HO loop rate"),
+    (_set("telescope", "obstruction_ratio", 0.97), "wfs[3].illumination_threshold",
+     "no subaperture"),
+    (_set("dms", 0, "n_modes", 500), "dms[0].n_modes", "actuators can carry"),
+    (_set("dms", 1, "name", "M4"), "dms[1].name", "duplicate"),
+    (_set("reconstruction", 1, "n_modes", 400), "reconstruction[1].n_modes", "can carry"),
+    (_set("reconstruction", 1, "distance_m", 0), "reconstruction", "same distance"),
+    (_set("projection", "field", "custom"), "projection.rings", "needs rings"),
+    (_set("projection", "rings", [{"radius_arcsec": 0, "n_directions": 1,
+                                    "weight_per_direction": 1.0}]),
+     "projection.rings", "field: custom"),
+    (_custom_rings([{"radius_arcsec": 0, "n_directions": 1, "weight_per_direction": 0.5}]),
+     "projection.rings", "sum to 1"),
+    (_custom_rings([{"radius_arcsec": 95, "n_directions": 2, "weight_per_direction": 0.5}]),
+     "projection.rings[0].radius_arcsec", "technical field"),
+    (_set("loops", {"lo": {"rate_hz": 300, "delay_frames": 2,
+                           "controller": {"kind": "integrator", "gain": 0.3},
+                           "focus_controller": {"kind": "integrator", "gain": 0.3}}}),
+     "loops.lo.rate_hz", "sub-multiple"),
+    (_set("loops", {"ref": {"rate_hz": 100, "delay_frames": 2,
+                            "controller": {"kind": "iir", "gain": 0.1, "zeros": [0.1, 0.2, 0.3],
+                                           "poles": [1.0, 0.9]}}}),
+     "loops.ref.controller.zeros", "not causal"),
+    (_set("loops", {"ref": {"rate_hz": 100, "delay_frames": 2,
+                            "controller": {"kind": "iir", "gain": 0.1, "zeros": [0.5],
+                                           "poles": [1.2]}}}),
+     "loops.ref.controller.poles[0]", "unit circle"),
+]
+
+
+@pytest.mark.parametrize("mutate, path, words", CASES, ids=[c[1] for c in CASES])
+def test_each_validator_names_its_field(mutate, path, words):
+    probs = problems_after(mutate)
+    hits = [p for p in probs if p.path == path]
+    assert hits, f"no problem at {path}; got {[(p.path, p.message) for p in probs]}"
+    assert any(words in p.message for p in hits), [p.message for p in hits]
+
+
+STRUCTURAL = [
+    (_set("lgs", "radius_arcsec", -45.0), "lgs.radius_arcsec", "greater than 0"),
+    (_set("telescope", "diameter_m", "big"), "telescope.diameter_m", "valid number"),
+    (_set("telescope", "colour", "red"), "telescope.colour", "unknown key"),
+    (lambda d: d.pop("atmosphere"), "atmosphere", "missing"),
+    (lambda d: d["wfs"][0].pop("n_subap"), "wfs[0].n_subap", "missing"),
+    (_set("wfs", 0, "kind", "pyramid"), "wfs[0].kind", "Input should be"),
+    (_set("loops", {"ho": {"rate_hz": 500, "delay_frames": 3, "law": "polc",
+                           "controller": {"kind": "integrator", "gain": -1}}}),
+     "loops.ho.controller.gain", "greater than 0"),
+    (_set("atmosphere", "zenith_angle_deg", 85.0), "atmosphere.zenith_angle_deg", "less than"),
+    (_set("atmosphere", "cn2_fractions", [0.55, 0.2, 0.15, float("nan")]),
+     "atmosphere.cn2_fractions[3]", "finite"),
+]
+
+
+@pytest.mark.parametrize("mutate, path, words", STRUCTURAL, ids=[c[1] for c in STRUCTURAL])
+def test_structural_errors_name_their_field(mutate, path, words):
+    probs = problems_after(mutate)
+    hits = [p for p in probs if p.path == path]
+    assert hits, [(p.path, p.message) for p in probs]
+    assert any(words in p.message for p in hits), [p.message for p in hits]
+    assert all(p.line is not None for p in hits if p.has_value)
+
+
+def test_all_problems_reported_at_once():
+    def mutate(d):
+        d["lgs"]["radius_arcsec"] = -1
+        d["telescope"]["colour"] = "red"
+        d["wfs"][0]["n_subap"] = 0
+
+    assert set(paths(mutate)) >= {"lgs.radius_arcsec", "telescope.colour", "wfs[0].n_subap"}
+
+
+@pytest.mark.parametrize(
+    "t, cycle, ok",
+    [(1e-3, 2e-3, True), (2e-3, 2e-3, True), (6e-3, 2e-3, True), (72e-3, 2e-3, True),
+     (3e-3, 2e-3, False), (0.7e-3, 2e-3, False), (12e-3 / 5, 2e-3, False)],
+)
+def test_multiple_or_submultiple(t, cycle, ok):
+    assert is_multiple_or_submultiple(t, cycle) is ok
+
+
+def test_seed_integration_times_all_pass():
+    # Seed Tables 2 and 3: every listed integration time fits the 2 ms HO cycle.
+    for ms in (1, 2, 4, 6, 8, 10, 12, 24, 50, 72):
+        assert is_multiple_or_submultiple(ms * 1e-3, 2e-3)
+
+
+def test_error_lines_point_into_the_file():
+    text = MINI.read_text().replace("radius_arcsec: 45.0", "radius_arcsec: -45.0")
+    with pytest.raises(ConfigError) as exc:
+        parse_config(text, "mini.yaml")
+    (p,) = exc.value.problems
+    line = text.splitlines()[p.line - 1]
+    assert "radius_arcsec: -45.0" in line
+    assert p.format("mini.yaml").startswith(f"mini.yaml:{p.line}: lgs.radius_arcsec")
+
+
+def test_malformed_yaml_and_duplicates():
+    with pytest.raises(ConfigError) as exc:
+        parse_config("name: [unclosed\n", "x.yaml")
+    assert "malformed YAML" in exc.value.problems[0].message
+    with pytest.raises(ConfigError) as exc:
+        parse_config("name: a\nname: b\n", "x.yaml")
+    assert "duplicate key 'name'" in exc.value.problems[0].message
+    assert exc.value.problems[0].line == 2
+    with pytest.raises(ConfigError) as exc:
+        parse_config("- a\n- b\n", "x.yaml")
+    assert "mapping" in exc.value.problems[0].message
