@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from . import config_cmd
+from . import config_cmd, control_cmd
 from .common import console, handles_errors
 from morfeo_calib import __version__
 from morfeo_calib.config import derived, load_config
@@ -19,6 +19,7 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(config_cmd.app, name="config")
+app.add_typer(control_cmd.app, name="control")
 
 
 def _version(value: bool) -> None:

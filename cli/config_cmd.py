@@ -47,7 +47,7 @@ def show(
         f"{geo['r0_los_m'] * 100:.2f} cm along the line of sight"
     )
     t = Table(title="Wavefront sensors")
-    for col in ("name", "kind", "source", "lenslets", "subap [m]", "valid", "slopes", "Δt [ms]"):
+    for col in ("name", "kind", "source", "lenslets", "subap \\[m]", "valid", "slopes", "Δt \\[ms]"):
         t.add_column(col)
     for w in cfg.wfs:
         g = geo["wfs"][w.name]
@@ -57,7 +57,7 @@ def show(
         )
     console.print(t)
     t = Table(title="Deformable mirrors")
-    for col in ("name", "conjugation [m]", "pitch [m]", "meta-pupil [m]", "actuators", "modes"):
+    for col in ("name", "conjugation \\[m]", "pitch \\[m]", "meta-pupil \\[m]", "actuators", "modes"):
         t.add_column(col)
     for dm in cfg.dms:
         g = geo["dms"][dm.name]
@@ -67,7 +67,7 @@ def show(
         )
     console.print(t)
     t = Table(title="Reconstruction layers")
-    for col in ("layer", "distance [m]", "meta-pupil [m]", "zonal elements", "modes"):
+    for col in ("layer", "distance \\[m]", "meta-pupil \\[m]", "zonal elements", "modes"):
         t.add_column(col)
     for i, ly in enumerate(cfg.reconstruction):
         g = geo["layers"][f"L{i}"]

@@ -259,6 +259,13 @@ class LOLoop(Loop):
 
 
 class Loops(Frozen):
+    """The HO, LO and Ref loops.
+
+    The HO and LO loops (tip-tilt and focus controllers) must meet the ESO robustness
+    requirement ‖S‖∞ < 2 on the rejection function with their delay; set
+    ``allow_sensitivity_violation`` to accept a configuration that does not.
+    """
+
     ho: HOLoop = HOLoop(
         rate_hz=500.0, delay_frames=3.0, controller=Integrator(gain=0.25), law="polc"
     )
@@ -269,6 +276,7 @@ class Loops(Frozen):
         focus_controller=Integrator(gain=0.3),
     )
     ref: Loop = Loop(rate_hz=100.0, delay_frames=2.0, controller=Integrator(gain=6e-4))
+    allow_sensitivity_violation: bool = False
 
 
 # ---------------------------------------------------------------------------- compute

@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterator
 
 from morfeo_calib.config import derived
-from morfeo_calib.config.models import Controller, IIRFilter, SystemConfig
+from morfeo_calib.config.models import Controller, IIRFilter, Loop, SystemConfig
 from morfeo_calib.errors import ConfigProblem
 
 #: Tolerances of the checks, stated once.
@@ -244,6 +244,29 @@ def _controller(loc: tuple, c: Controller) -> Iterator[ConfigProblem]:
                 yield ConfigProblem(loc + ("poles", j), "pole outside the unit circle", p)
 
 
+def _sensitivity(loc: tuple, loop: Loop, c: Controller) -> Iterator[ConfigProblem]:
+    """ESO robustness: ‖S‖∞ < 2 for the controller ``c`` closing ``loop``."""
+    # Imported here: the control package imports these models.
+    from morfeo_calib.control import analysis
+    from morfeo_calib.control.transfer import from_controller
+
+    tf = from_controller(c)
+    s_inf = analysis.sensitivity_peak(tf, loop.delay_frames)
+    limit = analysis.ESO_SENSITIVITY_LIMIT
+    if s_inf < limit:
+        return
+    ok = analysis.robust_gain_intervals(tf, loop.delay_frames, limit)
+    allowed = " or ".join(f"({lo:.4g}, {hi:.4g})" for lo, hi in ok) or "none"
+    what = "the closed loop is unstable" if math.isinf(s_inf) else f"‖S‖∞ = {s_inf:.4g} ≥ {limit:g}"
+    yield ConfigProblem(
+        loc + ("gain",),
+        f"{what} with {loop.delay_frames:g} frames of delay (ESO robustness requires "
+        f"‖S‖∞ < {limit:g}); gains meeting it: {allowed}; set "
+        "loops.allow_sensitivity_violation: true to accept",
+        c.gain,
+    )
+
+
 def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     cycle = 1.0 / cfg.loops.ho.rate_hz
     for name in ("lo", "ref"):
@@ -259,6 +282,16 @@ def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     yield from _controller(("loops", "lo", "controller"), cfg.loops.lo.controller)
     yield from _controller(("loops", "lo", "focus_controller"), cfg.loops.lo.focus_controller)
     yield from _controller(("loops", "ref", "controller"), cfg.loops.ref.controller)
+    if not cfg.loops.allow_sensitivity_violation:
+        lo = cfg.loops.lo
+        for loc, loop, c in (
+            (("loops", "ho", "controller"), cfg.loops.ho, cfg.loops.ho.controller),
+            (("loops", "lo", "controller"), lo, lo.controller),
+            (("loops", "lo", "focus_controller"), lo, lo.focus_controller),
+        ):
+            # A controller that is not causal has already been refused above.
+            if not any(True for _ in _controller(loc, c)):
+                yield from _sensitivity(loc, loop, c)
 
 
 CHECKS = (_atmosphere, _lgs, _ngs, _wfs, _modes, _projection, _loops)

@@ -29,8 +29,10 @@ def test_validate_morfeo_ok():
     "edit, field",
     [
         (lambda t: t.replace("radius_arcsec: 45.0", "radius_arcsec: -45.0"), "lgs.radius_arcsec"),
-        (lambda t: t.replace("  pupil_samples: 480\n", "  pupil_samples: 480\n  colour: red\n"),
-         "telescope.colour"),
+        (
+            lambda t: t.replace("  pupil_samples: 480\n", "  pupil_samples: 480\n  colour: red\n"),
+            "telescope.colour",
+        ),
     ],
     ids=["negative-lgs-radius", "unknown-key"],
 )

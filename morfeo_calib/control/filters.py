@@ -1,0 +1,228 @@
+"""Time-domain temporal filters: a vectorised stepper, the closing gain ramp, POLC leakage.
+
+* :class:`DiscreteFilter` runs a :class:`~morfeo_calib.control.transfer.TransferFunction`
+  (or per-mode coefficients) on many modes at once, one frame per :meth:`~DiscreteFilter.step`,
+  in transposed direct form II — the realisation of ``scipy.signal.lfilter``, whose
+  output it reproduces.
+* :func:`gain_ramp` is the progressive loop closure of the seed (Sec. "Gain Scheduling").
+* :func:`wiener_steady_state_gain`, :func:`polc_steady_state_gain` and
+  :func:`polc_update` are the pseudo-open-loop relations of seed Appendix C.
+
+Matrix shapes follow the project conventions: interaction ``D[slope, mode]``,
+reconstructor ``R[mode, slope]``, projection ``P[dm_command, layer_mode]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from morfeo_calib.control.transfer import TransferFunction
+
+
+class DiscreteFilter:
+    """A causal IIR filter Σbᵢz⁻ⁱ / Σaⱼz⁻ʲ stepped frame by frame on ``n_modes`` channels.
+
+    ``num`` and ``den`` are either 1-D (shared by every mode) or 2-D of shape
+    ``(n_coefficients, n_modes)`` (one filter per mode, e.g. modal gains); ``den[0]`` must
+    be non-zero and is normalised to 1. The state is that of the transposed direct form
+    II: ``state[i]`` is the part of the next outputs already determined by past inputs
+    and outputs, so :meth:`free_response` (= ``state[0]``) is the output the filter would
+    give for a zero input at this frame — what a loop with an algebraic path needs.
+    """
+
+    def __init__(
+        self,
+        num: np.ndarray | TransferFunction,
+        den: np.ndarray | None = None,
+        n_modes: int | None = None,
+    ) -> None:
+        if isinstance(num, TransferFunction):
+            if den is not None:
+                raise ValueError("give a TransferFunction or (num, den), not both")
+            num, den = num.num, num.den
+        if den is None:
+            raise ValueError("a denominator is needed")
+        b = np.asarray(num, dtype=float)
+        a = np.asarray(den, dtype=float)
+        if b.ndim not in (1, 2) or a.ndim not in (1, 2) or b.size == 0 or a.size == 0:
+            raise ValueError("num and den must be non-empty 1-D or 2-D coefficient arrays")
+        widths = {x.shape[1] for x in (b, a) if x.ndim == 2}
+        if n_modes is not None:
+            widths.add(n_modes)
+        if len(widths) > 1:
+            raise ValueError(f"num {b.shape}, den {a.shape} and n_modes={n_modes} disagree")
+        n_modes = widths.pop() if widths else 1
+        if n_modes < 1:
+            raise ValueError("n_modes must be at least 1")
+        if b.ndim == 1:
+            b = np.repeat(b[:, None], n_modes, axis=1)
+        if a.ndim == 1:
+            a = np.repeat(a[:, None], n_modes, axis=1)
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
+            raise ValueError("coefficients must be finite")
+        if np.any(a[0] == 0):
+            raise ValueError("den[0] must be non-zero")
+        n = max(b.shape[0], a.shape[0])
+        bb = np.zeros((n, n_modes))
+        aa = np.zeros((n, n_modes))
+        bb[: b.shape[0]] = b / a[0]
+        aa[: a.shape[0]] = a / a[0]
+        self.b = bb
+        self.a = aa
+        self.n_modes = n_modes
+        self.state = np.zeros((n - 1, n_modes))
+
+    @property
+    def direct_gain(self) -> np.ndarray:
+        """b₀ per mode: the part of the output proportional to the current input."""
+        return self.b[0]
+
+    def reset(self) -> None:
+        """Zero the state (filter at rest)."""
+        self.state[:] = 0.0
+
+    def free_response(self) -> np.ndarray:
+        """The output this frame would have for a zero input (does not advance)."""
+        if self.state.shape[0] == 0:
+            return np.zeros(self.n_modes)
+        return self.state[0].copy()
+
+    def step(self, x: np.ndarray | float) -> np.ndarray:
+        """Advance one frame with input ``x`` (shape ``(n_modes,)`` or scalar); return y."""
+        x = np.broadcast_to(np.asarray(x, dtype=float), (self.n_modes,))
+        b, a, z = self.b, self.a, self.state
+        if z.shape[0] == 0:
+            return b[0] * x
+        y = b[0] * x + z[0]
+        if z.shape[0] > 1:
+            z[:-1] = b[1:-1] * x + z[1:] - a[1:-1] * y
+        z[-1] = b[-1] * x - a[-1] * y
+        return y
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        """Filter a sequence ``x[frame, mode]`` (or ``x[frame]``), continuing from the state."""
+        x = np.asarray(x, dtype=float)
+        squeeze = x.ndim == 1
+        x2 = x[:, None] if squeeze else x
+        y = np.empty((x2.shape[0], self.n_modes))
+        for k in range(x2.shape[0]):
+            y[k] = self.step(x2[k])
+        return y[:, 0] if squeeze else y
+
+
+def gain_ramp(
+    final_gain: float,
+    n_ramp_frames: int,
+    n_frames: int,
+    start_gain: float = 0.0,
+) -> np.ndarray:
+    """The gain of each frame of a progressive loop closure.
+
+    Linear from ``start_gain`` at frame 0 to ``final_gain`` at frame ``n_ramp_frames``,
+    constant afterwards: g[k] = g₀ + (g − g₀)·min(k, N)/N; ``n_ramp_frames = 0`` is an
+    abrupt closure (g[k] = g for every k). In a loop the ramped gain multiplies the
+    controller *input* (c = F(z){g[k]·e[k]}, F the unit-gain filter shape), which for
+    the integrator is the usual c[k] = c[k−1] + g[k]·e[k]: the command built up so far
+    is kept when the gain changes (no bump).
+    """
+    if n_frames < 0 or n_ramp_frames < 0:
+        raise ValueError("frame counts must be non-negative")
+    if not (math.isfinite(final_gain) and math.isfinite(start_gain)):
+        raise ValueError("gains must be finite")
+    k = np.arange(n_frames, dtype=float)
+    if n_ramp_frames == 0:
+        return np.full(n_frames, float(final_gain))
+    frac = np.minimum(k, n_ramp_frames) / n_ramp_frames
+    return start_gain + (final_gain - start_gain) * frac
+
+
+# ------------------------------------------------------------------ POLC (Appendix C)
+
+
+def wiener_steady_state_gain(turbulence_var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """Per-mode DC gain of the POLC loop, G = σ²_turb / (σ²_turb + σ²_noise) (seed App. C).
+
+    The gain from the disturbance to the steady-state correction of one mode when the
+    modes are decoupled (diagonal D, C_Φ and C_n): the POLC loop behaves as a leaky
+    integrator that relaxes the correction of noise-dominated modes. Exact in that
+    diagonal case (see :func:`polc_steady_state_correction`), an approximation otherwise.
+    """
+    t = np.asarray(turbulence_var, dtype=float)
+    n = np.asarray(noise_var, dtype=float)
+    if np.any(t < 0) or np.any(n < 0):
+        raise ValueError("variances must be non-negative")
+    tot = t + n
+    if np.any(tot == 0):
+        raise ValueError("σ²_turb + σ²_noise must be positive for every mode")
+    return t / tot
+
+
+def _check_polc(p: np.ndarray, r: np.ndarray, d_dm: np.ndarray) -> None:
+    if p.ndim != 2 or r.ndim != 2 or d_dm.ndim != 2:
+        raise ValueError("P, R and D_DM must be matrices")
+    if p.shape[1] != r.shape[0]:
+        raise ValueError(f"P {p.shape} and R {r.shape}: P's columns must be R's modes")
+    if d_dm.shape != (r.shape[1], p.shape[0]):
+        raise ValueError(
+            f"D_DM must be [slope, dm_command] = {(r.shape[1], p.shape[0])}, got {d_dm.shape}"
+        )
+
+
+def polc_steady_state_gain(p: np.ndarray, r: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
+    """T_ss = (I − P R D_DM)⁻¹ P R, the DC gain from measured slopes to commands.
+
+    Seed Appendix C, Eq. (T_ss), for any temporal filter with an integrator. Shapes:
+    ``P[dm_command, mode]``, ``R[mode, slope]``, ``D_DM[slope, dm_command]``; the result is
+    ``T[dm_command, slope]``. With a perfect model (D_DM = D, P = I) and the MMSE
+    reconstructor it equals C_Φ Dᵀ C_n⁻¹. Raises ``ValueError`` when H = I − P R D_DM is
+    singular (R D_DM = I on some mode: no leakage, the DC gain is infinite).
+    """
+    p = np.asarray(p, dtype=float)
+    r = np.asarray(r, dtype=float)
+    d_dm = np.asarray(d_dm, dtype=float)
+    _check_polc(p, r, d_dm)
+    pr = p @ r
+    h = np.eye(p.shape[0]) - pr @ d_dm
+    if np.linalg.cond(h) > 1.0 / np.finfo(float).eps:
+        raise ValueError("H = I − P R D_DM is singular: some mode has no leakage (infinite gain)")
+    return np.linalg.solve(h, pr)
+
+
+def polc_steady_state_correction(
+    p: np.ndarray, r: np.ndarray, d_dm: np.ndarray, d_true: np.ndarray | None = None
+) -> np.ndarray:
+    """DC gain G from the disturbance (modes) to the steady-state commands.
+
+    Closing c = T_ss·s on s = D_true·φ − D_DM·c + n gives c = (I + T_ss D_DM)⁻¹ T_ss
+    (D_true φ + n), and since (I + T_ss D_DM)⁻¹ T_ss = P R exactly, G = P R D_true
+    (``d_true`` defaults to ``d_dm`` when the modes of φ are the DM's): the steady
+    state is the open-loop (POL) estimate, whatever the loop gain. It is computed here
+    through T_ss, so it also checks that identity. With diagonal, decoupled modes it
+    reduces to :func:`wiener_steady_state_gain`.
+    """
+    d_dm = np.asarray(d_dm, dtype=float)
+    d_true = d_dm if d_true is None else np.asarray(d_true, dtype=float)
+    t = polc_steady_state_gain(p, r, d_dm)
+    m = np.eye(t.shape[0]) + t @ d_dm
+    return np.linalg.solve(m, t @ d_true)
+
+
+def polc_update(
+    c_prev: np.ndarray,
+    s_meas: np.ndarray,
+    p: np.ndarray,
+    r: np.ndarray,
+    d_dm: np.ndarray,
+    gain: float,
+) -> np.ndarray:
+    """One frame of POLC with an integrator Γ = g/(1 − z⁻¹) (seed App. C, Eq. controller).
+
+    c[k] = c[k−1] + g·(P R (s_meas[k] + D_DM c[k−1]) − c[k−1]): the pseudo-open-loop
+    slopes s_meas + D_DM c[k−1] are reconstructed and the command moves a fraction g
+    towards that estimate — c = (I + Γ H z⁻¹)⁻¹ Γ P R s_meas with H = I − P R D_DM.
+    """
+    c_prev = np.asarray(c_prev, dtype=float)
+    s_pol = np.asarray(s_meas, dtype=float) + d_dm @ c_prev
+    return c_prev + gain * (p @ (r @ s_pol) - c_prev)

@@ -1,0 +1,238 @@
+"""Multirate sensor fusion: the complementary filter of seed Appendix B, and a naive scheme.
+
+Sensors and weights
+-------------------
+One fast sensor (index 0, period T_f = one frame) and N slow sensors i = 1…N with
+periods N_i·T_f. Every sensor measures the tracking error e of the common modes plus
+its own static bias (NCPA, anisoplanatism): y_f[k] = e[k] + b_f, and slow sensor i
+delivers, at the last frame of each exposure of N_i frames, the exposure mean of e plus
+b_i. ``weights`` = (W_f, W_1, …, W_N) are the normalised DC weights of the barycentric
+estimate of the tracking error (seed Eq. (e ≈ …)): positive, summing to 1 (e.g. 1/3
+each for a uniform NGS triplet).
+
+Complementary filter (seed App. B)
+----------------------------------
+The slow sensors only feed a quasi-static offset o, integrated at the fast rate from
+the zero-stuffed slow measurements (a slow integrator followed by a zero-order hold,
+whose comb numerator 1 − z^{−N_i} cancels the slow integrator's pole):
+
+    o[k]   = o[k−1] + g_track·( W_f·y_f[k] + Σᵢ W_i·N_i·y_i[k]·δᵢ[k] ),
+    ε_f[k] = y_f[k] + o[k],          u = C_f(z)·ε_f,
+
+δᵢ[k] = 1 on the frames where sensor i delivers, 0 otherwise. Equivalently
+U(z) = C_f(z)/(1 − z⁻¹)·([(1 + g_track W_f) − z⁻¹]·y_f + Σᵢ g_track W_i N_i·y_i,stuffed),
+the seed's shared double-integrator form.
+
+Naive on-arrival scheme
+-----------------------
+At every frame the barycentric estimate over the sensors *delivering at that frame*
+(weights renormalised over them) is fed to C_f: the fast sensor alone between slow
+arrivals. It under-weights each slow sensor by roughly 1/N_i.
+
+Differential tracking error
+---------------------------
+Let P = lcm(N_i) be the beat period (every window of P consecutive frames holds P/N_i
+deliveries of sensor i). The differential tracking error is the barycentric estimate of
+the tracking error averaged over one beat period,
+
+    Δ = W_f·⟨y_f⟩_P + Σᵢ W_i·⟨y_i⟩_P,
+
+⟨·⟩_P being the mean over the window (over the deliveries, for a slow sensor). For the
+complementary filter the offset's increments over a beat period sum to g_track·P·Δ, so a
+periodic steady state (static disturbance and biases) forces Δ = 0 exactly, whatever
+the biases: the pointing settles on the weighted average of the sensors. The naive
+scheme settles where the *frame* average of its renormalised estimates vanishes, and
+leaves Δ ≠ 0 as soon as the biases differ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from morfeo_calib.control.filters import DiscreteFilter
+from morfeo_calib.control.transfer import TransferFunction
+
+#: Tolerance on Σ weights = 1.
+WEIGHT_SUM_TOL = 1e-6
+
+
+def _check(periods: Sequence[int], weights: Sequence[float]) -> tuple[tuple[int, ...], np.ndarray]:
+    per = tuple(int(n) for n in periods)
+    if any(n < 1 or n != p for n, p in zip(per, periods, strict=True)):
+        raise ValueError(f"slow periods must be positive integers of frames, got {periods!r}")
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (len(per) + 1,):
+        raise ValueError(f"need {len(per) + 1} weights (fast first), got {w.shape}")
+    if np.any(w <= 0) or abs(float(w.sum()) - 1.0) > WEIGHT_SUM_TOL:
+        raise ValueError(f"weights must be positive and sum to 1, got {w.tolist()}")
+    return per, w / w.sum()
+
+
+class _Scheme:
+    def __init__(
+        self,
+        fast_controller: TransferFunction,
+        slow_periods_frames: Sequence[int],
+        weights: Sequence[float],
+        n_modes: int,
+    ) -> None:
+        self.slow_periods_frames, self.weights = _check(slow_periods_frames, weights)
+        self.n_modes = n_modes
+        self._controller = DiscreteFilter(fast_controller, n_modes=n_modes)
+
+    def _slow(self, y_slow: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+        if len(y_slow) != len(self.slow_periods_frames):
+            raise ValueError(
+                f"need one entry per slow sensor ({len(self.slow_periods_frames)}), "
+                f"got {len(y_slow)}"
+            )
+        return [None if y is None else np.asarray(y, dtype=float) for y in y_slow]
+
+    def reset(self) -> None:
+        self._controller.reset()
+
+
+class ComplementaryFilter(_Scheme):
+    """The multirate complementary filter (module docstring), vectorised over modes.
+
+    ``fast_controller`` is C_f (e.g. ``transfer.integrator(g_f)``), ``tracking_gain`` is
+    g_track. :meth:`step` takes the fast measurement of the frame and, per slow sensor,
+    its fresh measurement or ``None``; it returns the command u[k].
+    """
+
+    def __init__(
+        self,
+        fast_controller: TransferFunction,
+        slow_periods_frames: Sequence[int],
+        weights: Sequence[float],
+        tracking_gain: float,
+        n_modes: int = 1,
+    ) -> None:
+        super().__init__(fast_controller, slow_periods_frames, weights, n_modes)
+        if not (math.isfinite(tracking_gain) and tracking_gain > 0):
+            raise ValueError(f"tracking gain must be positive, got {tracking_gain!r}")
+        self.tracking_gain = float(tracking_gain)
+        self.offset = np.zeros(n_modes)
+
+    def reset(self) -> None:
+        super().reset()
+        self.offset[:] = 0.0
+
+    def step(self, y_fast: np.ndarray, y_slow: Sequence[np.ndarray | None]) -> np.ndarray:
+        y_f = np.asarray(y_fast, dtype=float)
+        inc = self.weights[0] * y_f
+        for w, n, y in zip(
+            self.weights[1:], self.slow_periods_frames, self._slow(y_slow), strict=True
+        ):
+            if y is not None:
+                inc = inc + w * n * y
+        self.offset = self.offset + self.tracking_gain * inc
+        return self._controller.step(y_f + self.offset)
+
+
+class NaiveMultirate(_Scheme):
+    """The naive on-arrival scheme (module docstring): same interface as the filter."""
+
+    def __init__(
+        self,
+        fast_controller: TransferFunction,
+        slow_periods_frames: Sequence[int],
+        weights: Sequence[float],
+        n_modes: int = 1,
+    ) -> None:
+        super().__init__(fast_controller, slow_periods_frames, weights, n_modes)
+
+    def step(self, y_fast: np.ndarray, y_slow: Sequence[np.ndarray | None]) -> np.ndarray:
+        acc = self.weights[0] * np.asarray(y_fast, dtype=float)
+        w_tot = self.weights[0]
+        for w, y in zip(self.weights[1:], self._slow(y_slow), strict=True):
+            if y is not None:
+                acc = acc + w * y
+                w_tot += w
+        return self._controller.step(acc / w_tot)
+
+
+# ------------------------------------------------------------------ simulation
+
+
+@dataclass(frozen=True)
+class MultirateRun:
+    """Time series of a multirate run; ``slow[frame, i, mode]`` is NaN between deliveries."""
+
+    residual: np.ndarray
+    command: np.ndarray
+    fast: np.ndarray
+    slow: np.ndarray
+
+
+def simulate_multirate(
+    scheme: ComplementaryFilter | NaiveMultirate,
+    disturbance: np.ndarray,
+    biases: np.ndarray,
+    delay_frames: int,
+    n_frames: int,
+) -> MultirateRun:
+    """Close ``scheme`` on a pure delay of ``delay_frames`` (integer ≥ 1) frames.
+
+    ``disturbance`` is the disturbance per mode (static, shape ``(n_modes,)``) or per
+    frame ``[frame, mode]``; ``biases[sensor, mode]`` the static sensor biases, fast
+    sensor first. Residual e[k] = x[k] − u[k−d]; sensors as in the module docstring
+    (slow sensor i delivers at frames k with (k + 1) mod N_i = 0).
+    """
+    if int(delay_frames) != delay_frames or delay_frames < 1:
+        raise ValueError("delay_frames must be an integer ≥ 1")
+    d = int(delay_frames)
+    nm = scheme.n_modes
+    per = scheme.slow_periods_frames
+    x = np.asarray(disturbance, dtype=float)
+    x = np.broadcast_to(x, (n_frames, nm)) if x.ndim <= 1 else x
+    if x.shape != (n_frames, nm):
+        raise ValueError(f"disturbance must be ({nm},) or ({n_frames}, {nm})")
+    b = np.asarray(biases, dtype=float).reshape(len(per) + 1, -1)
+    b = np.broadcast_to(b, (len(per) + 1, nm))
+    u_hist = np.zeros((d, nm))  # u[k−d] … u[k−1], oldest first
+    acc = np.zeros((len(per), nm))
+    e_out = np.empty((n_frames, nm))
+    u_out = np.empty((n_frames, nm))
+    yf_out = np.empty((n_frames, nm))
+    ys_out = np.full((n_frames, len(per), nm), np.nan)
+    for k in range(n_frames):
+        e = x[k] - u_hist[0]
+        acc += e
+        y_f = e + b[0]
+        y_s: list[np.ndarray | None] = []
+        for i, n in enumerate(per):
+            if (k + 1) % n == 0:
+                y = acc[i] / n + b[i + 1]
+                acc[i] = 0.0
+                ys_out[k, i] = y
+                y_s.append(y)
+            else:
+                y_s.append(None)
+        u = scheme.step(y_f, y_s)
+        u_hist = np.concatenate([u_hist[1:], u[None, :]])
+        e_out[k], u_out[k], yf_out[k] = e, u, y_f
+    return MultirateRun(e_out, u_out, yf_out, ys_out)
+
+
+def beat_period_frames(slow_periods_frames: Sequence[int]) -> int:
+    """P = lcm(N_i), the period of the delivery pattern."""
+    return math.lcm(*(int(n) for n in slow_periods_frames)) if slow_periods_frames else 1
+
+
+def differential_tracking_error(
+    run: MultirateRun, weights: Sequence[float], slow_periods_frames: Sequence[int]
+) -> np.ndarray:
+    """Δ per mode over the last beat period of ``run`` (module docstring)."""
+    per, w = _check(slow_periods_frames, weights)
+    p = beat_period_frames(per)
+    if run.fast.shape[0] < p:
+        raise ValueError(f"the run is shorter than one beat period ({p} frames)")
+    out = w[0] * run.fast[-p:].mean(axis=0)
+    for i in range(len(per)):
+        out = out + w[i + 1] * np.nanmean(run.slow[-p:, i], axis=0)
+    return out

@@ -1,0 +1,60 @@
+"""``control analyze``: table, JSON and PNG (cli/control_cmd.py)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from morfeo_calib.cli.control_cmd import app
+from typer.testing import CliRunner
+
+from tests.conftest import MORFEO, mutated_yaml
+
+runner = CliRunner()
+
+
+def test_table_lists_every_loop_and_figure():
+    r = runner.invoke(app, ["analyze", "--config", str(MORFEO)])
+    assert r.exit_code == 0, r.output
+    for word in (
+        "HO",
+        "LO tip-tilt",
+        "LO focus",
+        "Ref",
+        "‖S‖∞",
+        "gain margin [dB]",
+        "phase margin [deg]",
+        "−3 dB bandwidth [Hz]",
+        "max stable gain",
+    ):
+        assert word in r.output
+    assert "1.838" in r.output and "0.618" in r.output  # HO ‖S‖∞ and max gain
+
+
+def test_json_output():
+    r = runner.invoke(app, ["analyze", "--config", str(MORFEO), "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    assert set(doc) == {"ho", "lo_tip_tilt", "lo_focus", "ref"}
+    assert doc["ho"]["sensitivity_peak"] == pytest.approx(1.8383, abs=1e-4)
+    assert doc["lo_focus"]["max_stable_gain"] == pytest.approx(1.0, rel=1e-9)
+    assert doc["ref"]["rate_hz"] == 100.0
+    assert doc["lo_tip_tilt"]["robust_gain_min"] > 0
+
+
+def test_png_is_written(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "plots" / "tf.png"
+    r = runner.invoke(app, ["analyze", "--config", str(MORFEO), "--png", str(out)])
+    assert r.exit_code == 0, r.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_invalid_config_exits_2(tmp_path):
+    def mutate(d):
+        d["loops"]["ho"]["controller"]["gain"] = 0.5
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(mutated_yaml(MORFEO, mutate))
+    r = runner.invoke(app, ["analyze", "--config", str(bad)])
+    assert r.exit_code == 2

@@ -1,0 +1,121 @@
+"""Multirate complementary filter of seed Appendix B, and the naive on-arrival scheme."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from morfeo_calib.control.transfer import integrator
+from morfeo_calib.multirate.complementary import (
+    ComplementaryFilter,
+    NaiveMultirate,
+    beat_period_frames,
+    differential_tracking_error,
+    simulate_multirate,
+)
+
+WEIGHTS = (1 / 3, 1 / 3, 1 / 3)  # uniform NGS triplet
+PERIODS = (3, 5)  # slow sensors at 3 and 5 fast frames
+G_FAST, G_TRACK, DELAY = 0.3, 0.05, 2
+
+
+def test_acceptance_complementary_nulls_the_differential_error_naive_does_not():
+    """ACCEPTANCE: static biases on every sensor, static disturbance, two modes.
+
+    After convergence the complementary filter's beat-period barycentric estimate
+    W_f⟨y_f⟩ + Σ W_i⟨y_i⟩ is zero (≤ 1e-9); the naive scheme leaves a finite bias.
+    """
+    biases = np.array([[0.2, -0.1], [-0.3, 0.05], [0.5, 0.4]])  # [sensor, mode]
+    x = np.array([1.0, -2.0])
+    n = 2000
+    comp = ComplementaryFilter(integrator(G_FAST), PERIODS, WEIGHTS, G_TRACK, n_modes=2)
+    naive = NaiveMultirate(integrator(G_FAST), PERIODS, WEIGHTS, n_modes=2)
+    run_c = simulate_multirate(comp, x, biases, DELAY, n)
+    run_n = simulate_multirate(naive, x, biases, DELAY, n)
+    err_c = differential_tracking_error(run_c, WEIGHTS, PERIODS)
+    err_n = differential_tracking_error(run_n, WEIGHTS, PERIODS)
+    assert np.max(np.abs(err_c)) <= 1e-9
+    assert np.min(np.abs(err_n)) > 1e-2
+    # Converged: the previous beat period gives the same figures.
+    p = beat_period_frames(PERIODS)
+    assert p == 15
+    shorter = simulate_multirate(
+        ComplementaryFilter(integrator(G_FAST), PERIODS, WEIGHTS, G_TRACK, n_modes=2),
+        x,
+        biases,
+        DELAY,
+        n - p,
+    )
+    assert np.max(np.abs(differential_tracking_error(shorter, WEIGHTS, PERIODS))) <= 1e-9
+    # The naive scheme's kick-and-drift ripple on the command is the larger one.
+    assert np.all(np.ptp(run_n.command[-p:], axis=0) > 3 * np.ptp(run_c.command[-p:], axis=0))
+
+
+def test_without_biases_the_residual_goes_to_zero():
+    comp = ComplementaryFilter(integrator(G_FAST), PERIODS, WEIGHTS, G_TRACK)
+    run = simulate_multirate(comp, np.array([1.5]), np.zeros(3), DELAY, 1500)
+    assert np.max(np.abs(run.residual[-30:])) < 1e-9
+    assert np.max(np.abs(run.command[-30:] - 1.5)) < 1e-9
+
+
+def test_filter_is_the_seed_shared_double_integrator():
+    """U = C_f/(1 − z⁻¹)·([(1 + g W_f) − z⁻¹] y_f + Σ g W_i N_i y_i,stuffed) (seed App. B)."""
+    rng = np.random.default_rng(5)
+    n = 120
+    y_f = rng.standard_normal(n)
+    y_s = rng.standard_normal((n, 2))
+    stuffed = np.zeros_like(y_s)
+    comp = ComplementaryFilter(integrator(G_FAST), PERIODS, WEIGHTS, G_TRACK)
+    u = np.empty(n)
+    for k in range(n):
+        fresh = []
+        for i, p in enumerate(PERIODS):
+            if (k + 1) % p == 0:
+                stuffed[k, i] = y_s[k, i]
+                fresh.append(y_s[k, i : i + 1])
+            else:
+                fresh.append(None)
+        u[k] = comp.step(y_f[k : k + 1], fresh)[0]
+    wf, w1, w2 = WEIGHTS
+    inner = lfilter([1 + G_TRACK * wf, -1.0], [1.0], y_f)
+    inner += G_TRACK * (w1 * PERIODS[0] * stuffed[:, 0] + w2 * PERIODS[1] * stuffed[:, 1])
+    want = lfilter([G_FAST], np.convolve([1.0, -1.0], [1.0, -1.0]), inner)
+    np.testing.assert_allclose(u, want, rtol=1e-10, atol=1e-10)
+    comp.reset()
+    assert np.all(comp.offset == 0)
+
+
+def test_naive_scheme_renormalises_over_the_delivering_sensors():
+    naive = NaiveMultirate(integrator(1.0), (2,), (0.75, 0.25))
+    # Fast only: ε = y_f; both: ε = 0.75 y_f + 0.25 y_s. Integrator with g = 1 accumulates.
+    assert naive.step(np.array([2.0]), [None])[0] == pytest.approx(2.0)
+    assert naive.step(np.array([2.0]), [np.array([6.0])])[0] == pytest.approx(2.0 + 3.0)
+
+
+@pytest.mark.parametrize(
+    ("periods", "weights"),
+    [
+        ((3,), (0.5, 0.4)),
+        ((3,), (0.5, 0.5, 0.1)),
+        ((0,), (0.5, 0.5)),
+        ((2.5,), (0.5, 0.5)),
+        ((3,), (1.2, -0.2)),
+    ],
+)
+def test_bad_periods_or_weights_are_refused(periods, weights):
+    with pytest.raises(ValueError):
+        ComplementaryFilter(integrator(0.3), periods, weights, 0.05)
+
+
+def test_step_and_simulation_checks():
+    comp = ComplementaryFilter(integrator(0.3), (3,), (0.5, 0.5), 0.05)
+    with pytest.raises(ValueError, match="slow sensor"):
+        comp.step(np.zeros(1), [None, None])
+    with pytest.raises(ValueError):
+        ComplementaryFilter(integrator(0.3), (3,), (0.5, 0.5), 0.0)
+    with pytest.raises(ValueError, match="integer"):
+        simulate_multirate(comp, np.zeros(1), np.zeros(2), 1.5, 10)
+    run = simulate_multirate(comp, np.zeros(1), np.zeros(2), 1, 2)
+    with pytest.raises(ValueError, match="beat period"):
+        differential_tracking_error(run, (0.5, 0.5), (3,))
