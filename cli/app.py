@@ -6,10 +6,12 @@ from pathlib import Path
 
 import typer
 
-from . import config_cmd, control_cmd
+from . import build_cmd, config_cmd, control_cmd, store_cmd
 from .common import console, handles_errors
 from morfeo_calib import __version__
-from morfeo_calib.config import derived, load_config
+from morfeo_calib.config import load_config
+from morfeo_calib.errors import ProductIntegrityError
+from morfeo_calib.products.store import Store
 
 app = typer.Typer(
     name="morfeo-calib",
@@ -20,6 +22,8 @@ app = typer.Typer(
 )
 app.add_typer(config_cmd.app, name="config")
 app.add_typer(control_cmd.app, name="control")
+app.add_typer(store_cmd.app, name="store")
+build_cmd.register(app)
 
 
 def _version(value: bool) -> None:
@@ -43,16 +47,18 @@ def _root(
 def run(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    scheduler: str = typer.Option(
+        None, "--scheduler", help="Address of an existing dask.distributed scheduler."
+    ),
 ) -> None:
-    """The main job: validate the configuration and report its derived geometry."""
+    """The main job: validate the configuration, build every product, verify the store."""
     cfg = load_config(config)
-    geo = derived.summary(cfg)
-    n_lgs = sum(g["slopes"] for g in geo["wfs"].values() if g["kind"] == "lgs")
-    console.print(
-        f"[green]ok[/] configuration '{cfg.name}' is valid: {len(cfg.wfs)} WFS "
-        f"({n_lgs} LGS slopes), {len(cfg.dms)} DMs, {len(cfg.reconstruction)} layers; "
-        f"store {store}"
-    )
+    console.print(f"[green]ok[/] configuration '{cfg.name}' is valid")
+    build_cmd.execute(config, store, None, None, None, scheduler)
+    problems = Store(store).verify()
+    if problems:
+        raise ProductIntegrityError("\n".join(p.format() for p in problems))
+    console.print(f"[green]ok[/] every product in {store} verified")
 
 
 def main() -> None:

@@ -9,6 +9,7 @@ from typing import TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from morfeo_calib.errors import ConfigError, MorfeoError
 
@@ -26,7 +27,7 @@ def report_error(exc: MorfeoError) -> None:
         for p in exc.problems:
             err_console.print("  " + p.format(exc.source), markup=False, soft_wrap=True)
     else:
-        err_console.print(f"[bold red]error:[/] {exc}", soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", soft_wrap=True)
 
 
 def handles_errors(fn: F) -> F:
@@ -44,6 +45,6 @@ def handles_errors(fn: F) -> F:
 
 
 def fail(message: str, code: int) -> None:
-    err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)
     sys.stderr.flush()
     raise typer.Exit(code)

@@ -241,11 +241,16 @@ Controller = Annotated[Integrator | IIRFilter, Field(discriminator="kind")]
 
 
 class Loop(Frozen):
-    """A control loop: rate, total latency in frames of that rate, and controllers."""
+    """A control loop: rate, total latency in frames of that rate, and controllers.
+
+    ``closure_ramp_frames``: when the loop closes, the gain ramps linearly from 0 to its
+    value over this many frames (seed Sec. "Gain Scheduling"); 0 closes abruptly.
+    """
 
     rate_hz: PositiveFloat
     delay_frames: Annotated[float, Field(ge=0, le=10)]
     controller: Controller
+    closure_ramp_frames: Annotated[int, Field(ge=0, le=100000)] = 100
 
 
 class HOLoop(Loop):

@@ -1,0 +1,120 @@
+"""``morfeo-calib build``: plan and run the stage graph into a product store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from morfeo_calib.config import load_config
+from morfeo_calib.pipeline.build import BuildReport, PlanItem, elevation_nodes, plan, run_plan
+from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.registry import default_graph
+from morfeo_calib.products.store import Store
+
+from .common import console, handles_errors
+
+
+def _cond(item: PlanItem) -> str:
+    return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in item.conditions.items()) or "—"
+
+
+def print_plan(items: list[PlanItem]) -> None:
+    t = Table(title="Build plan")
+    for col in ("stage", "conditions", "key", "status", "memory [MiB]", "GFLOP"):
+        t.add_column(col)
+    mem = flops = 0.0
+    for it in items:
+        status = "[green]up to date[/]" if it.cached else "[yellow]build[/]"
+        t.add_row(
+            it.stage.name, _cond(it), it.key[:12], status,
+            f"{it.estimate.memory_bytes / 2**20:.1f}", f"{it.estimate.flops / 1e9:.2f}",
+        )
+        if not it.cached:
+            mem = max(mem, it.estimate.memory_bytes)
+            flops += it.estimate.flops
+    console.print(t)
+    n_build = sum(not it.cached for it in items)
+    console.print(
+        f"{n_build} to build, {len(items) - n_build} up to date; "
+        f"peak stage memory ≈ {mem / 2**30:.2f} GiB, total ≈ {flops / 1e9:.1f} GFLOP"
+    )
+
+
+def execute(
+    config: Path,
+    store_dir: Path,
+    stages: list[str] | None,
+    elevation: float | None,
+    elevations: str | None,
+    scheduler: str | None,
+    dry_run: bool = False,
+    quiet: bool = False,
+) -> BuildReport | None:
+    cfg = load_config(config)
+    graph = default_graph()
+    nodes = elevation_nodes(cfg, elevation, elevations)
+    # A dry run never creates the store; a missing store simply holds nothing yet.
+    store = _EmptyStore() if dry_run and not store_dir.exists() else Store(store_dir)
+    items = plan(cfg, graph, store, stages or None, nodes)
+    if dry_run:
+        print_plan(items)
+        return None
+    executor = make_executor(scheduler, cfg.compute.n_workers)
+    try:
+        with Progress(
+            TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(), console=console, disable=quiet, transient=False,
+        ) as progress:
+            tasks: dict[str, int] = {}
+
+            def listener(event: str, item: PlanItem, info: dict) -> None:
+                label = f"{item.stage.name} [{_cond(item)}]"
+                if event == "cached":
+                    progress.add_task(label, total=1, completed=1, status="up to date")
+                elif event == "start":
+                    tasks[item.key] = progress.add_task(label, total=None, status="building")
+                elif event == "progress":
+                    progress.update(tasks[item.key], total=info["total"],
+                                    completed=info["done"])
+                elif event == "done":
+                    progress.update(tasks[item.key], total=1, completed=1,
+                                    status=f"built in {info['seconds']:.1f} s")
+
+            report = run_plan(cfg, items, store, executor, listener)
+    finally:
+        executor.close()
+    console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
+    return report
+
+
+class _EmptyStore:
+    """Stand-in for a store that does not exist yet (dry run writes nothing)."""
+
+    def has(self, key: str) -> bool:
+        return False
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("build")
+    @handles_errors
+    def build(
+        stages: list[str] = typer.Argument(None, help="Stages to build (default: all)."),
+        config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+        store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+        elevation: float = typer.Option(None, "--elevation", help="Elevation [deg]."),
+        elevations: str = typer.Option(
+            None, "--elevations", help="Elevation grid START:STOP:STEP [deg]."
+        ),
+        scheduler: str = typer.Option(
+            None, "--scheduler", help="Address of an existing dask.distributed scheduler."
+        ),
+        dry_run: bool = typer.Option(
+            False, "--dry-run", help="Print the plan (cache hits, memory, FLOPs); write nothing."
+        ),
+    ) -> None:
+        """Build products: every stage (or STAGE…) at every requested elevation."""
+        execute(config, store, stages, elevation, elevations, scheduler, dry_run)

@@ -1,0 +1,196 @@
+"""``morfeo-calib store``: list, inspect, verify and compare the products of a store.
+
+Exit codes: 0 ok; 2 usage error (no such store, key or file); 3 integrity error (corrupt
+file, checksum mismatch, unknown product type, newer schema version).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from morfeo_calib.config.loader import canonical_json
+from morfeo_calib.errors import EXIT_INTEGRITY
+from morfeo_calib.products.hdf5io import inspect_file, verify_file
+from morfeo_calib.products.store import Store, diff
+
+from .common import console, err_console, handles_errors
+
+app = typer.Typer(help="List, inspect, verify and compare stored products.", no_args_is_help=True)
+
+_DEFAULT_STORE = Path("store")
+StoreOpt = Annotated[Path, typer.Option("--store", help="Product store directory.")]
+_SHORT_KEY = 12
+
+
+def _resolve(path_or_key: str, store: Path) -> Path:
+    """A product file given by path, or by key (or unique key prefix) in ``store``."""
+    p = Path(path_or_key)
+    if p.is_file():
+        return p
+    return store / Store(store, create=False).resolve(path_or_key).path
+
+
+def _created(iso: str) -> str:
+    return iso[:19].replace("T", " ") + (" UTC" if iso.endswith("+00:00") else "")
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, tuple):
+        return "×".join(map(str, x)) or "scalar"
+    return str(x)
+
+
+def _both(x, y) -> str:
+    """One value when A and B agree, ``A / B`` otherwise."""
+    return _fmt(x) if x == y else f"{_fmt(x)} / {_fmt(y)}"
+
+
+def _row(table: Table, *cells: str) -> None:
+    """Add a row of plain text (user data is never read as rich markup)."""
+    table.add_row(*(escape(c) for c in cells))
+
+
+def _print_problems(problems) -> None:
+    for p in problems:
+        err_console.print(
+            f"[bold red]error:[/] {escape(p.format())}", soft_wrap=True, highlight=False
+        )
+
+
+@app.command("list")
+@handles_errors
+def list_products(
+    store: StoreOpt = _DEFAULT_STORE,
+    product: Annotated[str | None, typer.Option("--product", help="Only this type.")] = None,
+) -> None:
+    """Table of the catalogued products: type, key, conditions, creation time."""
+    entries = Store(store, create=False).entries(product)
+    if not entries:
+        console.print(
+            escape(f"no products in {store}" + (f" of type {product!r}" if product else ""))
+        )
+        return
+    t = Table(title=escape(f"{len(entries)} product{'s' * (len(entries) != 1)} in {store}"))
+    for col in ("product", "key", "conditions", "created"):
+        t.add_column(col)
+    for e in entries:
+        _row(
+            t, e.product, e.key[:_SHORT_KEY], canonical_json(e.conditions), _created(e.created_utc)
+        )
+    console.print(t)
+
+
+@app.command("inspect")
+@handles_errors
+def inspect(
+    path_or_key: Annotated[str, typer.Argument(help="Product file, or key (prefix) in --store.")],
+    store: StoreOpt = _DEFAULT_STORE,
+    verify: Annotated[bool, typer.Option("--verify", help="Also re-check every checksum.")] = False,
+) -> None:
+    """Root attributes and datasets (shape, dtype, units, dims) of one product."""
+    path = _resolve(path_or_key, store)
+    info = inspect_file(path)
+    console.print(f"[bold]{escape(str(path))}[/]")
+    t = Table(title="Root attributes", show_header=False)
+    t.add_column("attribute", style="bold")
+    t.add_column("value", overflow="fold")
+    for name, value in sorted(info["attributes"].items()):
+        _row(t, name, value if isinstance(value, str) else json.dumps(value, sort_keys=True))
+    console.print(t)
+    for note in info["notes"]:
+        err_console.print(f"[bold yellow]warning:[/] {escape(note)}", soft_wrap=True)
+    t = Table(title=f"Datasets ({len(info['datasets'])})")
+    for col in ("name", "shape", "dtype", "units", "dims", "chunks", "sha256"):
+        t.add_column(col, overflow="fold")
+    for d in info["datasets"]:
+        shape = "×".join(map(str, d["shape"])) or "scalar"
+        chunks = "×".join(map(str, d["chunks"])) if d["chunks"] else "contiguous"
+        if d["fletcher32"]:
+            chunks += " +fletcher32"
+        _row(
+            t,
+            d["name"],
+            shape,
+            d["dtype"],
+            d["units"],
+            ", ".join(d["dims"]),
+            chunks,
+            d["sha256"][:_SHORT_KEY],
+        )
+    console.print(t)
+    if verify:
+        problems = verify_file(path)
+        if problems:
+            _print_problems(problems)
+            raise typer.Exit(EXIT_INTEGRITY)
+        console.print(f"[green]ok[/] {escape(str(path))}: every checksum verified")
+
+
+@app.command("verify")
+@handles_errors
+def verify(
+    keys: Annotated[list[str] | None, typer.Argument(help="Keys to check (default: all).")] = None,
+    store: StoreOpt = _DEFAULT_STORE,
+) -> None:
+    """Re-check every checksum; exit 0 when all good, 3 naming file and dataset otherwise."""
+    st = Store(store, create=False)
+    selected = list(keys) if keys else None
+    n = len(selected) if selected is not None else len(st.entries())
+    problems = st.verify(selected)
+    orphans = st.orphans() if selected is None else []
+    for p in orphans:
+        err_console.print(
+            f"[bold yellow]warning:[/] {escape(str(p))}: product file not listed in the catalog "
+            "(an interrupted write; rewriting the product lists it again)",
+            soft_wrap=True,
+        )
+    if problems:
+        _print_problems(problems)
+        bad = len({p.key for p in problems})
+        err_console.print(
+            f"[bold red]{len(problems)} problem{'s' * (len(problems) != 1)}[/] in {bad} of "
+            f"{n} product{'s' * (n != 1)} in {escape(str(store))}",
+            soft_wrap=True,
+        )
+        raise typer.Exit(EXIT_INTEGRITY)
+    console.print(
+        f"[green]ok[/] {n} product{'s' * (n != 1)} in {escape(str(store))}: every checksum verified"
+    )
+
+
+@app.command("diff")
+@handles_errors
+def diff_cmd(
+    a: Annotated[str, typer.Argument(help="First product: file, or key (prefix) in --store.")],
+    b: Annotated[str, typer.Argument(help="Second product: file, or key (prefix) in --store.")],
+    store: StoreOpt = _DEFAULT_STORE,
+) -> None:
+    """Per-dataset max absolute and max relative difference between two products."""
+    pa, pb = _resolve(a, store), _resolve(b, store)
+    rows = diff(pa, pb)
+    t = Table(title=escape(f"A = {pa}\nB = {pb}"))
+    for col in ("dataset", "status", "shape", "dtype", "units", "max |A−B|", "max rel"):
+        t.add_column(col, overflow="fold")
+
+    for r in rows:
+        _row(
+            t,
+            r.name,
+            r.status,
+            _both(r.shape_a, r.shape_b),
+            _both(r.dtype_a, r.dtype_b),
+            _both(r.units_a, r.units_b),
+            "" if r.max_abs is None else f"{r.max_abs:.3e}",
+            "" if r.max_rel is None else f"{r.max_rel:.3e}",
+        )
+    console.print(t)
+    n_diff = sum(r.status != "equal" for r in rows)
+    console.print(f"{len(rows)} dataset{'s' * (len(rows) != 1)}, {n_diff} differing")

@@ -1,0 +1,64 @@
+"""Stage ``temporal_filters``: the configured controllers as numerator/denominator.
+
+Convention (see :mod:`morfeo_calib.control.transfer`): polynomials in z⁻¹ in increasing
+powers, ``den[0] = 1``; the controller maps the measured residual e[k] to the command
+c[k] (difference equation c[k] = Σ bᵢ e[k−i] − Σ_{j≥1} aⱼ c[k−j]); the plant is a delay
+of ``delay_frames`` frames. For each loop the product also holds the closure gain ramp
+(the factor multiplying the controller input, frame by frame) and, in its metadata, the
+loop analysis (‖S‖∞, margins, bandwidth, maximum stable gain, robust gain interval).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from morfeo_calib.control.analysis import analyze_loop
+from morfeo_calib.control.filters import gain_ramp
+from morfeo_calib.control.transfer import from_controller
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset
+
+
+def _loops(cfg) -> dict:
+    lo = cfg.loops.lo
+    return {
+        "ho": (cfg.loops.ho, cfg.loops.ho.controller),
+        "lo_tip_tilt": (lo, lo.controller),
+        "lo_focus": (lo, lo.focus_controller),
+        "ref": (cfg.loops.ref, cfg.loops.ref.controller),
+    }
+
+
+def compute(ctx: StageContext) -> StageResult:
+    datasets: dict[str, Dataset] = {}
+    analysis = {}
+    for name, (loop, controller) in _loops(ctx.cfg).items():
+        tf = from_controller(controller)
+        num = np.asarray(tf.num, dtype=float) * tf.gain
+        den = np.asarray(tf.den, dtype=float)
+        n = loop.closure_ramp_frames
+        ramp = gain_ramp(1.0, n, n + 1)
+        datasets[f"{name}/num"] = Dataset(num, "1", ("z_inverse_power",))
+        datasets[f"{name}/den"] = Dataset(den, "1", ("z_inverse_power",))
+        datasets[f"{name}/gain_ramp"] = Dataset(ramp, "1", ("frame",))
+        datasets[f"{name}/rate_hz"] = Dataset(np.asarray(loop.rate_hz), "Hz", ())
+        datasets[f"{name}/delay_frames"] = Dataset(np.asarray(loop.delay_frames), "frame", ())
+        analysis[name] = analyze_loop(loop, controller).to_dict()
+    return StageResult(
+        datasets,
+        {
+            "convention": "H(z) = sum(num[i] z^-i) / sum(den[j] z^-j), den[0] = 1; "
+            "residual -> command; plant z^-delay_frames",
+            "analysis": analysis,
+        },
+    )
+
+
+STAGE = Stage(
+    name="temporal_filters",
+    product="temporal_filters",
+    compute=compute,
+    reads=("loops",),
+    description="Controllers of the HO, LO and Ref loops, with their closure ramps.",
+    estimate=lambda cfg: Estimate(memory_bytes=1e5, flops=1e6),
+)

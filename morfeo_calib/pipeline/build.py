@@ -1,0 +1,176 @@
+"""Plan and run a build: every selected stage at every condition node, incrementally.
+
+The plan lists, for each condition node (e.g. each elevation of a grid) and each stage
+in dependency order, the product key, whether the store already holds it (cache hit) and
+the stage's cost estimate. Running the plan computes only the misses, reads the hits
+from the store, and writes each new product atomically before the next stage starts, so
+an interrupted build resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from morfeo_calib.config.loader import config_sha256
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.errors import MorfeoError
+from morfeo_calib.pipeline.executors import Executor
+from morfeo_calib.pipeline.graph import StageGraph
+from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
+from morfeo_calib.products.product import Product
+from morfeo_calib.products.store import Store
+
+
+class StageFailed(MorfeoError):
+    """A stage raised while computing; nothing was written for it."""
+
+
+@dataclass
+class PlanItem:
+    stage: Stage
+    node: dict[str, Any]
+    conditions: dict[str, Any]
+    key: str
+    input_keys: dict[str, str]
+    cached: bool
+    estimate: Estimate
+
+
+@dataclass
+class BuildReport:
+    items: list[PlanItem]
+    computed: list[str] = field(default_factory=list)
+    cached: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        return f"{len(self.computed)} built, {len(self.cached)} up to date"
+
+
+def elevation_nodes(
+    cfg: SystemConfig, elevation: float | None = None, grid: str | None = None
+) -> list[dict[str, Any]]:
+    """Condition nodes from ``--elevation DEG`` or ``--elevations START:STOP:STEP``.
+
+    The grid includes STOP when it falls on the grid. Without either, the single node is
+    the configuration's own elevation (90° − ``atmosphere.zenith_angle_deg``).
+    """
+    if elevation is not None and grid is not None:
+        raise MorfeoError("give --elevation or --elevations, not both")
+    if grid is not None:
+        try:
+            start, stop, step = (float(x) for x in grid.split(":"))
+        except ValueError:
+            raise MorfeoError(
+                f"--elevations must be START:STOP:STEP in degrees (got {grid!r})"
+            ) from None
+        if step <= 0 or stop < start:
+            raise MorfeoError(f"--elevations needs STEP > 0 and STOP ≥ START (got {grid!r})")
+        n = int((stop - start) / step + 1e-9) + 1
+        values = [round(start + i * step, 9) for i in range(n)]
+    else:
+        values = [90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation]
+    for v in values:
+        if not 10.0 < v <= 90.0:
+            raise MorfeoError(f"elevation {v:g}° is outside (10°, 90°] (zenith angle < 80°)")
+    return [{"elevation_deg": float(v)} for v in values]
+
+
+def plan(
+    cfg: SystemConfig,
+    graph: StageGraph,
+    store: Store,
+    targets: Iterable[str] | None = None,
+    nodes: list[Mapping[str, Any]] | None = None,
+) -> list[PlanItem]:
+    stages = graph.order(targets)
+    nodes = [dict(n) for n in (nodes or [{}])]
+    items: list[PlanItem] = []
+    seen: set[str] = set()  # a stage independent of the node is planned once
+    for node in nodes:
+        keys: dict[str, str] = {}
+        for st in stages:
+            conds = normalise_conditions(node, st.conditions)
+            inputs = {dep: keys[dep] for dep in st.inputs}
+            key = stage_key(st.name, st.version, config_slice(cfg, st.reads), inputs, conds)
+            keys[st.name] = key
+            if key in seen:
+                continue
+            seen.add(key)
+            items.append(
+                PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
+            )
+    return items
+
+
+Listener = Callable[[str, PlanItem, dict[str, Any]], None]
+
+
+def run_plan(
+    cfg: SystemConfig,
+    items: list[PlanItem],
+    store: Store,
+    executor: Executor,
+    listener: Listener | None = None,
+) -> BuildReport:
+    """Compute the misses of ``items`` in order, writing each product to ``store``."""
+    report = BuildReport(items)
+    made: dict[str, Product] = {}  # products of this build, kept to avoid re-reading
+    cfg_hash = config_sha256(cfg)
+    notify = listener or (lambda event, item, info: None)
+
+    def product_for(key: str) -> Product:
+        if key not in made:
+            made[key] = store.read(key)
+        return made[key]
+
+    needed_later = {k for it in items for k in it.input_keys.values()}
+    for item in items:
+        if item.cached:
+            report.cached.append(item.key)
+            notify("cached", item, {})
+            continue
+        inputs = {name: product_for(k) for name, k in item.input_keys.items()}
+        ctx = StageContext(
+            cfg,
+            item.conditions,
+            inputs,
+            executor.map,
+            progress=lambda done, total, it=item: notify(
+                "progress", it, {"done": done, "total": total}
+            ),
+        )
+        notify("start", item, {})
+        t0 = time.perf_counter()
+        try:
+            result = item.stage.compute(ctx)
+        except MorfeoError:
+            raise
+        except Exception as exc:  # a bug or a numerical failure: say which stage
+            raise StageFailed(
+                f"stage {item.stage.name!r} failed at {item.conditions or 'default conditions'}:"
+                f" {type(exc).__name__}: {exc}"
+            ) from exc
+        product = Product(
+            product=item.stage.product,
+            key=item.key,
+            datasets=result.datasets,
+            config_sha256=cfg_hash,
+            config_slice=config_slice(cfg, item.stage.reads),
+            inputs=item.input_keys,
+            conditions=item.conditions,
+            metadata={"stage": item.stage.name, "stage_version": item.stage.version,
+                      **result.metadata},
+        )
+        store.write(product)
+        dt = time.perf_counter() - t0
+        report.computed.append(item.key)
+        report.seconds[item.key] = dt
+        if item.key in needed_later:
+            made[item.key] = product
+        notify("done", item, {"seconds": dt})
+    return report

@@ -1,0 +1,65 @@
+"""Content-hash product keys.
+
+``key = sha256(canonical JSON of {stage, version, config slice, input keys, conditions})``.
+The config slice holds only the fields the stage declares it reads (dotted paths into
+the resolved configuration, defaults included); the conditions only those the stage
+depends on. Building twice therefore finds every key in the store, and changing one
+field changes the keys of exactly the stages that read it and of their descendants.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from morfeo_calib.config.loader import canonical_json
+from morfeo_calib.config.models import SystemConfig
+
+#: Condition values are rounded before hashing so that 57.3 and 57.300000000001 agree.
+CONDITION_DECIMALS = 9
+
+
+def _get(tree: Any, path: str) -> Any:
+    cur = tree
+    for part in path.split("."):
+        if not isinstance(cur, Mapping) or part not in cur:
+            raise KeyError(f"configuration has no field {path!r}")
+        cur = cur[part]
+    return cur
+
+
+def config_slice(cfg: SystemConfig, reads: Iterable[str]) -> dict[str, Any]:
+    """The values of the dotted ``reads`` paths in the resolved configuration."""
+    dump = cfg.model_dump(mode="json")
+    return {path: _get(dump, path) for path in sorted(set(reads))}
+
+
+def normalise_conditions(conditions: Mapping[str, Any], keep: Iterable[str]) -> dict[str, Any]:
+    """Keep the conditions a stage depends on; round floats for stable hashing."""
+    out: dict[str, Any] = {}
+    for name in sorted(set(keep)):
+        if name not in conditions:
+            continue
+        v = conditions[name]
+        if isinstance(v, float):
+            v = round(v, CONDITION_DECIMALS)
+        out[name] = v
+    return out
+
+
+def stage_key(
+    stage: str,
+    version: int,
+    slice_: Mapping[str, Any],
+    input_keys: Mapping[str, str],
+    conditions: Mapping[str, Any],
+) -> str:
+    doc = {
+        "stage": stage,
+        "version": version,
+        "config": dict(slice_),
+        "inputs": dict(sorted(input_keys.items())),
+        "conditions": dict(conditions),
+    }
+    return hashlib.sha256(canonical_json(doc).encode()).hexdigest()

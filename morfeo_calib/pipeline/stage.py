@@ -1,0 +1,99 @@
+"""What a stage is: a pure function of a configuration slice, conditions and input products.
+
+A :class:`Stage` declares
+
+* ``name`` and the ``product`` type it writes (one product per condition node);
+* ``inputs``: the stages whose products it consumes;
+* ``reads``: the configuration fields it reads, as dotted paths into the resolved
+  configuration (``"telescope"``, ``"atmosphere.outer_scale_m"``, ``"wfs"``). Only these
+  enter its key, so changing any other field leaves it cached;
+* ``conditions``: which observing conditions it depends on (``"elevation_deg"``…);
+  the others are dropped from its key and its product's ``conditions`` attribute;
+* ``version``: bumped when the stage's algorithm or product layout changes;
+* ``compute(ctx) -> StageResult``: the maths; it sees only ``ctx`` (its slice of the
+  configuration, its conditions, its inputs, and ``ctx.map`` for independent blocks);
+* ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.products.product import Dataset, Product
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Rough cost of one stage run: peak bytes held and floating-point operations."""
+
+    memory_bytes: float = 0.0
+    flops: float = 0.0
+
+
+@dataclass
+class StageResult:
+    """What ``compute`` returns: the datasets and free-form JSON metadata."""
+
+    datasets: dict[str, Dataset]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+class StageContext:
+    """Everything a stage may see while it computes.
+
+    ``inputs`` maps an input stage name to its :class:`Product`; ``map(fn, items)``
+    runs ``fn`` over independent blocks on the build's executor (dask) and returns the
+    results in order.
+    """
+
+    def __init__(
+        self,
+        cfg: SystemConfig,
+        conditions: Mapping[str, Any],
+        inputs: Mapping[str, Product],
+        mapper: Callable[[Callable, list], list],
+        progress: Callable[[int, int], None] | None = None,
+    ):
+        self.cfg = cfg
+        self.conditions = dict(conditions)
+        self.inputs = dict(inputs)
+        self._mapper = mapper
+        self._progress = progress
+
+    def map(self, fn: Callable, items: Iterable) -> list:
+        return self._mapper(fn, list(items))
+
+    def progress(self, done: int, total: int) -> None:
+        if self._progress is not None:
+            self._progress(done, total)
+
+    def input_array(self, stage: str, dataset: str) -> np.ndarray:
+        return self.inputs[stage].datasets[dataset].data
+
+    @property
+    def zenith_angle_deg(self) -> float:
+        """Zenith angle [deg] of this node (90° − elevation), or the configuration's."""
+        el = self.conditions.get("elevation_deg")
+        return self.cfg.atmosphere.zenith_angle_deg if el is None else 90.0 - float(el)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    product: str
+    compute: Callable[[StageContext], StageResult]
+    reads: tuple[str, ...]
+    inputs: tuple[str, ...] = ()
+    conditions: tuple[str, ...] = ()
+    version: int = 1
+    description: str = ""
+    estimate: Callable[[SystemConfig], Estimate] = lambda cfg: Estimate()
+
+    def __post_init__(self) -> None:
+        if not self.reads and not self.inputs:
+            raise ValueError(f"stage {self.name!r} reads nothing: its key would be constant")

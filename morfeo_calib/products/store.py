@@ -1,0 +1,552 @@
+"""The product store: a directory of product files and the catalog that indexes them.
+
+Layout::
+
+    <root>/products/<product>/<key>.h5   one file per product instance (hdf5io)
+    <root>/catalog.json                  key → CatalogEntry, rewritten atomically
+    <root>/catalog.lock                  fcntl.flock'ed around every catalog update
+
+Consistency. A product file is first written and fsynced under a temporary name, outside
+the lock (the heavy part). Then, holding the lock, it is renamed onto its final name and the
+catalog is rewritten (temporary file, fsync, ``os.replace``, directory fsync). When a key
+is rewritten with data whose checksums differ from the catalogued ones, its entry is first
+dropped from the catalog, then the file replaced, then the new entry added: a process
+killed at any point leaves every catalogued product matching its file, and at worst a
+complete file the catalog does not list yet (:meth:`Store.orphans`; the next write of that
+key lists it again) or a stale temporary removed by :meth:`Store.clean_stale_tmp`.
+
+Readers take no lock: the catalog and the product files only ever change by atomic rename.
+``fcntl.flock`` and the pid in temporary names assume the store lives on a local file
+system and is written from one host.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from morfeo_calib.config.loader import canonical_json
+from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
+from morfeo_calib.products.hdf5io import (
+    BLOCK_BYTES,
+    TMP_RE,
+    VerifyProblem,
+    dataset_names,
+    fsync_path,
+    inspect_file,
+    open_h5,
+    read_product,
+    stage_product,
+    tmp_path_for,
+    verify_file,
+)
+from morfeo_calib.products.product import Product, normalise_json
+
+CATALOG_FORMAT = "morfeo_calib.catalog"
+CATALOG_VERSION = 1
+_MAX_NODES_LISTED = 50
+
+__all__ = [
+    "CatalogEntry",
+    "DatasetDiff",
+    "Store",
+    "VerifyProblem",
+    "diff",
+]
+
+
+@dataclass(frozen=True)
+class CatalogEntry:
+    """What the catalog records about one product file.
+
+    ``path`` is relative to the store root (POSIX separators); ``datasets`` maps each
+    dataset name to its sha256 at the time of writing.
+    """
+
+    key: str
+    product: str
+    schema_version: int
+    path: str
+    conditions: dict
+    inputs: dict
+    created_utc: str
+    config_sha256: str
+    datasets: dict
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, doc: Mapping) -> CatalogEntry:
+        return cls(
+            key=str(doc["key"]),
+            product=str(doc["product"]),
+            schema_version=int(doc["schema_version"]),
+            path=str(doc["path"]),
+            conditions=dict(doc["conditions"]),
+            inputs=dict(doc["inputs"]),
+            created_utc=str(doc["created_utc"]),
+            config_sha256=str(doc["config_sha256"]),
+            datasets={str(k): str(v) for k, v in dict(doc["datasets"]).items()},
+        )
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class Store:
+    """A product store rooted at ``root`` (created unless ``create`` is false).
+
+    Opening a store removes temporary files left by dead writers (:meth:`clean_stale_tmp`).
+    """
+
+    CATALOG = "catalog.json"
+    LOCK = "catalog.lock"
+    PRODUCTS = "products"
+
+    def __init__(self, root: str | os.PathLike, *, create: bool = True):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            if not create:
+                raise ProductNotFoundError(f"{self.root}: no product store here")
+            self.root.mkdir(parents=True)
+        if create:
+            (self.root / self.PRODUCTS).mkdir(exist_ok=True)
+        self.clean_stale_tmp()
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.root)!r})"
+
+    # ------------------------------------------------------------------ paths and catalog
+
+    @property
+    def catalog_path(self) -> Path:
+        return self.root / self.CATALOG
+
+    def path_for(self, product: str, key: str) -> Path:
+        """Final path of a product file: ``<root>/products/<product>/<key>.h5``."""
+        return self.root / self.PRODUCTS / product / f"{key}.h5"
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        with open(self.root / self.LOCK, "a+b") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+    def _load_catalog(self) -> dict[str, CatalogEntry]:
+        path = self.catalog_path
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return {}
+        try:
+            doc = json.loads(text)
+            if doc.get("format") != CATALOG_FORMAT:
+                raise ValueError(f"format is {doc.get('format')!r}, not {CATALOG_FORMAT!r}")
+            if int(doc.get("version", 0)) > CATALOG_VERSION:
+                raise ValueError(
+                    f"catalog version {doc['version']} is newer than {CATALOG_VERSION}"
+                )
+            return {k: CatalogEntry.from_json(v) for k, v in doc["entries"].items()}
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ProductIntegrityError(f"{path}: unreadable catalog ({exc})") from None
+
+    def _save_catalog(self, entries: Mapping[str, CatalogEntry]) -> None:
+        doc = {
+            "format": CATALOG_FORMAT,
+            "version": CATALOG_VERSION,
+            "entries": {k: entries[k].to_json() for k in sorted(entries)},
+        }
+        tmp = tmp_path_for(self.catalog_path)
+        try:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh, indent=1, sort_keys=True, allow_nan=False)
+                fh.write("\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.catalog_path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        fsync_path(self.root)
+
+    # ------------------------------------------------------------------ writing
+
+    def write(self, product: Product) -> Path:
+        """Write ``product`` atomically and list it in the catalog; returns its path.
+
+        Writing an existing key replaces its file and entry (idempotent). A key already
+        used by another product type is refused (``ValueError``).
+        """
+        final = self.path_for(product.product, product.key)
+        old = self._load_catalog().get(product.key)
+        if old is not None and old.product != product.product:
+            raise ValueError(
+                f"key {product.key} is already used by a {old.product!r} product in {self.root}"
+            )
+        staged = stage_product(product, final)
+        try:
+            with self._locked():
+                entries = self._load_catalog()
+                old = entries.get(product.key)
+                if old is not None and old.product != product.product:
+                    raise ValueError(
+                        f"key {product.key} is already used by a {old.product!r} product "
+                        f"in {self.root}"
+                    )
+                if old is not None and old.datasets != staged.checksums:
+                    # New content under an old key: unlist it before the file changes.
+                    del entries[product.key]
+                    self._save_catalog(entries)
+                written = staged.commit()
+                a = written.attrs
+                entries[product.key] = CatalogEntry(
+                    key=product.key,
+                    product=product.product,
+                    schema_version=a["schema_version"],
+                    path=final.relative_to(self.root).as_posix(),
+                    conditions=product.conditions,
+                    inputs=product.inputs,
+                    created_utc=a["created_utc"],
+                    config_sha256=product.config_sha256,
+                    datasets=dict(written.checksums),
+                )
+                self._save_catalog(entries)
+        finally:
+            staged.discard()
+        return final
+
+    # ------------------------------------------------------------------ reading
+
+    def entries(self, product: str | None = None) -> list[CatalogEntry]:
+        """Catalog entries (of one product type if given), by product, creation time, key."""
+        out = [e for e in self._load_catalog().values() if product in (None, e.product)]
+        return sorted(out, key=lambda e: (e.product, e.created_utc, e.key))
+
+    def entry(self, key: str) -> CatalogEntry:
+        """The catalog entry of ``key`` (ProductNotFoundError when absent)."""
+        e = self._load_catalog().get(key)
+        if e is None:
+            raise ProductNotFoundError(f"no product with key {key} in store {self.root}")
+        return e
+
+    def resolve(self, key_or_prefix: str) -> CatalogEntry:
+        """The entry whose key is, or uniquely starts with, ``key_or_prefix``."""
+        catalog = self._load_catalog()
+        if key_or_prefix in catalog:
+            return catalog[key_or_prefix]
+        hits = sorted(k for k in catalog if k.startswith(key_or_prefix)) if key_or_prefix else []
+        if len(hits) == 1:
+            return catalog[hits[0]]
+        if not hits:
+            raise ProductNotFoundError(f"no product with key {key_or_prefix} in store {self.root}")
+        raise ProductNotFoundError(
+            f"key prefix {key_or_prefix} is ambiguous in store {self.root}: "
+            + ", ".join(hits[:10])
+            + (" …" if len(hits) > 10 else "")
+        )
+
+    def has(self, key: str) -> bool:
+        """Whether ``key`` is catalogued and its file exists."""
+        e = self._load_catalog().get(key)
+        return e is not None and (self.root / e.path).is_file()
+
+    def read(self, key: str, verify: bool = True) -> Product:
+        """Read the product ``key``; ``verify`` recomputes every dataset checksum.
+
+        Besides :func:`~morfeo_calib.products.hdf5io.read_product`'s checks, the file must
+        be the one the catalog describes (same type and key, same dataset checksums).
+        """
+        e = self.entry(key)
+        path = self.root / e.path
+        if not path.is_file():
+            raise ProductIntegrityError(f"{path}: listed in the catalog but missing")
+        info = inspect_file(path)
+        problems = self._catalog_mismatches(e, info)
+        if problems:
+            raise ProductIntegrityError(f"{path}: " + "; ".join(problems))
+        return read_product(path, verify=verify)
+
+    @staticmethod
+    def _catalog_mismatches(e: CatalogEntry, info: dict) -> list[str]:
+        attrs = info["attributes"]
+        out = []
+        for field_name in ("product", "key"):
+            if attrs.get(field_name) != getattr(e, field_name):
+                out.append(
+                    f"file {field_name} {attrs.get(field_name)!r} differs from the catalog's "
+                    f"{getattr(e, field_name)!r}"
+                )
+        recorded = {d["name"]: d["sha256"] for d in info["datasets"]}
+        for name in sorted(set(recorded) | set(e.datasets)):
+            if name not in recorded:
+                out.append(f"dataset {name!r} is in the catalog but not in the file")
+            elif name not in e.datasets:
+                out.append(f"dataset {name!r} is in the file but not in the catalog")
+            elif recorded[name] != e.datasets[name]:
+                out.append(f"dataset {name!r}: sha256 differs from the catalog's")
+        return out
+
+    # ------------------------------------------------------------------ lookup
+
+    def lookup(
+        self,
+        product: str,
+        conditions: Mapping,
+        tolerances: Mapping[str, float] | None = None,
+    ) -> CatalogEntry:
+        """The catalogued ``product`` whose conditions match ``conditions``.
+
+        A candidate must have exactly the requested condition names. Non-numeric
+        conditions (strings, booleans, lists, ``None`` …) must be equal; a numeric one
+        (``elevation_deg``) must lie within ``tolerances[name]`` of the request (default 0:
+        exact). Among matches the nearest wins — the smallest sum of
+        (difference / tolerance)² — ties going to the smaller condition values, then the
+        smaller key. Otherwise ProductNotFoundError lists the available nodes.
+        """
+        want = normalise_json(dict(conditions), "conditions")
+        tol = {str(k): float(v) for k, v in (tolerances or {}).items()}
+        for name, t in tol.items():
+            if name not in want or not _is_number(want[name]):
+                raise ValueError(f"tolerance given for {name!r}, not a numeric condition asked for")
+            if not (math.isfinite(t) and t >= 0):
+                raise ValueError(f"tolerance for {name!r} must be finite and >= 0, got {t}")
+        candidates = [e for e in self.entries(product) if (self.root / e.path).is_file()]
+        scored = []
+        for e in candidates:
+            score = _match_score(e.conditions, want, tol)
+            if score is not None:
+                numeric = tuple(float(e.conditions[k]) for k in sorted(want) if _is_number(want[k]))
+                scored.append((score, numeric, e.key, e))
+        if scored:
+            return min(scored, key=lambda s: s[:3])[3]
+        asked = canonical_json(want)
+        within = f" within tolerances {canonical_json(tol)}" if tol else " (exact match)"
+        if not candidates:
+            present = sorted({e.product for e in self.entries()})
+            raise ProductNotFoundError(
+                f"no {product!r} product in store {self.root} for conditions {asked}; "
+                f"product types present: {', '.join(present) or 'none'}"
+            )
+        nodes = sorted({canonical_json(e.conditions) for e in candidates})
+        listed = "\n  ".join(nodes[:_MAX_NODES_LISTED])
+        more = (
+            f"\n  … and {len(nodes) - _MAX_NODES_LISTED} more"
+            if (len(nodes) > _MAX_NODES_LISTED)
+            else ""
+        )
+        raise ProductNotFoundError(
+            f"no {product!r} product in store {self.root} matches conditions {asked}{within}; "
+            f"available nodes ({len(nodes)}):\n  {listed}{more}"
+        )
+
+    # ------------------------------------------------------------------ maintenance
+
+    def verify(self, keys: Iterable[str] | None = None) -> list[VerifyProblem]:
+        """Re-check every dataset checksum of the catalogued products (or of ``keys``).
+
+        Reports keys not in the catalog, catalogued files that are missing, unreadable or
+        corrupt payloads, checksum mismatches, and files that differ from their catalog
+        entry. An empty list means everything verified.
+        """
+        catalog = self._load_catalog()
+        wanted = sorted(catalog) if keys is None else list(keys)
+        out: list[VerifyProblem] = []
+        for key in wanted:
+            e = catalog.get(key)
+            if e is None:
+                out.append(
+                    VerifyProblem(str(self.root), None, f"key {key} is not in the catalog", key)
+                )
+                continue
+            path = self.root / e.path
+            if not path.is_file():
+                out.append(VerifyProblem(str(path), None, "listed in the catalog but missing", key))
+                continue
+            problems = verify_file(path, key)
+            out.extend(problems)
+            try:
+                info = inspect_file(path)
+            except (ProductIntegrityError, ProductNotFoundError) as exc:
+                if not problems:
+                    out.append(VerifyProblem(str(path), None, str(exc), key))
+                continue
+            for msg in self._catalog_mismatches(e, info):
+                out.append(VerifyProblem(str(path), None, msg, key))
+        return out
+
+    def orphans(self) -> list[Path]:
+        """Product files under their final name that the catalog does not list."""
+        listed = {self.root / e.path for e in self._load_catalog().values()}
+        found = sorted(
+            p for p in (self.root / self.PRODUCTS).glob("*/*.h5") if not p.name.startswith(".")
+        )
+        return [p for p in found if p not in listed]
+
+    def clean_stale_tmp(self) -> list[Path]:
+        """Remove ``.<final>.<pid>.tmp`` files whose writing process is dead; returns them."""
+        products = self.root / self.PRODUCTS
+        dirs = [self.root]
+        if products.is_dir():
+            dirs += [p for p in products.iterdir() if p.is_dir()]
+        removed = []
+        for d in dirs:
+            for p in d.iterdir():
+                m = TMP_RE.match(p.name)
+                if m is None or _pid_alive(int(m["pid"])):
+                    continue
+                with contextlib.suppress(FileNotFoundError, PermissionError):
+                    p.unlink()
+                    removed.append(p)
+        return removed
+
+
+def _match_score(have: Mapping, want: Mapping, tol: Mapping[str, float]) -> float | None:
+    if set(have) != set(want):
+        return None
+    score = 0.0
+    for name, w in want.items():
+        h = have[name]
+        if _is_number(w) and _is_number(h):
+            d = abs(float(h) - float(w))
+            t = tol.get(name, 0.0)
+            if d > t:
+                return None
+            if t > 0:
+                score += (d / t) ** 2
+        elif canonical_json(h) != canonical_json(w):
+            return None
+    return score
+
+
+# ---------------------------------------------------------------------- diff
+
+
+@dataclass(frozen=True)
+class DatasetDiff:
+    """Comparison of one dataset between two product files.
+
+    ``status`` is ``"equal"``, ``"different"``, ``"shape"`` (shapes differ: no numbers),
+    ``"only_a"`` or ``"only_b"``. ``max_abs`` is max |a − b| and ``max_rel`` max
+    |a − b| / max(|a|, |b|) over the elements (0 where both are 0, so at most 2), both in
+    the dataset's units; NaN at the same place in both counts as equal, NaN against a
+    number as an infinite difference.
+    """
+
+    name: str
+    status: str
+    shape_a: tuple | None
+    shape_b: tuple | None
+    dtype_a: str | None
+    dtype_b: str | None
+    units_a: str | None = None
+    units_b: str | None = None
+    max_abs: float | None = None
+    max_rel: float | None = None
+
+
+def _block_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    if x.dtype.kind == "b":
+        x = x.astype(np.int8)
+    if y.dtype.kind == "b":
+        y = y.astype(np.int8)
+    ctype = np.complex128 if "c" in (x.dtype.kind, y.dtype.kind) else np.float64
+    x = np.atleast_1d(np.asarray(x, dtype=ctype))
+    y = np.atleast_1d(np.asarray(y, dtype=ctype))
+    if x.size == 0:
+        return 0.0, 0.0
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        d = np.abs(x - y)
+        d[x == y] = 0.0
+        d[np.isnan(x) & np.isnan(y)] = 0.0
+        d[np.isnan(d)] = np.inf
+        scale = np.maximum(np.abs(x), np.abs(y))
+        rel = d / scale
+        rel[d == 0] = 0.0
+        rel[np.isnan(rel)] = np.inf
+    return float(d.max()), float(rel.max())
+
+
+def diff(path_a: str | os.PathLike, path_b: str | os.PathLike) -> list[DatasetDiff]:
+    """Per-dataset differences between two product files (sorted by dataset name).
+
+    Payloads are compared slab by slab, never loaded whole; a corrupt payload raises
+    ProductIntegrityError naming the file and dataset.
+    """
+    out = []
+    with open_h5(path_a) as fa, open_h5(path_b) as fb:
+        names_a, names_b = set(dataset_names(fa)), set(dataset_names(fb))
+        for name in sorted(names_a | names_b):
+            ha = fa[name] if name in names_a else None
+            hb = fb[name] if name in names_b else None
+            common = {
+                "shape_a": tuple(ha.shape) if ha is not None else None,
+                "shape_b": tuple(hb.shape) if hb is not None else None,
+                "dtype_a": ha.dtype.str if ha is not None else None,
+                "dtype_b": hb.dtype.str if hb is not None else None,
+                "units_a": _units(ha),
+                "units_b": _units(hb),
+            }
+            if ha is None or hb is None:
+                out.append(DatasetDiff(name, "only_a" if hb is None else "only_b", **common))
+                continue
+            if ha.shape != hb.shape:
+                out.append(DatasetDiff(name, "shape", **common))
+                continue
+            max_abs = max_rel = 0.0
+            for xa, xb in _paired_blocks(ha, hb, path_a, path_b, name):
+                a, r = _block_diff(xa, xb)
+                max_abs, max_rel = max(max_abs, a), max(max_rel, r)
+            status = "equal" if max_abs == 0.0 else "different"
+            out.append(DatasetDiff(name, status, max_abs=max_abs, max_rel=max_rel, **common))
+    return out
+
+
+def _units(h) -> str | None:
+    if h is None:
+        return None
+    u = h.attrs.get("units")
+    return u.decode() if isinstance(u, bytes) else u
+
+
+def _paired_blocks(ha, hb, path_a, path_b, name) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    if ha.ndim == 0 or ha.size == 0:
+        slices = [()]
+    else:
+        row_elems = max(1, ha.size // ha.shape[0])
+        rows = max(1, BLOCK_BYTES // (16 * row_elems))
+        slices = [slice(s, s + rows) for s in range(0, ha.shape[0], rows)]
+    for sl in slices:
+        blocks = []
+        for h, path in ((ha, path_a), (hb, path_b)):
+            try:
+                blocks.append(np.asarray(h[sl]))
+            except (OSError, RuntimeError, ValueError) as exc:
+                raise ProductIntegrityError(
+                    f"{path}: dataset {name!r}: payload unreadable, the file is corrupt ({exc})"
+                ) from None
+        yield blocks[0], blocks[1]

@@ -1,0 +1,102 @@
+"""Product-type registry and the products schema."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from morfeo_calib.errors import ProductIntegrityError
+from morfeo_calib.products import registry
+
+PIPELINE_TYPES = {
+    "interaction",
+    "misregistration",
+    "reconstructor",
+    "projection",
+    "ttf_filter",
+    "command_matrix",
+    "polc",
+    "lo_reconstructor",
+    "ref_reconstructor",
+    "temporal_filters",
+    "multirate_lut",
+    "ncpa_lut",
+    "validation_report",
+}
+
+
+def test_pipeline_types_are_registered_at_version_1():
+    assert PIPELINE_TYPES <= set(registry.names())
+    for name in PIPELINE_TYPES:
+        pt = registry.get(name)
+        assert pt.schema_version == 1
+        assert pt.description
+    assert registry.get("interaction").required_datasets == ()
+    assert registry.get("interaction").required_conditions == ()
+
+
+def test_unknown_type_is_an_integrity_error_listing_known_types():
+    with pytest.raises(ProductIntegrityError, match="unknown product type 'nope'") as ei:
+        registry.get("nope")
+    assert "command_matrix" in str(ei.value)
+    assert ei.value.exit_code == 3
+
+
+def test_register_is_idempotent_and_refuses_conflicts(dummy_type):
+    registry.register(dummy_type)  # identical definition: no-op
+    other = registry.ProductType("test_dummy", 2, "changed")
+    with pytest.raises(ValueError, match="already registered with a different definition"):
+        registry.register(other)
+    registry.register(other, replace=True)
+    assert registry.get("test_dummy").schema_version == 2
+
+
+def test_product_type_validation():
+    with pytest.raises(ValueError, match=">= 1"):
+        registry.ProductType("x", 0, "")
+    with pytest.raises(TypeError, match="must be an int"):
+        registry.ProductType("x", 1.0, "")
+    with pytest.raises(ValueError, match="invalid product type name"):
+        registry.register(registry.ProductType("Bad-Name", 1, ""))
+
+
+def test_required_dataset_patterns_and_conditions():
+    pt = registry.ProductType(
+        "test_patterns",
+        1,
+        "",
+        required_datasets=("Mc", "blocks/*/D"),
+        required_conditions=("elevation_deg",),
+    )
+    assert pt.problems(["Mc", "blocks/LGSWFS1/M4/D"], {"elevation_deg": 30.0}) == []
+    assert pt.problems(["Mc"], {}) == [
+        "missing required dataset 'blocks/*/D'",
+        "missing required condition 'elevation_deg'",
+    ]
+    assert pt.problems(["mc", "blocks/X/d"], {"elevation_deg": 1}) == [
+        "missing required dataset 'Mc'",
+        "missing required dataset 'blocks/*/D'",
+    ]
+
+
+def test_products_schema_describes_every_registered_type(dummy_type):
+    doc = registry.products_schema()
+    json.dumps(doc, allow_nan=False)
+    assert set(doc["products"]) == set(registry.names())
+    assert doc["products"]["test_dummy"] == {
+        "schema_version": 1,
+        "description": "Dummy type for the store tests.",
+        "required_datasets": ["D"],
+        "required_conditions": ["elevation_deg"],
+    }
+    for attr in ("product", "schema_version", "key", "created_utc", "git_sha", "conditions"):
+        assert attr in doc["root_attributes"]
+    assert set(doc["dataset_attributes"]) == {"units", "dims", "dtype", "sha256"}
+
+
+def test_config_schema_module_publishes_products_json():
+    from morfeo_calib.config.schema import all_schemas
+
+    schemas = all_schemas()
+    assert schemas["products.json"]["products"]["command_matrix"]["schema_version"] == 1
