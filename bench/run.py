@@ -15,7 +15,8 @@ from pathlib import Path
 def main(argv: list[str]) -> int:
     here = Path(__file__).resolve().parent
     names = sorted(
-        m.name[len("bench_"):] for m in pkgutil.iter_modules([str(here)])
+        m.name[len("bench_") :]
+        for m in pkgutil.iter_modules([str(here)])
         if m.name.startswith("bench_")
     )
     wanted = argv or names

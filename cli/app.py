@@ -6,12 +6,13 @@ from pathlib import Path
 
 import typer
 
-from . import build_cmd, config_cmd, control_cmd, store_cmd
-from .common import console, handles_errors
 from morfeo_calib import __version__
 from morfeo_calib.config import load_config
 from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.store import Store
+
+from . import build_cmd, config_cmd, control_cmd, store_cmd
+from .common import console, handles_errors
 
 app = typer.Typer(
     name="morfeo-calib",

@@ -18,8 +18,12 @@ from .common import console, handles_errors
 
 
 def _cond(item: PlanItem) -> str:
-    return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                     for k, v in item.conditions.items()) or "—"
+    return (
+        ", ".join(
+            f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in item.conditions.items()
+        )
+        or "—"
+    )
 
 
 def print_plan(items: list[PlanItem]) -> None:
@@ -30,8 +34,12 @@ def print_plan(items: list[PlanItem]) -> None:
     for it in items:
         status = "[green]up to date[/]" if it.cached else "[yellow]build[/]"
         t.add_row(
-            it.stage.name, _cond(it), it.key[:12], status,
-            f"{it.estimate.memory_bytes / 2**20:.1f}", f"{it.estimate.flops / 1e9:.2f}",
+            it.stage.name,
+            _cond(it),
+            it.key[:12],
+            status,
+            f"{it.estimate.memory_bytes / 2**20:.1f}",
+            f"{it.estimate.flops / 1e9:.2f}",
         )
         if not it.cached:
             mem = max(mem, it.estimate.memory_bytes)
@@ -66,8 +74,13 @@ def execute(
     executor = make_executor(scheduler, cfg.compute.n_workers)
     try:
         with Progress(
-            TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(), console=console, disable=quiet, transient=False,
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(),
+            console=console,
+            disable=quiet,
+            transient=False,
         ) as progress:
             tasks: dict[str, int] = {}
 
@@ -78,11 +91,14 @@ def execute(
                 elif event == "start":
                     tasks[item.key] = progress.add_task(label, total=None, status="building")
                 elif event == "progress":
-                    progress.update(tasks[item.key], total=info["total"],
-                                    completed=info["done"])
+                    progress.update(tasks[item.key], total=info["total"], completed=info["done"])
                 elif event == "done":
-                    progress.update(tasks[item.key], total=1, completed=1,
-                                    status=f"built in {info['seconds']:.1f} s")
+                    progress.update(
+                        tasks[item.key],
+                        total=1,
+                        completed=1,
+                        status=f"built in {info['seconds']:.1f} s",
+                    )
 
             report = run_plan(cfg, items, store, executor, listener)
     finally:

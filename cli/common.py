@@ -23,7 +23,9 @@ def report_error(exc: MorfeoError) -> None:
     """Print a user error, one line per problem, no traceback."""
     if isinstance(exc, ConfigError):
         n = len(exc.problems)
-        err_console.print(f"[bold red]error:[/] configuration invalid ({n} problem{'s' * (n != 1)})")
+        err_console.print(
+            f"[bold red]error:[/] configuration invalid ({n} problem{'s' * (n != 1)})"
+        )
         for p in exc.problems:
             err_console.print("  " + p.format(exc.source), markup=False, soft_wrap=True)
     else:

@@ -8,9 +8,10 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from .common import console, handles_errors
 from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.schema import write_schemas
+
+from .common import console, handles_errors
 
 app = typer.Typer(help="Validate and inspect system configurations.", no_args_is_help=True)
 
@@ -47,23 +48,49 @@ def show(
         f"{geo['r0_los_m'] * 100:.2f} cm along the line of sight"
     )
     t = Table(title="Wavefront sensors")
-    for col in ("name", "kind", "source", "lenslets", "subap \\[m]", "valid", "slopes", "Δt \\[ms]"):
+    for col in (
+        "name",
+        "kind",
+        "source",
+        "lenslets",
+        "subap \\[m]",
+        "valid",
+        "slopes",
+        "Δt \\[ms]",
+    ):
         t.add_column(col)
     for w in cfg.wfs:
         g = geo["wfs"][w.name]
         t.add_row(
-            w.name, w.kind, w.source, f"{w.n_subap}×{w.n_subap}", f"{g['subaperture_m']:.3f}",
-            str(g["valid_subapertures"]), str(g["slopes"]), f"{g['integration_time_s'] * 1e3:g}",
+            w.name,
+            w.kind,
+            w.source,
+            f"{w.n_subap}×{w.n_subap}",
+            f"{g['subaperture_m']:.3f}",
+            str(g["valid_subapertures"]),
+            str(g["slopes"]),
+            f"{g['integration_time_s'] * 1e3:g}",
         )
     console.print(t)
     t = Table(title="Deformable mirrors")
-    for col in ("name", "conjugation \\[m]", "pitch \\[m]", "meta-pupil \\[m]", "actuators", "modes"):
+    for col in (
+        "name",
+        "conjugation \\[m]",
+        "pitch \\[m]",
+        "meta-pupil \\[m]",
+        "actuators",
+        "modes",
+    ):
         t.add_column(col)
     for dm in cfg.dms:
         g = geo["dms"][dm.name]
         t.add_row(
-            dm.name, f"{dm.conjugation_m:g}", f"{dm.pitch_m:g}", f"{g['metapupil_m']:.2f}",
-            str(g["actuators"]), f"{dm.n_modes} from mode {dm.first_mode}",
+            dm.name,
+            f"{dm.conjugation_m:g}",
+            f"{dm.pitch_m:g}",
+            f"{g['metapupil_m']:.2f}",
+            str(g["actuators"]),
+            f"{dm.n_modes} from mode {dm.first_mode}",
         )
     console.print(t)
     t = Table(title="Reconstruction layers")
@@ -72,7 +99,10 @@ def show(
     for i, ly in enumerate(cfg.reconstruction):
         g = geo["layers"][f"L{i}"]
         t.add_row(
-            f"L{i}", f"{ly.distance_m:g}", f"{g['metapupil_m']:.2f}", str(g["zonal_elements"]),
+            f"L{i}",
+            f"{ly.distance_m:g}",
+            f"{g['metapupil_m']:.2f}",
+            str(g["zonal_elements"]),
             f"{ly.n_modes} from mode {ly.first_mode}",
         )
     console.print(t)

@@ -82,9 +82,7 @@ def _pydantic_problems(exc: ValidationError, data: Any, lines: dict) -> list[Con
     out = []
     for err in exc.errors(include_url=False):
         # Drop pydantic's union/discriminator tags ("integrator", "function-after[...]").
-        loc = tuple(
-            p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in _TAGS))
-        )
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in _TAGS)))
         msg = err["msg"]
         if err["type"] == "missing":
             prob = ConfigProblem(loc, "required field is missing", has_value=False)

@@ -33,9 +33,7 @@ def _atmosphere(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     atm = cfg.atmosphere
     loc = ("atmosphere",)
     if (atm.seeing_arcsec is None) == (atm.r0_m is None):
-        yield ConfigProblem(
-            loc, "give exactly one of 'seeing_arcsec' or 'r0_m'", has_value=False
-        )
+        yield ConfigProblem(loc, "give exactly one of 'seeing_arcsec' or 'r0_m'", has_value=False)
     n = len(atm.heights_m)
     if n == 0:
         yield ConfigProblem(loc + ("heights_m",), "the profile needs at least one layer", ())
@@ -78,7 +76,8 @@ def _lgs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     fov = 0.5 * cfg.telescope.technical_fov_arcsec
     if lgs.radius_arcsec > fov:
         yield ConfigProblem(
-            ("lgs", "radius_arcsec"), f"outside the technical field (radius {fov:g}″)",
+            ("lgs", "radius_arcsec"),
+            f"outside the technical field (radius {fov:g}″)",
             lgs.radius_arcsec,
         )
     # The range is smallest at zenith: check there, so every elevation is safe.
@@ -236,7 +235,8 @@ def _controller(loc: tuple, c: Controller) -> Iterator[ConfigProblem]:
     if isinstance(c, IIRFilter):
         if len(c.zeros) > len(c.poles):
             yield ConfigProblem(
-                loc + ("zeros",), "more zeros than poles: the filter is not causal",
+                loc + ("zeros",),
+                "more zeros than poles: the filter is not causal",
                 list(c.zeros),
             )
         for j, p in enumerate(c.poles):

@@ -101,9 +101,7 @@ def plan(
             if key in seen:
                 continue
             seen.add(key)
-            items.append(
-                PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
-            )
+            items.append(PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg)))
     return items
 
 
@@ -163,8 +161,11 @@ def run_plan(
             config_slice=config_slice(cfg, item.stage.reads),
             inputs=item.input_keys,
             conditions=item.conditions,
-            metadata={"stage": item.stage.name, "stage_version": item.stage.version,
-                      **result.metadata},
+            metadata={
+                "stage": item.stage.name,
+                "stage_version": item.stage.version,
+                **result.metadata,
+            },
         )
         store.write(product)
         dt = time.perf_counter() - t0

@@ -59,9 +59,7 @@ class Executor:
             self._client = None
 
 
-def make_executor(
-    scheduler: str | None = None, workers: int = 1, serial: bool = False
-) -> Executor:
+def make_executor(scheduler: str | None = None, workers: int = 1, serial: bool = False) -> Executor:
     """Executor for ``--scheduler ADDRESS`` (distributed) or the local threaded default."""
     if serial:
         return Executor("serial", 1)

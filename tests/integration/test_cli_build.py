@@ -31,8 +31,16 @@ def test_run_builds_verifies_and_is_incremental(tmp_path):
 
 def test_elevation_grid_and_bad_grid(tmp_path):
     store = tmp_path / "store"
-    r = run("build", "--config", str(MINI), "--store", str(store), "--elevations", "40:60:10",
-            "--dry-run")
+    r = run(
+        "build",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        "--elevations",
+        "40:60:10",
+        "--dry-run",
+    )
     assert r.returncode == 0, r.stderr
     r = run("build", "--config", str(MINI), "--store", str(store), "--elevations", "60:40")
     assert r.returncode == 2 and "START:STOP:STEP" in r.stderr

@@ -69,7 +69,9 @@ def test_projection_presets_are_table4(morfeo_cfg):
     r = np.hypot(th[:, 0], th[:, 1]) / ARCSEC
     assert sorted(set(np.round(r, 6))) == [0.0, 30.0, 80.0]
     small = morfeo_cfg.model_copy(
-        update={"projection": morfeo_cfg.projection.model_copy(update={"field": "small_science_fov"})}
+        update={
+            "projection": morfeo_cfg.projection.model_copy(update={"field": "small_science_fov"})
+        }
     )
     r2 = np.hypot(*derived.projection_directions(small)[0].T) / ARCSEC
     assert sorted(set(np.round(r2, 6))) == [0.0, 10.0, 80.0]

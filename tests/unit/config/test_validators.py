@@ -46,15 +46,20 @@ def _custom_rings(rings):
 
 CASES = [
     # (mutation, expected path, words in the message)
-    (_set("atmosphere", "cn2_fractions", [0.5, 0.2, 0.15, 0.1]), "atmosphere.cn2_fractions",
-     "sum to 1"),
+    (
+        _set("atmosphere", "cn2_fractions", [0.5, 0.2, 0.15, 0.1]),
+        "atmosphere.cn2_fractions",
+        "sum to 1",
+    ),
     (_set("atmosphere", "wind_speed_m_s", [1.0, 2.0]), "atmosphere.wind_speed_m_s", "entries"),
     (_set("atmosphere", "r0_m", 0.15), "atmosphere", "exactly one"),
-    (_set("atmosphere", "heights_m", [0, 2000, 8000, 95000]), "atmosphere.heights_m",
-     "sodium"),
+    (_set("atmosphere", "heights_m", [0, 2000, 8000, 95000]), "atmosphere.heights_m", "sodium"),
     (_set("lgs", "radius_arcsec", 90.0), "lgs.radius_arcsec", "technical field"),
-    (_set("lgs", "launch_position_angles_deg", [0, 60]), "lgs.launch_position_angles_deg",
-     "one entry per LGS"),
+    (
+        _set("lgs", "launch_position_angles_deg", [0, 60]),
+        "lgs.launch_position_angles_deg",
+        "one entry per LGS",
+    ),
     (_set("lgs", "sodium_altitude_m", 15000.0), "reconstruction[2].distance_m", "LGS range"),
     (_set("dms", 2, "conjugation_m", 95000.0), "dms[2].conjugation_m", "LGS range"),
     (_set("ngs", 1, "name", "NGS1"), "ngs[1].name", "duplicate"),
@@ -67,32 +72,83 @@ CASES = [
     (_set("wfs", 9, "fov_arcsec", 9.0), "wfs[9].fov_arcsec", "pixel window"),
     (_set("wfs", 9, "frame_rate_hz", 70.0), "wfs[9].frame_rate_hz", "sub-multiple"),
     (_set("wfs", 2, "frame_rate_hz", 1000.0), "wfs[2].frame_rate_hz", "HO loop rate"),
-    (_set("telescope", "obstruction_ratio", 0.97), "wfs[3].illumination_threshold",
-     "no subaperture"),
+    (
+        _set("telescope", "obstruction_ratio", 0.97),
+        "wfs[3].illumination_threshold",
+        "no subaperture",
+    ),
     (_set("dms", 0, "n_modes", 500), "dms[0].n_modes", "actuators can carry"),
     (_set("dms", 1, "name", "M4"), "dms[1].name", "duplicate"),
     (_set("reconstruction", 1, "n_modes", 400), "reconstruction[1].n_modes", "can carry"),
     (_set("reconstruction", 1, "distance_m", 0), "reconstruction", "same distance"),
     (_set("projection", "field", "custom"), "projection.rings", "needs rings"),
-    (_set("projection", "rings", [{"radius_arcsec": 0, "n_directions": 1,
-                                    "weight_per_direction": 1.0}]),
-     "projection.rings", "field: custom"),
-    (_custom_rings([{"radius_arcsec": 0, "n_directions": 1, "weight_per_direction": 0.5}]),
-     "projection.rings", "sum to 1"),
-    (_custom_rings([{"radius_arcsec": 95, "n_directions": 2, "weight_per_direction": 0.5}]),
-     "projection.rings[0].radius_arcsec", "technical field"),
-    (_set("loops", {"lo": {"rate_hz": 300, "delay_frames": 2,
-                           "controller": {"kind": "integrator", "gain": 0.3},
-                           "focus_controller": {"kind": "integrator", "gain": 0.3}}}),
-     "loops.lo.rate_hz", "sub-multiple"),
-    (_set("loops", {"ref": {"rate_hz": 100, "delay_frames": 2,
-                            "controller": {"kind": "iir", "gain": 0.1, "zeros": [0.1, 0.2, 0.3],
-                                           "poles": [1.0, 0.9]}}}),
-     "loops.ref.controller.zeros", "not causal"),
-    (_set("loops", {"ref": {"rate_hz": 100, "delay_frames": 2,
-                            "controller": {"kind": "iir", "gain": 0.1, "zeros": [0.5],
-                                           "poles": [1.2]}}}),
-     "loops.ref.controller.poles[0]", "unit circle"),
+    (
+        _set(
+            "projection",
+            "rings",
+            [{"radius_arcsec": 0, "n_directions": 1, "weight_per_direction": 1.0}],
+        ),
+        "projection.rings",
+        "field: custom",
+    ),
+    (
+        _custom_rings([{"radius_arcsec": 0, "n_directions": 1, "weight_per_direction": 0.5}]),
+        "projection.rings",
+        "sum to 1",
+    ),
+    (
+        _custom_rings([{"radius_arcsec": 95, "n_directions": 2, "weight_per_direction": 0.5}]),
+        "projection.rings[0].radius_arcsec",
+        "technical field",
+    ),
+    (
+        _set(
+            "loops",
+            {
+                "lo": {
+                    "rate_hz": 300,
+                    "delay_frames": 2,
+                    "controller": {"kind": "integrator", "gain": 0.3},
+                    "focus_controller": {"kind": "integrator", "gain": 0.3},
+                }
+            },
+        ),
+        "loops.lo.rate_hz",
+        "sub-multiple",
+    ),
+    (
+        _set(
+            "loops",
+            {
+                "ref": {
+                    "rate_hz": 100,
+                    "delay_frames": 2,
+                    "controller": {
+                        "kind": "iir",
+                        "gain": 0.1,
+                        "zeros": [0.1, 0.2, 0.3],
+                        "poles": [1.0, 0.9],
+                    },
+                }
+            },
+        ),
+        "loops.ref.controller.zeros",
+        "not causal",
+    ),
+    (
+        _set(
+            "loops",
+            {
+                "ref": {
+                    "rate_hz": 100,
+                    "delay_frames": 2,
+                    "controller": {"kind": "iir", "gain": 0.1, "zeros": [0.5], "poles": [1.2]},
+                }
+            },
+        ),
+        "loops.ref.controller.poles[0]",
+        "unit circle",
+    ),
 ]
 
 
@@ -111,12 +167,27 @@ STRUCTURAL = [
     (lambda d: d.pop("atmosphere"), "atmosphere", "missing"),
     (lambda d: d["wfs"][0].pop("n_subap"), "wfs[0].n_subap", "missing"),
     (_set("wfs", 0, "kind", "pyramid"), "wfs[0].kind", "Input should be"),
-    (_set("loops", {"ho": {"rate_hz": 500, "delay_frames": 3, "law": "polc",
-                           "controller": {"kind": "integrator", "gain": -1}}}),
-     "loops.ho.controller.gain", "greater than 0"),
+    (
+        _set(
+            "loops",
+            {
+                "ho": {
+                    "rate_hz": 500,
+                    "delay_frames": 3,
+                    "law": "polc",
+                    "controller": {"kind": "integrator", "gain": -1},
+                }
+            },
+        ),
+        "loops.ho.controller.gain",
+        "greater than 0",
+    ),
     (_set("atmosphere", "zenith_angle_deg", 85.0), "atmosphere.zenith_angle_deg", "less than"),
-    (_set("atmosphere", "cn2_fractions", [0.55, 0.2, 0.15, float("nan")]),
-     "atmosphere.cn2_fractions[3]", "finite"),
+    (
+        _set("atmosphere", "cn2_fractions", [0.55, 0.2, 0.15, float("nan")]),
+        "atmosphere.cn2_fractions[3]",
+        "finite",
+    ),
 ]
 
 
@@ -140,8 +211,15 @@ def test_all_problems_reported_at_once():
 
 @pytest.mark.parametrize(
     "t, cycle, ok",
-    [(1e-3, 2e-3, True), (2e-3, 2e-3, True), (6e-3, 2e-3, True), (72e-3, 2e-3, True),
-     (3e-3, 2e-3, False), (0.7e-3, 2e-3, False), (12e-3 / 5, 2e-3, False)],
+    [
+        (1e-3, 2e-3, True),
+        (2e-3, 2e-3, True),
+        (6e-3, 2e-3, True),
+        (72e-3, 2e-3, True),
+        (3e-3, 2e-3, False),
+        (0.7e-3, 2e-3, False),
+        (12e-3 / 5, 2e-3, False),
+    ],
 )
 def test_multiple_or_submultiple(t, cycle, ok):
     assert is_multiple_or_submultiple(t, cycle) is ok

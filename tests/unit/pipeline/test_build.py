@@ -42,10 +42,21 @@ def _stages():
     return StageGraph(
         [
             Stage("pupil", "test_pupil", _pupil, reads=("telescope.diameter_m",)),
-            Stage("lgs", "test_lgs", _lgs, reads=("lgs.sodium_altitude_m",),
-                  conditions=("elevation_deg",)),
-            Stage("blocks", "test_blocks", _blocks, reads=("lgs.radius_arcsec",),
-                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
+            Stage(
+                "lgs",
+                "test_lgs",
+                _lgs,
+                reads=("lgs.sodium_altitude_m",),
+                conditions=("elevation_deg",),
+            ),
+            Stage(
+                "blocks",
+                "test_blocks",
+                _blocks,
+                reads=("lgs.radius_arcsec",),
+                inputs=("pupil", "lgs"),
+                conditions=("elevation_deg",),
+            ),
         ]
     )
 
@@ -76,8 +87,12 @@ def test_order_puts_inputs_first_and_closes_over_dependencies():
 
 def test_cycle_detected():
     f = _pupil
-    g = StageGraph([Stage("a", "x", f, reads=("name",), inputs=("b",)),
-                    Stage("b", "x", f, reads=("name",), inputs=("a",))])
+    g = StageGraph(
+        [
+            Stage("a", "x", f, reads=("name",), inputs=("b",)),
+            Stage("b", "x", f, reads=("name",), inputs=("a",)),
+        ]
+    )
     with pytest.raises(ValueError, match="cycle"):
         g.order()
 
@@ -162,8 +177,12 @@ def test_config_slice_reads_dotted_paths(mini_cfg):
 
 @pytest.mark.parametrize(
     "kwargs, words",
-    [({"grid": "60:40:10"}, "STOP"), ({"grid": "a:b"}, "START:STOP:STEP"),
-     ({"elevation": 5.0}, "outside"), ({"elevation": 50.0, "grid": "40:60:10"}, "not both")],
+    [
+        ({"grid": "60:40:10"}, "STOP"),
+        ({"grid": "a:b"}, "START:STOP:STEP"),
+        ({"elevation": 5.0}, "outside"),
+        ({"elevation": 50.0, "grid": "40:60:10"}, "not both"),
+    ],
 )
 def test_bad_elevations_are_user_errors(mini_cfg, kwargs, words):
     with pytest.raises(MorfeoError, match=words):
