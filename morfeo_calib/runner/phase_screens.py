@@ -1,0 +1,386 @@
+"""Von Kármán phase screens with subharmonics, in frozen flow, for the reference runner.
+
+This is the runner's *own* atmosphere: it shares no code with ``atmosphere/`` (the
+covariances the reconstructors are built from), so the closed loop checks the matrices
+against an independent statistical model.
+
+Statistics (phase in radians at the reference wavelength λ_ref of r0; OPD = φ·λ_ref/2π is
+achromatic):
+
+* PSD ``W(f) = c_W · r0^(−5/3) · (f² + 1/L0²)^(−11/6)`` [rad² m²], f in cycles/m, with
+  ``c_W = (24/5 · Γ(6/5))^(5/6) · Γ(11/6)² / (2 π^(11/3)) = 0.0228956`` (Kolmogorov's
+  "0.023"; Roddier 1981, Prog. Opt. 19; von Kármán form as in Conan 2000, and Schmidt,
+  *Numerical Simulation of Optical Wave Propagation*, SPIE 2010, ch. 9).
+* Variance ``σ² = Γ(11/6) Γ(5/6) / (2 π^(8/3)) · (24/5 Γ(6/5))^(5/6) · (L0/r0)^(5/3)
+  = 0.0863143 (L0/r0)^(5/3)``.
+* Structure function (the Fourier–Hankel transform of W, evaluated in closed form):
+  ``D(r) = 2σ² · [1 − 2^(1/6)/Γ(5/6) · z^(5/6) K_{5/6}(z)]``, ``z = 2π r/L0``, i.e.
+  ``0.172629 (L0/r0)^(5/3) [1 − (2π^(5/6)/Γ(5/6)) (r/L0)^(5/6) K_{5/6}(2π r/L0)]``; for
+  r ≪ L0 it tends to Kolmogorov's ``6.8839 (r/r0)^(5/3)``. (The often-quoted 0.17253 is
+  0.06 % low; the tests check the closed form against a numerical integral of W.)
+
+Generation (``phase_screen``): the FFT method on an n × n grid of pixel δ — complex
+Gaussian coefficients of variance ``2 W(f) Δf²`` (Δf = 1/(nδ)), real part of the inverse
+transform — for the lattice frequencies outside the central (2·ring + 1)² block (ring 2
+by default). The low frequencies are rebuilt with Lane et al. (1992, Waves Random Media
+2, 209) subharmonics: the lattice cells of the central block but its centre, then P
+levels (3 by default) of 3 × 3 cells of side Δf/3^p tiling the central cell (each
+level's central sub-cell is the next level; the scheme Johansson & Gavel 1994, Proc.
+SPIE 2200, 372, revisit for its large-scale deficit). Each of these cells contributes
+one term whose complex Gaussian amplitude has the PSD *integrated over the cell* as
+variance and whose frequency is drawn inside the cell with density ∝ W (Charnotskii's
+sparse-spectrum sampling, JOSA A 30, 479, 2013), so the expected covariance of the
+low-frequency part is that of the continuous spectrum. Classic Lane subharmonics (PSD
+at the cell centre, fixed frequencies) leave the structure function 10–15 % low at half
+the screen for a 5 m screen and L0 = 25 m; this scheme is within ~1.5 % there (the
+tests check 2 px … n/2). Below 2–3 px the sampled screen lacks the power above Nyquist
+(≈ 2.5 % of D at 2 px). The low-frequency part has its mean removed.
+
+Frozen flow (``FrozenFlowScreen``): each layer's screen is generated once, square, large
+enough for the layer *window* (the region of the layer plane every runner source samples)
+plus the wind travel over the run; at time t the layer's OPD at a point x is
+``screen(x − v t)``. The window is read at sub-pixel shifts by **bilinear interpolation**
+(separable, two passes). Bilinear shifting low-passes the screen near the pixel scale by
+a factor that varies with the sub-pixel phase; at the runner's pixel (half the
+configuration's pupil pixel) that touches only scales well below a subaperture.
+
+Layers (``atmosphere_layers``) sit at their *true* distance along the line of sight
+(vertical height × airmass); each carries ``r0_layer = r0_los · f^(−3/5)`` with ``f`` its
+Cn² fraction (normalised to sum 1), so the layers' phase variances add up to that of
+``r0_los``. Wind (speed, direction) is a velocity in the pupil frame,
+``v (cos dir, sin dir)``, x along array axis 1; the foreshortening of the wind
+component along the elevation axis is neglected.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft as sfft
+from scipy.special import gamma, kv
+
+from morfeo_calib.config import derived
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.runner.grid import Grid2D
+from morfeo_calib.units import DEG, NM
+
+#: PSD constant c_W = (24/5 Γ(6/5))^(5/6) Γ(11/6)² / (2 π^(11/3)) ≈ 0.0228956.
+PSD_CONSTANT = (
+    (24.0 / 5.0 * gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+    * gamma(11.0 / 6.0) ** 2
+    / (2.0 * math.pi ** (11.0 / 3.0))
+)
+#: Phase variance σ² / (L0/r0)^(5/3) ≈ 0.0863143.
+VARIANCE_CONSTANT = (
+    gamma(11.0 / 6.0)
+    * gamma(5.0 / 6.0)
+    / (2.0 * math.pi ** (8.0 / 3.0))
+    * (24.0 / 5.0 * gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+)
+
+#: Sub-cells per side used to integrate the PSD over a low-frequency cell.
+_SUB_CELLS = 8
+#: Complex elements per low-frequency work array (bounds memory for many screens).
+_CHUNK_ELEMENTS = 2_000_000
+
+
+# ------------------------------------------------------------------ statistics
+
+
+def von_karman_psd(f: np.ndarray, r0_m: float, outer_scale_m: float) -> np.ndarray:
+    """Phase PSD W(f) [rad² m²] at r0's wavelength; ``f`` [cycles/m] (scalar or array)."""
+    f = np.asarray(f, dtype=float)
+    return PSD_CONSTANT * r0_m ** (-5.0 / 3.0) * (f * f + outer_scale_m**-2) ** (-11.0 / 6.0)
+
+
+def von_karman_variance(r0_m: float, outer_scale_m: float) -> float:
+    """Phase variance [rad²] of an infinite von Kármán screen."""
+    return VARIANCE_CONSTANT * (outer_scale_m / r0_m) ** (5.0 / 3.0)
+
+
+def _bracket_series(z: np.ndarray, terms: int = 8) -> np.ndarray:
+    """``1 − 2^(1/6)/Γ(5/6) z^(5/6) K_{5/6}(z)`` from the series of I_{±5/6}.
+
+    With K_ν = π (I_{−ν} − I_ν) / (2 sin νπ) the k = 0 term of z^ν I_{−ν} cancels the 1
+    exactly; summing the rest avoids the cancellation of the closed form at small z.
+    """
+    nu = 5.0 / 6.0
+    pre = math.pi * 2.0 ** (1.0 / 6.0) / gamma(nu)
+    q = (0.5 * z) ** 2
+    pos = np.zeros_like(z)
+    neg = np.zeros_like(z)
+    for k in range(terms):
+        pos += q**k / (math.factorial(k) * gamma(k + 1 + nu))
+        if k:
+            neg += q**k / (math.factorial(k) * gamma(k + 1 - nu))
+    return pre * (2.0**-nu * z ** (2 * nu) * pos - 2.0**nu * neg)
+
+
+def von_karman_structure_function(r: np.ndarray, r0_m: float, outer_scale_m: float) -> np.ndarray:
+    """Phase structure function D(r) [rad²] (closed form, module docstring); D(0) = 0.
+
+    For 2πr/L0 < 0.1 the bracket is summed as a series (:func:`_bracket_series`).
+    """
+    r = np.asarray(r, dtype=float)
+    z = 2.0 * math.pi * np.maximum(r, 1e-300) / outer_scale_m
+    small = z < 0.1
+    zl = np.where(small, 1.0, z)
+    bracket = np.where(
+        small,
+        _bracket_series(np.where(small, z, 0.0)),
+        1.0 - 2.0 ** (1.0 / 6.0) / gamma(5.0 / 6.0) * zl ** (5.0 / 6.0) * kv(5.0 / 6.0, zl),
+    )
+    d = 2.0 * von_karman_variance(r0_m, outer_scale_m) * bracket
+    return np.where(r > 0, d, 0.0)
+
+
+# ------------------------------------------------------------------ generation
+
+
+def _low_frequency_cells(df: float, ring: int, levels: int) -> np.ndarray:
+    """Cells (centre x, centre y, side) [cycles/m] of the low-frequency tiling.
+
+    The FFT lattice cells with |kx|, |ky| ≤ ``ring`` except the central one, then, inside
+    the central cell, ``levels`` Lane levels of 3 × 3 cells of side Δf/3^p without their
+    central cell (which the next level tiles).
+    """
+    cells = []
+    for b in range(-ring, ring + 1):
+        for a in range(-ring, ring + 1):
+            if a or b:
+                cells.append((a * df, b * df, df))
+    for p in range(1, levels + 1):
+        d = df / 3.0**p
+        for b in (-1, 0, 1):
+            for a in (-1, 0, 1):
+                if a or b:
+                    cells.append((a * d, b * d, d))
+    return np.asarray(cells, dtype=float).reshape(-1, 3)
+
+
+def _sparse_low_frequencies(
+    n: int,
+    pixel_m: float,
+    r0_m: float,
+    outer_scale_m: float,
+    rng: np.random.Generator,
+    count: int,
+    ring: int,
+    levels: int,
+    sub_cells: int,
+) -> np.ndarray:
+    """The low-frequency part (count, n, n) [rad]: one random-frequency term per cell.
+
+    Each cell carries its integrated PSD (``sub_cells``² midpoint rule) as the variance
+    of a complex Gaussian amplitude, at a frequency drawn inside the cell with density
+    ∝ W (a sub-cell chosen with probability ∝ its share, then uniform inside it), so the
+    expected covariance equals that of the continuous spectrum over the cell.
+    """
+    cells = _low_frequency_cells(1.0 / (n * pixel_m), ring, levels)
+    nc = len(cells)
+    off = (np.arange(sub_cells) + 0.5) / sub_cells - 0.5
+    sx = cells[:, None, None, 0] + off[None, None, :] * cells[:, None, None, 2]
+    sy = cells[:, None, None, 1] + off[None, :, None] * cells[:, None, None, 2]
+    sx, sy = np.broadcast_arrays(sx, sy)
+    w = (
+        von_karman_psd(np.hypot(sx, sy), r0_m, outer_scale_m)
+        * (cells[:, None, None, 2] / sub_cells) ** 2
+    )
+    w = w.reshape(nc, -1)
+    total = w.sum(axis=1)
+    cdf = np.cumsum(w, axis=1) / total[:, None]
+    u = rng.random((count, nc))
+    pick = np.minimum((cdf[None, :, :] < u[:, :, None]).sum(axis=2), sub_cells**2 - 1)
+    side = cells[:, 2] / sub_cells
+    jitter = rng.random((count, nc, 2)) - 0.5
+    fx = sx.reshape(nc, -1)[np.arange(nc)[None, :], pick] + jitter[..., 0] * side
+    fy = sy.reshape(nc, -1)[np.arange(nc)[None, :], pick] + jitter[..., 1] * side
+    amp = (rng.standard_normal((count, nc)) + 1j * rng.standard_normal((count, nc))) * np.sqrt(
+        total
+    )
+    x = pixel_m * np.arange(n)
+    ex = amp[..., None] * np.exp(2j * math.pi * fx[..., None] * x)  # (count, nc, n): x
+    ey = np.exp(2j * math.pi * fy[..., None] * x)  # (count, nc, n): y (axis 0)
+    # Re Σ_c ey[c, i] ex[c, j] as one real contraction; einsum's own loops, not BLAS:
+    # batched small GEMMs with threaded OpenBLAS are slow on a loaded 2-core machine.
+    p = np.concatenate([ey.real, -ey.imag], axis=1)
+    q = np.concatenate([ex.real, ex.imag], axis=1)
+    low = np.einsum("kci,kcj->kij", p, q)
+    low -= low.mean(axis=(-2, -1), keepdims=True)
+    return low
+
+
+def phase_screen(
+    n: int,
+    pixel_m: float,
+    r0_m: float,
+    outer_scale_m: float,
+    rng: np.random.Generator,
+    *,
+    subharmonic_levels: int = 3,
+    low_frequency_ring: int = 2,
+    count: int | None = None,
+) -> np.ndarray:
+    """Von Kármán phase screen(s) [rad at r0's wavelength] on an n × n grid of ``pixel_m``.
+
+    FFT method for the lattice frequencies beyond ``low_frequency_ring``; the lattice
+    cells within it and ``subharmonic_levels`` Lane subharmonic levels carry one
+    random-frequency term each (module docstring). ``count`` screens are drawn at once as
+    a (count, n, n) array; ``None`` returns one (n, n) screen. Deterministic for a given
+    ``rng`` state.
+    """
+    if n < 2 * low_frequency_ring + 2:
+        raise ValueError("screen too small for its low-frequency ring")
+    k = 1 if count is None else int(count)
+    df = 1.0 / (n * pixel_m)
+    f1 = sfft.fftfreq(n, pixel_m)
+    amp = np.sqrt(von_karman_psd(np.hypot(f1[None, :], f1[:, None]), r0_m, outer_scale_m)) * df
+    lattice = np.abs(np.round(f1 / df))
+    amp[(lattice[None, :] <= low_frequency_ring) & (lattice[:, None] <= low_frequency_ring)] = 0.0
+    c = rng.standard_normal((k, n, n)) + 1j * rng.standard_normal((k, n, n))
+    c *= amp
+    screens = sfft.ifft2(c, axes=(-2, -1), workers=-1).real * (n * n)
+    if low_frequency_ring > 0 or subharmonic_levels > 0:
+        n_cells = (2 * low_frequency_ring + 1) ** 2 - 1 + 8 * subharmonic_levels
+        chunk = max(1, _CHUNK_ELEMENTS // (n_cells * n))
+        for s0 in range(0, k, chunk):
+            screens[s0 : s0 + chunk] += _sparse_low_frequencies(
+                n,
+                pixel_m,
+                r0_m,
+                outer_scale_m,
+                rng,
+                min(chunk, k - s0),
+                low_frequency_ring,
+                subharmonic_levels,
+                _SUB_CELLS,
+            )
+    return screens[0] if count is None else screens
+
+
+# ------------------------------------------------------------------ layers
+
+
+@dataclass(frozen=True)
+class TurbulentLayer:
+    """One turbulent layer of the runner's atmosphere (SI; see module docstring)."""
+
+    height_m: float  # vertical, above the site
+    distance_m: float  # along the line of sight: height × airmass
+    fraction: float  # Cn² fraction, normalised
+    r0_m: float  # at the reference wavelength, along the line of sight: r0_los f^(−3/5)
+    wind_x_m_s: float
+    wind_y_m_s: float
+
+    @property
+    def wind_speed_m_s(self) -> float:
+        return math.hypot(self.wind_x_m_s, self.wind_y_m_s)
+
+
+def atmosphere_layers(
+    cfg: SystemConfig, zenith_angle_deg: float | None = None
+) -> list[TurbulentLayer]:
+    """The configuration's profile as runner layers; layers of zero Cn² are dropped."""
+    atm = cfg.atmosphere
+    x = derived.airmass(cfg, zenith_angle_deg)
+    r0 = derived.r0_los_m(cfg, zenith_angle_deg)
+    fr = np.asarray(atm.cn2_fractions, dtype=float)
+    if fr.sum() <= 0:
+        raise ValueError("the Cn² fractions sum to zero")
+    fr = fr / fr.sum()
+    out = []
+    for h, f, v, d in zip(
+        atm.heights_m, fr, atm.wind_speed_m_s, atm.wind_direction_deg, strict=True
+    ):
+        if f <= 0:
+            continue
+        a = d * DEG
+        out.append(
+            TurbulentLayer(
+                height_m=float(h),
+                distance_m=float(h) * x,
+                fraction=float(f),
+                r0_m=r0 * float(f) ** (-3.0 / 5.0),
+                wind_x_m_s=float(v) * math.cos(a),
+                wind_y_m_s=float(v) * math.sin(a),
+            )
+        )
+    return out
+
+
+class FrozenFlowScreen:
+    """A layer's OPD screen [m] translated by its wind, read on a fixed window grid.
+
+    ``window`` is the grid of the layer plane the runner samples (its pixel is the
+    screen's pixel). The square screen covers the window at every time in
+    ``[0, duration_s]``; :meth:`window_opd` at time ``t`` returns the layer OPD on the
+    window, ``screen(x − v t)``, by bilinear interpolation (module docstring).
+    """
+
+    def __init__(
+        self,
+        layer: TurbulentLayer,
+        window: Grid2D,
+        duration_s: float,
+        rng: np.random.Generator,
+        *,
+        outer_scale_m: float,
+        wavelength_m: float,
+        subharmonic_levels: int = 3,
+    ) -> None:
+        if duration_s < 0:
+            raise ValueError("duration_s must be ≥ 0")
+        self.layer = layer
+        self.grid = window
+        self.duration_s = float(duration_s)
+        d = window.pixel
+        ny, nx = window.shape
+        self._vx = layer.wind_x_m_s / d  # pixels per second
+        self._vy = layer.wind_y_m_s / d
+        tx = math.ceil(abs(self._vx) * duration_s - 1e-9)
+        ty = math.ceil(abs(self._vy) * duration_s - 1e-9)
+        self.n = sfft.next_fast_len(max(nx + tx, ny + ty) + 2)
+        # Window pixel [0, 0] at time t reads screen index k − v t (in pixels).
+        self._kx = math.ceil(max(self._vx, 0.0) * duration_s - 1e-9)
+        self._ky = math.ceil(max(self._vy, 0.0) * duration_s - 1e-9)
+        phase = phase_screen(
+            self.n,
+            d,
+            layer.r0_m,
+            outer_scale_m,
+            rng,
+            subharmonic_levels=subharmonic_levels,
+        )
+        self.opd = phase * (wavelength_m / (2.0 * math.pi))
+
+    def offsets(self, t: float) -> tuple[float, float]:
+        """Screen coordinates (column, row) [pixels] read by window pixel [0, 0] at ``t``."""
+        if t < -1e-12 or t > self.duration_s * (1 + 1e-12) + 1e-12:
+            raise ValueError(
+                f"t = {t} s outside the screen's run [0, {self.duration_s}] s; "
+                "build the runner with a longer duration_s"
+            )
+        return self._kx - self._vx * t, self._ky - self._vy * t
+
+    def window_opd(self, t: float) -> np.ndarray:
+        """Layer OPD [m] on the window grid at time ``t`` [s], shape ``window.shape``."""
+        ox, oy = self.offsets(t)
+        ny, nx = self.grid.shape
+        jx, iy = math.floor(ox), math.floor(oy)
+        fx, fy = ox - jx, oy - iy
+        jx = min(max(jx, 0), self.n - nx - 1)
+        iy = min(max(iy, 0), self.n - ny - 1)
+        s = self.opd[iy : iy + ny + 1, jx : jx + nx + 1]
+        a = s[:, :-1] + fx * (s[:, 1:] - s[:, :-1]) if fx else s[:, :-1]
+        return a[:-1] + fy * (a[1:] - a[:-1]) if fy else a[:-1].copy()
+
+
+def screen_pixel_m(cfg: SystemConfig, oversampling: int) -> float:
+    """The runner's pupil (and screen) pixel [m]: D / (oversampling · pupil_samples)."""
+    return cfg.telescope.diameter_m / (oversampling * cfg.telescope.pupil_samples)
+
+
+def reference_wavelength_m(cfg: SystemConfig) -> float:
+    return cfg.atmosphere.reference_wavelength_nm * NM

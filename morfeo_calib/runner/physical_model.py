@@ -1,0 +1,386 @@
+"""The runner's independent physical model, assembled from a configuration.
+
+:class:`PhysicalModel` owns the frozen-flow screens of every turbulent layer, every WFS
+of the configuration (:mod:`morfeo_calib.runner.sh_model`, noise in
+:mod:`morfeo_calib.runner.sh_noise`), the DMs with their *true*
+placement (:mod:`morfeo_calib.runner.propagation`) and the science directions
+(:mod:`morfeo_calib.runner.science`). It never touches an interaction matrix: slopes
+come from the phase, through the runner's own geometry.
+
+Sampling (``RunnerOptions``): the runner's pupil pixel is ``D/(oversampling ·
+pupil_samples)`` (oversampling 2 by default: 0.05 m for mini, twice finer than the
+interaction model's pupil). Each WFS samples its valid subapertures on a lenslet-aligned
+sub-grid close to that pixel (16 × 16 per 0.8 m subaperture for mini); the layer screens
+have that pixel; science metrics are evaluated on the configuration's own pupil grid
+(``science_samples``, 80 × 80 for mini), which is enough to estimate a pupil-averaged
+WFE without bias from screens that keep the finer pixel.
+
+Cost: every operator is linear and precomputed. Per layer, a sparse matrix maps the
+layer's window OPD to all WFS slopes at once (slope operator ∘ bilinear interpolation,
+cone included) and another to all science points; the DMs map to slopes through a dense
+(n_slopes, n_actuators) matrix (exact influence functions at the WFS samples) and to
+science points through a DM-frame grid (:class:`DMGridSampler`). One step is: shift the
+screens (a bilinear stencil on each window), a few sparse mat-vecs, small dense
+products, and the noise draws.
+
+Commands are the actuator strokes of all DMs concatenated in configuration order, in
+metres of OPD (``command_slices``); slopes are all WFS concatenated in configuration
+order (``slope_slices``). The DM OPD adds to the atmosphere's (see ``propagation``).
+Time ``t`` runs over ``[0, duration_s]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from morfeo_calib.config import derived
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.runner.grid import bounding_grid
+from morfeo_calib.runner.phase_screens import (
+    FrozenFlowScreen,
+    atmosphere_layers,
+    reference_wavelength_m,
+    screen_pixel_m,
+)
+from morfeo_calib.runner.propagation import (
+    AffineMap,
+    DMGridSampler,
+    GaussianDM,
+    Misregistration,
+    config_dms,
+    pupil_to_plane,
+)
+from morfeo_calib.runner.science import (
+    K_BAND_M,
+    ScienceDirections,
+    SciencePupil,
+    ScienceResult,
+    science_directions,
+)
+from morfeo_calib.runner.sh_model import ShackHartmannWFS, subaperture_sampling
+from morfeo_calib.runner.sh_noise import wfs_noise_model
+from morfeo_calib.units import ARCSEC
+
+
+@dataclass(frozen=True)
+class RunnerOptions:
+    """Choices of the runner's physical model (module docstring).
+
+    ``dm_misregistration`` is the true placement of each DM (by name) for every source;
+    ``wfs_dm_misregistration[(wfs, dm)]`` adds a further placement error of that DM as
+    seen by that WFS only (applied after the DM's own). ``spot_fwhm_arcsec`` overrides
+    the intrinsic spot FWHM of named WFSs.
+    """
+
+    oversampling: int = 2
+    science_samples: int | None = None
+    slope_frame: str = "lenslet"
+    field_step_arcsec: float = 20.0
+    duration_s: float = 2.0
+    subharmonic_levels: int = 3
+    noise: bool = True
+    science_wavelength_m: float = K_BAND_M
+    spot_fwhm_arcsec: dict[str, float] = field(default_factory=dict)
+    dm_misregistration: dict[str, Misregistration] = field(default_factory=dict)
+    wfs_dm_misregistration: dict[tuple[str, str], Misregistration] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class StepOutput:
+    """One step: all WFS frames (noisy, biased, inhibited as set) and science metrics."""
+
+    slopes: np.ndarray
+    science: ScienceResult | None
+
+
+class PhysicalModel:
+    """Independent closed-loop truth model of a configuration (module docstring)."""
+
+    def __init__(
+        self,
+        cfg: SystemConfig,
+        *,
+        zenith_angle_deg: float | None = None,
+        seed: int = 0,
+        options: RunnerOptions | None = None,
+    ) -> None:
+        opt = options or RunnerOptions()
+        self.cfg = cfg
+        self.options = opt
+        self.zenith_angle_deg = (
+            cfg.atmosphere.zenith_angle_deg if zenith_angle_deg is None else zenith_angle_deg
+        )
+        z = self.zenith_angle_deg
+        self.pixel_m = screen_pixel_m(cfg, opt.oversampling)
+        self.layers = atmosphere_layers(cfg, z)
+        seeds = np.random.SeedSequence(seed).spawn(len(self.layers) + 1)
+        self._noise_rng = np.random.default_rng(seeds[-1])
+
+        # ---------------------------------------------------------------- sensors
+        srcs = derived.sources(cfg, z)
+        rng_lgs = derived.lgs_range_m(cfg, z)
+        airmass = derived.airmass(cfg, z)
+        unknown = set(opt.spot_fwhm_arcsec) - {w.name for w in cfg.wfs}
+        if unknown:
+            raise ValueError(f"spot FWHM for unknown WFS: {sorted(unknown)}")
+        self.wfs: list[ShackHartmannWFS] = []
+        self.slope_slices: dict[str, slice] = {}
+        start = 0
+        for w in cfg.wfs:
+            smp = subaperture_sampling(cfg, w, self.pixel_m, opt.slope_frame)
+            fwhm = opt.spot_fwhm_arcsec.get(w.name)
+            noise = wfs_noise_model(
+                cfg,
+                w,
+                smp,
+                zenith_angle_deg=z,
+                spot_fwhm_rad=None if fwhm is None else fwhm * ARCSEC,
+            )
+            sensor = ShackHartmannWFS(
+                w,
+                smp,
+                noise,
+                lgs_range_m=rng_lgs if w.kind == "lgs" else None,
+                airmass=airmass,
+            )
+            self.wfs.append(sensor)
+            self.slope_slices[w.name] = slice(start, start + sensor.n_slopes)
+            start += sensor.n_slopes
+        self.n_slopes = start
+        self._wfs_sources = [srcs[w.source] for w in cfg.wfs]
+
+        # ---------------------------------------------------------------- science
+        self.directions: ScienceDirections = science_directions(cfg, opt.field_step_arcsec)
+        self.science_pupil = SciencePupil(cfg, opt.science_samples)
+
+        # ---------------------------------------------------------------- layers
+        gradient = sp.block_diag([s.sampling.gradient for s in self.wfs], format="csr")
+        self.screens: list[FrozenFlowScreen] = []
+        self._layer_to_slopes: list[sp.csr_matrix] = []
+        self._layer_to_science: list[sp.csr_matrix] = []
+        lam_ref = reference_wavelength_m(cfg)
+        for k, layer in enumerate(self.layers):
+            wfs_pts = [self._wfs_plane_points(i, layer.distance_m) for i in range(len(self.wfs))]
+            sci_pts = self._science_plane_points(layer.distance_m)
+            all_x = np.concatenate([p[0] for p in wfs_pts] + [sci_pts[0]])
+            all_y = np.concatenate([p[1] for p in wfs_pts] + [sci_pts[1]])
+            window = bounding_grid(all_x, all_y, self.pixel_m, margin=1)
+            self.screens.append(
+                FrozenFlowScreen(
+                    layer,
+                    window,
+                    opt.duration_s,
+                    np.random.default_rng(seeds[k]),
+                    outer_scale_m=cfg.atmosphere.outer_scale_m,
+                    wavelength_m=lam_ref,
+                    subharmonic_levels=opt.subharmonic_levels,
+                )
+            )
+            interp = sp.vstack([window.bilinear(px, py) for px, py in wfs_pts], format="csr")
+            self._layer_to_slopes.append((gradient @ interp).tocsr())
+            self._layer_to_science.append(window.bilinear(*sci_pts))
+
+        # ---------------------------------------------------------------- DMs
+        self.dms: list[GaussianDM] = config_dms(cfg, opt.dm_misregistration)
+        names = {d.name for d in self.dms}
+        for wname, dname in opt.wfs_dm_misregistration:
+            if wname not in self.slope_slices or dname not in names:
+                raise ValueError(f"misregistration for unknown pair ({wname!r}, {dname!r})")
+        self.command_slices: dict[str, slice] = {}
+        start = 0
+        for d in self.dms:
+            self.command_slices[d.name] = slice(start, start + d.n_actuators)
+            start += d.n_actuators
+        self.n_commands = start
+        self._dm_to_slopes = np.zeros((self.n_slopes, self.n_commands))
+        self._dm_samplers: list[DMGridSampler] = []
+        for d in self.dms:
+            cols = self.command_slices[d.name]
+            for i, s in enumerate(self.wfs):
+                seen = self.dm_seen_by(s.name, d.name)
+                px, py = self._wfs_plane_points(i, d.distance_m)
+                self._dm_to_slopes[self.slope_slices[s.name], cols] = s.sampling.gradient @ (
+                    seen.influence(px, py)
+                )
+            self._dm_samplers.append(
+                DMGridSampler(d, *self._science_plane_points(d.distance_m), self.pixel_m)
+            )
+
+    # ------------------------------------------------------------------ geometry
+
+    def _wfs_plane_points(self, i: int, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        smp = self.wfs[i].sampling
+        src = self._wfs_sources[i]
+        return pupil_to_plane(smp.x, smp.y, src.theta_x, src.theta_y, src.range_m, distance_m)
+
+    def _science_plane_points(self, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.science_pupil
+        th = self.directions.theta
+        x = p.x[None, :] + th[:, 0:1] * distance_m
+        y = p.y[None, :] + th[:, 1:2] * distance_m
+        return x.ravel(), y.ravel()
+
+    def dm_seen_by(self, wfs_name: str, dm_name: str) -> GaussianDM:
+        """The DM ``dm_name`` with its true placement as ``wfs_name`` sees it."""
+        dm = next(d for d in self.dms if d.name == dm_name)
+        extra = self.options.wfs_dm_misregistration.get((wfs_name, dm_name))
+        if extra is None:
+            return dm
+        placement: AffineMap = dm.placement.then(extra.affine())
+        return dm.with_placement(placement)
+
+    def wfs_by_name(self, name: str) -> ShackHartmannWFS:
+        for s in self.wfs:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    # ------------------------------------------------------------------ states
+
+    def inhibit(self, wfs_name: str, inhibited: bool = True) -> None:
+        """Inhibit (or restore) a WFS: an inhibited WFS reads zero slopes."""
+        self.wfs_by_name(wfs_name).inhibited = inhibited
+
+    def set_sodium_altitude_error(
+        self, delta_altitude_m: float | dict[str, float], wfs_names: list[str] | None = None
+    ) -> None:
+        """Vertical sodium altitude error [m]: one value for the LGS WFSs (or
+        ``wfs_names``), or a mapping WFS name → value (differential focus)."""
+        if isinstance(delta_altitude_m, dict):
+            for name, v in delta_altitude_m.items():
+                self.wfs_by_name(name).set_sodium_altitude_error(v)
+            return
+        targets = wfs_names or [s.name for s in self.wfs if s.kind == "lgs"]
+        for name in targets:
+            self.wfs_by_name(name).set_sodium_altitude_error(delta_altitude_m)
+
+    # ------------------------------------------------------------------ evaluation
+
+    def layer_opd(self, t: float) -> list[np.ndarray]:
+        """Each layer's window OPD [m] at time ``t`` [s], flattened."""
+        return [s.window_opd(t).ravel() for s in self.screens]
+
+    def _commands(self, commands: np.ndarray | None) -> np.ndarray:
+        if commands is None:
+            return np.zeros(self.n_commands)
+        c = np.asarray(commands, dtype=float).ravel()
+        if c.size != self.n_commands:
+            raise ValueError(f"expected {self.n_commands} actuator commands, got {c.size}")
+        return c
+
+    def geometric_slopes(
+        self,
+        t: float,
+        commands: np.ndarray | None = None,
+        layer_opd: list[np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Noise-free slopes [rad] of all WFSs (no inhibition, no sodium focus)."""
+        opd = self.layer_opd(t) if layer_opd is None else layer_opd
+        s = np.zeros(self.n_slopes)
+        for m, w in zip(self._layer_to_slopes, opd, strict=True):
+            s += m @ w
+        c = self._commands(commands)
+        if c.any():
+            s += self._dm_to_slopes @ c
+        return s
+
+    def read(self, geometric: np.ndarray, wfs_names: list[str] | None = None) -> np.ndarray:
+        """Frames of all WFSs (or of ``wfs_names``, concatenated) from geometric slopes.
+
+        ``geometric`` is the full slope vector (e.g. averaged over a WFS's integration);
+        noise is drawn at each WFS's own integration time (1/frame rate).
+        """
+        names = wfs_names or [s.name for s in self.wfs]
+        out = []
+        for name in names:
+            sl = self.slope_slices[name]
+            out.append(
+                self.wfs_by_name(name).read(
+                    geometric[sl], self._noise_rng, noise=self.options.noise
+                )
+            )
+        return np.concatenate(out)
+
+    def measure(self, t: float, commands: np.ndarray | None = None) -> np.ndarray:
+        """Frames of all WFSs at time ``t``: geometric slopes, then :meth:`read`."""
+        return self.read(self.geometric_slopes(t, commands))
+
+    def science_opd(
+        self,
+        t: float,
+        commands: np.ndarray | None = None,
+        layer_opd: list[np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Residual OPD [m] (n_directions, n_points) on the science pupil samples."""
+        opd = self.layer_opd(t) if layer_opd is None else layer_opd
+        r = np.zeros(len(self.directions) * self.science_pupil.n_points)
+        for m, w in zip(self._layer_to_science, opd, strict=True):
+            r += m @ w
+        c = self._commands(commands)
+        if c.any():
+            for d, smp in zip(self.dms, self._dm_samplers, strict=True):
+                r += smp.sample(c[self.command_slices[d.name]])
+        return r.reshape(len(self.directions), -1)
+
+    def source_opd(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        theta_x: float,
+        theta_y: float,
+        range_m: float,
+        t: float,
+        commands: np.ndarray | None = None,
+        *,
+        seen_by: str | None = None,
+    ) -> np.ndarray:
+        """OPD [m] a source (θ [rad], range [m]; ``inf`` at infinity) sees at pupil points.
+
+        Built on the fly (a diagnostic, not the per-step path): every layer by bilinear
+        interpolation of its window, every DM exactly, at its true placement — as the WFS
+        ``seen_by`` sees it when given (its extra misregistrations included).
+        """
+        x = np.asarray(x, dtype=float).ravel()
+        y = np.asarray(y, dtype=float).ravel()
+        out = np.zeros(x.size)
+        for screen, w in zip(self.screens, self.layer_opd(t), strict=True):
+            px, py = pupil_to_plane(x, y, theta_x, theta_y, range_m, screen.layer.distance_m)
+            out += screen.grid.bilinear(px, py) @ w
+        c = self._commands(commands)
+        for d in self.dms:
+            dm = self.dm_seen_by(seen_by, d.name) if seen_by else d
+            px, py = pupil_to_plane(x, y, theta_x, theta_y, range_m, d.distance_m)
+            out += dm.surface(px, py, c[self.command_slices[d.name]])
+        return out
+
+    def wfs_opd(self, wfs_name: str, t: float, commands: np.ndarray | None = None) -> np.ndarray:
+        """OPD [m] at the sample points of WFS ``wfs_name`` (:meth:`source_opd`)."""
+        i = next(k for k, s in enumerate(self.wfs) if s.name == wfs_name)
+        src = self._wfs_sources[i]
+        smp = self.wfs[i].sampling
+        return self.source_opd(
+            smp.x, smp.y, src.theta_x, src.theta_y, src.range_m, t, commands, seen_by=wfs_name
+        )
+
+    def science(
+        self,
+        t: float,
+        commands: np.ndarray | None = None,
+        layer_opd: list[np.ndarray] | None = None,
+    ) -> ScienceResult:
+        """Residual WFE, Strehl and tip-tilt in every science direction at time ``t``."""
+        return self.science_pupil.evaluate(
+            self.science_opd(t, commands, layer_opd), self.options.science_wavelength_m
+        )
+
+    def step(
+        self, t: float, commands: np.ndarray | None = None, *, with_science: bool = True
+    ) -> StepOutput:
+        """One step: screens at ``t``, all WFS frames and (optionally) science metrics."""
+        opd = self.layer_opd(t)
+        slopes = self.read(self.geometric_slopes(t, commands, opd))
+        sci = self.science(t, commands, opd) if with_science else None
+        return StepOutput(slopes=slopes, science=sci)
