@@ -11,7 +11,11 @@ import importlib
 from morfeo_calib.pipeline.graph import StageGraph
 
 #: Modules defining ``STAGE``, in no particular order (the graph orders them).
-STAGE_MODULES: tuple[str, ...] = ("morfeo_calib.control.stage",)
+STAGE_MODULES: tuple[str, ...] = (
+    "morfeo_calib.control.stage",
+    "morfeo_calib.modes.stage",
+    "morfeo_calib.interaction.stage",
+)
 
 
 def default_graph() -> StageGraph:

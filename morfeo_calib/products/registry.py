@@ -165,6 +165,12 @@ def products_schema() -> dict:
 
 _BUILTIN = (
     ProductType(
+        "modal_basis",
+        1,
+        "Modes-to-commands M2C[actuator, mode] of every DM and reconstruction layer [m per m "
+        "RMS], with the actuator positions [m] and the KL modal variances [m²].",
+    ),
+    ProductType(
         "interaction",
         1,
         "Synthetic interaction matrices D[slope, mode] per (WFS, DM or layer) block [rad/m].",

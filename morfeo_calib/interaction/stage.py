@@ -1,0 +1,134 @@
+"""Stage ``interaction``: every (WFS, DM) and (WFS, layer) interaction block, per elevation.
+
+Product layout (units: slopes in rad, commands in m, modes in m RMS):
+
+* ``dm/<wfs>/<dm>/modal`` — ``D_DM[slope, mode]`` [rad/m] (the DM's controlled modes);
+* ``dm/<wfs>/<dm>/zonal/{data,indices,indptr,shape}`` — the zonal block (CSR) [rad/m];
+* ``layer/<wfs>/<layer>/modal`` — ``D[slope, mode]`` [rad/m] on the layer's modes;
+* ``geometry/<wfs>/<plane>/affine`` — lenslet frame → plane frame ``[A | b]`` (2, 3)
+  [1 | m] and ``geometry/<wfs>/<plane>/footprint`` — centre x, y and diameter [m];
+* ``wfs/<wfs>/valid`` (valid-subaperture map), ``wfs/<wfs>/centres`` [m, lenslet frame],
+  ``wfs/<wfs>/fully_lit``;
+* ``sensitivity/<wfs>/<dm>/<parameter>/{data,indices,indptr,shape}`` — ∂D_zonal/∂p for
+  each mis-registration parameter (central differences of the closed-form model), for
+  the SPRINT estimation; LGS WFS only (the sensors SPRINT runs on).
+
+Blocks are independent and run through ``ctx.map`` (dask). Slopes are in the lenslet
+frame (x then y over valid subapertures in row-major order).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from morfeo_calib.interaction.blocks import (
+    interaction_block,
+    misregistration_sensitivities,
+    wfs_geometry,
+)
+from morfeo_calib.modes.planes import plane_models
+from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset, Product
+
+READS = (
+    "telescope",
+    "lgs.radius_arcsec",
+    "lgs.position_angles_deg",
+    "lgs.sodium_altitude_m",
+    "ngs",
+    "wfs",
+    "dms",
+    "reconstruction",
+    "compute.dtype",
+)
+
+
+def _csr(prefix: str, m: sparse.csr_matrix, units: str, out: dict[str, Dataset]) -> None:
+    m = m.tocsr()
+    out[f"{prefix}/data"] = Dataset(m.data, units, ("nonzero",))
+    out[f"{prefix}/indices"] = Dataset(m.indices.astype(np.int64), "1", ("nonzero",))
+    out[f"{prefix}/indptr"] = Dataset(m.indptr.astype(np.int64), "1", ("row_pointer",))
+    out[f"{prefix}/shape"] = Dataset(np.asarray(m.shape, dtype=np.int64), "1", ("axis",))
+
+
+def read_csr(product: Product, prefix: str) -> sparse.csr_matrix:
+    """A CSR matrix stored by this stage under ``prefix``."""
+    d = product.datasets
+    shape = tuple(int(x) for x in d[f"{prefix}/shape"].data)
+    return sparse.csr_matrix(
+        (d[f"{prefix}/data"].data, d[f"{prefix}/indices"].data, d[f"{prefix}/indptr"].data),
+        shape=shape,
+    )
+
+
+def compute(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    z = ctx.zenith_angle_deg
+    planes = plane_models(cfg)
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    names = [w.name for w in cfg.wfs]
+    geoms = dict(zip(names, ctx.map(lambda n: wfs_geometry(cfg, n, z), names), strict=True))
+    kinds = {w.name: w.kind for w in cfg.wfs}
+    pairs = [(w, p) for w in names for p in planes]
+    done = [0]
+
+    def one(pair):
+        w, p = pair
+        blk = interaction_block(cfg, geoms[w], planes[p], m2c=bases[p].m2c)
+        sens = None
+        if planes[p].kind == "dm" and kinds[w] == "lgs":
+            sens = misregistration_sensitivities(cfg, geoms[w], planes[p])
+        done[0] += 1
+        ctx.progress(done[0], len(pairs))
+        return blk, sens
+
+    results = ctx.map(one, pairs)
+    out: dict[str, Dataset] = {}
+    for w, g in geoms.items():
+        out[f"wfs/{w}/valid"] = Dataset(g.valid.copy(), "1", ("row", "column"))
+        out[f"wfs/{w}/centres"] = Dataset(g.segments.centres, "m", ("subaperture", "xy"))
+        out[f"wfs/{w}/fully_lit"] = Dataset(g.segments.fully_lit, "1", ("subaperture",))
+    for (w, p), (blk, sens) in zip(pairs, results, strict=True):
+        kind = blk.kind
+        out[f"{kind}/{w}/{p}/modal"] = Dataset(blk.modal, "rad/m", ("slope", "mode"))
+        if kind == "dm":
+            _csr(f"dm/{w}/{p}/zonal", blk.zonal, "rad/m", out)
+            for name, m in (sens or {}).items():
+                _csr(f"sensitivity/{w}/{p}/{name}", m, "rad/m per unit", out)
+        a = np.column_stack([np.asarray(blk.plane_map.matrix), blk.plane_map.offset])
+        out[f"geometry/{w}/{p}/affine"] = Dataset(a, "1|m", ("row", "column"))
+        fp = blk.footprint
+        out[f"geometry/{w}/{p}/footprint"] = Dataset(
+            np.array([fp.x, fp.y, fp.diameter]), "m", ("x_y_diameter",)
+        )
+    meta = {
+        "zenith_angle_deg": z,
+        "slope_frame": "lenslet",
+        "wfs": {w: {"n_slopes": g.n_slopes, "source": g.source.name} for w, g in geoms.items()},
+        "planes": {p: {"kind": pm.kind, "n_modes": int(bases[p].m2c.shape[1])}
+                   for p, pm in planes.items()},
+    }
+    return StageResult(out, meta)
+
+
+def _estimate(cfg) -> Estimate:
+    from morfeo_calib.config import derived
+
+    slopes = sum(derived.n_slopes(cfg, w) for w in cfg.wfs)
+    modes = sum(ly.n_modes for ly in cfg.reconstruction) + sum(dm.n_modes for dm in cfg.dms)
+    item = 4 if cfg.compute.dtype == "float32" else 8
+    return Estimate(memory_bytes=float(slopes * modes * item), flops=float(2 * slopes * modes * 50))
+
+
+STAGE = Stage(
+    name="interaction",
+    product="interaction",
+    compute=compute,
+    reads=READS,
+    inputs=("modal_bases",),
+    conditions=("elevation_deg",),
+    description="Synthetic interaction matrices of every (WFS, DM / layer) pair.",
+    estimate=_estimate,
+)
