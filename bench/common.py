@@ -44,7 +44,19 @@ def machine() -> dict:
 
 
 def peak_rss_mib() -> float:
-    """Peak resident set size of this process so far [MiB] (Linux: ru_maxrss in KiB)."""
+    """Peak resident set size of this process so far [MiB].
+
+    Reads ``VmHWM`` from ``/proc/self/status`` (Linux): unlike ``ru_maxrss`` it is not
+    inherited from the parent across ``fork``, so a child started from a large parent
+    reports its own peak. Falls back to ``ru_maxrss`` elsewhere.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -107,8 +107,9 @@ def compute(ctx: StageContext) -> StageResult:
         "zenith_angle_deg": z,
         "slope_frame": "lenslet",
         "wfs": {w: {"n_slopes": g.n_slopes, "source": g.source.name} for w, g in geoms.items()},
-        "planes": {p: {"kind": pm.kind, "n_modes": int(bases[p].m2c.shape[1])}
-                   for p, pm in planes.items()},
+        "planes": {
+            p: {"kind": pm.kind, "n_modes": int(bases[p].m2c.shape[1])} for p, pm in planes.items()
+        },
     }
     return StageResult(out, meta)
 
