@@ -1,0 +1,81 @@
+"""Command matrix ``Mc = Π_misreg · P · R · F_TTF`` and the POLC matrices (seed App. C).
+
+Shapes (DESIGN.md): ``R[layer_mode, slope]``, ``P[dm_command, layer_mode]``,
+``Π[phys_command, dm_command]``, ``D_DM[slope, dm_command]``, ``Mc[phys_command, slope]``.
+``F_TTF`` is a :class:`~morfeo_calib.tomography.ttf.TTFFilter` applied from the right
+(identity minus a low-rank projector; never formed).
+
+POLC (pseudo-open-loop control): ``H = I − P R D_DM`` propagates the DM commands into
+the pseudo-open-loop slopes; with an integrator the closed loop's static gain is
+``T_ss = H⁻¹ P R = (I − P R D_DM)⁻¹ P R``. With ``P = I`` and ``D_DM = D`` it reduces to
+``Cφ Dᵀ Cn⁻¹`` (seed Eq. final_result).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg as sla
+
+from morfeo_calib.tomography.mmse import MMSEDiagnostics, projected_reconstructor
+from morfeo_calib.tomography.ttf import TTFFilter
+
+
+def command_matrix(
+    r: np.ndarray,
+    *,
+    p: np.ndarray | None = None,
+    pi: np.ndarray | None = None,
+    ttf: TTFFilter | None = None,
+) -> np.ndarray:
+    """``Π · P · R · F_TTF`` (any factor may be omitted: identity), products left to right
+    from the smallest dimension: ``P R`` first, then ``Π``, then ``F_TTF`` from the right.
+    """
+    mc = r if p is None else p @ r
+    if pi is not None:
+        mc = pi @ mc
+    if ttf is not None:
+        mc = ttf.apply_right(mc, overwrite=mc is not r)
+    return mc
+
+
+def polc_matrix(p: np.ndarray | None, r: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
+    """``H = I − P R D_DM`` (n_dm × n_dm); ``p=None`` means ``P = I``."""
+    rd = r @ d_dm
+    prd = rd if p is None else p @ rd
+    return np.eye(prd.shape[0]) - prd
+
+
+def polc_steady_state(p: np.ndarray | None, r: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
+    """``T_ss = (I − P R D_DM)⁻¹ P R`` through an LU factorization of ``H``."""
+    h = polc_matrix(p, r, d_dm)
+    pr = r if p is None else p @ r
+    return sla.lu_solve(sla.lu_factor(h), pr)
+
+
+def command_matrix_projected(
+    d: np.ndarray,
+    cn_inv,
+    cphi_inv,
+    p: np.ndarray,
+    *,
+    pi: np.ndarray | None = None,
+    ttf: TTFFilter | None = None,
+    **options,
+) -> tuple[np.ndarray, MMSEDiagnostics]:
+    """``Π · P · N⁻¹ Dᵀ Cn⁻¹ · F_TTF`` without storing ``R`` (the full-scale route).
+
+    ``options`` go to :func:`~morfeo_calib.tomography.mmse.projected_reconstructor`
+    (``dtype``, ``method``, ``block``, ``overwrite_d``, ``overwrite_p``).
+    """
+    pr, diag = projected_reconstructor(d, cn_inv, cphi_inv, p, **options)
+    t0 = time.perf_counter()
+    if pi is not None:
+        pr = np.matmul(pi.astype(pr.dtype, copy=False), pr)
+    diag.timings_s["pi"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if ttf is not None:
+        ttf.apply_right(pr, overwrite=True)
+    diag.timings_s["ttf"] = time.perf_counter() - t0
+    return pr, diag
