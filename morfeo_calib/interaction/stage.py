@@ -7,7 +7,8 @@ Product layout (units: slopes in rad, commands in m, modes in m RMS):
 * ``layer/<wfs>/<layer>/modal`` — ``D[slope, mode]`` [rad/m] on the layer's modes;
 * ``geometry/<wfs>/<plane>/affine`` — lenslet frame → plane frame ``[A | b]`` (2, 3)
   [1 | m] and ``geometry/<wfs>/<plane>/footprint`` — centre x, y and diameter [m];
-* ``wfs/<wfs>/valid`` (valid-subaperture map), ``wfs/<wfs>/centres`` [m, lenslet frame],
+* ``wfs/<wfs>/valid`` (valid-subaperture map), ``wfs/<wfs>/centres`` and
+  ``wfs/<wfs>/centroids`` (of the illuminated part) [m, lenslet frame],
   ``wfs/<wfs>/fully_lit``;
 * ``sensitivity/<wfs>/<dm>/<parameter>/{data,indices,indptr,shape}`` — ∂D_zonal/∂p for
   each mis-registration parameter (central differences of the closed-form model), for
@@ -89,6 +90,7 @@ def compute(ctx: StageContext) -> StageResult:
     for w, g in geoms.items():
         out[f"wfs/{w}/valid"] = Dataset(g.valid.copy(), "1", ("row", "column"))
         out[f"wfs/{w}/centres"] = Dataset(g.segments.centres, "m", ("subaperture", "xy"))
+        out[f"wfs/{w}/centroids"] = Dataset(g.segments.centroid, "m", ("subaperture", "xy"))
         out[f"wfs/{w}/fully_lit"] = Dataset(g.segments.fully_lit, "1", ("subaperture",))
     for (w, p), (blk, sens) in zip(pairs, results, strict=True):
         kind = blk.kind

@@ -1,7 +1,7 @@
 """The default stage graph: every stage the project ships, in one place.
 
-Each stage module defines a module-level ``STAGE`` (a :class:`Stage`); the list below is
-the only place that knows them all.
+Each stage module defines a module-level ``STAGE`` (a :class:`Stage`) or ``STAGES`` (a
+tuple of them); the list below is the only place that knows them all.
 """
 
 from __future__ import annotations
@@ -15,8 +15,13 @@ STAGE_MODULES: tuple[str, ...] = (
     "morfeo_calib.control.stage",
     "morfeo_calib.modes.stage",
     "morfeo_calib.interaction.stage",
+    "morfeo_calib.tomography.stage",
 )
 
 
 def default_graph() -> StageGraph:
-    return StageGraph(importlib.import_module(m).STAGE for m in STAGE_MODULES)
+    stages = []
+    for name in STAGE_MODULES:
+        mod = importlib.import_module(name)
+        stages.extend(getattr(mod, "STAGES", None) or (mod.STAGE,))
+    return StageGraph(stages)

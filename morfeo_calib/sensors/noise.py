@@ -294,8 +294,9 @@ def wfs_slope_noise(
 ) -> SlopeNoise:
     """Noise covariance of one configured WFS over its valid subapertures.
 
-    Slopes are in the pupil frame (DESIGN.md), so subaperture centres are the lenslet
-    centres rotated into the pupil frame. LGS: photons from ``lgs.photons_per_m2_per_s``
+    Slopes are measured along the lenslet axes (docs/conventions.md), so the geometry is
+    expressed in the lenslet frame: subaperture centres in that frame, and the launch
+    position rotated into it (by −lenslet_rotation). LGS: photons from ``lgs.photons_per_m2_per_s``
     × subaperture area × illuminated fraction × throughput / frame rate; launch position
     from :func:`~morfeo_calib.config.derived.launch_positions_m`; sodium range and
     thickness along the line of sight (both × airmass). NGS: magnitude of the source in
@@ -308,7 +309,7 @@ def wfs_slope_noise(
 
     grid = derived.lenslet_grid(cfg, wfs)
     valid = derived.valid_subaperture_map(cfg, wfs)
-    xx, yy = grid.centres()
+    xx, yy = grid.centres_local()
     centres = np.column_stack([xx[valid], yy[valid]])
     frac = illuminated_fraction(grid, derived.pupil(cfg))[valid]
     t_int = 1.0 / wfs.frame_rate_hz
@@ -316,7 +317,9 @@ def wfs_slope_noise(
     pix = wfs.pixel_scale_arcsec * ARCSEC
     if wfs.kind == "lgs":
         k = int(wfs.source.removeprefix("LGS")) - 1
-        launch = derived.launch_positions_m(cfg)[k]
+        lx, ly = derived.launch_positions_m(cfg)[k]
+        c, sn = math.cos(grid.rotation), math.sin(grid.rotation)
+        launch = np.array([c * lx + sn * ly, -sn * lx + c * ly])  # pupil → lenslet frame
         x = derived.airmass(cfg, zenith_angle_deg)
         n_ph = cfg.lgs.photons_per_m2_per_s * grid.pitch**2 * frac * wfs.throughput * t_int
         return lgs_slope_noise(

@@ -143,18 +143,25 @@ class TTFFilter:
         return c * scale.reshape((1, 3) + (1,) * (c.ndim - 2))
 
 
-def lgs_ttf_filter(cfg) -> TTFFilter:
+def lgs_ttf_filter(cfg, centroids: Sequence[np.ndarray] | None = None) -> TTFFilter:
     """``F_TTF`` for the stacked slopes of the configured LGS WFS (config order).
 
-    Centres are the valid lenslet centres in the pupil frame (the slopes' frame).
+    Slopes are measured along the lenslet axes, so the focus signature uses positions in
+    the lenslet frame. ``centroids`` (one (n_valid, 2) array per LGS WFS) are the
+    centroids of the illuminated part of each subaperture — for a partially lit
+    subaperture the mean gradient of r²/2 is the centroid of the lit part, not the
+    lenslet centre; the interaction product stores them. Without them, the lenslet
+    centres are used (exact for fully lit subapertures).
     """
     from morfeo_calib.config import derived
 
+    if centroids is not None:
+        return TTFFilter.from_centres([np.asarray(c, dtype=float) for c in centroids])
     centres = []
     for w in cfg.wfs:
         if w.kind != "lgs":
             continue
-        xx, yy = derived.lenslet_grid(cfg, w).centres()
+        xx, yy = derived.lenslet_grid(cfg, w).centres_local()
         valid = derived.valid_subaperture_map(cfg, w)
         centres.append(np.column_stack([xx[valid], yy[valid]]))
     return TTFFilter.from_centres(centres)

@@ -1,0 +1,262 @@
+"""Stages of the HO chain: ``ttf_filter``, ``reconstructor``, ``projection``,
+``command_matrix`` and ``polc`` (seed Sec. "Command matrix", Eq. comm_mat, Appendix C).
+
+* ``ttf_filter``: ``F_TTF = I − U Uᵀ`` over the stacked LGS slopes; dataset ``basis``
+  (= U, slope × component, 3 components per LGS WFS) and ``signatures`` (tip, tilt,
+  focus per WFS, from the centroids of the lit subaperture parts of the interaction
+  product).
+* ``reconstructor``: ``R = (D̃ᵀ Cn⁻¹ D̃ + Cφ⁻¹)⁻¹ D̃ᵀ Cn⁻¹`` [m RMS per rad] with
+  ``D̃ = F_TTF D`` (split tomography: the layers are reconstructed from TT- and
+  focus-filtered LGS slopes). ``Cφ`` is diagonal in the KL bases: each layer's KL
+  variances (whole profile at zenith) × its compressed Cn² fraction at this elevation ×
+  airmass. ``Cn`` is the elongation-aware LGS noise covariance.
+* ``projection``: ``P[dm_mode, layer_mode]`` over the seed Table 4 directions
+  (conditions-free: layers and DMs sit at fixed distances along the line of sight).
+* ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
+  identity until a mis-registration estimate exists (issue 8).
+* ``polc``: ``H = I − P R D_DM`` (DM modes × DM modes) and the steady-state gain check.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+
+from morfeo_calib.atmosphere.profile import compress_config_profile
+from morfeo_calib.config import derived
+from morfeo_calib.modes.influence import influence_matrix
+from morfeo_calib.modes.planes import plane_models
+from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.projection.command import command_matrix, polc_matrix
+from morfeo_calib.projection.fitting import projection_from_config
+from morfeo_calib.sensors.noise import noise_covariance
+from morfeo_calib.tomography.mmse import mmse_reconstructor
+from morfeo_calib.tomography.ttf import TTFFilter, lgs_ttf_filter
+
+
+def _lgs(cfg) -> list[str]:
+    return [w.name for w in cfg.wfs if w.kind == "lgs"]
+
+
+def _layers(cfg) -> list[str]:
+    return [f"L{i}" for i in range(len(cfg.reconstruction))]
+
+
+def _dms(cfg) -> list[str]:
+    return [dm.name for dm in cfg.dms]
+
+
+def stacked(product: Product, kind: str, rows: list[str], cols: list[str]) -> np.ndarray:
+    """Stack interaction blocks ``kind/<row>/<col>/modal`` into one matrix."""
+    return np.block([[product.datasets[f"{kind}/{r}/{c}/modal"].data for c in cols] for r in rows])
+
+
+def ttf_from_product(cfg, interaction: Product) -> TTFFilter:
+    return lgs_ttf_filter(cfg, [interaction.datasets[f"wfs/{w}/centroids"].data for w in _lgs(cfg)])
+
+
+# ----------------------------------------------------------------------- ttf_filter
+
+
+def _ttf(ctx: StageContext) -> StageResult:
+    f = ttf_from_product(ctx.cfg, ctx.inputs["interaction"])
+    return StageResult(
+        {"basis": Dataset(f.basis(), "1", ("slope", "component"))},
+        {"wfs": _lgs(ctx.cfg), "components": ["tip", "tilt", "focus"]},
+    )
+
+
+# ----------------------------------------------------------------------- reconstructor
+
+
+def layer_prior_variances(cfg, bases: dict, zenith_angle_deg: float) -> np.ndarray:
+    """Diagonal of ``Cφ`` [m²] over the stacked layer modes at this zenith angle."""
+    prof = compress_config_profile(cfg, zenith_angle_deg)
+    x = derived.airmass(cfg, zenith_angle_deg)
+    parts = []
+    for i, name in enumerate(_layers(cfg)):
+        var = bases[name].variances
+        if var is None:
+            raise ValueError(f"layer {name} has no KL variances: its basis must be KL")
+        parts.append(var * prof.fractions[i] * x)
+    return np.concatenate(parts)
+
+
+def _reconstructor(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    z = ctx.zenith_angle_deg
+    inter = ctx.inputs["interaction"]
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    d = stacked(inter, "layer", _lgs(cfg), _layers(cfg)).astype(np.float64)
+    ttf = ttf_from_product(cfg, inter)
+    d_f = ttf.apply(d)
+    cphi = layer_prior_variances(cfg, bases, z)
+    cn = noise_covariance(cfg, "lgs", z)
+    r, diag = mmse_reconstructor(d_f, cn, 1.0 / cphi, dtype=cfg.compute.dtype)
+    return StageResult(
+        {
+            "R": Dataset(np.ascontiguousarray(r), "m/rad", ("layer_mode", "slope")),
+            "prior_variance": Dataset(cphi, "m^2", ("layer_mode",)),
+        },
+        {"diagnostics": asdict(diag), "condition_estimate": diag.condition_estimate},
+    )
+
+
+# ----------------------------------------------------------------------- projection
+
+
+def _pupil_points(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Pupil sample points (n, 2) [m] and their transmission weights."""
+    n = cfg.telescope.pupil_samples
+    mask = derived.pupil(cfg).mask(n)
+    c = (np.arange(n) - 0.5 * (n - 1)) * (cfg.telescope.diameter_m / n)
+    xx, yy = np.meshgrid(c, c)
+    return np.column_stack([xx[mask], yy[mask]]), np.ones(int(mask.sum()))
+
+
+def _projection(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    planes = plane_models(cfg)
+    pts, w = _pupil_points(cfg)
+
+    def maps(theta_x: float, theta_y: float):
+        def block(names):
+            cols = []
+            for name in names:
+                pm = planes[name]
+                shifted = pts + np.array([theta_x, theta_y]) * pm.distance_m
+                f = influence_matrix(pm.positions, pm.influence, shifted)
+                cols.append(np.asarray(f @ bases[name].m2c))
+            return np.hstack(cols)
+
+        return block(_layers(cfg)), block(_dms(cfg))
+
+    proj = projection_from_config(cfg, maps, pixel_weights=w)
+    return StageResult(
+        {"P": Dataset(proj.p, "m/m", ("dm_mode", "layer_mode"))},
+        {
+            "lambda_max": proj.lambda_max,
+            "tikhonov": proj.tikhonov,
+            "directions": int(len(derived.projection_directions(cfg)[1])),
+        },
+    )
+
+
+# ----------------------------------------------------------------------- command matrix
+
+
+def _command(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    r = ctx.input_array("reconstructor", "R")
+    p = ctx.input_array("projection", "P")
+    ttf = ttf_from_product(cfg, ctx.inputs["interaction"])
+    mc = command_matrix(r, p=p, ttf=ttf)
+    return StageResult(
+        {"Mc": Dataset(np.ascontiguousarray(mc), "m/rad", ("dm_mode", "slope"))},
+        {"factors": ["Pi_misreg = I", "P", "R", "F_TTF"], "wfs": _lgs(cfg), "dms": _dms(cfg)},
+    )
+
+
+def _polc(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    r = ctx.input_array("reconstructor", "R")
+    p = ctx.input_array("projection", "P")
+    d_dm = stacked(ctx.inputs["interaction"], "dm", _lgs(cfg), _dms(cfg))
+    h = polc_matrix(p, r, d_dm)
+    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
+    return StageResult(
+        {
+            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
+            "D_DM": Dataset(d_dm, "rad/m", ("slope", "dm_mode")),
+        },
+        {
+            "prd_eigenvalue_max_abs": float(np.max(np.abs(ev))),
+            "prd_eigenvalue_min_real": float(np.min(ev.real)),
+        },
+    )
+
+
+def _size(cfg):
+    slopes = sum(derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs")
+    modes = sum(ly.n_modes for ly in cfg.reconstruction)
+    dm = sum(d.n_modes for d in cfg.dms)
+    item = 4 if cfg.compute.dtype == "float32" else 8
+    return slopes, modes, dm, item
+
+
+def _est_r(cfg) -> Estimate:
+    m, n, _, b = _size(cfg)
+    return Estimate(float(b * (2 * m * n + n * n)), float(m * n * n + n**3 / 3 + 2 * n * n * m))
+
+
+def _est_mc(cfg) -> Estimate:
+    m, n, k, b = _size(cfg)
+    return Estimate(float(b * (m * n + k * n + k * m)), float(2 * k * n * m))
+
+
+NOISE_READS = (
+    "telescope",
+    "lgs",
+    "wfs",
+    "atmosphere.seeing_arcsec",
+    "atmosphere.r0_m",
+    "atmosphere.reference_wavelength_nm",
+)
+PROFILE_READS = (
+    "atmosphere.heights_m",
+    "atmosphere.cn2_fractions",
+    "atmosphere.wind_speed_m_s",
+    "atmosphere.wind_direction_deg",
+)
+
+TTF_STAGE = Stage(
+    "ttf_filter",
+    "ttf_filter",
+    _ttf,
+    reads=("wfs",),
+    inputs=("interaction",),
+    conditions=("elevation_deg",),
+    description="Low-rank LGS tip-tilt-focus slope filter.",
+)
+RECONSTRUCTOR_STAGE = Stage(
+    "reconstructor",
+    "reconstructor",
+    _reconstructor,
+    reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
+    inputs=("interaction", "modal_bases"),
+    conditions=("elevation_deg",),
+    description="MMSE tomographic reconstructor on TTF-filtered LGS slopes.",
+    estimate=_est_r,
+)
+PROJECTION_STAGE = Stage(
+    "projection",
+    "projection",
+    _projection,
+    reads=("telescope", "projection"),
+    inputs=("modal_bases",),
+    description="Projection of layer modes onto DM modes (Table 4).",
+)
+COMMAND_STAGE = Stage(
+    "command_matrix",
+    "command_matrix",
+    _command,
+    reads=("wfs",),
+    inputs=("reconstructor", "projection", "interaction"),
+    conditions=("elevation_deg",),
+    description="Mc = Π · P · R · F_TTF.",
+    estimate=_est_mc,
+)
+POLC_STAGE = Stage(
+    "polc",
+    "polc",
+    _polc,
+    reads=("wfs", "dms"),
+    inputs=("reconstructor", "projection", "interaction"),
+    conditions=("elevation_deg",),
+    description="Pseudo-open-loop matrix H = I − P R D_DM.",
+)
+STAGES = (TTF_STAGE, RECONSTRUCTOR_STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE)

@@ -1,0 +1,102 @@
+"""The HO chain built end to end on mini.yaml through the pipeline, checked against
+independent truths: pure tip/tilt/focus phases through the closed-form sensor model,
+the Wiener form of the MMSE estimator, and the factorised command matrix."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from morfeo_calib.interaction.blocks import wfs_geometry
+from morfeo_calib.interaction.shack_hartmann import slopes_from_phase
+from morfeo_calib.optics.misregistration import lenslet_to_pupil
+from morfeo_calib.pipeline.build import plan, run_plan
+from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.registry import default_graph
+from morfeo_calib.products.store import Store
+from morfeo_calib.sensors.noise import noise_covariance
+from morfeo_calib.tomography.mmse import wiener_reconstructor
+from morfeo_calib.tomography.stage import stacked, ttf_from_product
+
+
+@pytest.fixture(scope="module")
+def built(mini_cfg, tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("store"))
+    items = plan(mini_cfg, default_graph(), store)
+    report = run_plan(mini_cfg, items, store, make_executor(workers=2))
+    products = {it.stage.name: store.read(it.key) for it in items}
+    return store, report, products
+
+
+def test_everything_builds_verifies_and_is_cached_the_second_time(mini_cfg, built):
+    store, report, _ = built
+    assert len(report.computed) == len(report.items) >= 8
+    assert store.verify() == []
+    again = plan(mini_cfg, default_graph(), store)
+    assert all(it.cached for it in again)
+
+
+def _ttf_phases():
+    return {
+        "tip": lambda p: 1e-6 * p[:, 0],
+        "tilt": lambda p: 1e-6 * p[:, 1],
+        "focus": lambda p: 1e-7 * (p[:, 0] ** 2 + p[:, 1] ** 2),
+    }
+
+
+def _lgs_slopes(cfg, phase):
+    out = []
+    for w in cfg.wfs:
+        if w.kind == "lgs":
+            g = wfs_geometry(cfg, w.name)
+            out.append(slopes_from_phase(g.segments, lenslet_to_pupil(g.grid), phase))
+    return np.concatenate(out)
+
+
+def test_ttf_filter_annihilates_tip_tilt_focus_and_is_idempotent(mini_cfg, built):
+    _, _, prod = built
+    f = ttf_from_product(mini_cfg, prod["interaction"])
+    for name, phase in _ttf_phases().items():
+        s = _lgs_slopes(mini_cfg, phase)
+        assert np.linalg.norm(f.apply(s)) < 1e-10 * np.linalg.norm(s), name
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(f.basis().shape[0])
+    fx = f.apply(x)
+    np.testing.assert_allclose(f.apply(fx), fx, atol=1e-12)
+    assert np.linalg.norm(fx) < np.linalg.norm(x)
+
+
+def test_reconstructor_equals_the_wiener_form(mini_cfg, built):
+    _, _, prod = built
+    lgs = [w.name for w in mini_cfg.wfs if w.kind == "lgs"]
+    layers = [f"L{i}" for i in range(len(mini_cfg.reconstruction))]
+    d = ttf_from_product(mini_cfg, prod["interaction"]).apply(
+        stacked(prod["interaction"], "layer", lgs, layers)
+    )
+    cphi = np.diag(prod["reconstructor"].datasets["prior_variance"].data)
+    cn = noise_covariance(mini_cfg, "lgs", 30.0).to_sparse().toarray()
+    r = prod["reconstructor"].datasets["R"].data
+    w = wiener_reconstructor(d, cn, cphi)
+    assert np.linalg.norm(r - w) <= 1e-8 * np.linalg.norm(w)
+
+
+def test_command_matrix_is_the_product_of_its_factors_and_blind_to_ttf(mini_cfg, built):
+    _, _, prod = built
+    mc = prod["command_matrix"].datasets["Mc"].data
+    p = prod["projection"].datasets["P"].data
+    r = prod["reconstructor"].datasets["R"].data
+    f = ttf_from_product(mini_cfg, prod["interaction"])
+    s = np.random.default_rng(0).standard_normal(mc.shape[1])
+    np.testing.assert_allclose(mc @ s, p @ (r @ f.apply(s)), rtol=1e-10, atol=1e-14)
+    for name, phase in _ttf_phases().items():
+        t = _lgs_slopes(mini_cfg, phase)
+        assert np.linalg.norm(mc @ t) < 1e-8 * np.linalg.norm(mc) * np.linalg.norm(t), name
+
+
+def test_polc_matrix(mini_cfg, built):
+    _, _, prod = built
+    h = prod["polc"].datasets["H"].data
+    d_dm = prod["polc"].datasets["D_DM"].data
+    p = prod["projection"].datasets["P"].data
+    r = prod["reconstructor"].datasets["R"].data
+    np.testing.assert_allclose(h, np.eye(len(h)) - p @ r @ d_dm, atol=1e-12)
