@@ -9,11 +9,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_every_subpackage_is_listed():
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
-        "packages"
-    ])
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
     found = {"morfeo_calib", "morfeo_calib.cli"} | {
-        "morfeo_calib." + p.parent.name
-        for p in (ROOT / "morfeo_calib").glob("*/__init__.py")
+        "morfeo_calib." + p.parent.name for p in (ROOT / "morfeo_calib").glob("*/__init__.py")
     }
     assert found == listed

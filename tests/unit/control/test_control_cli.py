@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from morfeo_calib.cli.control_cmd import app
 from typer.testing import CliRunner
 
+from morfeo_calib.cli.control_cmd import app
 from tests.conftest import MORFEO, mutated_yaml
 
 runner = CliRunner()

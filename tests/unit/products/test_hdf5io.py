@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import h5py
 import numpy as np
@@ -73,7 +73,7 @@ def test_round_trip_every_dtype_and_shape(tmp_path, make_product):
 def test_root_and_dataset_attributes(tmp_path, make_product):
     p = make_product(metadata={"note": "μ-test"})
     path = tmp_path / "p.h5"
-    before = datetime.now(timezone.utc)
+    before = datetime.now(UTC)
     write_product(p, path)
     with h5py.File(path, "r") as f:
         a = dict(f.attrs)
@@ -82,7 +82,7 @@ def test_root_and_dataset_attributes(tmp_path, make_product):
         assert a["key"] == p.key
         created = datetime.fromisoformat(a["created_utc"])
         assert created.utcoffset() == timedelta(0)
-        assert before - timedelta(seconds=1) <= created <= datetime.now(timezone.utc)
+        assert before - timedelta(seconds=1) <= created <= datetime.now(UTC)
         assert a["software_version"] == morfeo_calib.__version__
         assert a["conventions_version"] == morfeo_calib.CONVENTIONS_VERSION
         sha = hdf5io.git_sha()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-from morfeo_calib.cli import common
-from morfeo_calib.cli.store_cmd import app
 from typer.testing import CliRunner
 
+from morfeo_calib.cli import common
+from morfeo_calib.cli.store_cmd import app
 from morfeo_calib.products import registry
 from morfeo_calib.products.hdf5io import write_product
 from morfeo_calib.products.product import Dataset
