@@ -88,20 +88,29 @@ def plan(
     nodes: list[Mapping[str, Any]] | None = None,
 ) -> list[PlanItem]:
     stages = graph.order(targets)
+    fanned = {st.name for st in stages if st.variants is not None}
+    for st in stages:
+        bad = fanned.intersection(st.inputs)
+        if bad:
+            raise ValueError(f"stage {st.name!r} reads fan-out stage(s) {sorted(bad)}")
     nodes = [dict(n) for n in (nodes or [{}])]
     items: list[PlanItem] = []
     seen: set[str] = set()  # a stage independent of the node is planned once
     for node in nodes:
         keys: dict[str, str] = {}
         for st in stages:
-            conds = normalise_conditions(node, st.conditions)
+            slice_ = config_slice(cfg, st.reads)
             inputs = {dep: keys[dep] for dep in st.inputs}
-            key = stage_key(st.name, st.version, config_slice(cfg, st.reads), inputs, conds)
-            keys[st.name] = key
-            if key in seen:
-                continue
-            seen.add(key)
-            items.append(PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg)))
+            for variant in st.variants(cfg) if st.variants is not None else [{}]:
+                conds = normalise_conditions({**node, **variant}, st.conditions)
+                key = stage_key(st.name, st.version, slice_, inputs, conds)
+                keys[st.name] = key
+                if key in seen:
+                    continue
+                seen.add(key)
+                items.append(
+                    PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
+                )
     return items
 
 

@@ -16,6 +16,7 @@ STAGE_MODULES: tuple[str, ...] = (
     "morfeo_calib.modes.stage",
     "morfeo_calib.interaction.stage",
     "morfeo_calib.tomography.stage",
+    "morfeo_calib.tomography.ngs_stage",
 )
 
 

@@ -12,7 +12,12 @@ A :class:`Stage` declares
 * ``version``: bumped when the stage's algorithm or product layout changes;
 * ``compute(ctx) -> StageResult``: the maths; it sees only ``ctx`` (its slice of the
   configuration, its conditions, its inputs, and ``ctx.map`` for independent blocks);
-* ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``.
+* ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``;
+* ``variants(cfg) -> list[dict]`` (optional): a fan-out — the stage writes one product
+  per variant, each variant's entries merged into the node's conditions (e.g. one
+  reconstructor per sensor-validity pattern, catalogued by ``validity``). A fan-out
+  stage cannot be the input of another stage (its products are looked up by their
+  conditions instead).
 """
 
 from __future__ import annotations
@@ -93,6 +98,7 @@ class Stage:
     version: int = 1
     description: str = ""
     estimate: Callable[[SystemConfig], Estimate] = lambda cfg: Estimate()
+    variants: Callable[[SystemConfig], list[dict[str, Any]]] | None = None
 
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:

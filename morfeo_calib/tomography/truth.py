@@ -26,6 +26,8 @@ modes not kept are exactly zero. Weights: inverse Ref slope noise variances
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from morfeo_calib.config.models import SystemConfig, WavefrontSensor
@@ -59,14 +61,21 @@ def ref_interaction(
     cfg: SystemConfig,
     zenith_angle_deg: float | None = None,
     n_modes_per_layer: int = N_MODES_PER_LAYER,
+    layer_m2c: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, list[slice], list[int]]:
-    """``(D[slope, layer mode], row slice per Ref WFS, modes per layer)``."""
+    """``(D[slope, layer mode], row slice per Ref WFS, modes per layer)``.
+
+    ``layer_m2c`` (one M2C per layer, e.g. from the ``modal_basis`` product) avoids
+    recomputing the layers' KL bases.
+    """
     sensors = ref_sensors(cfg)
     if not sensors:
         raise ValueError("the configuration has no Ref WFS")
     planes = plane_models(cfg)
     counts = ref_mode_counts(cfg, n_modes_per_layer)
-    m2c = [modal_basis(cfg, planes[f"L{i}"]).m2c[:, :n] for i, n in enumerate(counts)]
+    if layer_m2c is None:
+        layer_m2c = [modal_basis(cfg, planes[f"L{i}"]).m2c for i in range(len(counts))]
+    m2c = [np.asarray(layer_m2c[i])[:, :n] for i, n in enumerate(counts)]
     rows = []
     for w in sensors:
         g = wfs_geometry(cfg, w.name, zenith_angle_deg)
@@ -94,9 +103,12 @@ def ref_reconstructor(
     noise: bool = True,
     rtol: float = REF_RTOL,
     n_modes_per_layer: int = N_MODES_PER_LAYER,
+    layer_m2c: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, tuple[int, ...]]:
     """``(R[layer mode, slope], kept modes)`` for the Ref sensors valid in ``validity``."""
-    d, slices, counts = ref_interaction(cfg, n_modes_per_layer=n_modes_per_layer)
+    d, slices, counts = ref_interaction(
+        cfg, n_modes_per_layer=n_modes_per_layer, layer_m2c=layer_m2c
+    )
     v = (True,) * len(slices) if validity is None else tuple(validity)
     return reduced_reconstructor(d, slices, v, ref_weights(cfg, noise), ref_priority(counts), rtol)
 

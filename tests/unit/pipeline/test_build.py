@@ -203,3 +203,29 @@ def test_failing_stage_writes_nothing(mini_cfg, tmp_path):
     with pytest.raises(MorfeoError, match="stage 'boom' failed.*singular"):
         run_plan(mini_cfg, items, store, make_executor(serial=True))
     assert store.entries() == []
+
+
+def test_fan_out_writes_one_product_per_variant(mini_cfg, tmp_path):
+    def one(ctx):
+        v = np.asarray(ctx.conditions["validity"], dtype=bool)
+        return StageResult({"v": Dataset(v, "1", ("sensor",))})
+
+    fan = Stage(
+        "fan",
+        "test_pupil",
+        one,
+        reads=("ngs",),
+        conditions=("validity",),
+        variants=lambda cfg: [
+            {"validity": [a, b]} for a in (True, False) for b in (True, False) if a or b
+        ],
+    )
+    store = Store(tmp_path)
+    items = plan(mini_cfg, StageGraph([fan]), store)
+    assert len({it.key for it in items}) == 3
+    run_plan(mini_cfg, items, store, make_executor(serial=True))
+    e = store.lookup("test_pupil", {"validity": [False, True]})
+    assert store.read(e.key).datasets["v"].data.tolist() == [False, True]
+    reader = Stage("reader", "test_lgs", _pupil, reads=("name",), inputs=("fan",))
+    with pytest.raises(ValueError, match="fan-out"):
+        plan(mini_cfg, StageGraph([fan, reader]), store)
