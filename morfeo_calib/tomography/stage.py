@@ -2,9 +2,10 @@
 ``command_matrix`` and ``polc`` (seed Sec. "Command matrix", Eq. comm_mat, Appendix C).
 
 * ``ttf_filter``: ``F_TTF = I − U Uᵀ`` over the stacked LGS slopes; dataset ``basis``
-  (= U, slope × component, 3 components per LGS WFS) and ``signatures`` (tip, tilt,
-  focus per WFS, from the centroids of the lit subaperture parts of the interaction
-  product).
+  (= U, slope × component, 3 components per LGS WFS) and ``signals`` ((AᵀA)⁻¹Aᵀ: slopes →
+  removed tip [rad], tilt [rad] and focus curvature [rad/m] of each LGS, for the jitter
+  mirrors and focus stages); signatures from the centroids of the lit subaperture parts
+  stored in the interaction product.
 * ``reconstructor``: ``R = (D̃ᵀ Cn⁻¹ D̃ + Cφ⁻¹)⁻¹ D̃ᵀ Cn⁻¹`` [m RMS per rad] with
   ``D̃ = F_TTF D`` (split tomography: the layers are reconstructed from TT- and
   focus-filtered LGS slopes). ``Cφ`` is diagonal in the KL bases: each layer's KL
@@ -15,6 +16,10 @@
 * ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
   identity until a mis-registration estimate exists (issue 8).
 * ``polc``: ``H = I − P R D_DM`` (DM modes × DM modes) and the steady-state gain check.
+* ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
+  LGS missing (seed: the HO loop keeps running, at lower performance); product type
+  ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
+  slope width, with zero columns for the missing WFS.
 """
 
 from __future__ import annotations
@@ -64,7 +69,11 @@ def ttf_from_product(cfg, interaction: Product) -> TTFFilter:
 def _ttf(ctx: StageContext) -> StageResult:
     f = ttf_from_product(ctx.cfg, ctx.inputs["interaction"])
     return StageResult(
-        {"basis": Dataset(f.basis(), "1", ("slope", "component"))},
+        {
+            "basis": Dataset(f.basis(), "1", ("slope", "component")),
+            # The removed signals drive the jitter mirrors and the LGS focus stages.
+            "signals": Dataset(f.removed_matrix(), "rad|rad/m", ("component", "slope")),
+        },
         {"wfs": _lgs(ctx.cfg), "components": ["tip", "tilt", "focus"]},
     )
 
@@ -180,6 +189,53 @@ def _polc(ctx: StageContext) -> StageResult:
     )
 
 
+def _lgs_patterns(cfg) -> list[dict]:
+    import itertools
+
+    n = len(_lgs(cfg))
+    out = []
+    for k in (1, 2):
+        for missing in itertools.combinations(range(n), k):
+            out.append({"lgs_validity": [i not in missing for i in range(n)]})
+    return out
+
+
+def _degraded(ctx: StageContext) -> StageResult:
+    from morfeo_calib.sensors.noise import StackedNoise, wfs_slope_noise
+
+    cfg = ctx.cfg
+    z = ctx.zenith_angle_deg
+    valid = [bool(v) for v in ctx.conditions["lgs_validity"]]
+    inter = ctx.inputs["interaction"]
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    lgs = _lgs(cfg)
+    keep = [w for w, v in zip(lgs, valid, strict=True) if v]
+    d = stacked(inter, "layer", keep, _layers(cfg)).astype(np.float64)
+    ttf = lgs_ttf_filter(cfg, [inter.datasets[f"wfs/{w}/centroids"].data for w in keep])
+    sensors = {w.name: w for w in cfg.wfs}
+    cn = StackedNoise([wfs_slope_noise(cfg, sensors[w], z) for w in keep])
+    r, diag = mmse_reconstructor(
+        ttf.apply(d), cn, 1.0 / layer_prior_variances(cfg, bases, z), dtype=cfg.compute.dtype
+    )
+    mc_valid = command_matrix(r, p=ctx.input_array("projection", "P"), ttf=ttf)
+    sizes = [inter.metadata["wfs"][w]["n_slopes"] for w in lgs]
+    mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
+    col = src = 0
+    for w, n in zip(lgs, sizes, strict=True):
+        if w in keep:
+            mc[:, col : col + n] = mc_valid[:, src : src + n]
+            src += n
+        col += n
+    return StageResult(
+        {"Mc": Dataset(mc, "m/rad", ("dm_mode", "slope"))},
+        {
+            "missing": [w for w in lgs if w not in keep],
+            "diagnostics": asdict(diag),
+            "condition_estimate": diag.condition_estimate,
+        },
+    )
+
+
 def _size(cfg):
     slopes = sum(derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs")
     modes = sum(ly.n_modes for ly in cfg.reconstruction)
@@ -259,4 +315,22 @@ POLC_STAGE = Stage(
     conditions=("elevation_deg",),
     description="Pseudo-open-loop matrix H = I − P R D_DM.",
 )
-STAGES = (TTF_STAGE, RECONSTRUCTOR_STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE)
+DEGRADED_STAGE = Stage(
+    "degraded_command_matrix",
+    "command_matrix",
+    _degraded,
+    reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
+    inputs=("interaction", "modal_bases", "projection"),
+    conditions=("elevation_deg", "lgs_validity"),
+    variants=_lgs_patterns,
+    description="Command matrices with one or two LGS missing.",
+    estimate=_est_r,
+)
+STAGES = (
+    TTF_STAGE,
+    RECONSTRUCTOR_STAGE,
+    PROJECTION_STAGE,
+    COMMAND_STAGE,
+    POLC_STAGE,
+    DEGRADED_STAGE,
+)

@@ -98,6 +98,14 @@ class TTFFilter:
             n,
         )
 
+    def removed_matrix(self) -> np.ndarray:
+        """``(AᵀA)⁻¹Aᵀ`` per segment, stacked: (3·n_segments, n_slopes) — slopes to the
+        removed (tip [rad], tilt [rad], focus curvature [rad/m]) of each segment."""
+        m = np.zeros((3 * len(self.segments), self.n_slopes))
+        for k, (s, pinv) in enumerate(zip(self.segments, self._pinv, strict=True)):
+            m[3 * k : 3 * k + 3, s.slice] = pinv
+        return m
+
     def basis(self) -> np.ndarray:
         """The low-rank factor ``U`` (n_slopes, 3·n_segments): ``F = I − U Uᵀ``."""
         u = np.zeros((self.n_slopes, 3 * len(self.segments)))

@@ -10,7 +10,7 @@ import pytest
 from morfeo_calib.interaction.blocks import wfs_geometry
 from morfeo_calib.interaction.shack_hartmann import slopes_from_phase
 from morfeo_calib.optics.misregistration import lenslet_to_pupil
-from morfeo_calib.pipeline.build import plan, run_plan
+from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
@@ -22,9 +22,9 @@ from morfeo_calib.tomography.stage import stacked, ttf_from_product
 @pytest.fixture(scope="module")
 def built(mini_cfg, tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("store"))
-    items = plan(mini_cfg, default_graph(), store)
+    items = plan(mini_cfg, default_graph(), store, None, elevation_nodes(mini_cfg))
     report = run_plan(mini_cfg, items, store, make_executor(workers=2))
-    products = {it.stage.name: store.read(it.key) for it in items}
+    products = {it.stage.name: store.read(it.key) for it in items if it.stage.variants is None}
     return store, report, products
 
 
@@ -32,7 +32,7 @@ def test_everything_builds_verifies_and_is_cached_the_second_time(mini_cfg, buil
     store, report, _ = built
     assert len(report.computed) == len(report.items) >= 8
     assert store.verify() == []
-    again = plan(mini_cfg, default_graph(), store)
+    again = plan(mini_cfg, default_graph(), store, None, elevation_nodes(mini_cfg))
     assert all(it.cached for it in again)
 
 
@@ -100,3 +100,39 @@ def test_polc_matrix(mini_cfg, built):
     p = prod["projection"].datasets["P"].data
     r = prod["reconstructor"].datasets["R"].data
     np.testing.assert_allclose(h, np.eye(len(h)) - p @ r @ d_dm, atol=1e-12)
+
+
+def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, built):
+    import itertools
+
+    store, _, prod = built
+    n = 6
+    full_cond = prod["reconstructor"].metadata["condition_estimate"]
+    sizes = [prod["interaction"].metadata["wfs"][f"LGSWFS{k}"]["n_slopes"] for k in range(1, 7)]
+    edges = np.cumsum([0, *sizes])
+    count = 0
+    for k in (1, 2):
+        for missing in itertools.combinations(range(n), k):
+            v = [i not in missing for i in range(n)]
+            e = store.lookup("command_matrix", {"elevation_deg": 60.0, "lgs_validity": v})
+            p = store.read(e.key)
+            mc = p.datasets["Mc"].data
+            for i in missing:
+                assert not mc[:, edges[i] : edges[i + 1]].any()
+            # Losing one or two of six LGS must not make the problem ill-posed.
+            assert p.metadata["condition_estimate"] < 100 * full_cond
+            count += 1
+    assert count == 21
+    # The nominal command matrix is still found without the extra condition.
+    assert store.lookup("command_matrix", {"elevation_deg": 60.0}).key == prod["command_matrix"].key
+
+
+def test_ttf_signals_recover_each_lgs_tip_tilt_focus(mini_cfg, built):
+    _, _, prod = built
+    sig = prod["ttf_filter"].datasets["signals"].data
+    s = _lgs_slopes(mini_cfg, lambda p: 1e-6 * p[:, 0] + 1e-7 * (p[:, 0] ** 2 + p[:, 1] ** 2))
+    out = (sig @ s).reshape(6, 3)
+    # Focus OPD a r² has curvature signature slopes = 2a·position → 2e-7 rad/m.
+    np.testing.assert_allclose(out[:, 2], 2e-7, rtol=1e-9)
+    tt = np.hypot(out[:, 0], out[:, 1])  # lenslet axes are rotated: the norm is invariant
+    np.testing.assert_allclose(tt, 1e-6, rtol=1e-9)
