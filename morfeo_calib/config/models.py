@@ -174,6 +174,23 @@ class InfluenceFunction(Frozen):
         return self
 
 
+class DMMisregistration(Frozen):
+    """Known mis-registration of a physical DM with respect to its ideal (virtual) grid.
+
+    The DM appears to every WFS displaced by ``F(a) = R(rotation)·S·a + shift`` with
+    ``S = [[1+m+a0, a45], [a45, 1+m−a0]]`` (``m`` = ``magnification``, ``a0``/``a45`` the
+    anamorphosis terms), in the DM plane; shift in metres, rotation in degrees. Zero by
+    default; a SPRINT estimate (``misregistration`` product) supersedes it.
+    """
+
+    shift_x_m: Finite = 0.0
+    shift_y_m: Finite = 0.0
+    rotation_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
+    magnification: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_0: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_45: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+
+
 class DeformableMirror(Frozen):
     """A DM conjugated at ``conjugation_m`` along the line of sight.
 
@@ -189,6 +206,7 @@ class DeformableMirror(Frozen):
     n_modes: Annotated[int, Field(ge=1)]
     first_mode: Annotated[int, Field(ge=1)] = 2
     modal_basis: Literal["kl", "zonal", "zernike"] = "kl"
+    misregistration: DMMisregistration = DMMisregistration()
 
 
 # ------------------------------------------------------------------------ projection

@@ -14,7 +14,8 @@ Product layout (units: slopes in rad, commands in m, modes in m RMS):
   each mis-registration parameter (central differences of the closed-form model), for
   the SPRINT estimation; LGS WFS only (the sensors SPRINT runs on).
 
-Blocks are independent and run through ``ctx.map`` (dask). Slopes are in the lenslet
+DM blocks include the DM's configured mis-registration (``dms[i].misregistration``): they
+model the physical DMs. Blocks are independent and run through ``ctx.map`` (dask). Slopes are in the lenslet
 frame (x then y over valid subapertures in row-major order).
 """
 
@@ -75,12 +76,18 @@ def compute(ctx: StageContext) -> StageResult:
     pairs = [(w, p) for w in names for p in planes]
     done = [0]
 
+    from morfeo_calib.projection.stage import dm_misregistration
+
+    mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
+    mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
+
     def one(pair):
         w, p = pair
-        blk = interaction_block(cfg, geoms[w], planes[p], m2c=bases[p].m2c)
+        m = mis.get(p)  # the physical DM as the WFS sees it; layers are virtual
+        blk = interaction_block(cfg, geoms[w], planes[p], misregistration=m, m2c=bases[p].m2c)
         sens = None
         if planes[p].kind == "dm" and kinds[w] == "lgs":
-            sens = misregistration_sensitivities(cfg, geoms[w], planes[p])
+            sens = misregistration_sensitivities(cfg, geoms[w], planes[p], misregistration=m)
         done[0] += 1
         ctx.progress(done[0], len(pairs))
         return blk, sens

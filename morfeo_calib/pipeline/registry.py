@@ -17,6 +17,7 @@ STAGE_MODULES: tuple[str, ...] = (
     "morfeo_calib.interaction.stage",
     "morfeo_calib.tomography.stage",
     "morfeo_calib.tomography.ngs_stage",
+    "morfeo_calib.projection.stage",
 )
 
 

@@ -171,6 +171,11 @@ _BUILTIN = (
         "RMS], with the actuator positions [m] and the KL modal variances [m²].",
     ),
     ProductType(
+        "virtual_to_physical",
+        1,
+        "Π_misreg per DM: physical modal commands from ideal ones [m/m].",
+    ),
+    ProductType(
         "interaction",
         1,
         "Synthetic interaction matrices D[slope, mode] per (WFS, DM or layer) block [rad/m].",

@@ -15,7 +15,8 @@
   (conditions-free: layers and DMs sit at fixed distances along the line of sight).
 * ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
   identity until a mis-registration estimate exists (issue 8).
-* ``polc``: ``H = I − P R D_DM`` (DM modes × DM modes) and the steady-state gain check.
+* ``polc``: ``H = I − Π P R D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs)
+  and the steady-state gain check.
 * ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
   LGS missing (seed: the HO loop keeps running, at lower performance); product type
   ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
@@ -158,15 +159,29 @@ def _projection(ctx: StageContext) -> StageResult:
 # ----------------------------------------------------------------------- command matrix
 
 
+def pi_block(cfg, product: Product) -> np.ndarray | None:
+    """Block-diagonal ``Π_misreg`` over the DMs (``None`` when every block is identity)."""
+    import scipy.linalg as sla
+
+    if all(product.metadata["dms"][d]["identity"] for d in _dms(cfg)):
+        return None
+    return sla.block_diag(*[product.datasets[f"{d}/Pi"].data for d in _dms(cfg)])
+
+
 def _command(ctx: StageContext) -> StageResult:
     cfg = ctx.cfg
     r = ctx.input_array("reconstructor", "R")
     p = ctx.input_array("projection", "P")
     ttf = ttf_from_product(cfg, ctx.inputs["interaction"])
-    mc = command_matrix(r, p=p, ttf=ttf)
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    mc = command_matrix(r, p=p, pi=pi, ttf=ttf)
     return StageResult(
         {"Mc": Dataset(np.ascontiguousarray(mc), "m/rad", ("dm_mode", "slope"))},
-        {"factors": ["Pi_misreg = I", "P", "R", "F_TTF"], "wfs": _lgs(cfg), "dms": _dms(cfg)},
+        {
+            "factors": ["Pi_misreg" if pi is not None else "Pi_misreg = I", "P", "R", "F_TTF"],
+            "wfs": _lgs(cfg),
+            "dms": _dms(cfg),
+        },
     )
 
 
@@ -175,7 +190,8 @@ def _polc(ctx: StageContext) -> StageResult:
     r = ctx.input_array("reconstructor", "R")
     p = ctx.input_array("projection", "P")
     d_dm = stacked(ctx.inputs["interaction"], "dm", _lgs(cfg), _dms(cfg))
-    h = polc_matrix(p, r, d_dm)
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    h = polc_matrix(p if pi is None else pi @ p, r, d_dm)
     ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
     return StageResult(
         {
@@ -301,7 +317,7 @@ COMMAND_STAGE = Stage(
     "command_matrix",
     _command,
     reads=("wfs",),
-    inputs=("reconstructor", "projection", "interaction"),
+    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
     conditions=("elevation_deg",),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
@@ -311,7 +327,7 @@ POLC_STAGE = Stage(
     "polc",
     _polc,
     reads=("wfs", "dms"),
-    inputs=("reconstructor", "projection", "interaction"),
+    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
     conditions=("elevation_deg",),
     description="Pseudo-open-loop matrix H = I − P R D_DM.",
 )

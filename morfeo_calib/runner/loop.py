@@ -1,0 +1,418 @@
+"""Closed HO loop of the products under test on the runner's independent physical model.
+
+Every frame ``k`` (HO rate, ``t_k = k / rate``) the physical model
+(:class:`~morfeo_calib.runner.physical_model.PhysicalModel`) measures the LGS WFS slopes
+``s_k`` from its own screens and the DM shape applied at that frame (noise, inhibition
+and sodium focus included). The products turn them into a DM-mode residual ``e_k``
+(``command_matrix`` ``Mc``, F_TTF inside; the DM OPD *adds* to the atmosphere's, hence
+the minus signs), by the configured ``loops.ho.law``:
+
+* ``integrator``: ``e_k = −Mc·s_k``, so that the integrator below is
+  ``c ← c − g·M2C·Mc·s``;
+* ``polc`` (pseudo-open loop, the seed's law): ``e_k = −Mc·s_k − H·m_k^applied`` with
+  ``H = I − P R D_DM`` of the ``polc`` product and ``m^applied`` the DM modes applied
+  when ``s_k`` was measured. It is ``−Mc·(s_k − D_DM m^applied) − m^applied``: the
+  pseudo-open-loop estimate minus what is applied, so that modes the LGSs cannot see
+  (``Mc·D_DM ≈ 0``: the tip-tilt/focus/plate-scale family filtered by F_TTF) are not
+  integrated without bound. With ``Mc·D_DM = I`` both laws are the same.
+
+The controller of ``temporal_filters`` (``ho/num``, ``ho/den``, ``ho/gain_ramp``) maps
+``e_k`` to the DM-mode command by the generic difference equation
+
+    m_k = Σ_i b_i · g_{k−i} e_{k−i} − Σ_{j≥1} a_j m_{k−j}
+
+(the product's convention: num/den in increasing powers of z⁻¹, den[0] = 1, the ramped
+gain ``g`` multiplying the controller input; the integrator is ``num = [g], den = [1,
+−1]``), so an IIR works too. The actuator commands are ``M2C_blockdiag · m``
+(``modal_basis`` ``<DM>/m2c``, DMs in configuration order). The latency
+``ho/delay_frames`` (rounded to whole frames, at least 1) is a command FIFO: ``m_k`` is
+applied from frame ``k + delay`` on, i.e. the plant is ``z^−delay`` as in the product's
+loop analysis.
+
+Tip-tilt and focus are filtered out of the LGS slopes by ``Mc``. Global tip-tilt is then
+corrected, when ``ngs_tip_tilt`` is set, by a simple NGS loop of the runner's own: the LO
+WFS slopes → M4 tip/tilt (the first two M4 modes of ``modal_basis``) by the least-squares
+inverse of the LO response to those two modes *in the physical model* (a calibration of
+the runner's truth, not a product), with the ``lo_tip_tilt`` controller and delay of
+``temporal_filters``. Science metrics are reported both total and with the tip-tilt
+(least-squares plane of each direction's residual) removed.
+
+Metrics (:class:`LoopResult`): time averages over the frames after ``settle_frames`` of
+the residual variance per science direction (the WFE is the square root of that mean),
+the K-band Maréchal Strehl of the averaged WFE, DM strokes (RMS and max per DM, at the
+last frame and over the run), and stability indicators: command-norm and residual growth
+(RMS over the last quarter of the averaging window / RMS over its first quarter). A run
+whose command leaves ``divergence_stroke_m`` or turns non-finite stops there and is
+flagged ``diverged``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.physical_model import PhysicalModel
+from morfeo_calib.runner.science import marechal_strehl
+
+NM = 1e-9
+
+
+class LinearController:
+    """The difference equation ``c_k = Σ b_i u_{k−i} − Σ_{j≥1} a_j c_{k−j}`` per channel.
+
+    ``u_k = g_k · e_k`` is the gain-ramped input (``gain_ramp``: frame-by-frame factor,
+    its last value held after its end; ``None`` is 1). ``den[0]`` must be non-zero
+    (coefficients are normalised by it).
+    """
+
+    def __init__(
+        self,
+        num: np.ndarray,
+        den: np.ndarray,
+        n_channels: int,
+        gain_ramp: np.ndarray | None = None,
+    ) -> None:
+        num = np.atleast_1d(np.asarray(num, dtype=float))
+        den = np.atleast_1d(np.asarray(den, dtype=float))
+        if num.ndim != 1 or den.ndim != 1 or num.size == 0 or den.size == 0:
+            raise ValueError("num and den must be non-empty 1-D coefficient arrays")
+        if den[0] == 0.0 or not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+            raise ValueError("den[0] must be non-zero and all coefficients finite")
+        self.num = num / den[0]
+        self.den = den / den[0]
+        self.ramp = None if gain_ramp is None else np.asarray(gain_ramp, dtype=float).ravel()
+        self._u: deque[np.ndarray] = deque(
+            [np.zeros(n_channels) for _ in range(self.num.size)], maxlen=self.num.size
+        )
+        self._c: deque[np.ndarray] = deque(
+            [np.zeros(n_channels) for _ in range(max(self.den.size - 1, 1))],
+            maxlen=max(self.den.size - 1, 1),
+        )
+        self.frame = 0
+
+    def gain(self, k: int) -> float:
+        if self.ramp is None or self.ramp.size == 0:
+            return 1.0
+        return float(self.ramp[min(k, self.ramp.size - 1)])
+
+    def step(self, e: np.ndarray) -> np.ndarray:
+        """Feed the residual ``e_k``; returns the command ``c_k``."""
+        self._u.appendleft(self.gain(self.frame) * np.asarray(e, dtype=float))
+        c = sum(b * u for b, u in zip(self.num, self._u, strict=False))
+        for a, cj in zip(self.den[1:], self._c, strict=False):
+            c = c - a * cj
+        self._c.appendleft(np.asarray(c, dtype=float))
+        self.frame += 1
+        return self._c[0]
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerSpec:
+    """One loop of ``temporal_filters``: num, den, delay [frames], gain ramp, rate [Hz]."""
+
+    num: np.ndarray
+    den: np.ndarray
+    delay_frames: float
+    gain_ramp: np.ndarray
+    rate_hz: float
+
+    @classmethod
+    def from_product(cls, product, loop: str) -> ControllerSpec:
+        d = product.datasets
+        return cls(
+            num=np.asarray(d[f"{loop}/num"].data, dtype=float),
+            den=np.asarray(d[f"{loop}/den"].data, dtype=float),
+            delay_frames=float(d[f"{loop}/delay_frames"].data),
+            gain_ramp=np.asarray(d[f"{loop}/gain_ramp"].data, dtype=float),
+            rate_hz=float(d[f"{loop}/rate_hz"].data),
+        )
+
+    @property
+    def delay(self) -> int:
+        """Whole frames of latency, at least 1 (a frame's command acts from the next)."""
+        return max(int(round(self.delay_frames)), 1)
+
+
+@dataclass(frozen=True, eq=False)
+class LoopProducts:
+    """What the loop reads from the store: ``Mc``, the M2C blocks, the controllers."""
+
+    mc: np.ndarray  # (n_dm_modes, n_lgs_slopes)
+    m2c: dict[str, np.ndarray]  # DM name -> (n_actuators, n_modes), config order
+    ho: ControllerSpec
+    lo_tip_tilt: ControllerSpec | None = None
+    law: str = "integrator"
+    h: np.ndarray | None = None  # POLC H (n_dm_modes, n_dm_modes), law "polc"
+    keys: dict[str, str] = field(default_factory=dict)
+
+    def m2c_blockdiag(self) -> np.ndarray:
+        return sla.block_diag(*self.m2c.values())
+
+
+def load_products(cfg: SystemConfig, store: Store, elevation_deg: float) -> LoopProducts:
+    """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``)."""
+    cm = store.lookup("command_matrix", {"elevation_deg": float(elevation_deg)})
+    mb = store.lookup("modal_basis", {})
+    tf = store.lookup("temporal_filters", {})
+    mc = store.read(cm.key)
+    basis = store.read(mb.key)
+    filters = store.read(tf.key)
+    law = cfg.loops.ho.law
+    h = None
+    keys = {"command_matrix": cm.key, "modal_basis": mb.key, "temporal_filters": tf.key}
+    if law == "polc":
+        pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
+        h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
+        keys["polc"] = pe.key
+    return LoopProducts(
+        mc=np.asarray(mc.datasets["Mc"].data, dtype=float),
+        m2c={d.name: np.asarray(basis.datasets[f"{d.name}/m2c"].data) for d in cfg.dms},
+        ho=ControllerSpec.from_product(filters, "ho"),
+        lo_tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
+        law=law,
+        h=h,
+        keys=keys,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class LoopResult:
+    """Outcome of :func:`run_loop` (module docstring); WFEs in nm, strokes in nm."""
+
+    labels: tuple[str, ...]
+    theta_arcsec: np.ndarray  # (n_dir, 2)
+    in_field: np.ndarray
+    wfe_nm: np.ndarray  # closed loop, time-averaged, per direction
+    wfe_tt_removed_nm: np.ndarray
+    open_loop_wfe_nm: np.ndarray
+    open_loop_wfe_tt_removed_nm: np.ndarray
+    strehl: np.ndarray  # K band, of wfe_nm
+    strehl_tt_removed: np.ndarray
+    stroke_rms_nm: dict[str, float]
+    stroke_max_nm: dict[str, float]
+    command_growth: float
+    residual_growth: float
+    diverged: bool
+    frames_run: int
+    settle_frames: int
+    time_s: np.ndarray  # science sample times
+    field_wfe_tt_removed_nm_series: np.ndarray  # mean over field directions, per sample
+    command_norm_series: np.ndarray  # per frame, ‖c‖ [m]
+
+    def field_mean(self, values: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.asarray(values)[self.in_field] ** 2)))
+
+
+def lo_tip_tilt_reconstructor(
+    pm: PhysicalModel, m2c_m4: np.ndarray, dm_name: str
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """LO WFS names, the (2, n_lo_slopes) least-squares inverse of the LO response to the
+    first two modes of ``dm_name`` in the physical model, and those modes' actuator
+    vectors (n_actuators, 2)."""
+    names = [s.name for s in pm.wfs if s.kind == "lo"]
+    zero = [np.zeros_like(w) for w in pm.layer_opd(0.0)]
+    cols = pm.command_slices[dm_name]
+    resp = []
+    for j in range(2):
+        c = np.zeros(pm.n_commands)
+        c[cols] = m2c_m4[:, j] * 1e-7
+        g = pm.geometric_slopes(0.0, c, zero)
+        resp.append(np.concatenate([g[pm.slope_slices[n]] for n in names]) / 1e-7)
+    d = np.column_stack(resp)
+    return names, np.linalg.pinv(d), m2c_m4[:, :2]
+
+
+def _tt_plane_cov(pm: PhysicalModel) -> np.ndarray:
+    p = pm.science_pupil
+    return np.cov(np.vstack([p.x, p.y]), bias=True)
+
+
+def run_loop(
+    pm: PhysicalModel,
+    products: LoopProducts,
+    steps: int,
+    *,
+    settle_frames: int | None = None,
+    science_every: int = 2,
+    open_loop_every: int = 10,
+    ngs_tip_tilt: bool = True,
+    divergence_stroke_m: float = 1e-4,
+    on_frame=None,
+) -> LoopResult:
+    """Run the closed loop for ``steps`` frames (module docstring).
+
+    ``settle_frames`` defaults to the gain-ramp length plus ``steps // 4`` capped at half
+    the run. Science metrics are sampled every ``science_every`` frames after settling
+    and the open-loop reference every ``open_loop_every`` frames over the same window.
+    ``on_frame(k, commands)`` is called after each frame's update (diagnostics, tests).
+    """
+    cfg = pm.cfg
+    if steps < 8:
+        raise ValueError("the loop needs at least 8 frames")
+    lgs = [s.name for s in pm.wfs if s.kind == "lgs"]
+    n_lgs = sum(pm.slope_slices[n].stop - pm.slope_slices[n].start for n in lgs)
+    if products.mc.shape[1] != n_lgs:
+        raise ValueError(f"Mc has {products.mc.shape[1]} slope columns, the LGS WFSs {n_lgs}")
+    for d in pm.dms:
+        m = products.m2c[d.name]
+        if m.shape[0] != d.n_actuators:
+            raise ValueError(f"{d.name}/m2c has {m.shape[0]} actuators, the DM {d.n_actuators}")
+    b = products.m2c_blockdiag()  # (n_actuators, n_dm_modes)
+    if b.shape[1] != products.mc.shape[0]:
+        raise ValueError(f"Mc has {products.mc.shape[0]} DM modes, the modal bases {b.shape[1]}")
+    n_modes = b.shape[1]
+    if products.law not in ("integrator", "polc"):
+        raise ValueError(f"unknown HO control law {products.law!r}")
+    polc = products.law == "polc"
+    if polc and (products.h is None or products.h.shape != (n_modes, n_modes)):
+        raise ValueError(f"the POLC law needs H of shape ({n_modes}, {n_modes})")
+    rate = products.ho.rate_hz
+    dt = 1.0 / rate
+    if steps * dt > pm.options.duration_s + 1e-12:
+        raise ValueError(
+            f"{steps} frames at {rate:g} Hz exceed the screens' duration "
+            f"{pm.options.duration_s:g} s (RunnerOptions.duration_s)"
+        )
+    if settle_frames is None:
+        settle_frames = min(products.ho.gain_ramp.size + steps // 4, steps // 2)
+    settle_frames = int(settle_frames)
+    ho = LinearController(products.ho.num, products.ho.den, n_modes, products.ho.gain_ramp)
+    fifo: deque[np.ndarray] = deque(
+        [np.zeros(n_modes) for _ in range(products.ho.delay)], maxlen=products.ho.delay
+    )
+
+    tt_on = ngs_tip_tilt and products.lo_tip_tilt is not None and cfg.dms
+    if tt_on:
+        tt_dm = cfg.dms[0].name
+        lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
+        spec = products.lo_tip_tilt
+        tt_ctl = LinearController(spec.num, spec.den, 2, spec.gain_ramp)
+        tt_fifo: deque[np.ndarray] = deque(
+            [np.zeros(2) for _ in range(spec.delay)], maxlen=spec.delay
+        )
+        tt_cols = pm.command_slices[tt_dm]
+    cov = _tt_plane_cov(pm)
+
+    n_dir = len(pm.directions)
+    applied = np.zeros(pm.n_commands)
+    applied_m = np.zeros(n_modes)
+    acc = np.zeros(n_dir)
+    acc_tt = np.zeros(n_dir)
+    acc_ol = np.zeros(n_dir)
+    acc_ol_tt = np.zeros(n_dir)
+    n_sci = n_ol = 0
+    times, field_series = [], []
+    cnorm = []
+    stroke_acc = {d.name: 0.0 for d in pm.dms}
+    stroke_max = {d.name: 0.0 for d in pm.dms}
+    n_stroke = 0
+    diverged = False
+    frames_run = 0
+
+    def tt_removed_var(res) -> np.ndarray:
+        t = res.tip_tilt_rad
+        plane = np.einsum("dk,kl,dl->d", t, cov, t)
+        return np.maximum(res.wfe_m**2 - plane, 0.0)
+
+    for k in range(steps):
+        t = k * dt
+        opd = pm.layer_opd(t)
+        geo = pm.geometric_slopes(t, applied, opd)
+        s = pm.read(geo, wfs_names=lgs)
+        e = -(products.mc @ s)
+        if polc:
+            e -= products.h @ applied_m
+        m = ho.step(e)
+        # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
+        # so a command computed at frame k acts from frame k + delay (plant z^-delay).
+        fifo.append(m.copy())
+        nxt_m = fifo[0]
+        c = b @ m
+        nxt = b @ nxt_m
+        if tt_on:
+            lo = pm.read(geo, wfs_names=lo_names)
+            tt_fifo.append(tt_ctl.step(-(r_tt @ lo)).copy())
+            nxt[tt_cols] += tt_vec @ tt_fifo[0]
+        frames_run = k + 1
+        cnorm.append(float(np.linalg.norm(c)))
+        if on_frame is not None:
+            on_frame(k, c)
+        if not np.all(np.isfinite(nxt)) or np.max(np.abs(nxt)) > divergence_stroke_m:
+            diverged = True
+            break
+        if k >= settle_frames and (k - settle_frames) % science_every == 0:
+            res = pm.science(t, applied, opd)
+            acc += res.wfe_m**2
+            v_tt = tt_removed_var(res)
+            acc_tt += v_tt
+            n_sci += 1
+            times.append(t)
+            field_series.append(float(np.sqrt(np.mean(v_tt[pm.directions.in_field]))))
+            for d in pm.dms:
+                x = applied[pm.command_slices[d.name]]
+                stroke_acc[d.name] += float(np.mean(x**2))
+                stroke_max[d.name] = max(stroke_max[d.name], float(np.max(np.abs(x))))
+            n_stroke += 1
+        if k >= settle_frames and (k - settle_frames) % open_loop_every == 0:
+            ol = pm.science(t, None, opd)
+            acc_ol += ol.wfe_m**2
+            acc_ol_tt += tt_removed_var(ol)
+            n_ol += 1
+        applied = nxt
+        applied_m = nxt_m
+
+    inf = np.full(n_dir, math.inf)
+    if diverged or n_sci == 0:
+        wfe = wfe_tt = inf
+        stroke_rms = {d: math.inf for d in stroke_acc}
+        stroke_mx = {d: math.inf for d in stroke_acc}
+        growth = res_growth = math.inf
+    else:
+        wfe = np.sqrt(acc / n_sci) / NM
+        wfe_tt = np.sqrt(acc_tt / n_sci) / NM
+        stroke_rms = {d: math.sqrt(v / n_stroke) / NM for d, v in stroke_acc.items()}
+        stroke_mx = {d: v / NM for d, v in stroke_max.items()}
+        growth = _quarter_growth(np.asarray(cnorm[settle_frames:]))
+        res_growth = _quarter_growth(np.asarray(field_series))
+    ol = np.sqrt(acc_ol / n_ol) / NM if n_ol else inf
+    ol_tt = np.sqrt(acc_ol_tt / n_ol) / NM if n_ol else inf
+    lam = pm.options.science_wavelength_m
+    return LoopResult(
+        labels=pm.directions.labels,
+        theta_arcsec=pm.directions.theta / (math.pi / 180 / 3600),
+        in_field=pm.directions.in_field.copy(),
+        wfe_nm=wfe,
+        wfe_tt_removed_nm=wfe_tt,
+        open_loop_wfe_nm=ol,
+        open_loop_wfe_tt_removed_nm=ol_tt,
+        strehl=marechal_strehl(wfe * NM, lam),
+        strehl_tt_removed=marechal_strehl(wfe_tt * NM, lam),
+        stroke_rms_nm=stroke_rms,
+        stroke_max_nm=stroke_mx,
+        command_growth=growth,
+        residual_growth=res_growth,
+        diverged=diverged,
+        frames_run=frames_run,
+        settle_frames=settle_frames,
+        time_s=np.asarray(times),
+        field_wfe_tt_removed_nm_series=np.asarray(field_series) / NM,
+        command_norm_series=np.asarray(cnorm),
+    )
+
+
+def _quarter_growth(x: np.ndarray) -> float:
+    """RMS of the last quarter of ``x`` over the RMS of its first quarter."""
+    n = x.size // 4
+    if n == 0:
+        return math.inf
+    first = math.sqrt(float(np.mean(x[:n] ** 2)))
+    last = math.sqrt(float(np.mean(x[-n:] ** 2)))
+    if first == 0.0:
+        return 1.0 if last == 0.0 else math.inf
+    return last / first
