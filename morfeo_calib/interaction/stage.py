@@ -15,8 +15,8 @@ Product layout (units: slopes in rad, commands in m, modes in m RMS):
   the SPRINT estimation; LGS WFS only (the sensors SPRINT runs on).
 
 DM blocks include the DM's configured mis-registration (``dms[i].misregistration``): they
-model the physical DMs. Blocks are independent and run through ``ctx.map`` (dask). Slopes are in the lenslet
-frame (x then y over valid subapertures in row-major order).
+model the physical DMs. Blocks are independent and run through ``ctx.map`` (dask).
+Slopes are in the lenslet frame (x then y over valid subapertures in row-major order).
 """
 
 from __future__ import annotations
