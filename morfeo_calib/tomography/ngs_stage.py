@@ -23,6 +23,21 @@ import numpy as np
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
+
+
+def conditioning(r: np.ndarray, observed) -> dict:
+    """Singular-value diagnostics of a reconstructor restricted to its observed modes."""
+    rows = np.asarray(list(observed), dtype=int)
+    if rows.size == 0:
+        return {"condition_number": None, "sigma_max": 0.0, "sigma_min": 0.0}
+    sv = np.linalg.svd(r[rows], compute_uv=False)
+    return {
+        "condition_number": float(sv[0] / sv[-1]),
+        "sigma_max": float(sv[0]),
+        "sigma_min": float(sv[-1]),
+    }
+
+
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
@@ -58,7 +73,14 @@ def _lo(ctx: StageContext) -> StageResult:
     }
     for dm, c in lo_to_dm_commands(cfg).items():
         out[f"combiner/{dm}"] = Dataset(c, "m", ("actuator", "lo_mode"))
-    return StageResult(out, {"modes": list(LO_MODES), "wfs": [w.name for w in lo_sensors(cfg)]})
+    return StageResult(
+        out,
+        {
+            "modes": list(LO_MODES),
+            "wfs": [w.name for w in lo_sensors(cfg)],
+            "diagnostics": conditioning(r, observed),
+        },
+    )
 
 
 def _layer_m2c(ctx: StageContext) -> list[np.ndarray]:
@@ -77,7 +99,7 @@ def _ref(ctx: StageContext) -> StageResult:
             "observed": Dataset(np.asarray(kept, dtype=np.int64), "1", ("mode",)),
             "modes_per_layer": Dataset(np.asarray(counts, dtype=np.int64), "1", ("layer",)),
         },
-        {"wfs": [w.name for w in ref_sensors(cfg)]},
+        {"wfs": [w.name for w in ref_sensors(cfg)], "diagnostics": conditioning(r, kept)},
     )
 
 
@@ -105,7 +127,9 @@ def _lut(ctx: StageContext) -> StageResult:
     }
     if loop == "lo":
         out["dc_weights"] = Dataset(lo_dc_weights(cfg, validity), "1", ("sensor",))
-    return StageResult(out, {"wfs": [w.name for w in sensors]})
+    return StageResult(
+        out, {"wfs": [w.name for w in sensors], "diagnostics": conditioning(r, observed)}
+    )
 
 
 STAGES = (

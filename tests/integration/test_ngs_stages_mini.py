@@ -86,3 +86,11 @@ def test_lo_combiner_and_dc_weights(mini_cfg, store):
     assert {f"combiner/{dm.name}" for dm in mini_cfg.dms} <= set(full.datasets)
     w = full.datasets["dc_weights"].data
     assert w.shape == (3,) and w.sum() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("loop", ["lo", "ref"])
+def test_every_degraded_ngs_reconstructor_is_well_conditioned(store, loop):
+    for p in PATTERNS:
+        prod = store.read(store.lookup("multirate_lut", {"loop": loop, "validity": p}).key)
+        cond = prod.metadata["diagnostics"]["condition_number"]
+        assert cond is not None and cond < 1e4, (loop, p, cond)
