@@ -25,6 +25,18 @@ from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 
 
+from morfeo_calib.products.product import Dataset
+from morfeo_calib.tomography.low_order import (
+    LO_MODES,
+    lo_dc_weights,
+    lo_interaction,
+    lo_reconstructor,
+    lo_sensors,
+    lo_to_dm_commands,
+)
+from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
+
+
 def conditioning(r: np.ndarray, observed) -> dict:
     """Singular-value diagnostics of a reconstructor restricted to its observed modes."""
     rows = np.asarray(list(observed), dtype=int)
@@ -37,17 +49,6 @@ def conditioning(r: np.ndarray, observed) -> dict:
         "sigma_min": float(sv[-1]),
     }
 
-
-from morfeo_calib.products.product import Dataset
-from morfeo_calib.tomography.low_order import (
-    LO_MODES,
-    lo_dc_weights,
-    lo_interaction,
-    lo_reconstructor,
-    lo_sensors,
-    lo_to_dm_commands,
-)
-from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
 
 NGS_READS = (
     "telescope",
