@@ -23,8 +23,6 @@ import numpy as np
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
-
-
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
