@@ -94,3 +94,13 @@ def test_every_degraded_ngs_reconstructor_is_well_conditioned(store, loop):
         prod = store.read(store.lookup("multirate_lut", {"loop": loop, "validity": p}).key)
         cond = prod.metadata["diagnostics"]["condition_number"]
         assert cond is not None and cond < 1e4, (loop, p, cond)
+
+
+def test_selector_from_the_catalog_picks_each_cycle_s_matrix(store):
+    from morfeo_calib.multirate.catalog import lut_from_store
+
+    lut = lut_from_store(store, "lo", 3)
+    for p in PATTERNS:
+        e = store.lookup("multirate_lut", {"loop": "lo", "validity": p})
+        np.testing.assert_array_equal(lut.select(p), store.read(e.key).datasets["R"].data)
+    assert not lut.select([False, False, False]).any()
