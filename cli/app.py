@@ -11,7 +11,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.store import Store
 
-from . import build_cmd, config_cmd, control_cmd, store_cmd
+from . import build_cmd, config_cmd, control_cmd, store_cmd, validate_cmd
 from .common import console, handles_errors
 
 app = typer.Typer(
@@ -25,6 +25,7 @@ app.add_typer(config_cmd.app, name="config")
 app.add_typer(control_cmd.app, name="control")
 app.add_typer(store_cmd.app, name="store")
 build_cmd.register(app)
+validate_cmd.register(app)
 
 
 def _version(value: bool) -> None:
@@ -52,7 +53,8 @@ def run(
         None, "--scheduler", help="Address of an existing dask.distributed scheduler."
     ),
 ) -> None:
-    """The main job: validate the configuration, build every product, verify the store."""
+    """The main job: validate the configuration, build every product, verify the store,
+    and end with the closed-loop validation gate (exit 1 when it fails)."""
     cfg = load_config(config)
     console.print(f"[green]ok[/] configuration '{cfg.name}' is valid")
     build_cmd.execute(config, store, None, None, None, scheduler)
@@ -60,6 +62,7 @@ def run(
     if problems:
         raise ProductIntegrityError("\n".join(p.format() for p in problems))
     console.print(f"[green]ok[/] every product in {store} verified")
+    validate_cmd.execute(config, store, report_path=store / "validation" / "report.json")
 
 
 def main() -> None:

@@ -34,7 +34,7 @@ def compute(ctx: StageContext) -> StageResult:
     analysis = {}
     for name, (loop, controller) in _loops(ctx.cfg).items():
         tf = from_controller(controller)
-        num = np.asarray(tf.num, dtype=float) * tf.gain
+        num = np.asarray(tf.num, dtype=float)  # the gain is already in num
         den = np.asarray(tf.den, dtype=float)
         n = loop.closure_ramp_frames
         ramp = gain_ramp(1.0, n, n + 1)

@@ -29,6 +29,11 @@ gain ``g`` multiplying the controller input; the integrator is ``num = [g], den 
 applied from frame ``k + delay`` on, i.e. the plant is ``z^−delay`` as in the product's
 loop analysis.
 
+While *every* LGS WFS is inhibited (no laser propagation) the HO controller is held
+(:meth:`LinearController.hold`): the DM shape stays as it was — with the integrator law
+the zero slopes would do the same, with POLC they would not (``−H·m`` is no estimate).
+A partial inhibition feeds the inhibited WFSs' zero slopes through ``Mc``.
+
 Tip-tilt and focus are filtered out of the LGS slopes by ``Mc``. Global tip-tilt is then
 corrected, when ``ngs_tip_tilt`` is set, by a simple NGS loop of the runner's own: the LO
 WFS slopes → M4 tip/tilt (the first two M4 modes of ``modal_basis``) by the least-squares
@@ -39,9 +44,10 @@ the runner's truth, not a product), with the ``lo_tip_tilt`` controller and dela
 
 Metrics (:class:`LoopResult`): time averages over the frames after ``settle_frames`` of
 the residual variance per science direction (the WFE is the square root of that mean),
-the K-band Maréchal Strehl of the averaged WFE, DM strokes (RMS and max per DM, at the
-last frame and over the run), and stability indicators: command-norm and residual growth
-(RMS over the last quarter of the averaging window / RMS over its first quarter). A run
+the K-band Maréchal Strehl of the averaged WFE, DM strokes (RMS and max per DM of the
+applied commands over the averaging window), and stability indicators: command-norm and
+residual growth (RMS over the last quarter of the averaging window / RMS over its first
+quarter). A run
 whose command leaves ``divergence_stroke_m`` or turns non-finite stops there and is
 flagged ``diverged``.
 """
@@ -100,6 +106,11 @@ class LinearController:
         if self.ramp is None or self.ramp.size == 0:
             return 1.0
         return float(self.ramp[min(k, self.ramp.size - 1)])
+
+    def hold(self) -> np.ndarray:
+        """Skip this frame (no measurement): the state is kept, the last command returned."""
+        self.frame += 1
+        return self._c[0]
 
     def step(self, e: np.ndarray) -> np.ndarray:
         """Feed the residual ``e_k``; returns the command ``c_k``."""
@@ -243,6 +254,7 @@ def run_loop(
     open_loop_every: int = 10,
     ngs_tip_tilt: bool = True,
     divergence_stroke_m: float = 1e-4,
+    frozen: bool = False,
     on_frame=None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
@@ -250,7 +262,10 @@ def run_loop(
     ``settle_frames`` defaults to the gain-ramp length plus ``steps // 4`` capped at half
     the run. Science metrics are sampled every ``science_every`` frames after settling
     and the open-loop reference every ``open_loop_every`` frames over the same window.
-    ``on_frame(k, commands)`` is called after each frame's update (diagnostics, tests).
+    ``frozen`` holds the atmosphere at ``t = 0`` (a static screen: the loop converges to
+    the fitting, tomography and aliasing error alone, without temporal error).
+    ``on_frame(k, commands)`` is called after each frame's update with the HO actuator
+    commands ``M2C·m_k`` just computed (the NGS tip-tilt loop's excluded).
     """
     cfg = pm.cfg
     if steps < 8:
@@ -287,7 +302,7 @@ def run_loop(
         [np.zeros(n_modes) for _ in range(products.ho.delay)], maxlen=products.ho.delay
     )
 
-    tt_on = ngs_tip_tilt and products.lo_tip_tilt is not None and cfg.dms
+    tt_on = bool(ngs_tip_tilt and products.lo_tip_tilt is not None and cfg.dms)
     if tt_on:
         tt_dm = cfg.dms[0].name
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
@@ -320,15 +335,19 @@ def run_loop(
         plane = np.einsum("dk,kl,dl->d", t, cov, t)
         return np.maximum(res.wfe_m**2 - plane, 0.0)
 
+    opd_frozen = pm.layer_opd(0.0) if frozen else None
     for k in range(steps):
-        t = k * dt
-        opd = pm.layer_opd(t)
+        t = 0.0 if frozen else k * dt
+        opd = opd_frozen if frozen else pm.layer_opd(t)
         geo = pm.geometric_slopes(t, applied, opd)
         s = pm.read(geo, wfs_names=lgs)
-        e = -(products.mc @ s)
-        if polc:
-            e -= products.h @ applied_m
-        m = ho.step(e)
+        if all(pm.wfs_by_name(n).inhibited for n in lgs):
+            m = ho.hold()  # no LGS measurement this frame: the HO command is held
+        else:
+            e = -(products.mc @ s)
+            if polc:
+                e -= products.h @ applied_m
+            m = ho.step(e)
         # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
         # so a command computed at frame k acts from frame k + delay (plant z^-delay).
         fifo.append(m.copy())

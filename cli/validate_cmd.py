@@ -1,0 +1,76 @@
+"""``morfeo-calib validate``: the products of a store in closed loop on the runner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from morfeo_calib.config import load_config
+from morfeo_calib.errors import ValidationFailed
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.gate import GateReport, validate
+
+from .common import console, handles_errors
+
+
+def print_report(report: GateReport) -> None:
+    t = Table(title="Validation gate")
+    for col in ("check", "value", "threshold", "result"):
+        t.add_column(col)
+    for c in report.checks:
+        t.add_row(
+            c.name,
+            f"{c.value:.4g}",
+            f"{c.comparison} {c.threshold:.4g}",
+            "[green]pass[/]" if c.passed else "[bold red]FAIL[/]",
+        )
+    console.print(t)
+    m = report.metrics
+    console.print(
+        f"field WFE TT-removed {m['field_wfe_tt_removed_nm']:.0f} nm "
+        f"(open loop {m['field_open_loop_wfe_tt_removed_nm']:.0f} nm), "
+        f"total {m['field_wfe_nm']:.0f} nm (open loop {m['field_open_loop_wfe_nm']:.0f} nm)"
+    )
+
+
+def execute(
+    config: Path,
+    store: Path,
+    elevation: float | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    report_path: Path | None = None,
+) -> GateReport:
+    """Run the gate; write the report when asked; raise ValidationFailed on a failure."""
+    cfg = load_config(config)
+    report = validate(cfg, Store(store, create=False), elevation, seed, steps)
+    print_report(report)
+    if report_path is not None:
+        from morfeo_calib.runner.report import write_figures, write_report
+
+        write_report(report, report_path)
+        figs = write_figures(report, report_path.with_suffix(""))
+        console.print(f"report written to {report_path}" + "".join(f", {f}" for f in figs))
+    if not report.passed:
+        raise ValidationFailed(
+            "validation gate failed: " + "; ".join(c.describe() for c in report.failed)
+        )
+    console.print("[green]ok[/] every check of the validation gate passed")
+    return report
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("validate")
+    @handles_errors
+    def validate_cmd(
+        config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+        store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+        elevation: float = typer.Option(None, "--elevation", help="Elevation [deg]."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the runner's screens and noise."),
+        steps: int = typer.Option(None, "--steps", help="Loop frames (default: the gate's)."),
+        report: Path = typer.Option(None, "--report", help="Write the JSON report here."),
+    ) -> None:
+        """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""
+        execute(config, store, elevation, seed, steps, report)

@@ -1,0 +1,295 @@
+"""The validation gate: the products of a store in closed loop on the runner.
+
+:func:`validate` looks the HO loop's products up in the store (``command_matrix`` and,
+for the POLC law, ``polc`` at the requested elevation; ``modal_basis``;
+``temporal_filters``), runs :func:`~morfeo_calib.runner.loop.run_loop` on an independent
+:class:`~morfeo_calib.runner.physical_model.PhysicalModel` at that elevation, and checks
+the outcome against :class:`GateThresholds`. The report (:class:`GateReport`) is
+JSON-able and names every check with its value, threshold and verdict.
+
+Thresholds (defaults of :class:`GateThresholds`) were set from :func:`validate` runs of
+the correct mini products (``data/configs/mini.yaml`` built by the pipeline, elevation
+60°, 400 frames at 500 Hz, 200 frames of settling, POLC law, ``temporal_filters`` as
+built, noise on) on seeds 0–7:
+
+=================================  ==============================  ============
+check                              correct products, seeds 0–7     threshold
+=================================  ==============================  ============
+field residual / open loop (TT     0.471 – 0.578                   ≤ 0.85
+removed, RMS over the 60″ field)
+min field K Strehl (TT removed)    0.069 – 0.350                   ≥ 0.02
+command growth (last/first         0.84 – 1.09                     ≤ 2.0
+quarter of the averaging window)
+residual growth (same)             0.77 – 0.93                     ≤ 2.0
+loop stable (no stroke beyond      all 400 frames                  all frames
+100 µm, no non-finite command)
+=================================  ==============================  ============
+
+(The per-seed spread of the residual ratio is the realisation spread of a 0.4 s
+averaging window.) These figures were first taken while the ``temporal_filters`` product
+stored the HO gain squared (0.0625); after the fix, at the configured 0.25, seeds 0–3 give
+residual ratios 0.44 – 0.57, Strehl minima 0.26 – 0.37, command growth 0.91 – 1.07 and
+residual growth 0.76 – 0.90: the thresholds keep their margins.
+
+With the same settings the gate fails, by divergence within about 250 frames, a
+sign-flipped ``Mc``, ``Mc`` with the x and y halves of every WFS swapped, ``Mc`` with two
+LGS WFS blocks swapped, and an HO gain 3× the configured one. It does
+*not* separate products of the wrong elevation node (30° ``Mc`` and ``H`` used at 60°:
+residual ratio +5.5 – 10.4 % on the same seed, seeds 0–3, inside the seed spread) nor a
+true half-pitch (0.4 m) M4 shift (+0 – 18 %); those need longer runs or a paired
+reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.loop import LoopProducts, LoopResult, load_products, run_loop
+from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+
+@dataclass(frozen=True)
+class GateThresholds:
+    """Pass/fail limits of the gate (module docstring for the numbers behind them).
+
+    * ``max_field_residual_ratio``: time-averaged closed-loop WFE, tip-tilt removed, RMS
+      over the science-field directions, over the open-loop one (same frames) — ≤ 0.85.
+    * ``min_field_strehl``: lowest K-band Maréchal Strehl (tip-tilt removed) over the
+      science-field directions — ≥ 0.02.
+    * ``max_command_growth`` / ``max_residual_growth``: RMS over the last quarter of the
+      averaging window over that of its first quarter, of the HO command norm and of
+      the field residual — ≤ 2.0 each.
+    * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
+      ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
+      half of it.
+    """
+
+    max_field_residual_ratio: float = 0.85
+    min_field_strehl: float = 0.02
+    max_command_growth: float = 2.0
+    max_residual_growth: float = 2.0
+    steps: int = 400
+    settle_frames: int | None = None
+
+
+@dataclass(frozen=True)
+class GateCheck:
+    """One check: its value, the threshold, the comparison (``<=`` or ``>=``), verdict."""
+
+    name: str
+    value: float
+    threshold: float
+    comparison: str
+    passed: bool
+    unit: str = "1"
+
+    def describe(self) -> str:
+        verdict = "pass" if self.passed else "FAIL"
+        return (
+            f"{verdict}: {self.name} = {_fmt(self.value)} {self.unit} "
+            f"(must be {self.comparison} {_fmt(self.threshold)})"
+        )
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4g}" if math.isfinite(x) else str(x)
+
+
+def _check(name: str, value: float, threshold: float, comparison: str, unit: str = "1"):
+    v = float(value)
+    if not math.isfinite(v) and not math.isinf(v):
+        ok = False
+    elif comparison == "<=":
+        ok = v <= threshold
+    else:
+        ok = v >= threshold
+    return GateCheck(name, v, float(threshold), comparison, bool(ok), unit)
+
+
+def _json_number(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x)
+    return x
+
+
+@dataclass(frozen=True)
+class GateReport:
+    """Outcome of :func:`validate`: the checks, the run's metrics and its provenance."""
+
+    checks: tuple[GateCheck, ...]
+    metrics: dict
+    run: dict
+    thresholds: GateThresholds
+    products: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    @property
+    def failed(self) -> list[GateCheck]:
+        return [c for c in self.checks if not c.passed]
+
+    def summary(self) -> str:
+        return "\n".join(c.describe() for c in self.checks)
+
+    def to_dict(self) -> dict:
+        def clean(obj):
+            if isinstance(obj, dict):
+                return {str(k): clean(v) for k, v in obj.items()}
+            if isinstance(obj, list | tuple):
+                return [clean(v) for v in obj]
+            if isinstance(obj, np.ndarray):
+                return clean(obj.tolist())
+            if isinstance(obj, np.generic):
+                return clean(obj.item())
+            return _json_number(obj)
+
+        return clean(
+            {
+                "passed": self.passed,
+                "checks": [asdict(c) for c in self.checks],
+                "metrics": self.metrics,
+                "run": self.run,
+                "thresholds": asdict(self.thresholds),
+                "products": self.products,
+            }
+        )
+
+
+def field_residual_ratio(result: LoopResult) -> float:
+    """Closed/open-loop WFE (tip-tilt removed), RMS over the field; ``inf`` if diverged."""
+    if result.diverged:
+        return math.inf
+    ol = result.field_mean(result.open_loop_wfe_tt_removed_nm)
+    return result.field_mean(result.wfe_tt_removed_nm) / ol if ol > 0 else math.inf
+
+
+def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateCheck, ...]:
+    """The gate's checks of one loop run."""
+    f = result.in_field
+    strehl = float(np.min(result.strehl_tt_removed[f])) if not result.diverged else 0.0
+    return (
+        _check("loop_stable_frames", result.frames_run, steps, ">=", "frame"),
+        _check("field_residual_ratio_tt_removed", field_residual_ratio(result),
+               th.max_field_residual_ratio, "<="),
+        _check("field_strehl_k_tt_removed_min", strehl, th.min_field_strehl, ">="),
+        _check("command_growth", result.command_growth, th.max_command_growth, "<="),
+        _check("residual_growth", result.residual_growth, th.max_residual_growth, "<="),
+    )  # fmt: skip
+
+
+def metrics_of(result: LoopResult) -> dict:
+    """Per-direction and per-DM metrics of a run, JSON-able (nm, Strehl at K)."""
+    f = result.in_field
+    return {
+        "directions": [
+            {
+                "label": lab,
+                "theta_arcsec": [float(v) for v in th],
+                "in_field": bool(inf),
+                "wfe_nm": float(w),
+                "wfe_tt_removed_nm": float(wt),
+                "open_loop_wfe_nm": float(o),
+                "open_loop_wfe_tt_removed_nm": float(ot),
+                "strehl_k": float(s),
+                "strehl_k_tt_removed": float(st),
+            }
+            for lab, th, inf, w, wt, o, ot, s, st in zip(
+                result.labels,
+                result.theta_arcsec,
+                result.in_field,
+                result.wfe_nm,
+                result.wfe_tt_removed_nm,
+                result.open_loop_wfe_nm,
+                result.open_loop_wfe_tt_removed_nm,
+                result.strehl,
+                result.strehl_tt_removed,
+                strict=True,
+            )
+        ],
+        "field_wfe_nm": result.field_mean(result.wfe_nm),
+        "field_wfe_tt_removed_nm": result.field_mean(result.wfe_tt_removed_nm),
+        "field_open_loop_wfe_nm": result.field_mean(result.open_loop_wfe_nm),
+        "field_open_loop_wfe_tt_removed_nm": result.field_mean(result.open_loop_wfe_tt_removed_nm),
+        "field_strehl_k_mean": float(np.mean(result.strehl[f])),
+        "field_strehl_k_tt_removed_mean": float(np.mean(result.strehl_tt_removed[f])),
+        "stroke_rms_nm": dict(result.stroke_rms_nm),
+        "stroke_max_nm": dict(result.stroke_max_nm),
+        "command_growth": result.command_growth,
+        "residual_growth": result.residual_growth,
+        "diverged": result.diverged,
+        "frames_run": result.frames_run,
+        "settle_frames": result.settle_frames,
+        "time_s": result.time_s,
+        "field_wfe_tt_removed_nm_series": result.field_wfe_tt_removed_nm_series,
+    }
+
+
+def validate_products(
+    cfg: SystemConfig,
+    products: LoopProducts,
+    *,
+    elevation_deg: float,
+    seed: int = 0,
+    thresholds: GateThresholds | None = None,
+    options: RunnerOptions | None = None,
+) -> tuple[GateReport, LoopResult]:
+    """Run the loop on ``products`` and check it (what :func:`validate` does after lookup)."""
+    th = thresholds or GateThresholds()
+    steps = int(th.steps)
+    rate = products.ho.rate_hz
+    base = options or RunnerOptions()
+    duration = max(base.duration_s, steps / rate)
+    opt = replace(base, duration_s=duration)
+    pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=opt)
+    result = run_loop(pm, products, steps, settle_frames=th.settle_frames)
+    report = GateReport(
+        checks=checks_of(result, steps, th),
+        metrics=metrics_of(result),
+        run={
+            "config": cfg.name,
+            "elevation_deg": float(elevation_deg),
+            "seed": int(seed),
+            "steps": steps,
+            "rate_hz": rate,
+            "law": products.law,
+            "delay_frames": products.ho.delay,
+            "noise": opt.noise,
+        },
+        thresholds=th,
+        products=dict(products.keys),
+    )
+    return report, result
+
+
+def validate(
+    cfg: SystemConfig,
+    store: Store,
+    elevation_deg: float | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    *,
+    thresholds: GateThresholds | None = None,
+    options: RunnerOptions | None = None,
+) -> GateReport:
+    """Validate the store's HO products for ``cfg`` at ``elevation_deg`` (default: the
+    configuration's own, 90° − zenith angle) in closed loop on the runner.
+
+    ``steps`` overrides ``thresholds.steps``; ``options`` sets the physical model (its
+    ``duration_s`` is raised to cover the run), e.g. a true DM mis-registration.
+    """
+    th = thresholds or GateThresholds()
+    if steps is not None:
+        th = replace(th, steps=int(steps))
+    elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation_deg is None else elevation_deg
+    products = load_products(cfg, store, elev)
+    report, _ = validate_products(
+        cfg, products, elevation_deg=elev, seed=seed, thresholds=th, options=options
+    )
+    return report

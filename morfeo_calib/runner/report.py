@@ -1,0 +1,66 @@
+"""Gate reports on disk: the JSON document and, when matplotlib is importable, figures.
+
+:func:`write_report` writes :meth:`GateReport.to_dict` as JSON (non-finite numbers as
+the strings ``"inf"``/``"nan"``, so the file is strict JSON). :func:`write_figures` draws
+the K-band Strehl (tip-tilt removed) over the science directions and the field residual
+time series next to it; it returns the paths written, none without matplotlib.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from morfeo_calib.runner.gate import GateReport
+
+
+def write_report(report: GateReport, path: str | Path) -> Path:
+    """Write the report as JSON to ``path`` (parents created); returns the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(report.to_dict(), indent=2, allow_nan=False) + "\n")
+    return p
+
+
+def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
+    """``<stem>_strehl.png`` and ``<stem>_residual.png``; [] without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    m = report.metrics
+    dirs = m["directions"]
+    out = []
+
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    x = [d["theta_arcsec"][0] for d in dirs]
+    y = [d["theta_arcsec"][1] for d in dirs]
+    s = [d["strehl_k_tt_removed"] for d in dirs]
+    sc = ax.scatter(x, y, c=s, vmin=0.0, vmax=max(max(s), 1e-3), s=80, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="K Strehl (TT removed)")
+    ax.set_xlabel("θx [arcsec]")
+    ax.set_ylabel("θy [arcsec]")
+    ax.set_aspect("equal")
+    ax.set_title("passed" if report.passed else "FAILED")
+    p = stem.with_name(stem.name + "_strehl.png")
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    out.append(p)
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(m["time_s"], m["field_wfe_tt_removed_nm_series"], label="closed loop")
+    ax.axhline(m["field_open_loop_wfe_tt_removed_nm"], ls="--", c="k", label="open loop")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("field WFE, TT removed [nm]")
+    ax.legend()
+    p = stem.with_name(stem.name + "_residual.png")
+    fig.tight_layout()
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    out.append(p)
+    return out

@@ -1,0 +1,177 @@
+"""Acceptance of the validation gate (issue 7): the mini products built by the pipeline
+pass on two seeds; deliberately broken copies of them, written into a copy of the store
+under the same keys, fail through the same ``validate`` code path and the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from morfeo_calib.cli.app import app
+from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
+from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.registry import default_graph
+from morfeo_calib.products.product import Dataset
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.gate import validate
+from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+ELEV = 60.0
+
+
+@pytest.fixture(scope="module")
+def built(mini_cfg, tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("gate_store"))
+    targets = ["command_matrix", "polc", "modal_bases", "temporal_filters"]
+    items = plan(mini_cfg, default_graph(), store, targets, elevation_nodes(mini_cfg))
+    run_plan(mini_cfg, items, store, make_executor(workers=2))
+    return store
+
+
+@pytest.fixture(scope="module")
+def good_reports(mini_cfg, built):
+    return {seed: validate(mini_cfg, built, ELEV, seed=seed) for seed in (0, 1)}
+
+
+def _mutated_store(src: Store, tmp_path, product: str, mutate) -> Store:
+    """A copy of ``src`` whose ``product`` at the gate's node has ``mutate(datasets)``."""
+    dst = Store(shutil.copytree(src.root, tmp_path / "mutated"))
+    conds = {"elevation_deg": ELEV} if product in ("command_matrix", "polc") else {}
+    p = dst.read(dst.lookup(product, conds).key)
+    datasets = dict(p.datasets)
+    for name, data in mutate(datasets).items():
+        old = datasets[name]
+        datasets[name] = Dataset(np.asarray(data, dtype=float), old.units, old.dims)
+    dst.write(dataclasses.replace(p, datasets=datasets, provenance={}))
+    return dst
+
+
+def _lgs_blocks(cfg) -> list[tuple[int, int]]:
+    """Column blocks of each LGS WFS in ``Mc`` (the runner's slope layout, same order)."""
+    pm = PhysicalModel(cfg, options=RunnerOptions(duration_s=0.01, subharmonic_levels=0))
+    return [
+        (pm.slope_slices[w.name].start, pm.slope_slices[w.name].stop)
+        for w in cfg.wfs
+        if w.kind == "lgs"
+    ]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_correct_products_pass_the_gate(good_reports, seed):
+    r = good_reports[seed]
+    assert r.passed, r.summary()
+    m = r.metrics
+    assert m["field_wfe_tt_removed_nm"] < 0.85 * m["field_open_loop_wfe_tt_removed_nm"]
+    assert m["field_wfe_nm"] < m["field_open_loop_wfe_nm"]  # the NGS tip-tilt loop works
+    assert set(m["stroke_rms_nm"]) == {"M4", "DM2", "DM1"}
+    doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+    assert doc["passed"] is True and len(doc["checks"]) == 5
+
+
+def _fails(report, *names):
+    failed = {c.name for c in report.failed}
+    assert not report.passed
+    assert failed >= set(names), report.summary()
+
+
+def test_sign_flipped_command_matrix_fails(mini_cfg, built, tmp_path):
+    st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": -d["Mc"].data})
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+
+
+def test_x_y_slope_swap_fails(mini_cfg, built, tmp_path):
+    def swap(d):
+        mc = d["Mc"].data.copy()
+        for a, b in _lgs_blocks(mini_cfg):
+            h = (b - a) // 2
+            mc[:, a:b] = np.concatenate([d["Mc"].data[:, a + h : b], d["Mc"].data[:, a : a + h]], 1)
+        return {"Mc": mc}
+
+    st = _mutated_store(built, tmp_path, "command_matrix", swap)
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+
+
+def test_two_lgs_wfs_swapped_fails(mini_cfg, built, tmp_path):
+    blocks = _lgs_blocks(mini_cfg)
+    (a0, a1), (b0, b1) = blocks[0], blocks[2]  # LGSWFS1 and LGSWFS3: same valid count
+    assert a1 - a0 == b1 - b0
+
+    def swap(d):
+        mc = d["Mc"].data.copy()
+        mc[:, a0:a1], mc[:, b0:b1] = d["Mc"].data[:, b0:b1], d["Mc"].data[:, a0:a1]
+        return {"Mc": mc}
+
+    st = _mutated_store(built, tmp_path, "command_matrix", swap)
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+
+
+def test_gain_three_times_the_configured_one_fails(mini_cfg, built, tmp_path):
+    # 3 × the configured HO integrator gain (0.75 for mini) is beyond the stability limit
+    # (≈ 0.62) of an integrator with 3 frames of delay.
+    g = 3.0 * mini_cfg.loops.ho.controller.gain
+
+    def gain(d):
+        num = d["ho/num"].data
+        return {"ho/num": num * (g / num[0])}
+
+    st = _mutated_store(built, tmp_path, "temporal_filters", gain)
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+
+
+def test_wrong_elevation_node_degrades_the_field_residual(mini_cfg, built, good_reports, tmp_path):
+    # Products built for elevation 30° written under the 60° node's keys. The gate's
+    # thresholds do not catch this (+5–10 % in the residual ratio on seeds 0–3, inside the
+    # seed spread, see runner/gate.py); what is checked is that, seed for seed, the
+    # independent model sees the products of the wrong node do worse.
+    other = Store(tmp_path / "node30")
+    items = plan(
+        mini_cfg, default_graph(), other, ["command_matrix", "polc"], [{"elevation_deg": 30.0}]
+    )
+    run_plan(mini_cfg, items, other, make_executor(workers=2))
+    wrong = {
+        prod: other.read(other.lookup(prod, {"elevation_deg": 30.0}).key).datasets[name].data
+        for prod, name in (("command_matrix", "Mc"), ("polc", "H"))
+    }
+    st = _mutated_store(
+        built, tmp_path, "command_matrix", lambda d: {"Mc": wrong["command_matrix"]}
+    )
+    p = st.read(st.lookup("polc", {"elevation_deg": ELEV}).key)
+    h = p.datasets["H"]
+    st.write(
+        dataclasses.replace(
+            p,
+            datasets={**p.datasets, "H": Dataset(wrong["polc"], h.units, h.dims)},
+            provenance={},
+        )
+    )
+    for seed in (0, 1):
+        bad = validate(mini_cfg, st, ELEV, seed=seed).checks[1]
+        good = good_reports[seed].checks[1]
+        assert bad.name == good.name == "field_residual_ratio_tt_removed"
+        assert bad.value > 1.03 * good.value, (seed, bad.value, good.value)
+
+
+def test_cli_validate_passes_and_fails_with_the_failing_check(mini_path, built, tmp_path):
+    runner = CliRunner()
+    rep = tmp_path / "good.json"
+    args = ["validate", "--config", str(mini_path), "--store", str(built.root)]
+    res = runner.invoke(app, [*args, "--seed", "1", "--steps", "300", "--report", str(rep)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(rep.read_text())
+    assert doc["passed"] and doc["run"]["steps"] == 300 and doc["run"]["seed"] == 1
+
+    st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": -d["Mc"].data})
+    bad = tmp_path / "bad.json"
+    res = runner.invoke(
+        app, ["validate", "--config", str(mini_path), "--store", str(st.root), "--report", str(bad)]
+    )
+    assert res.exit_code == 1, res.output
+    assert "loop_stable_frames" in res.output
+    doc = json.loads(bad.read_text())
+    assert not doc["passed"]
+    assert [c["name"] for c in doc["checks"] if not c["passed"]][0] == "loop_stable_frames"
