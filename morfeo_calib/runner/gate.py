@@ -239,8 +239,13 @@ def validate_products(
     seed: int = 0,
     thresholds: GateThresholds | None = None,
     options: RunnerOptions | None = None,
+    inhibited: tuple[str, ...] = (),
 ) -> tuple[GateReport, LoopResult]:
-    """Run the loop on ``products`` and check it (what :func:`validate` does after lookup)."""
+    """Run the loop on ``products`` and check it (what :func:`validate` does after lookup).
+
+    ``inhibited`` names WFS that deliver zero slopes for the whole run (e.g. the LGS a
+    degraded command matrix was built without).
+    """
     th = thresholds or GateThresholds()
     steps = int(th.steps)
     rate = products.ho.rate_hz
@@ -248,6 +253,8 @@ def validate_products(
     duration = max(base.duration_s, steps / rate)
     opt = replace(base, duration_s=duration)
     pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=opt)
+    for name in inhibited:
+        pm.inhibit(name)
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames)
     report = GateReport(
         checks=checks_of(result, steps, th),

@@ -166,9 +166,21 @@ class LoopProducts:
         return sla.block_diag(*self.m2c.values())
 
 
-def load_products(cfg: SystemConfig, store: Store, elevation_deg: float) -> LoopProducts:
-    """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``)."""
-    cm = store.lookup("command_matrix", {"elevation_deg": float(elevation_deg)})
+def load_products(
+    cfg: SystemConfig,
+    store: Store,
+    elevation_deg: float,
+    lgs_validity: list[bool] | None = None,
+) -> LoopProducts:
+    """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
+
+    ``lgs_validity`` selects a degraded command matrix (one or two LGS missing), whose
+    product carries its own POLC matrix ``H``.
+    """
+    conds: dict = {"elevation_deg": float(elevation_deg)}
+    if lgs_validity is not None:
+        conds["lgs_validity"] = [bool(v) for v in lgs_validity]
+    cm = store.lookup("command_matrix", conds)
     mb = store.lookup("modal_basis", {})
     tf = store.lookup("temporal_filters", {})
     mc = store.read(cm.key)
@@ -177,7 +189,9 @@ def load_products(cfg: SystemConfig, store: Store, elevation_deg: float) -> Loop
     law = cfg.loops.ho.law
     h = None
     keys = {"command_matrix": cm.key, "modal_basis": mb.key, "temporal_filters": tf.key}
-    if law == "polc":
+    if law == "polc" and "H" in mc.datasets:
+        h = np.asarray(mc.datasets["H"].data, dtype=float)
+    elif law == "polc":
         pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
         h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
         keys["polc"] = pe.key

@@ -20,7 +20,7 @@
 * ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
   LGS missing (seed: the HO loop keeps running, at lower performance); product type
   ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
-  slope width, with zero columns for the missing WFS.
+  slope width, with zero columns for the missing WFS; ``H`` is its POLC matrix.
 """
 
 from __future__ import annotations
@@ -233,7 +233,11 @@ def _degraded(ctx: StageContext) -> StageResult:
     r, diag = mmse_reconstructor(
         ttf.apply(d), cn, 1.0 / layer_prior_variances(cfg, bases, z), dtype=cfg.compute.dtype
     )
-    mc_valid = command_matrix(r, p=ctx.input_array("projection", "P"), ttf=ttf)
+    p = ctx.input_array("projection", "P")
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    pp = p if pi is None else pi @ p
+    mc_valid = command_matrix(r, p=pp, ttf=ttf)
+    h = polc_matrix(pp, r, stacked(inter, "dm", keep, _dms(cfg)))
     sizes = [inter.metadata["wfs"][w]["n_slopes"] for w in lgs]
     mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
     col = src = 0
@@ -243,7 +247,10 @@ def _degraded(ctx: StageContext) -> StageResult:
             src += n
         col += n
     return StageResult(
-        {"Mc": Dataset(mc, "m/rad", ("dm_mode", "slope"))},
+        {
+            "Mc": Dataset(mc, "m/rad", ("dm_mode", "slope")),
+            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
+        },
         {
             "missing": [w for w in lgs if w not in keep],
             "diagnostics": asdict(diag),
@@ -336,7 +343,7 @@ DEGRADED_STAGE = Stage(
     "command_matrix",
     _degraded,
     reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
-    inputs=("interaction", "modal_bases", "projection"),
+    inputs=("interaction", "modal_bases", "projection", "virtual_to_physical"),
     conditions=("elevation_deg", "lgs_validity"),
     variants=_lgs_patterns,
     description="Command matrices with one or two LGS missing.",
