@@ -50,3 +50,38 @@ def test_elevation_grid_and_bad_grid(tmp_path):
 def test_unknown_stage_is_a_usage_error(tmp_path):
     r = run("build", "nope", "--config", str(MINI), "--store", str(tmp_path / "s"))
     assert r.returncode == 2 and "unknown stage 'nope'" in r.stderr
+
+
+def test_two_concurrent_builds_leave_a_consistent_catalog(tmp_path):
+    import subprocess
+
+    from morfeo_calib.products.store import Store
+    from tests.integration.test_cli_config import EXE
+
+    store = tmp_path / "store"
+    args = [
+        EXE,
+        "build",
+        "temporal_filters",
+        "modal_bases",
+        "interaction",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+    ]
+    procs = [
+        subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    st = Store(store)
+    assert st.verify() == []
+    assert sorted(e.product for e in st.entries()) == [
+        "interaction",
+        "modal_basis",
+        "temporal_filters",
+    ]
+    assert st.orphans() == []
