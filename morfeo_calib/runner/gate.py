@@ -33,11 +33,12 @@ residual growth 0.76 – 0.90: the thresholds keep their margins.
 
 With the same settings the gate fails, by divergence within about 250 frames, a
 sign-flipped ``Mc``, ``Mc`` with the x and y halves of every WFS swapped, ``Mc`` with two
-LGS WFS blocks swapped, and an HO gain 3× the configured one. It does
-*not* separate products of the wrong elevation node (30° ``Mc`` and ``H`` used at 60°:
-residual ratio +5.5 – 10.4 % on the same seed, seeds 0–3, inside the seed spread) nor a
-true half-pitch (0.4 m) M4 shift (+0 – 18 %); those need longer runs or a paired
-reference.
+LGS WFS blocks swapped, and an HO gain 3× the configured one. The closed-loop figures
+alone do *not* separate products of the wrong elevation node (30° products used at 60°:
+residual ratio +5.5 – 10.4 % on the same seed, inside the seed spread) nor a true
+half-pitch (0.4 m) M4 shift (+0 – 18 %); the per-DM interaction check does (see
+:class:`GateThresholds`: 0.091 / 0.161 on DM2 / DM1 for the wrong node, 0.77 on M4 for the
+stale mis-registration, against ≤ 0.034 for correct products).
 """
 
 from __future__ import annotations
@@ -64,6 +65,13 @@ class GateThresholds:
     * ``max_command_growth`` / ``max_residual_growth``: RMS over the last quarter of the
       averaging window over that of its first quarter, of the HO command norm and of
       the field residual — ≤ 2.0 each.
+    * ``max_dm_interaction_mismatch``: per DM, relative Frobenius difference between the
+      products' ``D_DM`` (LGS slopes × DM modes) and the runner's own noise-free
+      measurement of the same modes on its independent model at this elevation, with its
+      true mis-registration — ≤ 0.06. Correct mini products: 0.034 (M4), 0.010 (DM2),
+      0.005 (DM1), the runner's first-order sampling error; products of the 30° node at
+      60°: 0.036 / 0.091 / 0.161; an M4 really shifted by half a pitch: 0.77, by a tenth
+      of a pitch: 0.16.
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -73,6 +81,7 @@ class GateThresholds:
     min_field_strehl: float = 0.02
     max_command_growth: float = 2.0
     max_residual_growth: float = 2.0
+    max_dm_interaction_mismatch: float = 0.06
     steps: int = 400
     settle_frames: int | None = None
 
@@ -170,6 +179,29 @@ def field_residual_ratio(result: LoopResult) -> float:
     return result.field_mean(result.wfe_tt_removed_nm) / ol if ol > 0 else math.inf
 
 
+def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, products: LoopProducts) -> dict:
+    """Per DM: ‖D_product − D_runner‖_F / ‖D_runner‖_F over the LGS slopes.
+
+    ``D_runner`` is the runner's own push-pull-free (linear, noise-free) response of the
+    products' DM modes (their M2C) on its independent DM and SH models — a calibration
+    check: a product built for the wrong geometry (elevation node, mis-registration)
+    disagrees with what the telescope-side model measures.
+    """
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    rows = np.concatenate(
+        [np.arange(pm.slope_slices[w].start, pm.slope_slices[w].stop) for w in lgs]
+    )
+    out = {}
+    col = 0
+    for dm in cfg.dms:
+        m2c = products.m2c[dm.name]
+        theirs = pm.dm_to_slopes[rows][:, pm.command_slices[dm.name]] @ m2c
+        ours = products.d_dm[:, col : col + m2c.shape[1]]
+        col += m2c.shape[1]
+        out[dm.name] = float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
+    return out
+
+
 def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateCheck, ...]:
     """The gate's checks of one loop run."""
     f = result.in_field
@@ -256,8 +288,14 @@ def validate_products(
     for name in inhibited:
         pm.inhibit(name)
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames)
+    checks = checks_of(result, steps, th)
+    if products.d_dm is not None:
+        checks = checks + tuple(
+            _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")
+            for dm, v in dm_interaction_mismatch(cfg, pm, products).items()
+        )
     report = GateReport(
-        checks=checks_of(result, steps, th),
+        checks=checks,
         metrics=metrics_of(result),
         run={
             "config": cfg.name,

@@ -161,6 +161,7 @@ class LoopProducts:
     law: str = "integrator"
     h: np.ndarray | None = None  # POLC H (n_dm_modes, n_dm_modes), law "polc"
     keys: dict[str, str] = field(default_factory=dict)
+    d_dm: np.ndarray | None = None  # the products' D_DM (n_lgs_slopes, n_dm_modes)
 
     def m2c_blockdiag(self) -> np.ndarray:
         return sla.block_diag(*self.m2c.values())
@@ -195,6 +196,10 @@ def load_products(
         pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
         h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
         keys["polc"] = pe.key
+    d_dm = None
+    if lgs_validity is None:  # the interaction the products assume, for the gate's check
+        pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
+        d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
     return LoopProducts(
         mc=np.asarray(mc.datasets["Mc"].data, dtype=float),
         m2c={d.name: np.asarray(basis.datasets[f"{d.name}/m2c"].data) for d in cfg.dms},
@@ -203,6 +208,7 @@ def load_products(
         law=law,
         h=h,
         keys=keys,
+        d_dm=d_dm,
     )
 
 

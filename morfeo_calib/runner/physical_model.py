@@ -271,6 +271,14 @@ class PhysicalModel:
             raise ValueError(f"expected {self.n_commands} actuator commands, got {c.size}")
         return c
 
+    @property
+    def dm_to_slopes(self) -> np.ndarray:
+        """The model's own DM interaction [rad per m of stroke] (slope, actuator), read-only:
+        the DMs sampled on the runner's grid through its SH model, noise-free."""
+        v = self._dm_to_slopes.view()
+        v.setflags(write=False)
+        return v
+
     def geometric_slopes(
         self,
         t: float,

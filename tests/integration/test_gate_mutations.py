@@ -70,7 +70,7 @@ def test_correct_products_pass_the_gate(good_reports, seed):
     assert m["field_wfe_nm"] < m["field_open_loop_wfe_nm"]  # the NGS tip-tilt loop works
     assert set(m["stroke_rms_nm"]) == {"M4", "DM2", "DM1"}
     doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
-    assert doc["passed"] is True and len(doc["checks"]) == 5
+    assert doc["passed"] is True and len(doc["checks"]) == 5 + 3  # + one per DM
 
 
 def _fails(report, *names):
@@ -123,37 +123,52 @@ def test_gain_three_times_the_configured_one_fails(mini_cfg, built, tmp_path):
     _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
 
 
-def test_wrong_elevation_node_degrades_the_field_residual(mini_cfg, built, good_reports, tmp_path):
-    # Products built for elevation 30° written under the 60° node's keys. The gate's
-    # thresholds do not catch this (+5–10 % in the residual ratio on seeds 0–3, inside the
-    # seed spread, see runner/gate.py); what is checked is that, seed for seed, the
-    # independent model sees the products of the wrong node do worse.
+def test_wrong_elevation_node_fails(mini_cfg, built, good_reports, tmp_path):
+    # Products built for elevation 30° written under the 60° node's keys. The closed-loop
+    # residual alone barely moves (+5–10 %, inside the seed spread); the interaction
+    # check against the runner's own measurement at 60° rejects them (post-focal DMs).
     other = Store(tmp_path / "node30")
     items = plan(
         mini_cfg, default_graph(), other, ["command_matrix", "polc"], [{"elevation_deg": 30.0}]
     )
     run_plan(mini_cfg, items, other, make_executor(workers=2))
     wrong = {
-        prod: other.read(other.lookup(prod, {"elevation_deg": 30.0}).key).datasets[name].data
-        for prod, name in (("command_matrix", "Mc"), ("polc", "H"))
+        name: other.read(other.lookup(prod, {"elevation_deg": 30.0}).key).datasets[name].data
+        for prod, name in (("command_matrix", "Mc"), ("polc", "H"), ("polc", "D_DM"))
     }
-    st = _mutated_store(
-        built, tmp_path, "command_matrix", lambda d: {"Mc": wrong["command_matrix"]}
-    )
+    st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": wrong["Mc"]})
     p = st.read(st.lookup("polc", {"elevation_deg": ELEV}).key)
     h = p.datasets["H"]
     st.write(
         dataclasses.replace(
             p,
-            datasets={**p.datasets, "H": Dataset(wrong["polc"], h.units, h.dims)},
+            datasets={
+                **p.datasets,
+                "H": Dataset(wrong["H"], h.units, h.dims),
+                "D_DM": Dataset(wrong["D_DM"], "rad/m", ("slope", "dm_mode")),
+            },
             provenance={},
         )
     )
     for seed in (0, 1):
-        bad = validate(mini_cfg, st, ELEV, seed=seed).checks[1]
-        good = good_reports[seed].checks[1]
-        assert bad.name == good.name == "field_residual_ratio_tt_removed"
+        report = validate(mini_cfg, st, ELEV, seed=seed)
+        assert not report.passed
+        failed = {c.name for c in report.failed}
+        assert {"dm_interaction_DM2", "dm_interaction_DM1"} <= failed, failed
+        bad = {c.name: c for c in report.checks}["field_residual_ratio_tt_removed"]
+        good = {c.name: c for c in good_reports[seed].checks}["field_residual_ratio_tt_removed"]
         assert bad.value > 1.03 * good.value, (seed, bad.value, good.value)
+
+
+def test_misregistration_stale_by_half_a_pitch_fails(mini_cfg, built):
+    from morfeo_calib.runner.propagation import Misregistration as TrueMisregistration
+
+    pitch = mini_cfg.dms[0].pitch_m
+    opts = RunnerOptions(dm_misregistration={"M4": TrueMisregistration(shift_x_m=0.5 * pitch)})
+    report = validate(mini_cfg, built, ELEV, seed=0, options=opts)
+    assert not report.passed
+    assert "dm_interaction_M4" in {c.name for c in report.failed}
+    assert {c.name: c for c in report.checks}["dm_interaction_M4"].value > 0.5
 
 
 def test_cli_validate_passes_and_fails_with_the_failing_check(mini_path, built, tmp_path):
