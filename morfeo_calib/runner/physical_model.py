@@ -279,6 +279,16 @@ class PhysicalModel:
         v.setflags(write=False)
         return v
 
+    def _through_layers(
+        self, operators: list, size: int, t: float, layer_opd: list[np.ndarray] | None
+    ) -> np.ndarray:
+        """Σ over layers of ``operator @ screen`` (the screens at ``t`` unless given)."""
+        opd = self.layer_opd(t) if layer_opd is None else layer_opd
+        out = np.zeros(size)
+        for m, w in zip(operators, opd, strict=True):
+            out += m @ w
+        return out
+
     def geometric_slopes(
         self,
         t: float,
@@ -286,10 +296,7 @@ class PhysicalModel:
         layer_opd: list[np.ndarray] | None = None,
     ) -> np.ndarray:
         """Noise-free slopes [rad] of all WFSs (no inhibition, no sodium focus)."""
-        opd = self.layer_opd(t) if layer_opd is None else layer_opd
-        s = np.zeros(self.n_slopes)
-        for m, w in zip(self._layer_to_slopes, opd, strict=True):
-            s += m @ w
+        s = self._through_layers(self._layer_to_slopes, self.n_slopes, t, layer_opd)
         c = self._commands(commands)
         if c.any():
             s += self._dm_to_slopes @ c
@@ -323,10 +330,8 @@ class PhysicalModel:
         layer_opd: list[np.ndarray] | None = None,
     ) -> np.ndarray:
         """Residual OPD [m] (n_directions, n_points) on the science pupil samples."""
-        opd = self.layer_opd(t) if layer_opd is None else layer_opd
-        r = np.zeros(len(self.directions) * self.science_pupil.n_points)
-        for m, w in zip(self._layer_to_science, opd, strict=True):
-            r += m @ w
+        n = len(self.directions) * self.science_pupil.n_points
+        r = self._through_layers(self._layer_to_science, n, t, layer_opd)
         c = self._commands(commands)
         if c.any():
             for d, smp in zip(self.dms, self._dm_samplers, strict=True):
