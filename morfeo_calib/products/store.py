@@ -130,7 +130,7 @@ class Store:
         if not self.root.is_dir():
             if not create:
                 raise ProductNotFoundError(f"{self.root}: no product store here")
-            self.root.mkdir(parents=True)
+            self.root.mkdir(parents=True, exist_ok=True)  # another process may race us
         if create:
             (self.root / self.PRODUCTS).mkdir(exist_ok=True)
         self.clean_stale_tmp()
