@@ -315,6 +315,57 @@ class Compute(Frozen):
     memory_limit_gib: PositiveFloat | None = None
 
 
+# ----------------------------------------------------------- mis-registration (SPRINT)
+
+MisregParameter = Literal[
+    "shift_x", "shift_y", "rotation", "magnification", "anamorphosis_0", "anamorphosis_45"
+]
+
+
+class MisregistrationEstimation(Frozen):
+    """SPRINT-style estimation of DM/WFS mis-registrations and when it triggers a rebuild.
+
+    Probe modes are Noll-like 1-based indices into each DM's controlled modal basis
+    (``None``: an automatic choice, :mod:`morfeo_calib.misregistration.probes`).
+    Displacements are expressed in units of the DM's actuator pitch: the largest
+    displacement of an actuator inside the DM's meta-pupil between two mis-registrations
+    (:func:`morfeo_calib.misregistration.metric.displacement_pitch`). ``build`` applies the
+    latest valid ``misregistration`` product of the store when it differs from the
+    geometry in use by more than ``update_threshold_pitch`` (default 1/10 of a pitch).
+    """
+
+    parameters: tuple[MisregParameter, ...] = ("shift_x", "shift_y", "rotation", "magnification")
+    probe_modes: tuple[Annotated[int, Field(ge=1)], ...] | None = None
+    max_iterations: Annotated[int, Field(ge=1, le=200)] = 10
+    max_recentrings: Annotated[int, Field(ge=0, le=20)] = 1
+    recentre_beyond_pitch: PositiveFloat = 0.1
+    convergence_pitch: PositiveFloat = 1e-4
+    capture_range_pitch: PositiveFloat = 1.5
+    min_signal_correlation: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    update_threshold_pitch: PositiveFloat = 0.1
+
+
+# ------------------------------------------------------------------ validation gate
+
+
+class Validation(Frozen):
+    """Thresholds and run length of the closed-loop validation gate (``validate``).
+
+    The numbers behind the defaults are in :mod:`morfeo_calib.runner.gate`.
+    ``true_dm_misregistration`` is the runner's *true* placement of named DMs (the
+    simulated telescope); a DM not named is truly where ``dms[i].misregistration`` says.
+    """
+
+    steps: Annotated[int, Field(ge=20, le=1_000_000)] = 400
+    settle_frames: Annotated[int, Field(ge=0)] | None = None
+    max_field_residual_ratio: PositiveFloat = 0.85
+    min_field_strehl: Fraction = 0.02
+    max_command_growth: PositiveFloat = 2.0
+    max_residual_growth: PositiveFloat = 2.0
+    max_dm_interaction_mismatch: PositiveFloat = 0.06
+    true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
+
+
 # ------------------------------------------------------------------------ the system
 
 
@@ -334,6 +385,8 @@ class SystemConfig(Frozen):
     projection: Projection = Projection()
     loops: Loops = Loops()
     compute: Compute = Compute()
+    misregistration: MisregistrationEstimation = MisregistrationEstimation()
+    validation: Validation = Validation()
 
     @model_validator(mode="after")
     def _physical(self) -> SystemConfig:

@@ -294,7 +294,49 @@ def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 yield from _sensitivity(loc, loop, c)
 
 
-CHECKS = (_atmosphere, _lgs, _ngs, _wfs, _modes, _projection, _loops)
+def _misregistration(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    est = cfg.misregistration
+    loc = ("misregistration",)
+    if len(set(est.parameters)) != len(est.parameters) or not est.parameters:
+        yield ConfigProblem(loc + ("parameters",), "give each parameter once", est.parameters)
+    if est.probe_modes is not None:
+        if len(est.probe_modes) < 2:
+            yield ConfigProblem(loc + ("probe_modes",), "needs at least two modes", est.probe_modes)
+        for dm in cfg.dms:
+            last = dm.first_mode + dm.n_modes - 1
+            bad = [j for j in est.probe_modes if not dm.first_mode <= j <= last]
+            if bad:
+                yield ConfigProblem(
+                    loc + ("probe_modes",),
+                    f"modes {bad} are outside DM {dm.name}'s controlled modes "
+                    f"{dm.first_mode}..{last}",
+                    est.probe_modes,
+                )
+    if est.recentre_beyond_pitch >= est.capture_range_pitch:
+        yield ConfigProblem(
+            loc + ("recentre_beyond_pitch",),
+            f"must be below capture_range_pitch ({est.capture_range_pitch})",
+            est.recentre_beyond_pitch,
+        )
+
+
+def _validation(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    v = cfg.validation
+    if v.settle_frames is not None and v.settle_frames >= v.steps:
+        yield ConfigProblem(
+            ("validation", "settle_frames"), f"must be below steps ({v.steps})", v.settle_frames
+        )
+    names = {dm.name for dm in cfg.dms}
+    for name in v.true_dm_misregistration:
+        if name not in names:
+            yield ConfigProblem(
+                ("validation", "true_dm_misregistration", name),
+                f"no DM of that name; DMs: {sorted(names)}",
+                name,
+            )
+
+
+CHECKS = (_atmosphere, _lgs, _ngs, _wfs, _modes, _projection, _loops, _misregistration, _validation)
 
 
 def physical_problems(cfg: SystemConfig) -> list[ConfigProblem]:

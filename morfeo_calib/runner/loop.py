@@ -167,6 +167,32 @@ class LoopProducts:
         return sla.block_diag(*self.m2c.values())
 
 
+def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
+    """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg``.
+
+    ``{(product, canonical conditions): key}`` — what :func:`load_products` prefers over a
+    conditions-only lookup, so that a store holding builds of several geometries (e.g.
+    before and after a mis-registration update) yields the products of *this* one.
+    """
+    from morfeo_calib.pipeline.build import plan
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.config.loader import canonical_json
+
+    targets = ["command_matrix", "polc", "degraded_command_matrix", "temporal_filters"]
+    items = plan(cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg}])
+    return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
+
+
+def _entry(store: Store, planned: dict, product: str, conditions: dict):
+    """The planned product of ``cfg`` when the store holds it, else a conditions lookup."""
+    from morfeo_calib.config.loader import canonical_json
+
+    key = planned.get((product, canonical_json(conditions)))
+    if key is not None and store.has(key):
+        return store.entry(key)
+    return store.lookup(product, conditions)
+
+
 def load_products(
     cfg: SystemConfig,
     store: Store,
@@ -175,15 +201,19 @@ def load_products(
 ) -> LoopProducts:
     """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
 
+    The products the pipeline plans for ``cfg`` are preferred (:func:`planned_keys`);
+    failing those, the catalog's match on conditions (e.g. products built elsewhere).
+
     ``lgs_validity`` selects a degraded command matrix (one or two LGS missing), whose
     product carries its own POLC matrix ``H``.
     """
     conds: dict = {"elevation_deg": float(elevation_deg)}
     if lgs_validity is not None:
         conds["lgs_validity"] = [bool(v) for v in lgs_validity]
-    cm = store.lookup("command_matrix", conds)
-    mb = store.lookup("modal_basis", {})
-    tf = store.lookup("temporal_filters", {})
+    planned = planned_keys(cfg, store, float(elevation_deg))
+    cm = _entry(store, planned, "command_matrix", conds)
+    mb = _entry(store, planned, "modal_basis", {})
+    tf = _entry(store, planned, "temporal_filters", {})
     mc = store.read(cm.key)
     basis = store.read(mb.key)
     filters = store.read(tf.key)
@@ -193,12 +223,12 @@ def load_products(
     if law == "polc" and "H" in mc.datasets:
         h = np.asarray(mc.datasets["H"].data, dtype=float)
     elif law == "polc":
-        pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
+        pe = _entry(store, planned, "polc", {"elevation_deg": float(elevation_deg)})
         h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
         keys["polc"] = pe.key
     d_dm = None
     if lgs_validity is None:  # the interaction the products assume, for the gate's check
-        pe = store.lookup("polc", {"elevation_deg": float(elevation_deg)})
+        pe = _entry(store, planned, "polc", {"elevation_deg": float(elevation_deg)})
         d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
     return LoopProducts(
         mc=np.asarray(mc.datasets["Mc"].data, dtype=float),
