@@ -61,12 +61,15 @@ def execute(
     scheduler: str | None,
     dry_run: bool = False,
     quiet: bool = False,
+    use_estimates: bool = True,
 ) -> BuildReport | None:
     cfg = load_config(config)
     graph = default_graph()
     nodes = elevation_nodes(cfg, elevation, elevations)
     # A dry run never creates the store; a missing store simply holds nothing yet.
     store = _EmptyStore() if dry_run and not store_dir.exists() else Store(store_dir)
+    if use_estimates and isinstance(store, Store):
+        cfg = apply_estimates(cfg, store)
     items = plan(cfg, graph, store, stages or None, nodes)
     if dry_run:
         print_plan(items)
@@ -107,6 +110,17 @@ def execute(
     return report
 
 
+def apply_estimates(cfg, store: Store):
+    """``cfg`` with the store's latest valid mis-registration estimate applied (printed)."""
+    from morfeo_calib.misregistration.apply import effective_config
+
+    cfg, notes = effective_config(cfg, store)
+    for n in notes:
+        tag = "[yellow]misregistration[/]" if n.applied else "misregistration"
+        console.print(f"{tag} {n.describe()}")
+    return cfg
+
+
 class _EmptyStore:
     """Stand-in for a store that does not exist yet (dry run writes nothing)."""
 
@@ -131,6 +145,26 @@ def register(app: typer.Typer) -> None:
         dry_run: bool = typer.Option(
             False, "--dry-run", help="Print the plan (cache hits, memory, FLOPs); write nothing."
         ),
+        ignore_estimates: bool = typer.Option(
+            False,
+            "--ignore-estimates",
+            help="Build for the configured DM placement even if the store holds a valid "
+            "mis-registration estimate beyond the threshold.",
+        ),
     ) -> None:
-        """Build products: every stage (or STAGE…) at every requested elevation."""
-        execute(config, store, stages, elevation, elevations, scheduler, dry_run)
+        """Build products: every stage (or STAGE…) at every requested elevation.
+
+        The latest valid ``misregistration`` estimate of the store replaces a DM's
+        configured placement when they differ by more than
+        ``misregistration.update_threshold_pitch``; the geometry-dependent products are
+        then rebuilt."""
+        execute(
+            config,
+            store,
+            stages,
+            elevation,
+            elevations,
+            scheduler,
+            dry_run,
+            use_estimates=not ignore_estimates,
+        )

@@ -149,6 +149,36 @@ CASES = [
         "loops.ref.controller.poles[0]",
         "unit circle",
     ),
+    (
+        _set("misregistration", {"parameters": ["shift_x", "shift_x"]}),
+        "misregistration.parameters",
+        "each parameter once",
+    ),
+    (
+        _set("misregistration", {"probe_modes": [5, 6, 80]}),
+        "misregistration.probe_modes",
+        "outside DM M4",
+    ),
+    (
+        _set("misregistration", {"probe_modes": [7]}),
+        "misregistration.probe_modes",
+        "at least two",
+    ),
+    (
+        _set("misregistration", {"recentre_beyond_pitch": 2.0, "capture_range_pitch": 1.0}),
+        "misregistration.recentre_beyond_pitch",
+        "below capture_range_pitch",
+    ),
+    (
+        _set("validation", {"steps": 100, "settle_frames": 100}),
+        "validation.settle_frames",
+        "below steps",
+    ),
+    (
+        _set("validation", {"true_dm_misregistration": {"DM9": {"shift_x_m": 0.1}}}),
+        "validation.true_dm_misregistration.DM9",
+        "no DM of that name",
+    ),
 ]
 
 

@@ -1,0 +1,214 @@
+"""``morfeo-calib misreg``: SPRINT mis-registration estimation into the product store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from morfeo_calib.config import load_config
+from morfeo_calib.errors import MorfeoError, ValidationFailed
+from morfeo_calib.products.store import Store
+
+from .common import console, handles_errors
+
+app = typer.Typer(help="Mis-registration (SPRINT) estimation.", no_args_is_help=True)
+
+
+class EstimateInvalid(ValidationFailed):
+    """The estimation ran but did not give a valid estimate (divergence, capture range)."""
+
+
+def measure_from_runner(
+    cfg,
+    zenith_angle_deg: float,
+    *,
+    seed: int,
+    noise: bool,
+    repeats: int,
+    amplitude_m: float,
+    wfs_names: list[str] | None = None,
+    dm_names: list[str] | None = None,
+    bases=None,
+):
+    """Push-pull of each DM's probe modes on the runner's independent model, with the
+    configuration's true DM placement (``validation.true_dm_misregistration``)."""
+    from morfeo_calib.misregistration.measurement import MeasuredInteraction
+    from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
+    from morfeo_calib.modes.planes import modal_basis, plane_models
+    from morfeo_calib.runner.calibration import push_pull, true_dm_misregistration
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    wfs_names = wfs_names or lgs
+    dms = {d.name: d for d in cfg.dms}
+    dm_names = dm_names or list(dms)
+    for n in wfs_names:
+        if n not in lgs:
+            raise MorfeoError(f"--wfs {n!r}: not an LGS WFS of the configuration; LGS WFS: {lgs}")
+    for n in dm_names:
+        if n not in dms:
+            raise MorfeoError(f"--dm {n!r}: no such DM; DMs: {sorted(dms)}")
+    opt = RunnerOptions(
+        noise=noise, duration_s=0.01, dm_misregistration=true_dm_misregistration(cfg)
+    )
+    pm = PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=seed, options=opt)
+    planes = plane_models(cfg)
+    bases = dict(bases or {})
+    out = []
+    for d in dm_names:
+        basis = bases.get(d) or modal_basis(cfg, planes[d])
+        modes = probe_modes(cfg, d)
+        shapes = probe_m2c(cfg, d, basis, modes)
+        for w in wfs_names:
+            matrix, rms = push_pull(
+                pm, w, d, shapes, amplitude_m=amplitude_m, repeats=repeats, noise=noise
+            )
+            out.append(
+                MeasuredInteraction(
+                    w,
+                    d,
+                    tuple(modes),
+                    matrix,
+                    zenith_angle_deg,
+                    rms if noise else None,
+                    source=f"runner push-pull (seed {seed}, noise {'on' if noise else 'off'})",
+                )
+            )
+    return out
+
+
+def print_outcome(cfg, outcome) -> None:
+    from morfeo_calib.misregistration.parameters import human
+
+    pitch = {d.name: d.pitch_m for d in cfg.dms}
+    t = Table(title="SPRINT pair estimates")
+    for col in ("WFS", "DM", "estimate ± 1σ", "iter", "valid"):
+        t.add_column(col)
+    for p in outcome.pairs:
+        vals = ", ".join(
+            f"{n} {human(n, v, pitch[p.dm])} ± {human(n, s, pitch[p.dm]).split(' (')[0]}"
+            for n, v, s in zip(p.parameters, p.values, p.std, strict=True)
+        )
+        t.add_row(
+            p.wfs,
+            p.dm,
+            vals,
+            str(p.iterations),
+            "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
+        )
+    console.print(t)
+    for name, m in outcome.dm_estimates.items():
+        console.print(
+            f"{name}: shift ({m.shift_x_m:.4g}, {m.shift_y_m:.4g}) m = "
+            f"({m.shift_x_m / pitch[name]:.3g}, {m.shift_y_m / pitch[name]:.3g}) pitch, "
+            f"rotation {human('rotation', m.rotation_rad)}, "
+            f"magnification {human('magnification', m.magnification)}"
+        )
+    for d in getattr(outcome.combined, "degeneracies", None) or ():
+        console.print(f"degenerate: {d.description} (singular value {d.singular_value:.3g})")
+
+
+def execute(
+    config: Path,
+    store_dir: Path,
+    measured: Path | None,
+    from_runner: bool,
+    *,
+    elevation: float | None = None,
+    seed: int = 0,
+    noise: bool = True,
+    repeats: int = 1,
+    amplitude_nm: float = 50.0,
+    wfs: list[str] | None = None,
+    dm: list[str] | None = None,
+    save_measured: Path | None = None,
+):
+    """Estimate, write the ``misregistration`` product, exit 1 when it is invalid."""
+    from morfeo_calib.misregistration.product import estimate_all, to_product
+
+    if (measured is None) == (not from_runner):
+        raise MorfeoError("give exactly one of --measured FILE or --from-runner")
+    cfg = load_config(config)
+    store = Store(store_dir)
+    if from_runner:
+        elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+        if not 10.0 < elev <= 90.0:
+            raise MorfeoError(f"--elevation {elev:g}° is outside (10°, 90°]")
+        meas = measure_from_runner(
+            cfg,
+            90.0 - elev,
+            seed=seed,
+            noise=noise,
+            repeats=repeats,
+            amplitude_m=amplitude_nm * 1e-9,
+            wfs_names=wfs,
+            dm_names=dm,
+        )
+        source = "runner"
+        if save_measured is not None:
+            from morfeo_calib.misregistration.measured_io import write_measured
+
+            write_measured(save_measured, meas)
+            console.print(f"measured matrices written to {save_measured}")
+    else:
+        from morfeo_calib.misregistration.measured_io import read_measured
+
+        if not measured.is_file():
+            raise MorfeoError(f"--measured {measured}: no such file")
+        meas = read_measured(measured)
+        source = f"file {measured.name}"
+    outcome = estimate_all(cfg, meas)
+    product = to_product(cfg, outcome, meas, source=source)
+    store.write(product)
+    print_outcome(cfg, outcome)
+    console.print(f"misregistration product {product.key} written to {store_dir}")
+    if not outcome.valid:
+        raise EstimateInvalid("estimate invalid: " + "; ".join(outcome.reasons))
+    console.print("[green]ok[/] valid estimate")
+    return outcome, product
+
+
+@app.command("estimate")
+@handles_errors
+def estimate_cmd(
+    config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    measured: Path = typer.Option(
+        None, "--measured", help="Measured interaction matrices (HDF5 or FITS) or telemetry."
+    ),
+    from_runner: bool = typer.Option(
+        False, "--from-runner", help="Measure by push-pull on the runner's independent model."
+    ),
+    elevation: float = typer.Option(None, "--elevation", help="Elevation [deg] (runner)."),
+    seed: int = typer.Option(0, "--seed", help="Runner noise seed."),
+    noise: bool = typer.Option(True, "--noise/--no-noise", help="Runner WFS noise."),
+    repeats: int = typer.Option(1, "--repeats", min=1, help="Push-pull pairs per probe."),
+    amplitude_nm: float = typer.Option(
+        50.0, "--amplitude-nm", min=1e-3, help="Push-pull amplitude [nm RMS of mode]."
+    ),
+    wfs: list[str] = typer.Option(None, "--wfs", help="LGS WFS to measure (default: all)."),
+    dm: list[str] = typer.Option(None, "--dm", help="DMs to measure (default: all)."),
+    save_measured: Path = typer.Option(
+        None, "--save-measured", help="Also write the runner's measured matrices (HDF5)."
+    ),
+) -> None:
+    """Estimate DM/WFS mis-registrations (SPRINT) and store a ``misregistration`` product.
+
+    Exit 1 when the estimate is invalid (divergence, outside the capture range); exit 2
+    for a measurement that cannot be used (shape, NaN, zeros, no signal)."""
+    execute(
+        config,
+        store,
+        measured,
+        from_runner,
+        elevation=elevation,
+        seed=seed,
+        noise=noise,
+        repeats=repeats,
+        amplitude_nm=amplitude_nm,
+        wfs=wfs,
+        dm=dm,
+        save_measured=save_measured,
+    )
