@@ -119,8 +119,8 @@ def execute(
     elevation: float | None = None,
     seed: int = 0,
     noise: bool = True,
-    repeats: int = 1,
-    amplitude_nm: float = 50.0,
+    repeats: int = 2,
+    amplitude_nm: float = 500.0,
     wfs: list[str] | None = None,
     dm: list[str] | None = None,
     save_measured: Path | None = None,
@@ -184,9 +184,9 @@ def estimate_cmd(
     elevation: float = typer.Option(None, "--elevation", help="Elevation [deg] (runner)."),
     seed: int = typer.Option(0, "--seed", help="Runner noise seed."),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Runner WFS noise."),
-    repeats: int = typer.Option(1, "--repeats", min=1, help="Push-pull pairs per probe."),
+    repeats: int = typer.Option(2, "--repeats", min=1, help="Push-pull pairs per probe."),
     amplitude_nm: float = typer.Option(
-        50.0, "--amplitude-nm", min=1e-3, help="Push-pull amplitude [nm RMS of mode]."
+        500.0, "--amplitude-nm", min=1e-3, help="Push-pull amplitude [nm RMS of mode]."
     ),
     wfs: list[str] = typer.Option(None, "--wfs", help="LGS WFS to measure (default: all)."),
     dm: list[str] = typer.Option(None, "--dm", help="DMs to measure (default: all)."),

@@ -325,8 +325,9 @@ MisregParameter = Literal[
 class MisregistrationEstimation(Frozen):
     """SPRINT-style estimation of DM/WFS mis-registrations and when it triggers a rebuild.
 
-    Probe modes are Noll-like 1-based indices into each DM's controlled modal basis
-    (``None``: an automatic choice, :mod:`morfeo_calib.misregistration.probes`).
+    ``probe_modes`` maps a DM name to its probe modes, Noll-like 1-based indices into the
+    DM's controlled modal basis (a DM not named gets the automatic choice of
+    :mod:`morfeo_calib.misregistration.probes`).
     Displacements are expressed in units of the DM's actuator pitch: the largest
     displacement of an actuator inside the DM's meta-pupil between two mis-registrations
     (:func:`morfeo_calib.misregistration.metric.displacement_pitch`). ``build`` applies the
@@ -335,7 +336,7 @@ class MisregistrationEstimation(Frozen):
     """
 
     parameters: tuple[MisregParameter, ...] = ("shift_x", "shift_y", "rotation", "magnification")
-    probe_modes: tuple[Annotated[int, Field(ge=1)], ...] | None = None
+    probe_modes: dict[str, tuple[Annotated[int, Field(ge=1)], ...]] = Field(default_factory=dict)
     max_iterations: Annotated[int, Field(ge=1, le=200)] = 10
     max_recentrings: Annotated[int, Field(ge=0, le=20)] = 1
     recentre_beyond_pitch: PositiveFloat = 0.1

@@ -299,19 +299,23 @@ def _misregistration(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     loc = ("misregistration",)
     if len(set(est.parameters)) != len(est.parameters) or not est.parameters:
         yield ConfigProblem(loc + ("parameters",), "give each parameter once", est.parameters)
-    if est.probe_modes is not None:
-        if len(est.probe_modes) < 2:
-            yield ConfigProblem(loc + ("probe_modes",), "needs at least two modes", est.probe_modes)
-        for dm in cfg.dms:
-            last = dm.first_mode + dm.n_modes - 1
-            bad = [j for j in est.probe_modes if not dm.first_mode <= j <= last]
-            if bad:
-                yield ConfigProblem(
-                    loc + ("probe_modes",),
-                    f"modes {bad} are outside DM {dm.name}'s controlled modes "
-                    f"{dm.first_mode}..{last}",
-                    est.probe_modes,
-                )
+    dms = {dm.name: dm for dm in cfg.dms}
+    for name, modes in est.probe_modes.items():
+        where = loc + ("probe_modes", name)
+        dm = dms.get(name)
+        if dm is None:
+            yield ConfigProblem(where, f"no DM of that name; DMs: {sorted(dms)}", name)
+            continue
+        if len(modes) < 2 or len(set(modes)) != len(modes):
+            yield ConfigProblem(where, "needs at least two distinct modes", modes)
+        last = dm.first_mode + dm.n_modes - 1
+        bad = [j for j in modes if not dm.first_mode <= j <= last]
+        if bad:
+            yield ConfigProblem(
+                where,
+                f"modes {bad} are outside {name}'s controlled modes {dm.first_mode}..{last}",
+                modes,
+            )
     if est.recentre_beyond_pitch >= est.capture_range_pitch:
         yield ConfigProblem(
             loc + ("recentre_beyond_pitch",),

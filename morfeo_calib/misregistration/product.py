@@ -34,6 +34,7 @@ import numpy as np
 
 from morfeo_calib.config.loader import canonical_json, config_sha256
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.misregistration.combine import WFS_PARAMETERS
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.misregistration.parameters import PairEstimate
 from morfeo_calib.modes.planes import ModalBasis
@@ -131,6 +132,10 @@ def estimate_all(
     )
 
 
+def _finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
 def _vec(m: Misregistration) -> np.ndarray:
     return np.array([getattr(m, n) for n in Misregistration.parameter_names()], dtype=float)
 
@@ -178,14 +183,13 @@ def to_product(
             )
         dm_meta[name] = {k: getattr(m, k) for k in Misregistration.parameter_names()}
     wfs_meta = {}
-    for name, vals in (getattr(comb, "wfs", None) or {}).items():
-        out[f"wfs/{name}/pupil"] = Dataset(np.asarray(vals, float), "SI", ("parameter",))
-        cov = getattr(comb, "wfs_covariance", {}).get(name)
-        if cov is not None:
-            out[f"wfs/{name}/covariance"] = Dataset(
-                np.asarray(cov, float), "SI", ("parameter", "parameter")
-            )
-        wfs_meta[name] = [float(v) for v in np.asarray(vals, float)]
+    for name in getattr(comb, "wfs_estimated", ()) or ():
+        vals = comb.wfs[name].values()
+        out[f"wfs/{name}/pupil"] = Dataset(vals, "SI", ("parameter",))
+        out[f"wfs/{name}/covariance"] = Dataset(
+            np.asarray(comb.wfs_covariance[name], float), "SI", ("parameter", "parameter")
+        )
+        wfs_meta[name] = dict(zip(WFS_PARAMETERS, (float(v) for v in vals), strict=True))
     degeneracies = [
         {"description": str(d.description), "singular_value": float(d.singular_value)}
         for d in (getattr(comb, "degeneracies", None) or ())
@@ -212,7 +216,10 @@ def to_product(
         "dms": dm_meta,
         "wfs_pupils": wfs_meta,
         "degeneracies": degeneracies,
-        "chi2_per_dof": None if comb is None else float(getattr(comb, "chi2_per_dof", np.nan)),
+        "chi2_per_dof": _finite_or_none(None if comb is None else comb.chi2_per_dof),
+        "dof": None if comb is None else int(comb.dof),
+        "gauge": None if comb is None else comb.gauge,
+        "skipped_pairs": [] if comb is None else [list(x) for x in comb.skipped],
         "field_order": list(Misregistration.parameter_names()),
     }
     return Product(

@@ -183,8 +183,9 @@ _BUILTIN = (
     ProductType(
         "misregistration",
         1,
-        "SPRINT estimates of DM-to-WFS misregistration: shift [m], rotation [rad], "
-        "magnification and anamorphosis.",
+        "SPRINT estimate: per (WFS, DM) pair the parameters (shift [m], rotation [rad], "
+        "magnification, anamorphosis), their noise covariance and iteration history; the "
+        "combined per-DM placement and per-WFS pupil terms, validity and degeneracies.",
     ),
     ProductType(
         "reconstructor",

@@ -155,14 +155,19 @@ CASES = [
         "each parameter once",
     ),
     (
-        _set("misregistration", {"probe_modes": [5, 6, 80]}),
-        "misregistration.probe_modes",
-        "outside DM M4",
+        _set("misregistration", {"probe_modes": {"M4": [5, 6, 80]}}),
+        "misregistration.probe_modes.M4",
+        "outside M4's controlled modes 2..71",
     ),
     (
-        _set("misregistration", {"probe_modes": [7]}),
-        "misregistration.probe_modes",
-        "at least two",
+        _set("misregistration", {"probe_modes": {"DM2": [7]}}),
+        "misregistration.probe_modes.DM2",
+        "at least two distinct",
+    ),
+    (
+        _set("misregistration", {"probe_modes": {"DM7": [7, 8]}}),
+        "misregistration.probe_modes.DM7",
+        "no DM of that name",
     ),
     (
         _set("misregistration", {"recentre_beyond_pitch": 2.0, "capture_range_pitch": 1.0}),

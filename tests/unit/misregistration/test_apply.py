@@ -1,0 +1,89 @@
+"""Which estimate ``build`` applies: latest valid, same geometry, beyond the threshold."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from morfeo_calib.config.models import DMMisregistration
+from morfeo_calib.misregistration.apply import as_config, effective_config, latest_valid_estimate
+from morfeo_calib.misregistration.measurement import MeasuredInteraction
+from morfeo_calib.misregistration.product import (
+    EstimationOutcome,
+    geometry_sha256,
+    to_product,
+)
+from morfeo_calib.optics.misregistration import Misregistration
+from morfeo_calib.products.store import Store
+
+
+def _product(cfg, dms: dict, valid=True, salt=0.0):
+    outcome = EstimationOutcome(
+        pairs=(),
+        combined=None,
+        dm_estimates=dms,
+        valid=valid,
+        reasons=() if valid else ("LGSWFS1/M4: diverged",),
+        zenith_angle_deg=30.0,
+    )
+    meas = [MeasuredInteraction("LGSWFS1", "M4", (5, 6), np.full((4, 2), 1.0 + salt), 30.0)]
+    return to_product(cfg, outcome, meas, source="test")
+
+
+def test_no_estimate_keeps_the_configuration(mini_cfg, tmp_path):
+    cfg, notes = effective_config(mini_cfg, Store(tmp_path / "s"))
+    assert cfg is mini_cfg and notes == []
+
+
+def test_estimate_beyond_threshold_replaces_the_placement_and_freezes_the_truth(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    m4 = Misregistration(
+        shift_x_m=0.4, rotation_rad=math.radians(0.2)
+    )  # 0.5 pitch of M4, plus a rotation
+    dm2 = Misregistration(shift_y_m=0.016)  # 0.01 pitch of DM2: below 0.1
+    store.write(_product(mini_cfg, {"M4": m4, "DM2": dm2}))
+    cfg, notes = effective_config(mini_cfg, store)
+    by_dm = {n.dm: n for n in notes}
+    assert by_dm["M4"].applied and by_dm["M4"].displacement_pitch > 0.5
+    assert not by_dm["DM2"].applied
+    assert by_dm["DM2"].displacement_pitch == pytest.approx(0.01, rel=1e-6)
+    m = {d.name: d.misregistration for d in cfg.dms}
+    assert m["M4"].shift_x_m == pytest.approx(0.4)
+    assert m["M4"].rotation_deg == pytest.approx(0.2)
+    assert m["DM2"] == DMMisregistration()
+    # the simulated telescope keeps what the file said (M4 truly at zero)
+    assert cfg.validation.true_dm_misregistration == {"M4": DMMisregistration()}
+    assert geometry_sha256(cfg) == geometry_sha256(mini_cfg)
+
+
+def test_invalid_and_foreign_estimates_are_ignored(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, valid=False))
+    other = mini_cfg.model_copy(
+        update={"telescope": mini_cfg.telescope.model_copy(update={"pupil_samples": 96})}
+    )
+    store.write(_product(other, {"M4": Misregistration(shift_x_m=0.4)}, salt=1.0))
+    assert latest_valid_estimate(mini_cfg, store) is None
+    cfg, notes = effective_config(mini_cfg, store)
+    assert cfg is mini_cfg and notes == []
+
+
+def test_the_latest_valid_estimate_wins(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    first = _product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, salt=1.0)
+    second = _product(mini_cfg, {"M4": Misregistration(shift_x_m=-0.3)}, salt=2.0)
+    store.write(first)
+    store.write(second)
+    assert latest_valid_estimate(mini_cfg, store).key == second.key
+    cfg, _ = effective_config(mini_cfg, store)
+    assert cfg.dms[0].misregistration.shift_x_m == pytest.approx(-0.3)
+
+
+def test_as_config_round_trip():
+    m = Misregistration(0.1, -0.2, math.radians(1.5), 0.02, 0.001, -0.002)
+    c = as_config(m)
+    assert c.rotation_deg == pytest.approx(1.5)
+    assert (c.shift_x_m, c.shift_y_m, c.magnification) == (0.1, -0.2, 0.02)
+    assert (c.anamorphosis_0, c.anamorphosis_45) == (0.001, -0.002)
