@@ -131,7 +131,6 @@ def execute(
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
     cfg = load_config(config)
-    store = Store(store_dir)
     if from_runner:
         elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
         if not 10.0 < elev <= 90.0:
@@ -161,7 +160,7 @@ def execute(
         source = f"file {measured.name}"
     outcome = estimate_all(cfg, meas)
     product = to_product(cfg, outcome, meas, source=source)
-    store.write(product)
+    Store(store_dir).write(product)  # only now: a refused measurement leaves nothing
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
     if not outcome.valid:

@@ -133,7 +133,8 @@ def estimate_pair(
     if not signal >= s.min_signal_correlation:
         raise BadMeasurement(
             f"{where}: correlation with the model {signal:.3f} < "
-            f"{s.min_signal_correlation} (noise, or not this DM/WFS)"
+            f"{s.min_signal_correlation} (noise, not this DM/WFS, or a mis-registration far "
+            "beyond the capture range of the working point)"
         )
     g, r, res = _fit(m, d)
     if not np.all(g > 0):
