@@ -127,6 +127,8 @@ def estimate_pair(
 
     ms = meta_sensitivity(cfg, geom, plane, p2c, p0, names)
     d = ms.model
+    if measured.sign_from_model:  # telemetry: each column's sign is the model's
+        m = m * np.where(np.sum(m * d, axis=0) < 0, -1.0, 1.0)
     corr = column_correlations(m, d)
     signal = float(np.mean(corr))
     where = f"measured interaction {measured.wfs}/{measured.dm}"

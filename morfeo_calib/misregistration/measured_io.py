@@ -163,6 +163,7 @@ def _read_hdf5(p: Path) -> list[MeasuredInteraction]:
 def _read_group(grp, wfs: str, dm: str, where: str, source: str) -> MeasuredInteraction:
     modes = _as_modes(_attr(grp, "probe_modes", where), where)
     zenith = _as_float(_attr(grp, "zenith_angle_deg", where), where, "zenith_angle_deg")
+    telemetry = "matrix" not in grp
     if "matrix" in grp:
         matrix = _float_dataset(grp, "matrix", where)
         units = grp["matrix"].attrs.get("units")
@@ -196,7 +197,9 @@ def _read_group(grp, wfs: str, dm: str, where: str, source: str) -> MeasuredInte
         raise BadMeasurement(
             f"{where}: 'matrix' has {matrix.shape[1]} columns for {len(modes)} probe_modes"
         )
-    return MeasuredInteraction(wfs, dm, modes, matrix, zenith, noise, source)
+    return MeasuredInteraction(
+        wfs, dm, modes, matrix, zenith, noise, source, sign_from_model=telemetry
+    )
 
 
 def write_measured(path: str | Path, measurements: Sequence[MeasuredInteraction]) -> Path:

@@ -7,7 +7,11 @@ WFS's valid subapertures in row-major order, lenslet frame). ``probe_modes`` are
 Noll-like 1-based indices of the probes in the DM's controlled modal basis (the
 ``modal_basis`` product; column ``j − first_mode`` of its M2C). ``noise_rms`` is the
 per-element standard deviation of the measurement noise [rad/m] when known (e.g. from the
-push-pull repeatability), else ``None``.
+push-pull repeatability), else ``None``. ``sign_from_model``: the columns' signs are
+not measured (demodulated closed-loop telemetry: the loop's phase at a probe frequency
+may exceed 90°), so the estimator takes each column's sign from the synthetic model at
+the working point; a push-pull measurement keeps its signs and a column of the opposite
+sign is refused.
 
 :func:`check_measurement` refuses what cannot be an interaction matrix — wrong shape,
 non-finite entries, all zeros — with a :class:`~morfeo_calib.errors.MorfeoError` naming
@@ -39,6 +43,7 @@ class MeasuredInteraction:
     zenith_angle_deg: float
     noise_rms: float | None = None
     source: str = ""
+    sign_from_model: bool = False
 
     @property
     def pair(self) -> tuple[str, str]:
