@@ -7,20 +7,143 @@ every other frame after settling, the open-loop reference every tenth) on a fres
 (loop frames per second of wall time), ``mini_loop_s``, ``mini_model_init_s`` (the
 physical model's construction) and ``mini_physical_step_per_s`` (``PhysicalModel.step``
 alone, science included, for comparison).
+
+Full MORFEO scale (``data/configs/morfeo.yaml``: 6 LGS WFS 68 × 68, 3 DMs of 6849
+actuators, 35 layers), in a fresh interpreter (:func:`bench.common.run_isolated`, for a
+clean peak RSS). The full :class:`PhysicalModel` does *not* fit a 24 GB machine: its
+DM → slopes interaction is built per (WFS, DM) from the dense influence matrix at the
+WFS samples, 617 680 samples × 4600 M4 actuators = 22.7 GB in float64 for one LGS WFS,
+three such temporaries at once (``GaussianDM.influence``). So the bench measures
+
+* at full size, the two dense products of a step: the runner's DM → slopes mat-vec
+  (float64, n_slopes × n_actuators = 38 940 × 6849, random) and the products' mat-vec
+  (float32, n_dm_modes × n_lgs_slopes = 6265 × 38 640, random; ``full_mvm_s``);
+* the runner on the MORFEO geometry scaled by ``FULL_SCALE`` = 0.5 in linear size
+  (diameter, pupil samples, subapertures across; the subaperture size, screen pixel,
+  DM pitches and all 35 layers kept, mode counts × 0.95 k² to stay valid): construction
+  time, peak RSS, and the step split into its dense DM → slopes part and the rest
+  (layers, DM science samplers, noise), random commands;
+
+and extrapolates ``full_steps_per_s`` = 1 / (rest / k² + DM → slopes at full size +
+products' mat-vec at full size): the rest scales with the samples (∝ k²), the dense
+product is measured, not scaled. ``full_estimated`` is true and ``full_method`` says so.
 """
 
 from __future__ import annotations
 
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from bench.common import write_result
+from bench.common import peak_rss_mib, run_isolated, write_result
 
 CONFIG = Path(__file__).resolve().parents[1] / "data" / "configs" / "mini.yaml"
+FULL_CONFIG = CONFIG.parent / "morfeo.yaml"
 STEPS = 1000
+FULL_SCALE = 0.5
+FULL_STEPS = 5
+FULL_MATVECS = 5
+
+
+def _timed(fn, n: int) -> float:
+    """Mean wall time [s] of ``fn()`` over ``n`` calls (after one warm-up call)."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def scaled_config(k: float):
+    """The MORFEO configuration scaled by ``k`` in linear size (module docstring)."""
+    import yaml
+
+    from morfeo_calib.config import parse_config
+
+    d = yaml.safe_load(FULL_CONFIG.read_text())
+    t = d["telescope"]
+    t["diameter_m"] *= k
+    t["pupil_samples"] = int(round(t["pupil_samples"] * k))
+    for w in d["wfs"]:
+        if w["n_subap"] > 2:
+            w["n_subap"] = int(round(w["n_subap"] * k))
+    for x in d["dms"] + d["reconstruction"]:
+        x["n_modes"] = int(x["n_modes"] * k * k * 0.95)
+    return parse_config(yaml.safe_dump(d, sort_keys=False), f"morfeo-scaled-{k:g}.yaml")
+
+
+def full_scale() -> dict:
+    """Full-scale figures (module docstring); run in a fresh interpreter."""
+    from morfeo_calib.config import derived, load_config
+    from morfeo_calib.runner.phase_screens import screen_pixel_m
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+    from morfeo_calib.runner.sh_model import subaperture_sampling
+
+    cfg = load_config(FULL_CONFIG)
+    n_slopes = sum(derived.n_slopes(cfg, w) for w in cfg.wfs)
+    n_lgs = sum(derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs")
+    n_act = {d.name: len(derived.dm_actuator_positions(cfg, d)) for d in cfg.dms}
+    n_modes = sum(d.n_modes for d in cfg.dms)
+    lgs0 = next(w for w in cfg.wfs if w.kind == "lgs")
+    n_samples = subaperture_sampling(cfg, lgs0, screen_pixel_m(cfg, 2), "lenslet").x.size
+    rng = np.random.default_rng(0)
+
+    d_full = rng.random((n_slopes, sum(n_act.values())))  # float64, as the runner's
+    c_full = rng.standard_normal(d_full.shape[1])
+    dm_full_s = _timed(partial(np.matmul, d_full, c_full), FULL_MATVECS)
+    del d_full
+    mc = rng.random((n_modes, n_lgs), dtype=np.float32)
+    s32 = rng.standard_normal(n_lgs).astype(np.float32)
+    mvm_s = _timed(partial(np.matmul, mc, s32), FULL_MATVECS)
+    del mc
+    dense_peak = peak_rss_mib()
+
+    k = FULL_SCALE
+    small = scaled_config(k)
+    rate = float(lgs0.frame_rate_hz)
+    t0 = time.perf_counter()
+    pm = PhysicalModel(small, seed=0, options=RunnerOptions(duration_s=(FULL_STEPS + 2) / rate))
+    init_s = time.perf_counter() - t0
+    c = rng.standard_normal(pm.n_commands) * 1e-8
+    frame = iter(range(FULL_STEPS + 1))
+    step_s = _timed(lambda: pm.step(next(frame) / rate, c), FULL_STEPS)
+    dm_small_s = _timed(lambda: pm.dm_to_slopes @ c, FULL_MATVECS)
+    rest_s = max(step_s - dm_small_s, 0.0)
+    full_step_s = rest_s / k**2 + dm_full_s + mvm_s
+    return {
+        "full_steps_per_s": 1.0 / full_step_s,
+        "full_estimated": True,
+        "full_method": (
+            f"runner on MORFEO scaled x{k:g} in linear size (35 layers), step minus its "
+            "DM->slopes mat-vec scaled by 1/k^2, plus the full-size DM->slopes (float64) "
+            "and products' (float32) mat-vecs measured on random matrices of the true shape"
+        ),
+        "full_not_built_reason": (
+            f"dense influence matrix of one LGS WFS: {n_samples} samples x {n_act['M4']} "
+            f"M4 actuators = {n_samples * n_act['M4'] * 8 / 2**30:.1f} GiB float64 "
+            "(x3 temporaries), beyond 24 GB"
+        ),
+        "full_n_slopes": n_slopes,
+        "full_n_lgs_slopes": n_lgs,
+        "full_n_actuators": n_act,
+        "full_n_dm_modes": n_modes,
+        "full_n_layers": len(cfg.atmosphere.heights_m),
+        "full_lgs_wfs_samples": n_samples,
+        "full_dm_to_slopes_matvec_s": dm_full_s,
+        "full_mvm_s": mvm_s,
+        "full_mvm_shape": [n_modes, n_lgs],
+        "full_dense_peak_rss_mib": dense_peak,
+        "scaled_linear_factor": k,
+        "scaled_n_slopes": pm.n_slopes,
+        "scaled_n_actuators": pm.n_commands,
+        "scaled_model_init_s": init_s,
+        "scaled_step_s": step_s,
+        "scaled_dm_to_slopes_matvec_s": dm_small_s,
+        "scaled_peak_rss_mib": peak_rss_mib(),
+    }
 
 
 def main() -> dict:
@@ -59,6 +182,8 @@ def main() -> dict:
         "steps": STEPS,
         "diverged": result.diverged,
     }
+    code = "import json; from bench.bench_runner import full_scale; print(json.dumps(full_scale()))"
+    figures.update(run_isolated(code))
     write_result("runner", figures)
     return figures
 

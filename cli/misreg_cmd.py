@@ -37,7 +37,8 @@ def measure_from_runner(
     from morfeo_calib.misregistration.measurement import MeasuredInteraction
     from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
     from morfeo_calib.modes.planes import modal_basis, plane_models
-    from morfeo_calib.runner.calibration import push_pull, true_dm_misregistration
+    from morfeo_calib.runner.calibration import push_pull
+    from morfeo_calib.runner.gate import true_dm_misregistration
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]

@@ -43,9 +43,20 @@ def execute(
     steps: int | None = None,
     report_path: Path | None = None,
 ) -> GateReport:
-    """Run the gate; write the report when asked; raise ValidationFailed on a failure."""
-    cfg = load_config(config)
-    report = validate(cfg, Store(store, create=False), elevation, seed, steps)
+    """Run the gate; write the report when asked; raise ValidationFailed on a failure.
+
+    Thresholds, run length and the runner's true DM placement come from the
+    configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
+    """
+    from morfeo_calib.misregistration.apply import effective_config
+
+    products = Store(store, create=False)
+    # the products build made: the latest valid mis-registration estimate applied
+    cfg, notes = effective_config(load_config(config), products)
+    for n in notes:
+        if n.applied:
+            console.print(f"misregistration {n.describe()}")
+    report = validate(cfg, products, elevation, seed, steps)
     print_report(report)
     if report_path is not None:
         from morfeo_calib.runner.report import write_figures, write_report
@@ -69,7 +80,9 @@ def register(app: typer.Typer) -> None:
         store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
         elevation: float = typer.Option(None, "--elevation", help="Elevation [deg]."),
         seed: int = typer.Option(0, "--seed", help="Seed of the runner's screens and noise."),
-        steps: int = typer.Option(None, "--steps", help="Loop frames (default: the gate's)."),
+        steps: int = typer.Option(
+            None, "--steps", help="Loop frames (default: the config's validation.steps)."
+        ),
         report: Path = typer.Option(None, "--report", help="Write the JSON report here."),
     ) -> None:
         """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""

@@ -14,7 +14,8 @@ frame noise over the WFS's slopes.
 
 The DMs are the runner's own (:mod:`morfeo_calib.runner.propagation`), with the true
 placement the :class:`PhysicalModel` was built with: this is how a measured matrix with a
-known *true* mis-registration is obtained for SPRINT, independently of the closed-form
+known *true* mis-registration (:func:`~morfeo_calib.runner.gate.true_dm_misregistration`)
+is obtained for SPRINT, independently of the closed-form
 interaction model it will be compared with.
 """
 
@@ -24,31 +25,7 @@ import math
 
 import numpy as np
 
-from morfeo_calib.config.models import DMMisregistration, SystemConfig
 from morfeo_calib.runner.physical_model import PhysicalModel
-from morfeo_calib.runner.propagation import Misregistration
-
-
-def true_dm_misregistration(cfg: SystemConfig) -> dict[str, Misregistration]:
-    """The simulated telescope's true DM placement (runner geometry, SI).
-
-    ``validation.true_dm_misregistration`` names DMs placed differently from what the
-    products assume; every other DM is truly where ``dms[i].misregistration`` says.
-    """
-    out = {}
-    for dm in cfg.dms:
-        m: DMMisregistration = cfg.validation.true_dm_misregistration.get(
-            dm.name, dm.misregistration
-        )
-        out[dm.name] = Misregistration(
-            m.shift_x_m,
-            m.shift_y_m,
-            math.radians(m.rotation_deg),
-            m.magnification,
-            m.anamorphosis_0,
-            m.anamorphosis_45,
-        )
-    return out
 
 
 def push_pull(

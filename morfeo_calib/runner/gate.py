@@ -29,7 +29,14 @@ loop stable (no stroke beyond      all 400 frames                  all frames
 averaging window.) These figures were first taken while the ``temporal_filters`` product
 stored the HO gain squared (0.0625); after the fix, at the configured 0.25, seeds 0–3 give
 residual ratios 0.44 – 0.57, Strehl minima 0.26 – 0.37, command growth 0.91 – 1.07 and
-residual growth 0.76 – 0.90: the thresholds keep their margins.
+residual growth 0.76 – 0.90: the thresholds keep their margins. With the NGS loops of the
+products on (a store that also holds ``lo_reconstructor``, ``ref_reconstructor``,
+``multirate_lut``, ``projection``: the LO loop with the look-up tables replaces the
+runner's own tip-tilt loop and the Ref loop runs; :func:`~morfeo_calib.runner.loop.run_loop`),
+seeds 0–3 give residual ratios 0.43 – 0.49, Strehl minima 0.26 – 0.42, command growth
+0.90 – 1.04 and residual growth 0.94 – 1.07 (the LO loop corrects focus and plate scale,
+which the TT-removed residual keeps); a store without those products runs the HO loop with
+the runner's tip-tilt loop, as before.
 
 With the same settings the gate fails, by divergence within about 250 frames, a
 sign-flipped ``Mc``, ``Mc`` with the x and y halves of every WFS swapped, ``Mc`` with two
@@ -48,10 +55,11 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.config.models import DMMisregistration, SystemConfig
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.loop import LoopProducts, LoopResult, load_products, run_loop
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+from morfeo_calib.runner.propagation import Misregistration
 
 
 @dataclass(frozen=True)
@@ -75,6 +83,10 @@ class GateThresholds:
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
+
+    The defaults are those of the configuration's ``validation`` section
+    (:class:`~morfeo_calib.config.models.Validation`); :meth:`from_config` reads a
+    configuration's own, the dataclass stays for programmatic use.
     """
 
     max_field_residual_ratio: float = 0.85
@@ -84,6 +96,66 @@ class GateThresholds:
     max_dm_interaction_mismatch: float = 0.06
     steps: int = 400
     settle_frames: int | None = None
+
+    @classmethod
+    def from_config(cls, cfg: SystemConfig) -> GateThresholds:
+        """The thresholds and run length of ``cfg.validation``."""
+        v = cfg.validation
+        return cls(
+            max_field_residual_ratio=float(v.max_field_residual_ratio),
+            min_field_strehl=float(v.min_field_strehl),
+            max_command_growth=float(v.max_command_growth),
+            max_residual_growth=float(v.max_residual_growth),
+            max_dm_interaction_mismatch=float(v.max_dm_interaction_mismatch),
+            steps=int(v.steps),
+            settle_frames=None if v.settle_frames is None else int(v.settle_frames),
+        )
+
+
+def runner_misregistration(m: DMMisregistration) -> Misregistration:
+    """A configuration's DM placement as the runner's own :class:`Misregistration`.
+
+    Same convention (``q = R(rotation)·S·p + shift``, shifts [m] in the DM plane, the
+    stretch terms dimensionless); only the rotation changes unit, degrees → radians.
+    """
+    return Misregistration(
+        shift_x_m=float(m.shift_x_m),
+        shift_y_m=float(m.shift_y_m),
+        rotation_rad=math.radians(float(m.rotation_deg)),
+        magnification=float(m.magnification),
+        anamorphosis_0=float(m.anamorphosis_0),
+        anamorphosis_45=float(m.anamorphosis_45),
+    )
+
+
+def true_dm_misregistration(cfg: SystemConfig) -> dict[str, Misregistration]:
+    """The runner's true placement of every DM of ``cfg``, by name.
+
+    A DM named in ``cfg.validation.true_dm_misregistration`` is placed there; any other
+    is truly where ``cfg.dms[i].misregistration`` says (its calibrated placement). DMs
+    whose placement is the identity are left out (the runner's default).
+    """
+    named = cfg.validation.true_dm_misregistration
+    unknown = set(named) - {d.name for d in cfg.dms}
+    if unknown:
+        raise ValueError(f"validation.true_dm_misregistration: unknown DM(s) {sorted(unknown)}")
+    out = {}
+    for dm in cfg.dms:
+        m = runner_misregistration(named.get(dm.name, dm.misregistration))
+        if m != Misregistration():
+            out[dm.name] = m
+    return out
+
+
+def runner_options(cfg: SystemConfig, base: RunnerOptions | None = None) -> RunnerOptions:
+    """The gate's :class:`RunnerOptions` for ``cfg``: ``base`` (default options when
+    ``None``) with the DMs' true placement of :func:`true_dm_misregistration`; a DM that
+    ``base.dm_misregistration`` names keeps that placement (explicit options win, DM by
+    DM; name a DM with ``Misregistration()`` to place it nominally)."""
+    opt = base or RunnerOptions()
+    return replace(
+        opt, dm_misregistration={**true_dm_misregistration(cfg), **opt.dm_misregistration}
+    )
 
 
 @dataclass(frozen=True)
@@ -216,6 +288,36 @@ def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateC
     )  # fmt: skip
 
 
+def field_uniformity(result: LoopResult) -> dict:
+    """K Strehl (tip-tilt removed) over the science field: min, max, and the uniformity
+    figures std/mean and (max − min)/mean (0 for a perfectly uniform correction)."""
+    s = np.asarray(result.strehl_tt_removed)[result.in_field]
+    mean = float(np.mean(s)) if s.size else math.nan
+    ok = s.size and math.isfinite(mean) and mean > 0
+    return {
+        "field_strehl_k_tt_removed_min": float(np.min(s)) if s.size else math.nan,
+        "field_strehl_k_tt_removed_max": float(np.max(s)) if s.size else math.nan,
+        "field_strehl_std_over_mean": float(np.std(s) / mean) if ok else math.inf,
+        "field_strehl_peak_to_valley_over_mean": float(np.ptp(s) / mean) if ok else math.inf,
+    }
+
+
+def modal_psd(result: LoopResult, max_bins: int = 64) -> dict:
+    """Welch PSDs of the HO modal residual after settling, summed over each DM's modes
+    [m²/Hz] (one-sided), on a common frequency axis [Hz]; empty without a series."""
+    from scipy.signal import welch
+
+    x = result.modal_residual_series
+    if x is None or x.shape[0] < 16 or result.rate_hz <= 0 or not np.all(np.isfinite(x)):
+        return {}
+    nper = int(min(x.shape[0], 2 * max_bins))
+    f, p = welch(x, fs=result.rate_hz, nperseg=nper, axis=0, detrend="constant")
+    return {
+        "frequency_hz": f.tolist(),
+        "dms": {name: p[:, sl].sum(axis=1).tolist() for name, sl in result.dm_modes.items()},
+    }
+
+
 def metrics_of(result: LoopResult) -> dict:
     """Per-direction and per-DM metrics of a run, JSON-able (nm, Strehl at K)."""
     f = result.in_field
@@ -231,8 +333,9 @@ def metrics_of(result: LoopResult) -> dict:
                 "open_loop_wfe_tt_removed_nm": float(ot),
                 "strehl_k": float(s),
                 "strehl_k_tt_removed": float(st),
+                "tip_tilt_nm": float(tt),
             }
-            for lab, th, inf, w, wt, o, ot, s, st in zip(
+            for lab, th, inf, w, wt, o, ot, s, st, tt in zip(
                 result.labels,
                 result.theta_arcsec,
                 result.in_field,
@@ -242,6 +345,7 @@ def metrics_of(result: LoopResult) -> dict:
                 result.open_loop_wfe_tt_removed_nm,
                 result.strehl,
                 result.strehl_tt_removed,
+                result.tip_tilt_nm,
                 strict=True,
             )
         ],
@@ -251,6 +355,11 @@ def metrics_of(result: LoopResult) -> dict:
         "field_open_loop_wfe_tt_removed_nm": result.field_mean(result.open_loop_wfe_tt_removed_nm),
         "field_strehl_k_mean": float(np.mean(result.strehl[f])),
         "field_strehl_k_tt_removed_mean": float(np.mean(result.strehl_tt_removed[f])),
+        **field_uniformity(result),
+        "field_tip_tilt_nm": result.field_mean(result.tip_tilt_nm),
+        "field_open_loop_tip_tilt_nm": result.field_mean(result.open_loop_tip_tilt_nm),
+        "ngs_loops": dict(result.ngs),
+        "modal_psd": modal_psd(result),
         "stroke_rms_nm": dict(result.stroke_rms_nm),
         "stroke_max_nm": dict(result.stroke_max_nm),
         "command_growth": result.command_growth,
@@ -275,10 +384,12 @@ def validate_products(
 ) -> tuple[GateReport, LoopResult]:
     """Run the loop on ``products`` and check it (what :func:`validate` does after lookup).
 
-    ``inhibited`` names WFS that deliver zero slopes for the whole run (e.g. the LGS a
-    degraded command matrix was built without).
+    ``thresholds`` default to the configuration's (:meth:`GateThresholds.from_config`);
+    ``options`` are used as given (:func:`runner_options` adds the config's true DM
+    placement; :func:`validate` applies it). ``inhibited`` names WFS that deliver zero
+    slopes for the whole run (e.g. the LGS a degraded command matrix was built without).
     """
-    th = thresholds or GateThresholds()
+    th = thresholds or GateThresholds.from_config(cfg)
     steps = int(th.steps)
     rate = products.ho.rate_hz
     base = options or RunnerOptions()
@@ -306,6 +417,9 @@ def validate_products(
             "law": products.law,
             "delay_frames": products.ho.delay,
             "noise": opt.noise,
+            "true_dm_misregistration": {
+                name: asdict(m) for name, m in opt.dm_misregistration.items()
+            },
         },
         thresholds=th,
         products=dict(products.keys),
@@ -326,15 +440,25 @@ def validate(
     """Validate the store's HO products for ``cfg`` at ``elevation_deg`` (default: the
     configuration's own, 90° − zenith angle) in closed loop on the runner.
 
-    ``steps`` overrides ``thresholds.steps``; ``options`` sets the physical model (its
-    ``duration_s`` is raised to cover the run), e.g. a true DM mis-registration.
+    Thresholds and run length come from ``cfg.validation``
+    (:meth:`GateThresholds.from_config`) unless ``thresholds`` is given; ``steps``
+    overrides either's ``steps``. The physical model's true DM placement comes from the
+    configuration (:func:`true_dm_misregistration`: ``validation.true_dm_misregistration``,
+    else each DM's ``misregistration``); ``options`` sets the physical model (its
+    ``duration_s`` is raised to cover the run), and a DM its ``dm_misregistration``
+    names takes that placement instead (:func:`runner_options`).
     """
-    th = thresholds or GateThresholds()
+    th = thresholds or GateThresholds.from_config(cfg)
     if steps is not None:
         th = replace(th, steps=int(steps))
     elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation_deg is None else elevation_deg
     products = load_products(cfg, store, elev)
     report, _ = validate_products(
-        cfg, products, elevation_deg=elev, seed=seed, thresholds=th, options=options
+        cfg,
+        products,
+        elevation_deg=elev,
+        seed=seed,
+        thresholds=th,
+        options=runner_options(cfg, options),
     )
     return report

@@ -34,13 +34,28 @@ While *every* LGS WFS is inhibited (no laser propagation) the HO controller is h
 the zero slopes would do the same, with POLC they would not (``−H·m`` is no estimate).
 A partial inhibition feeds the inhibited WFSs' zero slopes through ``Mc``.
 
-Tip-tilt and focus are filtered out of the LGS slopes by ``Mc``. Global tip-tilt is then
-corrected, when ``ngs_tip_tilt`` is set, by a simple NGS loop of the runner's own: the LO
-WFS slopes → M4 tip/tilt (the first two M4 modes of ``modal_basis``) by the least-squares
-inverse of the LO response to those two modes *in the physical model* (a calibration of
-the runner's truth, not a product), with the ``lo_tip_tilt`` controller and delay of
-``temporal_filters``. Science metrics are reported both total and with the tip-tilt
-(least-squares plane of each direction's residual) removed.
+Tip-tilt and focus are filtered out of the LGS slopes by ``Mc``. The NGS loops, when
+``ngs_tip_tilt`` is set:
+
+* when the store holds the LO products (``lo_reconstructor``, the ``lo`` patterns of
+  ``multirate_lut``; :attr:`LoopProducts.lo`), the LO loop *of the products*
+  (:mod:`morfeo_calib.runner.lo_loop`): multirate LO WFS frames, the look-up table's
+  reconstructor for each cycle's validity pattern, the ``lo_tip_tilt`` IIR through the
+  multirate complementary filter for tip/tilt, ``lo_focus`` for focus and plate scale,
+  the products' combiner to the DMs;
+* otherwise (or with ``lo_loop=False``) the legacy tip-tilt loop of the runner's own: the
+  LO WFS slopes → M4 tip/tilt (the first two M4 modes of ``modal_basis``) by the
+  least-squares inverse of the LO response to those two modes *in the physical model* (a
+  calibration of the runner's truth, not a product), with the ``lo_tip_tilt`` controller
+  and delay of ``temporal_filters``, every LO WFS read every HO frame.
+
+The Ref truth-sensing loop (:mod:`morfeo_calib.runner.truth_loop`, when the store holds
+the ``ref`` patterns of ``multirate_lut`` and ``truth_loop`` is set) adds its modal offset
+``r`` to the HO residual: ``e_k = −Mc·s_k − H·m_k^applied + r_k`` (POLC) or
+``e_k = −Mc·(s_k − D_DM·r_k)`` (integrator). ``lgs_slope_bias`` [rad, the LGS slope
+vector] is a static bias added to every LGS frame read (an LGS-path NCPA or sodium-profile
+bias: seen by the LGS only). Science metrics are reported both total and with the
+tip-tilt (least-squares plane of each direction's residual) removed.
 
 Metrics (:class:`LoopResult`): time averages over the frames after ``settle_frames`` of
 the residual variance per science direction (the WFE is the square root of that mean),
@@ -62,9 +77,13 @@ import numpy as np
 import scipy.linalg as sla
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.errors import ProductNotFoundError
+from morfeo_calib.multirate.lut import all_patterns
 from morfeo_calib.products.store import Store
+from morfeo_calib.runner.lo_loop import LOLoop, LOProducts
 from morfeo_calib.runner.physical_model import PhysicalModel
 from morfeo_calib.runner.science import marechal_strehl
+from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embedding
 
 NM = 1e-9
 
@@ -162,6 +181,8 @@ class LoopProducts:
     h: np.ndarray | None = None  # POLC H (n_dm_modes, n_dm_modes), law "polc"
     keys: dict[str, str] = field(default_factory=dict)
     d_dm: np.ndarray | None = None  # the products' D_DM (n_lgs_slopes, n_dm_modes)
+    lo: LOProducts | None = None  # the LO loop's products, when the store holds them
+    truth: TruthProducts | None = None  # the Ref loop's products, idem
 
     def m2c_blockdiag(self) -> np.ndarray:
         return sla.block_diag(*self.m2c.values())
@@ -174,11 +195,21 @@ def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     conditions-only lookup, so that a store holding builds of several geometries (e.g.
     before and after a mis-registration update) yields the products of *this* one.
     """
+    from morfeo_calib.config.loader import canonical_json
     from morfeo_calib.pipeline.build import plan
     from morfeo_calib.pipeline.registry import default_graph
-    from morfeo_calib.config.loader import canonical_json
 
-    targets = ["command_matrix", "polc", "degraded_command_matrix", "temporal_filters"]
+    targets = [
+        "command_matrix",
+        "polc",
+        "degraded_command_matrix",
+        "temporal_filters",
+        "lo_reconstructor",
+        "ref_reconstructor",
+        "multirate_lut",
+        "projection",
+        "virtual_to_physical",
+    ]
     items = plan(cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg}])
     return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
 
@@ -193,11 +224,97 @@ def _entry(store: Store, planned: dict, product: str, conditions: dict):
     return store.lookup(product, conditions)
 
 
+def _ngs_lut(store: Store, planned: dict, loop: str, n: int, keys: dict):
+    """Every pattern of ``loop``'s ``multirate_lut``: (matrices, observed, products)."""
+    mats, observed, prods = {}, {}, {}
+    for p in all_patterns(n):
+        e = _entry(store, planned, "multirate_lut", {"loop": loop, "validity": list(p)})
+        prod = store.read(e.key)
+        mats[p] = np.asarray(prod.datasets["R"].data, dtype=float)
+        observed[p] = tuple(int(k) for k in prod.datasets["observed"].data)
+        prods[p] = prod
+        keys[f"multirate_lut/{loop}/" + "".join("1" if v else "0" for v in p)] = e.key
+    return mats, observed, prods
+
+
+def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> LOProducts:
+    """The LO loop's products (:mod:`~morfeo_calib.runner.lo_loop`); raises
+    :class:`ProductNotFoundError` when the store lacks one."""
+    sensors = tuple(w.name for w in cfg.wfs if w.kind == "lo")
+    if not sensors:
+        raise ProductNotFoundError("no LO WFS in the configuration")
+    keys: dict[str, str] = {}
+    lo = _entry(store, planned, "lo_reconstructor", {})
+    keys["lo_reconstructor"] = lo.key
+    prod = store.read(lo.key)
+    mats, observed, _ = _ngs_lut(store, planned, "lo", len(sensors), keys)
+    full = (True,) * len(sensors)
+    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
+    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
+    if "lo_focus/num" not in filters.datasets:
+        raise ProductNotFoundError("temporal_filters has no lo_focus controller")
+    return LOProducts(
+        sensors=sensors,
+        matrices=mats,
+        observed=observed,
+        dc_weights=np.asarray(prod.datasets["dc_weights"].data, dtype=float),
+        combiner={
+            d.name: np.asarray(prod.datasets[f"combiner/{d.name}"].data, dtype=float)
+            for d in cfg.dms
+        },
+        tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
+        focus=ControllerSpec.from_product(filters, "lo_focus"),
+        keys=keys,
+    )
+
+
+def load_truth_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> TruthProducts:
+    """The Ref loop's products (:mod:`~morfeo_calib.runner.truth_loop`); raises
+    :class:`ProductNotFoundError` when the store lacks one."""
+    from morfeo_calib.tomography.stage import pi_block
+
+    sensors = tuple(w.name for w in cfg.wfs if w.kind == "ref")
+    if not sensors:
+        raise ProductNotFoundError("no Ref WFS in the configuration")
+    if "ref/num" not in filters.datasets:
+        raise ProductNotFoundError("temporal_filters has no ref controller")
+    keys: dict[str, str] = {}
+    ref = _entry(store, planned, "ref_reconstructor", {})
+    pe = _entry(store, planned, "projection", {})
+    keys.update(ref_reconstructor=ref.key, projection=pe.key)
+    prod = store.read(ref.key)
+    p = np.asarray(store.read(pe.key).datasets["P"].data, dtype=float)
+    try:
+        ve = _entry(store, planned, "virtual_to_physical", {})
+        pi = pi_block(cfg, store.read(ve.key))
+        keys["virtual_to_physical"] = ve.key
+    except ProductNotFoundError:
+        pi = None  # the command matrix was then built without Π as well
+    if pi is not None:
+        p = pi @ p
+    counts = [int(n) for n in prod.datasets["modes_per_layer"].data]
+    e = layer_embedding(counts, [layer.n_modes for layer in cfg.reconstruction])
+    mats, observed, _ = _ngs_lut(store, planned, "ref", len(sensors), keys)
+    full = (True,) * len(sensors)
+    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
+    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
+    return TruthProducts(
+        sensors=sensors,
+        matrices=mats,
+        observed=observed,
+        to_dm=p @ e,
+        controller=ControllerSpec.from_product(filters, "ref"),
+        keys=keys,
+    )
+
+
 def load_products(
     cfg: SystemConfig,
     store: Store,
     elevation_deg: float,
     lgs_validity: list[bool] | None = None,
+    *,
+    ngs_loops: bool = True,
 ) -> LoopProducts:
     """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
 
@@ -206,6 +323,11 @@ def load_products(
 
     ``lgs_validity`` selects a degraded command matrix (one or two LGS missing), whose
     product carries its own POLC matrix ``H``.
+
+    ``ngs_loops``: also load the LO loop's (:func:`load_lo_products`) and the Ref loop's
+    (:func:`load_truth_products`) products; each set is left ``None`` when the store
+    lacks one of its products (the runner then falls back to its own tip-tilt loop, and
+    runs no Ref loop).
     """
     conds: dict = {"elevation_deg": float(elevation_deg)}
     if lgs_validity is not None:
@@ -230,6 +352,18 @@ def load_products(
     if lgs_validity is None:  # the interaction the products assume, for the gate's check
         pe = _entry(store, planned, "polc", {"elevation_deg": float(elevation_deg)})
         d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
+    lo_products = truth_products = None
+    if ngs_loops:
+        try:
+            lo_products = load_lo_products(cfg, store, planned, filters)
+            keys.update(lo_products.keys)
+        except ProductNotFoundError:
+            lo_products = None
+        try:
+            truth_products = load_truth_products(cfg, store, planned, filters)
+            keys.update(truth_products.keys)
+        except ProductNotFoundError:
+            truth_products = None
     return LoopProducts(
         mc=np.asarray(mc.datasets["Mc"].data, dtype=float),
         m2c={d.name: np.asarray(basis.datasets[f"{d.name}/m2c"].data) for d in cfg.dms},
@@ -239,6 +373,8 @@ def load_products(
         h=h,
         keys=keys,
         d_dm=d_dm,
+        lo=lo_products,
+        truth=truth_products,
     )
 
 
@@ -265,9 +401,35 @@ class LoopResult:
     time_s: np.ndarray  # science sample times
     field_wfe_tt_removed_nm_series: np.ndarray  # mean over field directions, per sample
     command_norm_series: np.ndarray  # per frame, ‖c‖ [m]
+    final_commands: np.ndarray | None = None  # actuators applied at the last frame [m]
+    ngs: dict = field(default_factory=dict)  # which NGS loops ran, LUT pattern counts
+    #: HO modal residual ``e`` [m RMS of DM mode] per frame after settling (frame, mode):
+    #: what the HO controller integrates (POLC: the pseudo-open-loop estimate minus the
+    #: applied command), for the modal PSDs of the report.
+    modal_residual_series: np.ndarray | None = None
+    rate_hz: float = 0.0
+    dm_modes: dict[str, slice] = field(default_factory=dict)  # columns of each DM's modes
 
     def field_mean(self, values: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.asarray(values)[self.in_field] ** 2)))
+
+    @property
+    def tip_tilt_nm(self) -> np.ndarray:
+        """Closed-loop tip-tilt (plane) part of the WFE per direction [nm] (inf if diverged)."""
+        return _quadrature_difference(self.wfe_nm, self.wfe_tt_removed_nm)
+
+    @property
+    def open_loop_tip_tilt_nm(self) -> np.ndarray:
+        """Open-loop tip-tilt part of the WFE per direction [nm]."""
+        return _quadrature_difference(self.open_loop_wfe_nm, self.open_loop_wfe_tt_removed_nm)
+
+
+def _quadrature_difference(total: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """``sqrt(total² − part²)`` (≥ 0), inf where ``total`` is not finite."""
+    total, part = np.asarray(total, float), np.asarray(part, float)
+    with np.errstate(invalid="ignore"):
+        d = np.sqrt(np.maximum(total**2 - part**2, 0.0))
+    return np.where(np.isfinite(total), d, np.inf)
 
 
 def lo_tip_tilt_reconstructor(
@@ -306,6 +468,9 @@ def run_loop(
     divergence_stroke_m: float = 1e-4,
     frozen: bool = False,
     on_frame=None,
+    lo_loop: bool = True,
+    truth_loop: bool = True,
+    lgs_slope_bias: np.ndarray | None = None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -315,7 +480,14 @@ def run_loop(
     ``frozen`` holds the atmosphere at ``t = 0`` (a static screen: the loop converges to
     the fitting, tomography and aliasing error alone, without temporal error).
     ``on_frame(k, commands)`` is called after each frame's update with the HO actuator
-    commands ``M2C·m_k`` just computed (the NGS tip-tilt loop's excluded).
+    commands ``M2C·m_k`` just computed (the LO loop's commands excluded; the Ref offset,
+    which enters the HO residual, included).
+
+    ``ngs_tip_tilt=False`` runs no LO correction at all; ``lo_loop`` selects the LO loop of
+    the products when ``products.lo`` is set (else the legacy runner tip-tilt loop);
+    ``truth_loop`` runs the Ref loop when ``products.truth`` is set; ``lgs_slope_bias``
+    (rad, one value per LGS slope, config order) is added to every LGS frame of a
+    non-inhibited WFS. A ``frozen`` run may exceed the screens' duration.
     """
     cfg = pm.cfg
     if steps < 8:
@@ -339,7 +511,7 @@ def run_loop(
         raise ValueError(f"the POLC law needs H of shape ({n_modes}, {n_modes})")
     rate = products.ho.rate_hz
     dt = 1.0 / rate
-    if steps * dt > pm.options.duration_s + 1e-12:
+    if not frozen and steps * dt > pm.options.duration_s + 1e-12:
         raise ValueError(
             f"{steps} frames at {rate:g} Hz exceed the screens' duration "
             f"{pm.options.duration_s:g} s (RunnerOptions.duration_s)"
@@ -352,7 +524,25 @@ def run_loop(
         [np.zeros(n_modes) for _ in range(products.ho.delay)], maxlen=products.ho.delay
     )
 
-    tt_on = bool(ngs_tip_tilt and products.lo_tip_tilt is not None and cfg.dms)
+    lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
+    lo = LOLoop(pm, products.lo, rate) if lo_on else None
+    tt_on = bool(ngs_tip_tilt and not lo_on and products.lo_tip_tilt is not None and cfg.dms)
+    truth_on = bool(truth_loop and products.truth is not None)
+    if truth_on and not polc and products.d_dm is None:
+        truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
+    truth = TruthLoop(pm, products.truth, rate) if truth_on else None
+    r_off = np.zeros(n_modes)
+    if truth_on and products.truth.to_dm.shape[0] != n_modes:
+        raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
+    bias = None
+    if lgs_slope_bias is not None:
+        bias = np.asarray(lgs_slope_bias, dtype=float).ravel()
+        if bias.size != n_lgs:
+            raise ValueError(f"lgs_slope_bias has {bias.size} values, the LGS slopes {n_lgs}")
+        lgs_rows = []
+        for n in lgs:
+            sl = pm.slope_slices[n]
+            lgs_rows.append((n, sl.stop - sl.start))
     if tt_on:
         tt_dm = cfg.dms[0].name
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
@@ -374,6 +564,7 @@ def run_loop(
     n_sci = n_ol = 0
     times, field_series = [], []
     cnorm = []
+    modal_series: list[np.ndarray] = []
     stroke_acc = {d.name: 0.0 for d in pm.dms}
     stroke_max = {d.name: 0.0 for d in pm.dms}
     n_stroke = 0
@@ -391,12 +582,22 @@ def run_loop(
         opd = opd_frozen if frozen else pm.layer_opd(t)
         geo = pm.geometric_slopes(t, applied, opd)
         s = pm.read(geo, wfs_names=lgs)
+        if bias is not None:
+            live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in lgs_rows],
+                             [size for _, size in lgs_rows])  # fmt: skip
+            s = s + np.where(live, bias, 0.0)
         if all(pm.wfs_by_name(n).inhibited for n in lgs):
             m = ho.hold()  # no LGS measurement this frame: the HO command is held
+            e = np.zeros(n_modes)
         else:
-            e = -(products.mc @ s)
+            if truth_on and not polc:
+                e = -(products.mc @ (s - products.d_dm @ r_off))
+            else:
+                e = -(products.mc @ s)
             if polc:
                 e -= products.h @ applied_m
+                if truth_on:
+                    e += r_off
             m = ho.step(e)
         # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
         # so a command computed at frame k acts from frame k + delay (plant z^-delay).
@@ -405,10 +606,16 @@ def run_loop(
         c = b @ m
         nxt = b @ nxt_m
         if tt_on:
-            lo = pm.read(geo, wfs_names=lo_names)
-            tt_fifo.append(tt_ctl.step(-(r_tt @ lo)).copy())
+            lo_s = pm.read(geo, wfs_names=lo_names)
+            tt_fifo.append(tt_ctl.step(-(r_tt @ lo_s)).copy())
             nxt[tt_cols] += tt_vec @ tt_fifo[0]
+        if lo_on:
+            nxt = nxt + lo.step(geo)
+        if truth_on:
+            r_off = truth.step(geo)
         frames_run = k + 1
+        if k >= settle_frames:
+            modal_series.append(e)
         cnorm.append(float(np.linalg.norm(c)))
         if on_frame is not None:
             on_frame(k, c)
@@ -435,6 +642,13 @@ def run_loop(
             n_ol += 1
         applied = nxt
         applied_m = nxt_m
+    ngs = {"lo_loop": "products" if lo_on else ("runner_tip_tilt" if tt_on else "off"),
+           "truth_loop": truth_on}  # fmt: skip
+    if lo_on:
+        ngs["lo_patterns"] = {_pattern_label(p): n for p, n in lo.pattern_counts.items()}
+    if truth_on:
+        ngs["ref_patterns"] = {_pattern_label(p): n for p, n in truth.pattern_counts.items()}
+        ngs["ref_offset_rms_m"] = float(np.sqrt(np.mean(r_off**2)))
 
     inf = np.full(n_dir, math.inf)
     if diverged or n_sci == 0:
@@ -472,7 +686,24 @@ def run_loop(
         time_s=np.asarray(times),
         field_wfe_tt_removed_nm_series=np.asarray(field_series) / NM,
         command_norm_series=np.asarray(cnorm),
+        final_commands=applied.copy(),
+        ngs=ngs,
+        modal_residual_series=np.asarray(modal_series).reshape(-1, n_modes),
+        rate_hz=float(rate),
+        dm_modes=_mode_slices(products),
     )
+
+
+def _mode_slices(products: LoopProducts) -> dict[str, slice]:
+    out, start = {}, 0
+    for name, m in products.m2c.items():
+        out[name] = slice(start, start + m.shape[1])
+        start += m.shape[1]
+    return out
+
+
+def _pattern_label(p) -> str:
+    return "".join("1" if v else "0" for v in p)
 
 
 def _quarter_growth(x: np.ndarray) -> float:

@@ -2,8 +2,9 @@
 
 :func:`write_report` writes :meth:`GateReport.to_dict` as JSON (non-finite numbers as
 the strings ``"inf"``/``"nan"``, so the file is strict JSON). :func:`write_figures` draws
-the K-band Strehl (tip-tilt removed) over the science directions and the field residual
-time series next to it; it returns the paths written, none without matplotlib.
+the K-band Strehl (tip-tilt removed) over the science directions, the field residual
+time series and the HO modal-residual PSDs per DM; it returns the paths written, none
+without matplotlib.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ def write_report(report: GateReport, path: str | Path) -> Path:
 
 
 def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
-    """``<stem>_strehl.png`` and ``<stem>_residual.png``; [] without matplotlib."""
+    """``<stem>_strehl.png``, ``<stem>_residual.png`` and ``<stem>_modal_psd.png``; []
+    without matplotlib."""
     try:
         import matplotlib
 
@@ -63,4 +65,19 @@ def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
     fig.savefig(p, dpi=80)
     plt.close(fig)
     out.append(p)
+
+    psd = m.get("modal_psd") or {}
+    if psd.get("dms"):
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        f = psd["frequency_hz"]
+        for name, v in psd["dms"].items():
+            ax.loglog(f[1:], v[1:], label=name)
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel("HO modal residual PSD [m²/Hz]")
+        ax.legend()
+        p = stem.with_name(stem.name + "_modal_psd.png")
+        fig.tight_layout()
+        fig.savefig(p, dpi=80)
+        plt.close(fig)
+        out.append(p)
     return out

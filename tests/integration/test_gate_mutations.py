@@ -27,7 +27,17 @@ ELEV = 60.0
 @pytest.fixture(scope="module")
 def built(mini_cfg, tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("gate_store"))
-    targets = ["command_matrix", "polc", "modal_bases", "temporal_filters"]
+    # everything the gate runs: the HO chain, and the LO (multirate LUT) and Ref loops'
+    # products, so that the mutations are judged with every loop of the runner closed
+    targets = [
+        "command_matrix",
+        "polc",
+        "modal_bases",
+        "temporal_filters",
+        "lo_reconstructor",
+        "ref_reconstructor",
+        "multirate_lut",
+    ]
     items = plan(mini_cfg, default_graph(), store, targets, elevation_nodes(mini_cfg))
     run_plan(mini_cfg, items, store, make_executor(workers=2))
     return store
@@ -69,6 +79,13 @@ def test_correct_products_pass_the_gate(good_reports, seed):
     assert m["field_wfe_tt_removed_nm"] < 0.85 * m["field_open_loop_wfe_tt_removed_nm"]
     assert m["field_wfe_nm"] < m["field_open_loop_wfe_nm"]  # the NGS tip-tilt loop works
     assert set(m["stroke_rms_nm"]) == {"M4", "DM2", "DM1"}
+    assert m["ngs_loops"]["lo_loop"] == "products" and m["ngs_loops"]["truth_loop"]
+    assert m["field_tip_tilt_nm"] < 0.7 * m["field_open_loop_tip_tilt_nm"]
+    assert 0 <= m["field_strehl_std_over_mean"] < 0.5
+    assert m["field_strehl_k_tt_removed_min"] <= m["field_strehl_k_tt_removed_max"]
+    psd = m["modal_psd"]
+    assert set(psd["dms"]) == {"M4", "DM2", "DM1"} and len(psd["frequency_hz"]) > 8
+    assert all(np.all(np.asarray(v) >= 0) for v in psd["dms"].values())
     doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
     assert doc["passed"] is True and len(doc["checks"]) == 5 + 3  # + one per DM
 

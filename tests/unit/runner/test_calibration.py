@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from morfeo_calib.config.models import DMMisregistration
-from morfeo_calib.runner.calibration import push_pull, true_dm_misregistration
+from morfeo_calib.runner.calibration import push_pull
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
 
@@ -54,21 +53,3 @@ def test_bad_arguments_are_refused(model):
         push_pull(model, "LGSWFS1", "M4", shapes, amplitude_m=0.0)
     with pytest.raises(ValueError, match="actuators"):
         push_pull(model, "LGSWFS1", "M4", shapes[:-1])
-
-
-def test_true_placement_defaults_to_the_configured_one(mini_cfg):
-    truth = true_dm_misregistration(mini_cfg)
-    assert all(t.shift_x_m == 0.0 and t.rotation_rad == 0.0 for t in truth.values())
-    dms = list(mini_cfg.dms)
-    dms[1] = dms[1].model_copy(
-        update={"misregistration": DMMisregistration(shift_y_m=0.1, rotation_deg=2.0)}
-    )
-    val = mini_cfg.validation.model_copy(
-        update={"true_dm_misregistration": {"M4": DMMisregistration(shift_x_m=0.4)}}
-    )
-    cfg = mini_cfg.model_copy(update={"dms": tuple(dms), "validation": val})
-    truth = true_dm_misregistration(cfg)
-    assert truth["M4"].shift_x_m == 0.4
-    assert truth["DM2"].shift_y_m == 0.1
-    assert truth["DM2"].rotation_rad == pytest.approx(math.radians(2.0))
-    assert truth["DM1"].shift_x_m == 0.0

@@ -1,0 +1,91 @@
+"""Multirate NGS WFS bank of the runner: each sensor integrates over its own frame period.
+
+The runner steps at the HO rate ``f_HO`` (frame ``k`` at ``t_k = k / f_HO``). An NGS WFS of
+frame rate ``f_i`` integrates over ``N_i = f_HO / f_i`` HO frames (an integer: the seed's
+rule that NGS integration times are multiples of the HO cycle; LOWFS1/2 of mini: 1,
+LOWFS3: 2, REFWFS1/2/3: 5, 6, 12) and *delivers* at the end of frame ``k`` when
+``(k + 1) mod N_i = 0``: its frame is the mean of the geometric slopes [rad, lenslet
+axes] of those ``N_i`` frames, read once through
+:meth:`~morfeo_calib.runner.physical_model.PhysicalModel.read` (noise drawn at the
+sensor's own integration time ``1/f_i``). An inhibited sensor (NGS lost) delivers
+nothing.
+
+A loop that runs at its own cycle consumes, at each cycle, the frames that arrived since
+its last cycle: :meth:`NGSSensorBank.take` returns the *validity pattern* (config order:
+True for a sensor with a fresh frame) and the stacked latest frames (zeros where not
+fresh), what the RTC hands to the look-up table's selector.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from morfeo_calib.runner.physical_model import PhysicalModel
+
+
+def frame_periods(rates_hz, ho_rate_hz: float) -> list[int]:
+    """HO frames per NGS frame, ``f_HO / f_i`` rounded; an error if not an integer."""
+    out = []
+    for r in rates_hz:
+        n = ho_rate_hz / float(r)
+        if abs(n - round(n)) > 1e-6 * n or round(n) < 1:
+            raise ValueError(
+                f"NGS frame rate {float(r):g} Hz is not a sub-multiple of the HO rate "
+                f"{ho_rate_hz:g} Hz"
+            )
+        out.append(int(round(n)))
+    return out
+
+
+class NGSSensorBank:
+    """Integrating NGS WFSs of one loop (module docstring); ``names`` in config order."""
+
+    def __init__(self, pm: PhysicalModel, names: list[str], ho_rate_hz: float) -> None:
+        self.pm = pm
+        self.names = list(names)
+        rates = [pm.wfs_by_name(n).config.frame_rate_hz for n in self.names]
+        self.periods = frame_periods(rates, ho_rate_hz)
+        self._slices = [pm.slope_slices[n] for n in self.names]
+        sizes = [s.stop - s.start for s in self._slices]
+        edges = np.cumsum([0] + sizes)
+        self.rows = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+        self.n_slopes = int(edges[-1])
+        self._acc = [np.zeros(n) for n in sizes]
+        self._n = [0] * len(self.names)
+        self._latest = np.zeros(self.n_slopes)
+        self._fresh = [False] * len(self.names)
+        self.frame = 0
+
+    def valid(self) -> tuple[bool, ...]:
+        """Sensors not inhibited (their NGS is tracked)."""
+        return tuple(not self.pm.wfs_by_name(n).inhibited for n in self.names)
+
+    def integrate(self, geometric: np.ndarray) -> None:
+        """Add HO frame ``self.frame``'s geometric slopes (full vector); deliver those due."""
+        k = self.frame
+        for i, (name, sl) in enumerate(zip(self.names, self._slices, strict=True)):
+            self._acc[i] += geometric[sl]
+            self._n[i] += 1
+            if (k + 1) % self.periods[i] == 0:
+                if not self.pm.wfs_by_name(name).inhibited:
+                    full = np.zeros_like(geometric)
+                    full[sl] = self._acc[i] / self._n[i]
+                    self._latest[self.rows[i]] = self.pm.read(full, wfs_names=[name])
+                    self._fresh[i] = True
+                self._acc[i][:] = 0.0
+                self._n[i] = 0
+        self.frame += 1
+
+    def take(self) -> tuple[tuple[bool, ...], np.ndarray]:
+        """(validity pattern, stacked frames [rad]) of the frames delivered since last call."""
+        pattern = tuple(self._fresh)
+        s = np.where(np.repeat(pattern, [r.stop - r.start for r in self.rows]), self._latest, 0.0)
+        self._fresh = [False] * len(self.names)
+        return pattern, s
+
+
+def cycle_period(loop_rate_hz: float, ho_rate_hz: float) -> int:
+    """HO frames per cycle of a loop running at ``loop_rate_hz`` (integer, ≥ 1)."""
+    return frame_periods([loop_rate_hz], ho_rate_hz)[0] if math.isfinite(loop_rate_hz) else 1

@@ -1,0 +1,65 @@
+"""Issue 8 end to end, through the CLI: a telescope whose M4 is truly shifted by half an
+actuator pitch (0.4 m on mini) while the products assume it is not.
+
+1. ``build`` then ``validate``: the gate fails on the per-DM interaction check of M4;
+2. ``misreg estimate --from-runner``: the runner measures the probe-mode interaction
+   matrices by push-pull on its independent model (noise on), SPRINT estimates the shift;
+3. ``build`` applies the estimate (0.5 pitch > the 0.1-pitch threshold) and regenerates
+   the geometry-dependent products; ``validate`` passes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from morfeo_calib.products.store import Store
+from tests.conftest import MINI, mutated_yaml
+from tests.integration.test_cli_config import run
+
+SHIFT_M = 0.4  # half of M4's 0.8 m pitch
+
+
+@pytest.fixture(scope="module")
+def shifted_config(tmp_path_factory):
+    def mutate(d):
+        d["validation"] = {"true_dm_misregistration": {"M4": {"shift_x_m": SHIFT_M}}}
+
+    path = tmp_path_factory.mktemp("cfg") / "mini_m4_shifted.yaml"
+    path.write_text(mutated_yaml(MINI, mutate))
+    return path
+
+
+def test_gate_fails_then_estimate_and_rebuild_make_it_pass(shifted_config, tmp_path):
+    store = tmp_path / "store"
+    cfg = ["--config", str(shifted_config), "--store", str(store)]
+    r = run("build", *cfg)
+    assert r.returncode == 0, r.stderr + r.stdout
+
+    before = tmp_path / "before.json"
+    r = run("validate", *cfg, "--report", str(before))
+    assert r.returncode == 1, r.stdout + r.stderr
+    checks = {c["name"]: c for c in json.loads(before.read_text())["checks"]}
+    assert not checks["dm_interaction_M4"]["passed"]
+
+    r = run("misreg", "estimate", *cfg, "--from-runner", "--seed", "3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    entries = Store(store).entries("misregistration")
+    assert len(entries) == 1
+    est = Store(store).read(entries[0].key)
+    assert est.metadata["valid"]
+    m4 = est.metadata["dms"]["M4"]
+    assert m4["shift_x_m"] == pytest.approx(SHIFT_M, abs=0.02 * 0.8)  # 2 % of a pitch
+    assert abs(m4["shift_y_m"]) < 0.02 * 0.8
+
+    r = run("build", *cfg)
+    assert r.returncode == 0, r.stderr + r.stdout
+    assert "M4" in r.stdout and "applied" in r.stdout
+
+    after = tmp_path / "after.json"
+    r = run("validate", *cfg, "--report", str(after))
+    assert r.returncode == 0, r.stdout + r.stderr
+    checks = {c["name"]: c for c in json.loads(after.read_text())["checks"]}
+    assert checks["dm_interaction_M4"]["passed"]
+    assert checks["dm_interaction_M4"]["value"] < 0.06
