@@ -12,9 +12,16 @@ sight), so one product serves every elevation. Per plane ``P`` (a DM name or ``L
 
 from __future__ import annotations
 
+from morfeo_calib.config.models import DeformableMirror
 from morfeo_calib.modes.planes import ModalBasis, modal_basis, plane_models
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
+
+#: Every DM field but its mis-registration: the bases are those of the ideal (virtual) DMs,
+#: so a new mis-registration estimate does not rebuild them.
+DM_GEOMETRY_READS = tuple(
+    f"dms.*.{name}" for name in DeformableMirror.model_fields if name != "misregistration"
+)
 
 READS = (
     "telescope",
@@ -22,7 +29,7 @@ READS = (
     "atmosphere.r0_m",
     "atmosphere.reference_wavelength_nm",
     "atmosphere.outer_scale_m",
-    "dms",
+    *DM_GEOMETRY_READS,
     "reconstruction",
 )
 

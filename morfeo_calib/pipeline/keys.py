@@ -2,9 +2,10 @@
 
 ``key = sha256(canonical JSON of {stage, version, config slice, input keys, conditions})``.
 The config slice holds only the fields the stage declares it reads (dotted paths into
-the resolved configuration, defaults included); the conditions only those the stage
-depends on. Building twice therefore finds every key in the store, and changing one
-field changes the keys of exactly the stages that read it and of their descendants.
+the resolved configuration, defaults included; ``*`` maps over a list's elements); the
+conditions only those the stage depends on. Building twice therefore finds every key in
+the store, and changing one field changes the keys of exactly the stages that read it
+and of their descendants.
 """
 
 from __future__ import annotations
@@ -21,8 +22,17 @@ CONDITION_DECIMALS = 9
 
 
 def _get(tree: Any, path: str) -> Any:
-    cur = tree
-    for part in path.split("."):
+    """The value at the dotted ``path``; a ``*`` part maps the rest of the path over the
+    elements of a list (``dms.*.pitch_m`` → the pitch of every DM, in order)."""
+    return _walk(tree, path.split("."), path)
+
+
+def _walk(cur: Any, parts: list[str], path: str) -> Any:
+    for i, part in enumerate(parts):
+        if part == "*":
+            if not isinstance(cur, list):
+                raise KeyError(f"configuration field before '*' in {path!r} is not a list")
+            return [_walk(el, parts[i + 1 :], path) for el in cur]
         if not isinstance(cur, Mapping) or part not in cur:
             raise KeyError(f"configuration has no field {path!r}")
         cur = cur[part]

@@ -202,8 +202,8 @@ class PhysicalModel:
             for i, s in enumerate(self.wfs):
                 seen = self.dm_seen_by(s.name, d.name)
                 px, py = self._wfs_plane_points(i, d.distance_m)
-                self._dm_to_slopes[self.slope_slices[s.name], cols] = s.sampling.gradient @ (
-                    seen.influence(px, py)
+                self._dm_to_slopes[self.slope_slices[s.name], cols] = _slopes_of_influence(
+                    s.sampling.gradient, seen, px, py
                 )
             self._dm_samplers.append(
                 DMGridSampler(d, *self._science_plane_points(d.distance_m), self.pixel_m)
@@ -397,3 +397,23 @@ class PhysicalModel:
         slopes = self.read(self.geometric_slopes(t, commands, opd))
         sci = self.science(t, commands, opd) if with_science else None
         return StepOutput(slopes=slopes, science=sci)
+
+
+#: Largest dense influence block evaluated at once while building the DM → slopes matrix.
+INFLUENCE_BLOCK_BYTES = 256 * 2**20
+
+
+def _slopes_of_influence(gradient, dm: GaussianDM, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """``gradient @ influence(px, py)`` (n_slopes, n_actuators) without holding the whole
+    dense influence matrix: sample blocks of at most :data:`INFLUENCE_BLOCK_BYTES`
+    (a full-scale LGS WFS has ~6e5 samples × 4600 M4 actuators, 21 GiB at once)."""
+    g = sp.csc_matrix(gradient)
+    n_samples = px.size
+    step = max(1, int(INFLUENCE_BLOCK_BYTES // (8 * max(dm.n_actuators, 1))))
+    if step >= n_samples:
+        return g @ dm.influence(px, py)
+    out = np.zeros((g.shape[0], dm.n_actuators))
+    for a in range(0, n_samples, step):
+        b = min(a + step, n_samples)
+        out += g[:, a:b] @ dm.influence(px[a:b], py[a:b])
+    return out

@@ -111,3 +111,11 @@ def test_precomputed_operators_match_the_phase_at_the_wfs_samples(mini_cfg):
         dm_part = direct - m.source_opd(pup.x, pup.y, th[j, 0], th[j, 1], np.inf, t)
         # Layers: identical weights; DMs: the DM-frame grid's bilinear error (≲ 6e-4).
         np.testing.assert_allclose(r[j], direct, atol=1e-3 * np.abs(dm_part).max())
+
+
+def test_dm_to_slopes_built_by_sample_blocks_is_the_same(mini_cfg, model, monkeypatch):
+    import morfeo_calib.runner.physical_model as pmod
+
+    monkeypatch.setattr(pmod, "INFLUENCE_BLOCK_BYTES", 8 * 100 * 37)  # ~37 samples a block
+    blocked = PhysicalModel(mini_cfg, seed=5, options=RunnerOptions(duration_s=0.05))
+    np.testing.assert_allclose(blocked.dm_to_slopes, model.dm_to_slopes, rtol=0, atol=1e-9)
