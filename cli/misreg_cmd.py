@@ -107,6 +107,15 @@ def print_outcome(cfg, outcome) -> None:
             f"rotation {human('rotation', m.rotation_rad)}, "
             f"magnification {human('magnification', m.magnification)}"
         )
+    comb = outcome.combined
+    for name in getattr(comb, "wfs_estimated", ()) or ():
+        w = comb.wfs[name]
+        sub = {x.name: cfg.telescope.diameter_m / x.n_subap for x in cfg.wfs}[name]
+        console.print(
+            f"{name} pupil (not applied by build): shift ({w.shift_x_m / sub:.3g}, "
+            f"{w.shift_y_m / sub:.3g}) subaperture, rotation {human('rotation', w.rotation_rad)},"
+            f" magnification {human('magnification', w.magnification)}"
+        )
     for d in getattr(outcome.combined, "degeneracies", None) or ():
         console.print(f"degenerate: {d.description} (singular value {d.singular_value:.3g})")
 
