@@ -9,24 +9,20 @@ physical model's construction) and ``mini_physical_step_per_s`` (``PhysicalModel
 alone, science included, for comparison).
 
 Full MORFEO scale (``data/configs/morfeo.yaml``: 6 LGS WFS 68 × 68, 3 DMs of 6849
-actuators, 35 layers), in a fresh interpreter (:func:`bench.common.run_isolated`, for a
-clean peak RSS). The full :class:`PhysicalModel` does *not* fit a 24 GB machine: its
-DM → slopes interaction is built per (WFS, DM) from the dense influence matrix at the
-WFS samples, 617 680 samples × 4600 M4 actuators = 22.7 GB in float64 for one LGS WFS,
-three such temporaries at once (``GaussianDM.influence``). So the bench measures
+actuators, 35 layers), each part in a fresh interpreter (:func:`bench.common.run_isolated`,
+for a clean peak RSS):
 
-* at full size, the two dense products of a step: the runner's DM → slopes mat-vec
-  (float64, n_slopes × n_actuators = 38 940 × 6849, random) and the products' mat-vec
-  (float32, n_dm_modes × n_lgs_slopes = 6265 × 38 640, random; ``full_mvm_s``);
-* the runner on the MORFEO geometry scaled by ``FULL_SCALE`` = 0.5 in linear size
-  (diameter, pupil samples, subapertures across; the subaperture size, screen pixel,
-  DM pitches and all 35 layers kept, mode counts × 0.95 k² to stay valid): construction
-  time, peak RSS, and the step split into its dense DM → slopes part and the rest
-  (layers, DM science samplers, noise), random commands;
-
-and extrapolates ``full_steps_per_s`` = 1 / (rest / k² + DM → slopes at full size +
-products' mat-vec at full size): the rest scales with the samples (∝ k²), the dense
-product is measured, not scaled. ``full_estimated`` is true and ``full_method`` says so.
+* **measured** — ``full_steps_per_s``: the full :class:`PhysicalModel` at
+  ``oversampling = 1`` (runner pixel = the configuration's pupil pixel, 8 cm; the largest
+  that fits 24 GB) stepped with random commands, plus the products' mat-vec (float32,
+  n_dm_modes × n_lgs_slopes = 6265 × 38 640, random) that a loop frame adds;
+  ``full_model_init_s`` and ``full_peak_rss_mib`` with it;
+* **estimated** — ``full_os2_steps_per_s_estimated``, the default ``oversampling = 2``,
+  not attempted on 24 GB (its per-sample operators grow 4× from the oversampling-1
+  model's ~12 GB peak): the runner on the MORFEO geometry scaled by
+  ``FULL_SCALE`` = 0.5 in linear size (subaperture size, pixel, pitches and all 35
+  layers kept), its step minus the DM → slopes mat-vec scaled by 1/k², plus the
+  full-size DM → slopes (float64, 38 940 × 6849, random) and products' mat-vecs.
 """
 
 from __future__ import annotations
@@ -75,8 +71,40 @@ def scaled_config(k: float):
     return parse_config(yaml.safe_dump(d, sort_keys=False), f"morfeo-scaled-{k:g}.yaml")
 
 
+def full_scale_measured() -> dict:
+    """The full model at oversampling 1 (module docstring); run in a fresh interpreter."""
+    from morfeo_calib.config import derived, load_config
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+    cfg = load_config(FULL_CONFIG)
+    rate = float(next(w for w in cfg.wfs if w.kind == "lgs").frame_rate_hz)
+    n_lgs = sum(derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs")
+    n_modes = sum(d.n_modes for d in cfg.dms)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    opt = RunnerOptions(oversampling=1, duration_s=(FULL_STEPS + 2) / rate)
+    pm = PhysicalModel(cfg, seed=0, options=opt)
+    init_s = time.perf_counter() - t0
+    c = rng.standard_normal(pm.n_commands) * 1e-8
+    frame = iter(range(FULL_STEPS + 1))
+    step_s = _timed(lambda: pm.step(next(frame) / rate, c), FULL_STEPS)
+    peak = peak_rss_mib()
+    pm = None  # free the model before the products' matrix
+    mc = rng.random((n_modes, n_lgs), dtype=np.float32)
+    s32 = rng.standard_normal(n_lgs).astype(np.float32)
+    mvm_s = _timed(partial(np.matmul, mc, s32), FULL_MATVECS)
+    return {
+        "full_steps_per_s": 1.0 / (step_s + mvm_s),
+        "full_estimated": False,
+        "full_oversampling": 1,
+        "full_model_init_s": init_s,
+        "full_step_s": step_s,
+        "full_peak_rss_mib": peak,
+    }
+
+
 def full_scale() -> dict:
-    """Full-scale figures (module docstring); run in a fresh interpreter."""
+    """Full-scale estimate at oversampling 2 (module docstring); a fresh interpreter."""
     from morfeo_calib.config import derived, load_config
     from morfeo_calib.runner.phase_screens import screen_pixel_m
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
@@ -114,17 +142,15 @@ def full_scale() -> dict:
     rest_s = max(step_s - dm_small_s, 0.0)
     full_step_s = rest_s / k**2 + dm_full_s + mvm_s
     return {
-        "full_steps_per_s": 1.0 / full_step_s,
-        "full_estimated": True,
-        "full_method": (
+        "full_os2_steps_per_s_estimated": 1.0 / full_step_s,
+        "full_os2_method": (
             f"runner on MORFEO scaled x{k:g} in linear size (35 layers), step minus its "
             "DM->slopes mat-vec scaled by 1/k^2, plus the full-size DM->slopes (float64) "
             "and products' (float32) mat-vecs measured on random matrices of the true shape"
         ),
-        "full_not_built_reason": (
-            f"dense influence matrix of one LGS WFS: {n_samples} samples x {n_act['M4']} "
-            f"M4 actuators = {n_samples * n_act['M4'] * 8 / 2**30:.1f} GiB float64 "
-            "(x3 temporaries), beyond 24 GB"
+        "full_os2_not_built_reason": (
+            "not attempted: the per-sample operators (layers -> slopes, screens) grow 4x "
+            "from the oversampling-1 model, which already peaks at full_peak_rss_mib"
         ),
         "full_n_slopes": n_slopes,
         "full_n_lgs_slopes": n_lgs,
@@ -158,7 +184,15 @@ def main() -> dict:
     cfg = load_config(CONFIG)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(tmp)
-        targets = ["command_matrix", "polc", "modal_bases", "temporal_filters"]
+        targets = [  # what the gate runs: HO chain, LO (multirate LUT) and Ref loops
+            "command_matrix",
+            "polc",
+            "modal_bases",
+            "temporal_filters",
+            "lo_reconstructor",
+            "ref_reconstructor",
+            "multirate_lut",
+        ]
         items = plan(cfg, default_graph(), store, targets, elevation_nodes(cfg))
         run_plan(cfg, items, store, make_executor(workers=cfg.compute.n_workers))
         products = load_products(cfg, store, 90.0 - cfg.atmosphere.zenith_angle_deg)
@@ -182,8 +216,9 @@ def main() -> dict:
         "steps": STEPS,
         "diverged": result.diverged,
     }
-    code = "import json; from bench.bench_runner import full_scale; print(json.dumps(full_scale()))"
-    figures.update(run_isolated(code))
+    for fn in ("full_scale_measured", "full_scale"):
+        code = f"import json; from bench.bench_runner import {fn}; print(json.dumps({fn}()))"
+        figures.update(run_isolated(code))
     write_result("runner", figures)
     return figures
 

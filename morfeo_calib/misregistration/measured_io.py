@@ -206,10 +206,8 @@ def write_measured(path: str | Path, measurements: Sequence[MeasuredInteraction]
     """Write ``measurements`` as HDF5 (layout in the module docstring), atomically."""
     p = Path(path)
     _check_writable(measurements, p)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+
+    def write(tmp: Path) -> None:
         with h5py.File(tmp, "w") as fh:
             fh.attrs["format"] = FORMAT
             fh.attrs["version"] = VERSION
@@ -221,6 +219,18 @@ def write_measured(path: str | Path, measurements: Sequence[MeasuredInteraction]
                 grp.attrs["zenith_angle_deg"] = float(m.zenith_angle_deg)
                 if m.noise_rms is not None:
                     grp.attrs["noise_rms"] = float(m.noise_rms)
+
+    return _atomic(p, write)
+
+
+def _atomic(p: Path, write) -> Path:
+    """Run ``write(tmp)`` on a temporary file beside ``p``, fsync it, rename it to ``p``;
+    nothing is left at ``p`` or beside it when ``write`` fails."""
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, p)
@@ -321,15 +331,4 @@ def write_measured_fits(path: str | Path, measurements: Sequence[MeasuredInterac
         if m.noise_rms is not None:
             hdu.header["NOISERMS"] = (float(m.noise_rms), "noise per element [rad/m]")
         hdus.append(hdu)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        fits.HDUList(hdus).writeto(tmp, overwrite=True)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return p
+    return _atomic(p, lambda tmp: fits.HDUList(hdus).writeto(tmp, overwrite=True))

@@ -40,7 +40,9 @@ the runner's tip-tilt loop, as before.
 
 With the same settings the gate fails, by divergence within about 250 frames, a
 sign-flipped ``Mc``, ``Mc`` with the x and y halves of every WFS swapped, ``Mc`` with two
-LGS WFS blocks swapped, and an HO gain 3× the configured one. The closed-loop figures
+LGS WFS blocks swapped, and an HO gain 3× the configured one (re-checked with the LO
+and Ref loops closed from the products: every mutation still fails, the correct products
+still pass; tests/integration/test_gate_mutations.py). The closed-loop figures
 alone do *not* separate products of the wrong elevation node (30° products used at 60°:
 residual ratio +5.5 – 10.4 % on the same seed, inside the seed spread) nor a true
 half-pitch (0.4 m) M4 shift (+0 – 18 %); the per-DM interaction check does (see

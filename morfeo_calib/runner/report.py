@@ -49,10 +49,7 @@ def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
     ax.set_ylabel("θy [arcsec]")
     ax.set_aspect("equal")
     ax.set_title("passed" if report.passed else "FAILED")
-    p = stem.with_name(stem.name + "_strehl.png")
-    fig.savefig(p, dpi=80)
-    plt.close(fig)
-    out.append(p)
+    out.append(_save(plt, fig, stem, "_strehl.png", tight=False))
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(m["time_s"], m["field_wfe_tt_removed_nm_series"], label="closed loop")
@@ -60,11 +57,7 @@ def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("field WFE, TT removed [nm]")
     ax.legend()
-    p = stem.with_name(stem.name + "_residual.png")
-    fig.tight_layout()
-    fig.savefig(p, dpi=80)
-    plt.close(fig)
-    out.append(p)
+    out.append(_save(plt, fig, stem, "_residual.png"))
 
     psd = m.get("modal_psd") or {}
     if psd.get("dms"):
@@ -75,9 +68,14 @@ def write_figures(report: GateReport, stem: str | Path) -> list[Path]:
         ax.set_xlabel("frequency [Hz]")
         ax.set_ylabel("HO modal residual PSD [m²/Hz]")
         ax.legend()
-        p = stem.with_name(stem.name + "_modal_psd.png")
-        fig.tight_layout()
-        fig.savefig(p, dpi=80)
-        plt.close(fig)
-        out.append(p)
+        out.append(_save(plt, fig, stem, "_modal_psd.png"))
     return out
+
+
+def _save(plt, fig, stem: Path, suffix: str, tight: bool = True) -> Path:
+    p = stem.with_name(stem.name + suffix)
+    if tight:
+        fig.tight_layout()
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    return p

@@ -196,6 +196,8 @@ def test_cli_validate_passes_and_fails_with_the_failing_check(mini_path, built, 
     assert res.exit_code == 0, res.output
     doc = json.loads(rep.read_text())
     assert doc["passed"] and doc["run"]["steps"] == 300 and doc["run"]["seed"] == 1
+    for fig in ("strehl", "residual", "modal_psd"):  # the report's figures
+        assert (tmp_path / f"good_{fig}.png").stat().st_size > 1000
 
     st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": -d["Mc"].data})
     bad = tmp_path / "bad.json"
