@@ -1,22 +1,31 @@
-"""Stage ``interaction``: every (WFS, DM) and (WFS, layer) interaction block, per elevation.
+"""Stages ``interaction`` (WFS → DM) and ``layer_interaction`` (WFS → layer), per elevation.
 
-Product layout (units: slopes in rad, commands in m, modes in m RMS):
+They are two products so that a change of DM placement (``dms[i].misregistration`` or a
+SPRINT estimate) rebuilds the DM blocks and what uses them, and leaves the layer blocks
+and the tomographic reconstructors built from them cached.
+
+``interaction`` (units: slopes in rad, commands in m, modes in m RMS):
 
 * ``dm/<wfs>/<dm>/modal`` — ``D_DM[slope, mode]`` [rad/m] (the DM's controlled modes);
 * ``dm/<wfs>/<dm>/zonal/{data,indices,indptr,shape}`` — the zonal block (CSR) [rad/m];
-* ``layer/<wfs>/<layer>/modal`` — ``D[slope, mode]`` [rad/m] on the layer's modes;
-* ``geometry/<wfs>/<plane>/affine`` — lenslet frame → plane frame ``[A | b]`` (2, 3)
-  [1 | m] and ``geometry/<wfs>/<plane>/footprint`` — centre x, y and diameter [m];
-* ``wfs/<wfs>/valid`` (valid-subaperture map), ``wfs/<wfs>/centres`` and
-  ``wfs/<wfs>/centroids`` (of the illuminated part) [m, lenslet frame],
-  ``wfs/<wfs>/fully_lit``;
 * ``sensitivity/<wfs>/<dm>/<parameter>/{data,indices,indptr,shape}`` — ∂D_zonal/∂p for
   each mis-registration parameter (central differences of the closed-form model), for
   the SPRINT estimation; LGS WFS only (the sensors SPRINT runs on).
 
+``layer_interaction``:
+
+* ``layer/<wfs>/<layer>/modal`` — ``D[slope, mode]`` [rad/m] on the layer's modes.
+
+Both hold, for their planes, ``geometry/<wfs>/<plane>/affine`` — lenslet frame → plane
+frame ``[A | b]`` (2, 3) [1 | m] and ``geometry/<wfs>/<plane>/footprint`` — centre x, y and
+diameter [m]; and, for every WFS, ``wfs/<wfs>/valid`` (valid-subaperture map),
+``wfs/<wfs>/centres`` and ``wfs/<wfs>/centroids`` (of the illuminated part) [m, lenslet
+frame], ``wfs/<wfs>/fully_lit``.
+
 DM blocks include the DM's configured mis-registration (``dms[i].misregistration``): they
-model the physical DMs. Blocks are independent and run through ``ctx.map`` (dask).
-Slopes are in the lenslet frame (x then y over valid subapertures in row-major order).
+model the physical DMs; layers are virtual. Blocks are independent and run through
+``ctx.map`` (dask). Slopes are in the lenslet frame (x then y over valid subapertures in
+row-major order).
 """
 
 from __future__ import annotations
@@ -34,17 +43,17 @@ from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 
-READS = (
+WFS_READS = (
     "telescope",
     "lgs.radius_arcsec",
     "lgs.position_angles_deg",
     "lgs.sodium_altitude_m",
     "ngs",
     "wfs",
-    "dms",
-    "reconstruction",
     "compute.dtype",
 )
+READS = (*WFS_READS, "dms")
+LAYER_READS = (*WFS_READS, "reconstruction")
 
 
 def _csr(prefix: str, m: sparse.csr_matrix, units: str, out: dict[str, Dataset]) -> None:
@@ -66,9 +75,19 @@ def read_csr(product: Product, prefix: str) -> sparse.csr_matrix:
 
 
 def compute(ctx: StageContext) -> StageResult:
+    """The ``interaction`` product: every (WFS, DM) block and the LGS sensitivities."""
+    return _compute(ctx, "dm")
+
+
+def compute_layers(ctx: StageContext) -> StageResult:
+    """The ``layer_interaction`` product: every (WFS, layer) block."""
+    return _compute(ctx, "layer")
+
+
+def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
     cfg = ctx.cfg
     z = ctx.zenith_angle_deg
-    planes = plane_models(cfg)
+    planes = {n: p for n, p in plane_models(cfg).items() if p.kind == kind_wanted}
     bases = bases_from_product(ctx.inputs["modal_bases"])
     names = [w.name for w in cfg.wfs]
     geoms = dict(zip(names, ctx.map(lambda n: wfs_geometry(cfg, n, z), names), strict=True))
@@ -123,11 +142,10 @@ def compute(ctx: StageContext) -> StageResult:
     return StageResult(out, meta)
 
 
-def _estimate(cfg) -> Estimate:
+def _estimate(cfg, modes: int) -> Estimate:
     from morfeo_calib.config import derived
 
     slopes = sum(derived.n_slopes(cfg, w) for w in cfg.wfs)
-    modes = sum(ly.n_modes for ly in cfg.reconstruction) + sum(dm.n_modes for dm in cfg.dms)
     item = 4 if cfg.compute.dtype == "float32" else 8
     return Estimate(memory_bytes=float(slopes * modes * item), flops=float(2 * slopes * modes * 50))
 
@@ -139,6 +157,17 @@ STAGE = Stage(
     reads=READS,
     inputs=("modal_bases",),
     conditions=("elevation_deg",),
-    description="Synthetic interaction matrices of every (WFS, DM / layer) pair.",
-    estimate=_estimate,
+    description="Synthetic interaction matrices of every (WFS, DM) pair, with sensitivities.",
+    estimate=lambda cfg: _estimate(cfg, sum(dm.n_modes for dm in cfg.dms)),
 )
+LAYER_STAGE = Stage(
+    name="layer_interaction",
+    product="layer_interaction",
+    compute=compute_layers,
+    reads=LAYER_READS,
+    inputs=("modal_bases",),
+    conditions=("elevation_deg",),
+    description="Synthetic interaction matrices of every (WFS, reconstruction layer) pair.",
+    estimate=lambda cfg: _estimate(cfg, sum(ly.n_modes for ly in cfg.reconstruction)),
+)
+STAGES = (STAGE, LAYER_STAGE)

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from morfeo_calib.config.loader import config_sha256
+from morfeo_calib.config.loader import canonical_json, config_sha256
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import MorfeoError
 from morfeo_calib.pipeline.executors import Executor
@@ -88,9 +88,11 @@ def plan(
     nodes: list[Mapping[str, Any]] | None = None,
 ) -> list[PlanItem]:
     stages = graph.order(targets)
-    fanned = {st.name for st in stages if st.variants is not None}
+    fanned = {st.name: st for st in stages if st.variants is not None}
     for st in stages:
-        bad = fanned.intersection(st.inputs)
+        # a fan-out stage feeds only a fan-out stage over the same variants (variant by
+        # variant: e.g. one degraded reconstructor per LGS validity pattern)
+        bad = [d for d in st.inputs if d in fanned and fanned[d].variants is not st.variants]
         if bad:
             raise ValueError(f"stage {st.name!r} reads fan-out stage(s) {sorted(bad)}")
     nodes = [dict(n) for n in (nodes or [{}])]
@@ -98,13 +100,16 @@ def plan(
     seen: set[str] = set()  # a stage independent of the node is planned once
     for node in nodes:
         keys: dict[str, str] = {}
+        variant_keys: dict[tuple[str, str], str] = {}
         for st in stages:
             slice_ = config_slice(cfg, st.reads)
-            inputs = {dep: keys[dep] for dep in st.inputs}
             for variant in st.variants(cfg) if st.variants is not None else [{}]:
+                tag = canonical_json(variant)
+                inputs = {dep: variant_keys.get((dep, tag), keys.get(dep)) for dep in st.inputs}
                 conds = normalise_conditions({**node, **variant}, st.conditions)
                 key = stage_key(st.name, st.version, slice_, inputs, conds)
                 keys[st.name] = key
+                variant_keys[(st.name, tag)] = key
                 if key in seen:
                     continue
                 seen.add(key)

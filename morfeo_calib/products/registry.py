@@ -178,7 +178,14 @@ _BUILTIN = (
     ProductType(
         "interaction",
         1,
-        "Synthetic interaction matrices D[slope, mode] per (WFS, DM or layer) block [rad/m].",
+        "Synthetic interaction matrices D_DM[slope, mode] per (WFS, DM) block [rad/m], zonal "
+        "blocks and the LGS mis-registration sensitivities.",
+    ),
+    ProductType(
+        "layer_interaction",
+        1,
+        "Synthetic interaction matrices D[slope, mode] per (WFS, reconstruction layer) block "
+        "[rad/m], with the WFS subaperture geometry.",
     ),
     ProductType(
         "misregistration",

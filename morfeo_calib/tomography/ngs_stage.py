@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
@@ -48,11 +48,12 @@ def conditioning(r: np.ndarray, observed) -> dict:
     }
 
 
+#: The NGS chain uses the ideal DMs (their geometry, not their mis-registration).
 NGS_READS = (
     "telescope",
     "ngs",
     "wfs",
-    "dms",
+    *DM_GEOMETRY_READS,
     "atmosphere.seeing_arcsec",
     "atmosphere.r0_m",
     "atmosphere.reference_wavelength_nm",

@@ -17,10 +17,13 @@
   identity until a mis-registration estimate exists (issue 8).
 * ``polc``: ``H = I − Π P R D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs)
   and the steady-state gain check.
-* ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
-  LGS missing (seed: the HO loop keeps running, at lower performance); product type
-  ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
-  slope width, with zero columns for the missing WFS; ``H`` is its POLC matrix.
+* ``degraded_reconstructor`` / ``degraded_command_matrix``: fan-outs over the LGS
+  validity patterns with one or two LGS missing (seed: the HO loop keeps running, at
+  lower performance); product types ``reconstructor`` / ``command_matrix`` with the extra
+  condition ``lgs_validity``, the second reading the first variant by variant. ``Mc``
+  keeps the full slope width, with zero columns for the missing WFS; ``H`` is its POLC
+  matrix. The MMSE solves depend on the layer interaction only, so a new DM placement
+  rebuilds ``Mc`` and ``H`` and keeps every reconstructor.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ def ttf_from_product(cfg, interaction: Product) -> TTFFilter:
 
 
 def _ttf(ctx: StageContext) -> StageResult:
-    f = ttf_from_product(ctx.cfg, ctx.inputs["interaction"])
+    f = ttf_from_product(ctx.cfg, ctx.inputs["layer_interaction"])
     return StageResult(
         {
             "basis": Dataset(f.basis(), "1", ("slope", "component")),
@@ -98,7 +101,7 @@ def layer_prior_variances(cfg, bases: dict, zenith_angle_deg: float) -> np.ndarr
 def _reconstructor(ctx: StageContext) -> StageResult:
     cfg = ctx.cfg
     z = ctx.zenith_angle_deg
-    inter = ctx.inputs["interaction"]
+    inter = ctx.inputs["layer_interaction"]
     bases = bases_from_product(ctx.inputs["modal_bases"])
     d = stacked(inter, "layer", _lgs(cfg), _layers(cfg)).astype(np.float64)
     ttf = ttf_from_product(cfg, inter)
@@ -172,7 +175,7 @@ def _command(ctx: StageContext) -> StageResult:
     cfg = ctx.cfg
     r = ctx.input_array("reconstructor", "R")
     p = ctx.input_array("projection", "P")
-    ttf = ttf_from_product(cfg, ctx.inputs["interaction"])
+    ttf = ttf_from_product(cfg, ctx.inputs["layer_interaction"])
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
     mc = command_matrix(r, p=p, pi=pi, ttf=ttf)
     return StageResult(
@@ -216,29 +219,58 @@ def _lgs_patterns(cfg) -> list[dict]:
     return out
 
 
-def _degraded(ctx: StageContext) -> StageResult:
+def _valid_lgs(cfg, ctx: StageContext) -> list[str]:
+    valid = [bool(v) for v in ctx.conditions["lgs_validity"]]
+    return [w for w, v in zip(_lgs(cfg), valid, strict=True) if v]
+
+
+def _degraded_ttf(cfg, inter: Product, keep: list[str]) -> TTFFilter:
+    return lgs_ttf_filter(cfg, [inter.datasets[f"wfs/{w}/centroids"].data for w in keep])
+
+
+def _degraded_reconstructor(ctx: StageContext) -> StageResult:
+    """R of the valid LGS only (their slopes stacked, TTF-filtered), per validity pattern."""
     from morfeo_calib.sensors.noise import StackedNoise, wfs_slope_noise
 
     cfg = ctx.cfg
     z = ctx.zenith_angle_deg
-    valid = [bool(v) for v in ctx.conditions["lgs_validity"]]
-    inter = ctx.inputs["interaction"]
+    keep = _valid_lgs(cfg, ctx)
+    inter = ctx.inputs["layer_interaction"]
     bases = bases_from_product(ctx.inputs["modal_bases"])
-    lgs = _lgs(cfg)
-    keep = [w for w, v in zip(lgs, valid, strict=True) if v]
     d = stacked(inter, "layer", keep, _layers(cfg)).astype(np.float64)
-    ttf = lgs_ttf_filter(cfg, [inter.datasets[f"wfs/{w}/centroids"].data for w in keep])
+    ttf = _degraded_ttf(cfg, inter, keep)
     sensors = {w.name: w for w in cfg.wfs}
     cn = StackedNoise([wfs_slope_noise(cfg, sensors[w], z) for w in keep])
-    r, diag = mmse_reconstructor(
-        ttf.apply(d), cn, 1.0 / layer_prior_variances(cfg, bases, z), dtype=cfg.compute.dtype
+    cphi = layer_prior_variances(cfg, bases, z)
+    r, diag = mmse_reconstructor(ttf.apply(d), cn, 1.0 / cphi, dtype=cfg.compute.dtype)
+    return StageResult(
+        {
+            "R": Dataset(np.ascontiguousarray(r), "m/rad", ("layer_mode", "slope")),
+            "prior_variance": Dataset(cphi, "m^2", ("layer_mode",)),
+        },
+        {
+            "wfs": keep,
+            "missing": [w for w in _lgs(cfg) if w not in keep],
+            "diagnostics": asdict(diag),
+            "condition_estimate": diag.condition_estimate,
+        },
     )
+
+
+def _degraded(ctx: StageContext) -> StageResult:
+    """Mc (full slope width, zero columns for the missing LGS) and H of one pattern."""
+    cfg = ctx.cfg
+    keep = _valid_lgs(cfg, ctx)
+    lgs = _lgs(cfg)
+    layers = ctx.inputs["layer_interaction"]
+    r = ctx.input_array("degraded_reconstructor", "R")
+    ttf = _degraded_ttf(cfg, layers, keep)
     p = ctx.input_array("projection", "P")
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
     pp = p if pi is None else pi @ p
     mc_valid = command_matrix(r, p=pp, ttf=ttf)
-    h = polc_matrix(pp, r, stacked(inter, "dm", keep, _dms(cfg)))
-    sizes = [inter.metadata["wfs"][w]["n_slopes"] for w in lgs]
+    h = polc_matrix(pp, r, stacked(ctx.inputs["interaction"], "dm", keep, _dms(cfg)))
+    sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
     mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
     col = src = 0
     for w, n in zip(lgs, sizes, strict=True):
@@ -246,6 +278,7 @@ def _degraded(ctx: StageContext) -> StageResult:
             mc[:, col : col + n] = mc_valid[:, src : src + n]
             src += n
         col += n
+    rec = ctx.inputs["degraded_reconstructor"].metadata
     return StageResult(
         {
             "Mc": Dataset(mc, "m/rad", ("dm_mode", "slope")),
@@ -253,8 +286,8 @@ def _degraded(ctx: StageContext) -> StageResult:
         },
         {
             "missing": [w for w in lgs if w not in keep],
-            "diagnostics": asdict(diag),
-            "condition_estimate": diag.condition_estimate,
+            "diagnostics": rec["diagnostics"],
+            "condition_estimate": rec["condition_estimate"],
         },
     )
 
@@ -297,7 +330,7 @@ TTF_STAGE = Stage(
     "ttf_filter",
     _ttf,
     reads=("wfs",),
-    inputs=("interaction",),
+    inputs=("layer_interaction",),
     conditions=("elevation_deg",),
     description="Low-rank LGS tip-tilt-focus slope filter.",
 )
@@ -306,7 +339,7 @@ RECONSTRUCTOR_STAGE = Stage(
     "reconstructor",
     _reconstructor,
     reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
-    inputs=("interaction", "modal_bases"),
+    inputs=("layer_interaction", "modal_bases"),
     conditions=("elevation_deg",),
     description="MMSE tomographic reconstructor on TTF-filtered LGS slopes.",
     estimate=_est_r,
@@ -324,7 +357,7 @@ COMMAND_STAGE = Stage(
     "command_matrix",
     _command,
     reads=("wfs",),
-    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
+    inputs=("reconstructor", "projection", "layer_interaction", "virtual_to_physical"),
     conditions=("elevation_deg",),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
@@ -338,16 +371,33 @@ POLC_STAGE = Stage(
     conditions=("elevation_deg",),
     description="Pseudo-open-loop matrix H = I − P R D_DM.",
 )
+DEGRADED_RECONSTRUCTOR_STAGE = Stage(
+    "degraded_reconstructor",
+    "reconstructor",
+    _degraded_reconstructor,
+    reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
+    inputs=("layer_interaction", "modal_bases"),
+    conditions=("elevation_deg", "lgs_validity"),
+    variants=_lgs_patterns,
+    description="MMSE reconstructors with one or two LGS missing.",
+    estimate=_est_r,
+)
 DEGRADED_STAGE = Stage(
     "degraded_command_matrix",
     "command_matrix",
     _degraded,
-    reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
-    inputs=("interaction", "modal_bases", "projection", "virtual_to_physical"),
+    reads=("wfs",),
+    inputs=(
+        "degraded_reconstructor",
+        "layer_interaction",
+        "interaction",
+        "projection",
+        "virtual_to_physical",
+    ),
     conditions=("elevation_deg", "lgs_validity"),
     variants=_lgs_patterns,
-    description="Command matrices with one or two LGS missing.",
-    estimate=_est_r,
+    description="Command matrices (and POLC H) with one or two LGS missing.",
+    estimate=_est_mc,
 )
 STAGES = (
     TTF_STAGE,
@@ -355,5 +405,6 @@ STAGES = (
     PROJECTION_STAGE,
     COMMAND_STAGE,
     POLC_STAGE,
+    DEGRADED_RECONSTRUCTOR_STAGE,
     DEGRADED_STAGE,
 )

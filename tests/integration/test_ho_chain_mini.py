@@ -55,7 +55,7 @@ def _lgs_slopes(cfg, phase):
 
 def test_ttf_filter_annihilates_tip_tilt_focus_and_is_idempotent(mini_cfg, built):
     _, _, prod = built
-    f = ttf_from_product(mini_cfg, prod["interaction"])
+    f = ttf_from_product(mini_cfg, prod["layer_interaction"])
     for name, phase in _ttf_phases().items():
         s = _lgs_slopes(mini_cfg, phase)
         assert np.linalg.norm(f.apply(s)) < 1e-10 * np.linalg.norm(s), name
@@ -70,8 +70,8 @@ def test_reconstructor_equals_the_wiener_form(mini_cfg, built):
     _, _, prod = built
     lgs = [w.name for w in mini_cfg.wfs if w.kind == "lgs"]
     layers = [f"L{i}" for i in range(len(mini_cfg.reconstruction))]
-    d = ttf_from_product(mini_cfg, prod["interaction"]).apply(
-        stacked(prod["interaction"], "layer", lgs, layers)
+    d = ttf_from_product(mini_cfg, prod["layer_interaction"]).apply(
+        stacked(prod["layer_interaction"], "layer", lgs, layers)
     )
     cphi = np.diag(prod["reconstructor"].datasets["prior_variance"].data)
     cn = noise_covariance(mini_cfg, "lgs", 30.0).to_sparse().toarray()
@@ -85,7 +85,7 @@ def test_command_matrix_is_the_product_of_its_factors_and_blind_to_ttf(mini_cfg,
     mc = prod["command_matrix"].datasets["Mc"].data
     p = prod["projection"].datasets["P"].data
     r = prod["reconstructor"].datasets["R"].data
-    f = ttf_from_product(mini_cfg, prod["interaction"])
+    f = ttf_from_product(mini_cfg, prod["layer_interaction"])
     s = np.random.default_rng(0).standard_normal(mc.shape[1])
     np.testing.assert_allclose(mc @ s, p @ (r @ f.apply(s)), rtol=1e-10, atol=1e-14)
     for name, phase in _ttf_phases().items():
@@ -108,7 +108,8 @@ def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, buil
     store, _, prod = built
     n = 6
     full_cond = prod["reconstructor"].metadata["condition_estimate"]
-    sizes = [prod["interaction"].metadata["wfs"][f"LGSWFS{k}"]["n_slopes"] for k in range(1, 7)]
+    wfs = prod["layer_interaction"].metadata["wfs"]
+    sizes = [wfs[f"LGSWFS{k}"]["n_slopes"] for k in range(1, 7)]
     edges = np.cumsum([0, *sizes])
     count = 0
     for k in (1, 2):

@@ -5,7 +5,8 @@ actuator pitch (0.4 m on mini) while the products assume it is not.
 2. ``misreg estimate --from-runner``: the runner measures the probe-mode interaction
    matrices by push-pull on its independent model (noise on), SPRINT estimates the shift;
 3. ``build`` applies the estimate (0.5 pitch > the 0.1-pitch threshold) and regenerates
-   the geometry-dependent products; ``validate`` passes.
+   the products that depend on the DM placement (the reconstructors stay cached);
+   ``validate`` passes.
 """
 
 from __future__ import annotations
@@ -53,9 +54,13 @@ def test_gate_fails_then_estimate_and_rebuild_make_it_pass(shifted_config, tmp_p
     assert m4["shift_x_m"] == pytest.approx(SHIFT_M, abs=0.02 * 0.8)  # 2 % of a pitch
     assert abs(m4["shift_y_m"]) < 0.02 * 0.8
 
+    counts = {t: len(Store(store).entries(t)) for t in ("interaction", "reconstructor")}
     r = run("build", *cfg)
     assert r.returncode == 0, r.stderr + r.stdout
     assert "M4" in r.stdout and "applied" in r.stdout
+    # only what depends on the DM placement is rebuilt: a new D_DM, the same reconstructors
+    assert len(Store(store).entries("interaction")) == counts["interaction"] + 1
+    assert len(Store(store).entries("reconstructor")) == counts["reconstructor"]
 
     after = tmp_path / "after.json"
     r = run("validate", *cfg, "--report", str(after))

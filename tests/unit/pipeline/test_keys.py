@@ -24,7 +24,8 @@ def test_star_maps_over_list_elements(mini_cfg):
         config_slice(mini_cfg, ["dms.*.nope"])
 
 
-def test_a_dm_placement_change_rebuilds_the_geometry_not_the_bases(mini_cfg):
+def test_a_dm_placement_change_rebuilds_the_dm_geometry_and_keeps_the_rest(mini_cfg):
+    """Only D_DM, Π, Mc, H (and the degraded Mc, H) depend on where the DMs really are."""
     dms = list(mini_cfg.dms)
     dms[0] = dms[0].model_copy(update={"misregistration": DMMisregistration(shift_x_m=0.4)})
     moved = mini_cfg.model_copy(update={"dms": tuple(dms)})
@@ -36,5 +37,8 @@ def test_a_dm_placement_change_rebuilds_the_geometry_not_the_bases(mini_cfg):
         for c in (mini_cfg, moved)
     ]
     same = {n for n in keys[0] if keys[0][n] == keys[1][n]}
-    assert {"modal_bases", "projection", "temporal_filters"} <= same
+    kept = {"modal_bases", "projection", "temporal_filters", "layer_interaction", "ttf_filter"}
+    kept |= {"reconstructor", "degraded_reconstructor", "lo_reconstructor", "multirate_lut"}
+    assert same == kept | {"ref_reconstructor"}
     assert {"interaction", "virtual_to_physical", "command_matrix", "polc"}.isdisjoint(same)
+    assert "degraded_command_matrix" not in same
