@@ -229,3 +229,36 @@ def test_fan_out_writes_one_product_per_variant(mini_cfg, tmp_path):
     reader = Stage("reader", "test_lgs", _pupil, reads=("name",), inputs=("fan",))
     with pytest.raises(ValueError, match="fan-out"):
         plan(mini_cfg, StageGraph([fan, reader]), store)
+
+
+def test_fan_out_feeds_a_fan_out_over_the_same_variants(mini_cfg, tmp_path):
+    def patterns(cfg):
+        return [{"validity": [a, b]} for a in (True, False) for b in (True, False) if a or b]
+
+    def first(ctx):
+        v = np.asarray(ctx.conditions["validity"], dtype=float)
+        return StageResult({"v": Dataset(v, "1", ("sensor",))})
+
+    def second(ctx):  # must see the producer's product of its own variant
+        v = ctx.input_array("first", "v")
+        assert v.tolist() == [float(x) for x in ctx.conditions["validity"]]
+        return StageResult({"w": Dataset(2 * v, "1", ("sensor",))})
+
+    kw = dict(reads=("ngs",), conditions=("validity",), variants=patterns)
+    a = Stage("first", "test_pupil", first, **kw)
+    b = Stage("second", "test_lgs", second, inputs=("first",), **kw)
+    store = Store(tmp_path)
+    items = plan(mini_cfg, StageGraph([a, b]), store)
+    by_variant = {
+        (it.stage.name, str(it.conditions["validity"])): it for it in items
+    }  # fmt: skip
+    for (name, v), it in by_variant.items():
+        if name == "second":
+            assert it.input_keys["first"] == by_variant[("first", v)].key
+    run_plan(mini_cfg, items, store, make_executor(serial=True))
+    e = store.lookup("test_lgs", {"validity": [True, False]})
+    assert store.read(e.key).datasets["w"].data.tolist() == [2.0, 0.0]
+    other = Stage("other", "test_lgs", second, inputs=("first",), reads=("ngs",),
+                  conditions=("validity",), variants=lambda cfg: patterns(cfg)[:1])  # fmt: skip
+    with pytest.raises(ValueError, match="fan-out"):
+        plan(mini_cfg, StageGraph([a, other]), store)
