@@ -45,9 +45,13 @@ and Ref loops closed from the products: every mutation still fails, the correct 
 still pass; tests/integration/test_gate_mutations.py). The closed-loop figures
 alone do *not* separate products of the wrong elevation node (30° products used at 60°:
 residual ratio +5.5 – 10.4 % on the same seed, inside the seed spread) nor a true
-half-pitch (0.4 m) M4 shift (+0 – 18 %); the per-DM interaction check does (see
-:class:`GateThresholds`: 0.091 / 0.161 on DM2 / DM1 for the wrong node, 0.77 on M4 for the
-stale mis-registration, against ≤ 0.034 for correct products).
+half-pitch (0.4 m) M4 shift (+0 – 18 %, runner tip-tilt loop); the per-DM interaction
+check does (see :class:`GateThresholds`: 0.091 / 0.161 on DM2 / DM1 for the wrong node,
+0.77 on M4 for the stale mis-registration, against ≤ 0.034 for correct products). With the
+LO and Ref loops of the products closed, the half-pitch M4 shift also fails the
+closed-loop checks (``make run``'s settings, seed 0: residual ratio 5.6, command growth
+8.1, dm_interaction_M4 0.79); after ``misreg estimate --from-runner`` and a rebuild: 0.50,
+0.96 and 0.035, a pass.
 """
 
 from __future__ import annotations
