@@ -471,6 +471,8 @@ def run_loop(
     lo_loop: bool = True,
     truth_loop: bool = True,
     lgs_slope_bias: np.ndarray | None = None,
+    probe=None,
+    on_measurement=None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -488,6 +490,11 @@ def run_loop(
     ``truth_loop`` runs the Ref loop when ``products.truth`` is set; ``lgs_slope_bias``
     (rad, one value per LGS slope, config order) is added to every LGS frame of a
     non-inhibited WFS. A ``frozen`` run may exceed the screens' duration.
+
+    ``probe(k)`` (actuator strokes [m], all DMs) is added to the DM commands during frame
+    ``k`` without the controllers knowing (a calibration signal injected at the DMs, e.g.
+    SPRINT's sinusoidal probes); ``on_measurement(k, s)`` receives each frame's LGS slopes
+    (rad, config order) — the telemetry of such a run.
     """
     cfg = pm.cfg
     if steps < 8:
@@ -580,12 +587,15 @@ def run_loop(
     for k in range(steps):
         t = 0.0 if frozen else k * dt
         opd = opd_frozen if frozen else pm.layer_opd(t)
-        geo = pm.geometric_slopes(t, applied, opd)
+        on_dm = applied if probe is None else applied + probe(k)
+        geo = pm.geometric_slopes(t, on_dm, opd)
         s = pm.read(geo, wfs_names=lgs)
         if bias is not None:
             live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in lgs_rows],
                              [size for _, size in lgs_rows])  # fmt: skip
             s = s + np.where(live, bias, 0.0)
+        if on_measurement is not None:
+            on_measurement(k, s)
         if all(pm.wfs_by_name(n).inhibited for n in lgs):
             m = ho.hold()  # no LGS measurement this frame: the HO command is held
             e = np.zeros(n_modes)
@@ -623,7 +633,7 @@ def run_loop(
             diverged = True
             break
         if k >= settle_frames and (k - settle_frames) % science_every == 0:
-            res = pm.science(t, applied, opd)
+            res = pm.science(t, on_dm, opd)
             acc += res.wfe_m**2
             v_tt = tt_removed_var(res)
             acc_tt += v_tt
