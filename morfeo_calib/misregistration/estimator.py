@@ -24,7 +24,11 @@ Procedure (:func:`estimate_pair`):
    every gain must be positive, else :class:`BadMeasurement` (pure noise, the wrong DM or
    WFS, a sign error) — never an estimate;
 3. chord (fixed-sensitivity Gauss-Newton) iterations ``Δp = Σ⁺ vec(m/g(p) − d(p))``, the
-   model and the gains re-evaluated at every estimate, ``Σ`` kept;
+   model and the gains re-evaluated at every estimate, ``Σ`` kept; a step that would
+   displace the DM by more than :data:`MAX_STEP_PITCH` is shortened to about that (a
+   trust region: far from the working point the linear step is a direction, not a
+   distance — a 1.16-pitch truth whose first full step overshoots to 1.55 pitch is
+   walked to in 8 iterations; practical capture range ~1.25 pitch on mini's M4);
 4. re-centring: ``Σ`` is recomputed at the current estimate (at most
    ``settings.max_recentrings`` times) when the estimate lies more than
    ``settings.recentre_beyond_pitch`` from the working point
@@ -67,6 +71,8 @@ from morfeo_calib.optics.misregistration import Misregistration
 
 #: Relative growth of the fit residual between two iterations that counts as divergence.
 DIVERGENCE_GROWTH = 0.2
+#: Largest DM displacement [pitch] of one iteration's step (trust region, step 3).
+MAX_STEP_PITCH = 0.5
 
 
 def optical_gains(measured: np.ndarray, model: np.ndarray) -> np.ndarray:
@@ -159,6 +165,11 @@ def estimate_pair(
         new_p = p + step
         new = with_vector(mis, names, new_p)
         step_pitch = frame.displacement_pitch(new, mis)
+        if step_pitch > MAX_STEP_PITCH:  # trust region: a far step is only a direction
+            step = step * (MAX_STEP_PITCH / step_pitch)
+            new_p = p + step
+            new = with_vector(mis, names, new_p)
+            step_pitch = frame.displacement_pitch(new, mis)
         total_pitch = frame.displacement_pitch(new, p0)
         entry = {
             "parameters": dict(zip(names, map(float, new_p), strict=True)),

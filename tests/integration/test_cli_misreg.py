@@ -17,7 +17,7 @@ from morfeo_calib.config.models import DMMisregistration
 from morfeo_calib.misregistration.measured_io import write_measured, write_measured_fits
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.products.store import Store
-from tests.conftest import MINI
+from tests.conftest import MINI, mutated_yaml
 from tests.integration.test_cli_config import run
 
 PITCH = 0.8  # M4 pitch = mini subaperture [m]
@@ -108,7 +108,14 @@ def test_estimate_outside_the_capture_range_is_invalid(tmp_path):
     path = tmp_path / "far.h5"
     write_measured(path, far)
     store = tmp_path / "store"
-    r = _estimate(path, store)
+    config = tmp_path / "capture.yaml"  # this site accepts at most 1 pitch from the model
+    config.write_text(
+        mutated_yaml(MINI, lambda d: d.update(misregistration={"capture_range_pitch": 1.0}))
+    )
+    r = run(
+        "misreg", "estimate", "--config", str(config), "--store", str(store),
+        "--measured", str(path),
+    )  # fmt: skip
     assert r.returncode == 1, r.stdout + r.stderr
     assert "capture range" in r.stderr
     p = _only_estimate(store)  # kept for the record, marked invalid

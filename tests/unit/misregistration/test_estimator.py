@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from morfeo_calib.interaction.blocks import interaction_block, wfs_geometry
-from morfeo_calib.misregistration.estimator import estimate_pair
+from morfeo_calib.misregistration.estimator import MAX_STEP_PITCH, estimate_pair
 from morfeo_calib.misregistration.measurement import BadMeasurement, MeasuredInteraction
 from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
 from morfeo_calib.modes.planes import modal_basis, plane_models
@@ -142,24 +142,41 @@ def test_step_outside_the_capture_range_is_invalid(mini_cfg, setup, good):
     assert "capture range" in est.reason
 
 
-def test_combined_displacement_beyond_capture_is_invalid(mini_cfg, setup):
-    """0.8 subaperture diagonal shift, −3°, −5 %: 1.55 pitch of M4 > 1.5 (capture range)."""
+def test_a_far_first_step_is_limited_to_the_trust_radius(mini_cfg, setup):
+    """0.8 subaperture diagonal shift, −3°, −5 % (1.16 pitch of M4): the first full step
+    overshoots to 1.55 pitch; limited to 0.5 pitch per step the iterations walk to the
+    truth (8 iterations, one re-centring)."""
     s = 0.8 * 0.8 / math.sqrt(2)
     true = Misregistration(
         shift_x_m=-s, shift_y_m=s, rotation_rad=math.radians(-3), magnification=-0.05
     )
     est = estimate_pair(mini_cfg, _measure(mini_cfg, setup, true), basis=setup[1])
+    assert est.valid and est.converged and est.iterations <= 10 and est.recentrings <= 1
+    assert max(h["step_pitch"] for h in est.history) <= 1.01 * MAX_STEP_PITCH  # ~linear
+    err = est.values - np.array([-s, s, math.radians(-3), -0.05])
+    assert np.all(np.abs(err[:2]) < 0.01 * 0.8) and abs(math.degrees(err[2])) < 0.01
+    assert abs(err[3]) < 5e-4
+
+
+def test_truth_beyond_the_capture_range_is_invalid(mini_cfg, setup):
+    """1.0-pitch shift with a 0.8-pitch capture range: the walk leaves the range."""
+    meas = _measure(mini_cfg, setup, Misregistration(shift_x_m=0.8))
+    settings = _settings(mini_cfg, capture_range_pitch=0.8)
+    est = estimate_pair(mini_cfg, meas, basis=setup[1], settings=settings)
     assert not est.valid and "capture range" in est.reason
 
 
-def test_divergence_is_invalid(mini_cfg, setup):
-    """High-order probes (modes 55…71), a 0.5-pitch shift and no re-centring: the chord
-    iterations with the zero-point sensitivity move away; the residual grows."""
+def test_divergence_is_invalid(mini_cfg, setup, monkeypatch):
+    """High-order probes (modes 55…71), a 0.5-pitch shift, no re-centring and no trust
+    region: the chord iterations with the zero-point sensitivity move away; the residual
+    grows. (With the trust region the same case converges.)"""
+    import morfeo_calib.misregistration.estimator as est_mod
+
     true = Misregistration(shift_x_m=0.4, shift_y_m=0.08)
     meas = _measure(mini_cfg, setup, true, modes=range(55, 72))
-    est = estimate_pair(
-        mini_cfg, meas, basis=setup[1], settings=_settings(mini_cfg, max_recentrings=0)
-    )
+    settings = _settings(mini_cfg, max_recentrings=0)
+    monkeypatch.setattr(est_mod, "MAX_STEP_PITCH", math.inf)
+    est = estimate_pair(mini_cfg, meas, basis=setup[1], settings=settings)
     assert not est.valid and "divergence" in est.reason
     assert est.history[-1]["residual"] > est.history[-2]["residual"]
 
