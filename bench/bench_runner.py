@@ -178,22 +178,13 @@ def main() -> dict:
     from morfeo_calib.pipeline.executors import make_executor
     from morfeo_calib.pipeline.registry import default_graph
     from morfeo_calib.products.store import Store
-    from morfeo_calib.runner.loop import load_products, run_loop
+    from morfeo_calib.runner.loop import GATE_STAGES, load_products, run_loop
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
     cfg = load_config(CONFIG)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(tmp)
-        targets = [  # what the gate runs: HO chain, LO (multirate LUT) and Ref loops
-            "command_matrix",
-            "polc",
-            "modal_bases",
-            "temporal_filters",
-            "lo_reconstructor",
-            "ref_reconstructor",
-            "multirate_lut",
-        ]
-        items = plan(cfg, default_graph(), store, targets, elevation_nodes(cfg))
+        items = plan(cfg, default_graph(), store, GATE_STAGES, elevation_nodes(cfg))
         run_plan(cfg, items, store, make_executor(workers=cfg.compute.n_workers))
         products = load_products(cfg, store, 90.0 - cfg.atmosphere.zenith_angle_deg)
     t0 = time.perf_counter()

@@ -132,6 +132,33 @@ def check_probe_frequencies(
     return f
 
 
+def choose_probe_frequencies(
+    n_probes: int,
+    n_frames: int,
+    frame_rate_hz: float,
+    low_hz: float,
+    high_hz: float,
+    step_hz: float = 1.3,
+) -> np.ndarray:
+    """``n_probes`` frequencies [Hz] in ``[low_hz, high_hz)`` that
+    :func:`check_probe_frequencies` accepts for this record: a greedy scan by ``step_hz``
+    keeping each frequency clear of the others and of their harmonics. Raises
+    :class:`BadMeasurement` when the band cannot hold them."""
+    out: list[float] = []
+    for f in np.arange(low_hz, high_hz, step_hz):
+        try:
+            check_probe_frequencies(n_frames, frame_rate_hz, np.array([*out, f]))
+        except BadMeasurement:
+            continue
+        out.append(float(f))
+        if len(out) == n_probes:
+            return np.array(out)
+    raise BadMeasurement(
+        f"only {len(out)} of {n_probes} probe frequencies fit in [{low_hz:g}, {high_hz:g}) Hz "
+        f"for {n_frames} frames at {frame_rate_hz:g} Hz: use a longer record or a wider band"
+    )
+
+
 def _min_spacing(f: np.ndarray, nyq: float) -> float:
     gaps = [float(f.min()), float(nyq - f.max())]
     for j, fj in enumerate(f):

@@ -188,6 +188,19 @@ class LoopProducts:
         return sla.block_diag(*self.m2c.values())
 
 
+#: The stages whose products the gate's nominal loop runs: the HO chain, the LO loop
+#: (with its multirate look-up tables) and the Ref loop (their inputs come with them).
+GATE_STAGES = (
+    "command_matrix",
+    "polc",
+    "modal_bases",
+    "temporal_filters",
+    "lo_reconstructor",
+    "ref_reconstructor",
+    "multirate_lut",
+)
+
+
 def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg``.
 
@@ -199,17 +212,7 @@ def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     from morfeo_calib.pipeline.build import plan
     from morfeo_calib.pipeline.registry import default_graph
 
-    targets = [
-        "command_matrix",
-        "polc",
-        "degraded_command_matrix",
-        "temporal_filters",
-        "lo_reconstructor",
-        "ref_reconstructor",
-        "multirate_lut",
-        "projection",
-        "virtual_to_physical",
-    ]
+    targets = [*GATE_STAGES, "degraded_command_matrix", "projection", "virtual_to_physical"]
     items = plan(cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg}])
     return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
 

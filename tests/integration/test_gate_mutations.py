@@ -19,6 +19,7 @@ from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import validate
+from morfeo_calib.runner.loop import GATE_STAGES
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
 ELEV = 60.0
@@ -27,18 +28,8 @@ ELEV = 60.0
 @pytest.fixture(scope="module")
 def built(mini_cfg, tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("gate_store"))
-    # everything the gate runs: the HO chain, and the LO (multirate LUT) and Ref loops'
-    # products, so that the mutations are judged with every loop of the runner closed
-    targets = [
-        "command_matrix",
-        "polc",
-        "modal_bases",
-        "temporal_filters",
-        "lo_reconstructor",
-        "ref_reconstructor",
-        "multirate_lut",
-    ]
-    items = plan(mini_cfg, default_graph(), store, targets, elevation_nodes(mini_cfg))
+    # everything the gate runs, so that the mutations are judged with every loop closed
+    items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
     run_plan(mini_cfg, items, store, make_executor(workers=2))
     return store
 

@@ -23,8 +23,8 @@ import math
 import numpy as np
 
 from morfeo_calib.misregistration.apply import effective_config
-from morfeo_calib.misregistration.demodulation import check_probe_frequencies, demodulate
-from morfeo_calib.misregistration.measurement import BadMeasurement, MeasuredInteraction
+from morfeo_calib.misregistration.demodulation import choose_probe_frequencies, demodulate
+from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
 from morfeo_calib.misregistration.product import estimate_all, to_product
 from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
@@ -38,19 +38,6 @@ from morfeo_calib.runner.propagation import Misregistration
 RATE_HZ, N_FRAMES, ZENITH = 500.0, 2000, 30.0
 SUBAP = 0.8  # m, = M4 pitch on mini
 TRUE = Misregistration(shift_x_m=0.3 * SUBAP, rotation_rad=math.radians(0.5))
-
-
-def _frequencies(n: int) -> np.ndarray:
-    out: list[float] = []
-    for f in np.arange(170.0, 245.0, 1.3):
-        try:
-            check_probe_frequencies(N_FRAMES, RATE_HZ, np.array([*out, f]))
-        except BadMeasurement:
-            continue
-        out.append(float(f))
-        if len(out) == n:
-            return np.array(out)
-    raise AssertionError("not enough probe frequencies")
 
 
 def _closed_loop_estimate(cfg, store, seed, modes, shapes, freqs):
@@ -90,7 +77,7 @@ def test_sprint_on_closed_loop_telemetry_converges_in_two_passes(mini_cfg, tmp_p
     store = Store(tmp_path / "store")
     modes = probe_modes(mini_cfg, "M4")
     shapes = probe_m2c(mini_cfg, "M4", None, modes)
-    freqs = _frequencies(len(modes))
+    freqs = choose_probe_frequencies(len(modes), N_FRAMES, RATE_HZ, 170.0, 245.0, 1.3)
 
     first = _closed_loop_estimate(mini_cfg, store, 1, modes, shapes, freqs)
     assert abs(first.shift_x_m - TRUE.shift_x_m) < 0.03 * SUBAP

@@ -24,9 +24,8 @@ import numpy as np
 import pytest
 
 from morfeo_calib.config import load_config
-from morfeo_calib.misregistration.demodulation import check_probe_frequencies
+from morfeo_calib.misregistration.demodulation import choose_probe_frequencies
 from morfeo_calib.misregistration.measured_io import FORMAT
-from morfeo_calib.misregistration.measurement import BadMeasurement
 from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
@@ -38,19 +37,6 @@ RATE_HZ, N_FRAMES = 500.0, 4000
 SHIFT_M, ROT_DEG = 0.24, 0.5
 
 
-def _frequencies(n_probes: int) -> np.ndarray:
-    out: list[float] = []
-    for f in np.arange(31.0, 240.0, 1.9):
-        try:
-            check_probe_frequencies(N_FRAMES, RATE_HZ, np.array([*out, f]))
-        except BadMeasurement:
-            continue
-        out.append(float(f))
-        if len(out) == n_probes:
-            return np.array(out)
-    raise AssertionError("not enough probe frequencies")
-
-
 def test_estimate_from_probe_telemetry_under_turbulence(tmp_path):
     cfg = load_config(MINI)
     true = Misregistration(shift_x_m=SHIFT_M, rotation_rad=math.radians(ROT_DEG))
@@ -58,7 +44,7 @@ def test_estimate_from_probe_telemetry_under_turbulence(tmp_path):
     pm = PhysicalModel(cfg, zenith_angle_deg=30.0, seed=1, options=opt)
     modes = probe_modes(cfg, "M4")
     shapes = probe_m2c(cfg, "M4", None, modes)
-    freqs = _frequencies(len(modes))
+    freqs = choose_probe_frequencies(len(modes), N_FRAMES, RATE_HZ, 31.0, 240.0, 1.9)
     t = np.arange(N_FRAMES) / RATE_HZ
     amp = 300e-9  # m RMS of mode
     commands = amp * np.sin(2 * np.pi * np.outer(t, freqs))

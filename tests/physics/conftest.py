@@ -4,18 +4,6 @@ from __future__ import annotations
 
 import pytest
 
-NGS_LOOP_TARGETS = [
-    "command_matrix",
-    "polc",
-    "modal_bases",
-    "temporal_filters",
-    "projection",
-    "virtual_to_physical",
-    "lo_reconstructor",
-    "ref_reconstructor",
-    "multirate_lut",
-]
-
 
 @pytest.fixture(scope="session")
 def ngs_loop_store(mini_cfg, tmp_path_factory):
@@ -24,9 +12,10 @@ def ngs_loop_store(mini_cfg, tmp_path_factory):
     from morfeo_calib.pipeline.executors import make_executor
     from morfeo_calib.pipeline.registry import default_graph
     from morfeo_calib.products.store import Store
+    from morfeo_calib.runner.loop import GATE_STAGES
 
     store = Store(tmp_path_factory.mktemp("ngs_loop_store"))
-    items = plan(mini_cfg, default_graph(), store, NGS_LOOP_TARGETS, elevation_nodes(mini_cfg))
+    items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
     run_plan(mini_cfg, items, store, make_executor(workers=2))
     return store
 

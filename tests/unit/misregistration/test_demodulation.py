@@ -118,3 +118,16 @@ def test_refuses_bad_data():
         demodulate(slopes, cmd, FS, FREQS, reference=np.zeros((3, 3)))
     with pytest.raises(BadMeasurement, match="real numbers"):
         demodulate(slopes.astype(complex), cmd, FS, FREQS)
+
+
+def test_chosen_probe_frequencies_pass_the_check_or_say_why():
+    from morfeo_calib.misregistration.demodulation import (
+        check_probe_frequencies,
+        choose_probe_frequencies,
+    )
+
+    f = choose_probe_frequencies(20, 2000, 500.0, 170.0, 245.0)
+    assert f.size == 20 and np.all((f >= 170.0) & (f < 245.0))
+    check_probe_frequencies(2000, 500.0, f)  # does not raise
+    with pytest.raises(BadMeasurement, match="only .* of 20 probe frequencies"):
+        choose_probe_frequencies(20, 500, 500.0, 170.0, 200.0)
