@@ -85,7 +85,7 @@ def print_outcome(cfg, outcome) -> None:
 
     pitch = {d.name: d.pitch_m for d in cfg.dms}
     t = Table(title="SPRINT pair estimates")
-    for col in ("WFS", "DM", "estimate ± 1σ", "iter", "valid"):
+    for col in ("WFS", "DM", "estimate ± 1σ", "iter", "χ²/dof", "valid"):
         t.add_column(col)
     for p in outcome.pairs:
         vals = ", ".join(
@@ -97,6 +97,7 @@ def print_outcome(cfg, outcome) -> None:
             p.dm,
             vals,
             str(p.iterations),
+            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g}",
             "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
         )
     console.print(t)

@@ -236,7 +236,17 @@ def estimate_pair(
         history=tuple(history),
         signal_correlation=signal,
         residual_rms=float(np.sqrt(np.mean(r**2))) if np.all(np.isfinite(r)) else math.nan,
+        chi2_per_dof=_chi2_per_dof(r, g, measured.noise_rms, n_el, n_probes, n_par),
     )
+
+
+def _chi2_per_dof(r, g, noise_rms, n_el: int, n_probes: int, n_par: int) -> float | None:
+    """Σ ((m − g d) / σ)² / dof over the final fit (``None`` without a stated noise)."""
+    dof = n_el - n_par - n_probes
+    if noise_rms is None or not noise_rms > 0 or dof <= 0 or not np.all(np.isfinite(r)):
+        return None
+    resid = r * np.repeat(g, n_el // n_probes)  # back to measurement units, probe by probe
+    return float(resid @ resid) / (noise_rms**2 * dof)
 
 
 def _covariance(

@@ -82,7 +82,10 @@ class PairEstimate:
     ``reason`` — for a divergence, a step outside the capture range, or no convergence
     within the iteration budget. ``history`` holds one record per iteration:
     ``{"parameters": {name: SI value}, "step": {name: SI value}, "residual": relative fit
-    residual, "recentred": bool}``.
+    residual, "recentred": bool}``. ``chi2_per_dof``: the final fit residual over the
+    measurement's stated noise (``noise_rms``), per degree of freedom — ≈ 1 when the model
+    explains the measurement, ≫ 1 for a parameter left out or a model error above the
+    noise; ``None`` without ``noise_rms``. A diagnostic: no verdict is drawn from it.
     """
 
     wfs: str
@@ -99,6 +102,7 @@ class PairEstimate:
     history: tuple[dict, ...]
     signal_correlation: float
     residual_rms: float
+    chi2_per_dof: float | None = None
 
     @property
     def values(self) -> np.ndarray:

@@ -170,6 +170,7 @@ def to_product(
             "recentrings": p.recentrings,
             "signal_correlation": p.signal_correlation,
             "residual_rms": p.residual_rms,
+            "chi2_per_dof": _finite_or_none(p.chi2_per_dof),
             "parameters": list(p.parameters),
         }
     comb = outcome.combined

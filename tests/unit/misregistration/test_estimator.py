@@ -187,3 +187,18 @@ def test_no_convergence_within_the_budget_is_invalid(mini_cfg, setup, good):
     )
     assert not est.valid and not est.converged and est.iterations == 1
     assert "no convergence within 1 iterations" in est.reason
+
+
+def test_chi2_says_whether_the_model_explains_the_measurement(mini_cfg, setup, good):
+    """Noise of the stated RMS: χ²/dof ≈ 1. An 8 % anamorphosis the estimate leaves out:
+    the fit converges, biased, and χ²/dof shows it (a diagnostic, not a verdict)."""
+    rng = np.random.default_rng(4)
+    sigma = 0.05 * float(np.sqrt(np.mean(good.matrix**2)))
+    noisy = _with(good, good.matrix + rng.normal(0.0, sigma, good.matrix.shape), noise_rms=sigma)
+    est = estimate_pair(mini_cfg, noisy, basis=setup[1])
+    assert est.valid and 0.85 < est.chi2_per_dof < 1.15
+    bent = _measure(mini_cfg, setup, TRUE.with_(anamorphosis_0=0.08))
+    bent = _with(bent, bent.matrix + rng.normal(0.0, sigma, bent.matrix.shape), noise_rms=sigma)
+    est = estimate_pair(mini_cfg, bent, basis=setup[1])
+    assert est.chi2_per_dof > 10
+    assert estimate_pair(mini_cfg, good, basis=setup[1]).chi2_per_dof is None  # no noise given
