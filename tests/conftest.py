@@ -42,3 +42,20 @@ def mutated_yaml(path: Path, mutate) -> str:
     data = yaml.safe_load(path.read_text())
     mutate(data)
     return yaml.safe_dump(data, sort_keys=False)
+
+
+@pytest.fixture(scope="session")
+def gate_store(mini_cfg, tmp_path_factory):
+    """The mini products the validation gate runs (``GATE_STAGES``: HO chain, LO loop with
+    its multirate tables, Ref loop), built once per session by the pipeline (~20 s).
+    Tests that alter products work on a copy."""
+    from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.runner.loop import GATE_STAGES
+
+    store = Store(tmp_path_factory.mktemp("gate_store"))
+    items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
+    run_plan(mini_cfg, items, store, make_executor(workers=2))
+    return store

@@ -13,25 +13,22 @@ import pytest
 from typer.testing import CliRunner
 
 from morfeo_calib.cli.app import app
-from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
+from morfeo_calib.pipeline.build import plan, run_plan
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import validate
-from morfeo_calib.runner.loop import GATE_STAGES
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
 ELEV = 60.0
 
 
 @pytest.fixture(scope="module")
-def built(mini_cfg, tmp_path_factory):
-    store = Store(tmp_path_factory.mktemp("gate_store"))
-    # everything the gate runs, so that the mutations are judged with every loop closed
-    items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
-    run_plan(mini_cfg, items, store, make_executor(workers=2))
-    return store
+def built(gate_store):
+    """Everything the gate runs, so that the mutations are judged with every loop closed
+    (the session's store; mutations work on copies)."""
+    return gate_store
 
 
 @pytest.fixture(scope="module")

@@ -6,18 +6,9 @@ import pytest
 
 
 @pytest.fixture(scope="session")
-def ngs_loop_store(mini_cfg, tmp_path_factory):
-    """The mini products of the HO, LO and Ref loops, built by the pipeline (~20 s)."""
-    from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
-    from morfeo_calib.pipeline.executors import make_executor
-    from morfeo_calib.pipeline.registry import default_graph
-    from morfeo_calib.products.store import Store
-    from morfeo_calib.runner.loop import GATE_STAGES
-
-    store = Store(tmp_path_factory.mktemp("ngs_loop_store"))
-    items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
-    run_plan(mini_cfg, items, store, make_executor(workers=2))
-    return store
+def ngs_loop_store(gate_store):
+    """The mini products of the HO, LO and Ref loops (the session's ``gate_store``)."""
+    return gate_store
 
 
 @pytest.fixture(scope="session")
