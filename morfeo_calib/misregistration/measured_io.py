@@ -21,6 +21,7 @@ HDU and/or image extensions; an empty primary is skipped) with header keywords `
 shape ``(n_probes, n_slopes)`` as astropy reads it: the **transpose** of
 ``MeasuredInteraction.matrix`` (the writer transposes, the reader transposes back).
 
+:func:`write_telemetry` writes one pair's record in that layout.
 :func:`read_measured` recognises the format by its magic bytes (the HDF5 signature
 ``\\x89HDF\\r\\n\\x1a\\n`` or FITS ``SIMPLE  =``). Every problem — unknown format, missing
 group, dataset or attribute, wrong dtype or shape — raises
@@ -221,6 +222,54 @@ def write_measured(path: str | Path, measurements: Sequence[MeasuredInteraction]
                     grp.attrs["noise_rms"] = float(m.noise_rms)
 
     return _atomic(p, write)
+
+
+def write_telemetry(
+    path: str | Path,
+    wfs: str,
+    dm: str,
+    *,
+    slopes: np.ndarray,
+    commands: np.ndarray,
+    frame_rate_hz: float,
+    frequencies_hz: Sequence[float],
+    probe_modes: Sequence[int],
+    zenith_angle_deg: float,
+) -> Path:
+    """Write one pair's probe telemetry (layout in the module docstring), atomically:
+    ``slopes`` (n_frames × n_slopes) [rad], ``commands`` (n_frames × n_probes) [m RMS of
+    mode], one probe frequency [Hz] and one mode index per command column. The record is
+    checked (:func:`~morfeo_calib.misregistration.demodulation.check_probe_frequencies`)
+    before anything is written."""
+    from morfeo_calib.misregistration.demodulation import check_probe_frequencies
+
+    s = np.asarray(slopes, dtype=float)
+    c = np.asarray(commands, dtype=float)
+    f = check_probe_frequencies(s.shape[0], float(frame_rate_hz), frequencies_hz)
+    modes = np.asarray(probe_modes, dtype=np.int64)
+    if s.ndim != 2 or c.ndim != 2 or s.shape[0] != c.shape[0]:
+        raise BadMeasurement(f"telemetry {wfs}/{dm}: slopes {s.shape} and commands {c.shape}")
+    if not c.shape[1] == f.size == modes.size:
+        raise BadMeasurement(
+            f"telemetry {wfs}/{dm}: {c.shape[1]} command columns, {f.size} frequencies, "
+            f"{modes.size} probe modes"
+        )
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["format"] = FORMAT
+            fh.attrs["version"] = VERSION
+            grp = fh.create_group(f"{wfs}/{dm}")
+            grp["slopes"] = s
+            grp["commands"] = c
+            grp.attrs.update(
+                frame_rate_hz=float(frame_rate_hz),
+                frequencies_hz=f,
+                probe_modes=modes,
+                zenith_angle_deg=float(zenith_angle_deg),
+            )
+
+    return _atomic(Path(path), write)
 
 
 def _atomic(p: Path, write) -> Path:

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import math
 
-import h5py
 import numpy as np
 import pytest
 
 from morfeo_calib.config import load_config
 from morfeo_calib.misregistration.demodulation import choose_probe_frequencies
-from morfeo_calib.misregistration.measured_io import FORMAT
+from morfeo_calib.misregistration.measured_io import write_telemetry
 from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
@@ -57,18 +56,10 @@ def test_estimate_from_probe_telemetry_under_turbulence(tmp_path):
         slopes[i] = pm.measure(t[i], full)[rows]
 
     path = tmp_path / "telemetry.h5"
-    with h5py.File(path, "w") as fh:
-        fh.attrs["format"] = FORMAT
-        fh.attrs["version"] = 1
-        g = fh.create_group("LGSWFS1/M4")
-        g["slopes"] = slopes
-        g["commands"] = commands
-        g.attrs.update(
-            frame_rate_hz=RATE_HZ,
-            frequencies_hz=freqs,
-            probe_modes=np.array(modes),
-            zenith_angle_deg=30.0,
-        )
+    write_telemetry(
+        path, "LGSWFS1", "M4", slopes=slopes, commands=commands, frame_rate_hz=RATE_HZ,
+        frequencies_hz=freqs, probe_modes=modes, zenith_angle_deg=30.0,
+    )  # fmt: skip
     store = tmp_path / "store"
     r = run(
         "misreg", "estimate", "--config", str(MINI), "--store", str(store),

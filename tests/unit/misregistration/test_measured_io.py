@@ -13,6 +13,7 @@ from morfeo_calib.misregistration.measured_io import (
     read_measured,
     write_measured,
     write_measured_fits,
+    write_telemetry,
 )
 from morfeo_calib.misregistration.measurement import BadMeasurement, MeasuredInteraction
 
@@ -104,15 +105,10 @@ def test_telemetry_is_demodulated(tmp_path):
     cmd = 2e-8 * np.sin(2 * np.pi * np.outer(t, freqs))
     slopes = cmd @ d.T + rng.normal(0, 1e-8, (n, 30))
     p = tmp_path / "t.h5"
-    with h5py.File(p, "w") as fh:
-        fh.attrs["format"] = FORMAT
-        fh.attrs["version"] = 1
-        g = fh.create_group("LGSWFS4/DM2")
-        g["slopes"] = slopes
-        g["commands"] = cmd
-        g.attrs.update(
-            frame_rate_hz=fs, frequencies_hz=freqs, probe_modes=[5, 6, 7], zenith_angle_deg=0.0
-        )
+    write_telemetry(
+        p, "LGSWFS4", "DM2", slopes=slopes, commands=cmd, frame_rate_hz=fs,
+        frequencies_hz=freqs, probe_modes=[5, 6, 7], zenith_angle_deg=0.0,
+    )  # fmt: skip
     (m,) = read_measured(p)
     assert m.pair == ("LGSWFS4", "DM2") and m.probe_modes == (5, 6, 7)
     assert m.noise_rms is not None and m.noise_rms > 0
@@ -308,3 +304,21 @@ def test_write_refuses_bad_input(tmp_path):
     with pytest.raises(BadMeasurement, match="without '/'"):
         write_measured(tmp_path / "m.h5", [bad])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_telemetry_writer_refuses_an_unusable_record(tmp_path):
+    t = np.arange(1000) / 500.0
+    cmd = np.sin(2 * np.pi * np.outer(t, [40.0, 41.0]))  # 1 Hz apart in 2 s: unresolved
+    with pytest.raises(BadMeasurement, match="too short"):
+        write_telemetry(
+            tmp_path / "x.h5", "LGSWFS1", "M4", slopes=np.zeros((1000, 8)), commands=cmd,
+            frame_rate_hz=500.0, frequencies_hz=[40.0, 41.0], probe_modes=[2, 3],
+            zenith_angle_deg=30.0,
+        )  # fmt: skip
+    with pytest.raises(BadMeasurement, match="probe modes"):
+        write_telemetry(
+            tmp_path / "x.h5", "LGSWFS1", "M4", slopes=np.zeros((1000, 8)), commands=cmd,
+            frame_rate_hz=500.0, frequencies_hz=[40.0, 61.0], probe_modes=[2],
+            zenith_angle_deg=30.0,
+        )  # fmt: skip
+    assert not (tmp_path / "x.h5").exists()
