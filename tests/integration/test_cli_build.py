@@ -75,7 +75,7 @@ def test_two_concurrent_builds_leave_a_consistent_catalog(tmp_path):
         for _ in range(2)
     ]
     for p in procs:
-        _, err = p.communicate(timeout=300)
+        _, err = p.communicate(timeout=1800)  # hang guard, not a threshold
         assert p.returncode == 0, err
     st = Store(store)
     assert st.verify() == []

@@ -15,8 +15,13 @@ from tests.conftest import MINI, MORFEO
 EXE = shutil.which("morfeo-calib") or str(Path(sys.executable).parent / "morfeo-calib")
 
 
+#: A guard against a hung command, not a performance threshold: far above what any CLI
+#: call here takes on a loaded 2-core machine (the full `run` takes ~2 min there).
+HANG_GUARD_S = 1800
+
+
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=HANG_GUARD_S)
 
 
 def test_validate_morfeo_ok():

@@ -73,7 +73,7 @@ def test_two_concurrent_writers_leave_a_consistent_catalog(tmp_path):
         p.stdin.write("go\n")
         p.stdin.flush()
     for p in procs:
-        out, err = p.communicate(timeout=120)
+        out, err = p.communicate(timeout=1800)  # hang guard, not a threshold
         assert p.returncode == 0 and out.strip() == "done", err
 
     store = Store(root)

@@ -1,11 +1,13 @@
-"""Acceptance (a): a writer killed with SIGKILL at random points never breaks the store.
+"""Acceptance (a): a writer killed with SIGKILL at any point never breaks the store.
 
 The child (this file run as a script) rewrites products with multi-MB datasets in a loop,
-cycling over a few keys with new data every time, so kills land while an HDF5 file is
-being written, fsynced or renamed and while the catalog is being rewritten. After each
-kill: every catalogued product verifies against its file and its catalog entry, every file
-under a final name reads and verifies, stale temporaries are cleaned when the store is
-opened, and the next write completes.
+cycling over a few keys with new data every time. Where it dies is chosen, not left to the
+scheduler: in the first trials the child parks itself right after its n-th ``os.fsync`` (the
+product's temporary file written but not renamed, the file renamed but not catalogued,
+the catalog's temporary written but not replaced, …) and is killed there; in the others
+it is killed after a random delay. After each kill: every catalogued product verifies
+against its file and its catalog entry, every file under a final name reads and verifies,
+stale temporaries are cleaned when the store is opened, and the next write completes.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import pytest
 
 TRIALS = 24
+PARKED = 18
 N_KEYS = 3
 
 
@@ -42,9 +45,29 @@ def _product(key: str, i: int, base: np.ndarray, aux: np.ndarray):
     )
 
 
-def _writer(root: str, seed: int) -> None:
+def _park_after_fsync(n: int) -> None:
+    """Make the ``n``-th ``os.fsync`` of this process announce itself and wait to be killed."""
+    import os
+
+    real = os.fsync
+    count = [0]
+
+    def fsync(fd):
+        real(fd)
+        count[0] += 1
+        if count[0] == n:
+            print("parked", flush=True)
+            time.sleep(600)
+
+    os.fsync = fsync
+
+
+def _writer(root: str, seed: int, park_at: int) -> None:
     """Child process: write products forever (until killed)."""
     from morfeo_calib.products.store import Store
+
+    if park_at > 0:
+        _park_after_fsync(park_at)
 
     store = Store(root)
     rng = np.random.default_rng(seed)
@@ -80,8 +103,12 @@ def test_sigkill_at_random_points_never_breaks_the_store(tmp_path):
     rng = random.Random(20240611)
     seen_tmp = {"product": 0, "catalog": 0}
     for trial in range(TRIALS):
+        # the first PARKED trials park at a chosen fsync (1..18 covers every window of
+        # the first writes; the store's state, hence each window, is then deterministic),
+        # the last ones are killed after a random delay
+        park_at = 1 + (trial * 5) % 18 if trial < PARKED else 0
         proc = subprocess.Popen(
-            [sys.executable, __file__, str(root), str(trial)],
+            [sys.executable, __file__, str(root), str(trial), str(park_at)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -89,7 +116,11 @@ def test_sigkill_at_random_points_never_breaks_the_store(tmp_path):
         try:
             ready = proc.stdout.readline().strip()
             assert ready == "ready", proc.stderr.read()
-            time.sleep(rng.uniform(0.0, 0.3))
+            if park_at:
+                parked = proc.stdout.readline().strip()
+                assert parked == "parked", proc.stderr.read()
+            else:
+                time.sleep(rng.uniform(0.0, 0.3))
         finally:
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=30)
@@ -106,15 +137,25 @@ def test_sigkill_at_random_points_never_breaks_the_store(tmp_path):
         store.write(_product("after-kill", trial, base, base.astype(np.complex64)))
         assert store.has("after-kill")
         assert store.verify() == []
-    keys = {e.key for e in Store(root).entries()}
+    final = Store(root)
+    keys = {e.key for e in final.entries()}
     assert "after-kill" in keys
     # A kill during the rewrite of a key drops that key's entry first (by design: the
-    # catalog never lists a file being replaced), so at most one rotating key is absent,
-    # and then only as a complete orphan file that the next write lists again.
-    assert len(keys & {f"k{i}" for i in range(N_KEYS)}) >= N_KEYS - 1, keys
-    # the kills did land mid-write (the store survives them by construction, not by luck)
+    # catalog never lists a file being replaced): a rotating key absent from the catalog
+    # is at most a complete orphan file (verified above), and the next write lists it.
+    orphans = {p.stem for p in final.orphans()}
+    for k in {f"k{i}" for i in range(N_KEYS)} - keys:
+        path = final.path_for("interaction", k)
+        assert not path.exists() or k in orphans, (k, keys, orphans)
+    base = np.zeros((8, 8))
+    for k in {f"k{i}" for i in range(N_KEYS)} - keys:
+        final.write(_product(k, 0, base, base.astype(np.complex64)))
+        assert final.has(k)
+    assert final.verify() == []
+    # the kills did land mid-write (parked right after a product's temporary was
+    # fsynced, before its rename; deterministic: the parked trials come first)
     assert seen_tmp["product"] >= 3, seen_tmp
 
 
 if __name__ == "__main__":
-    _writer(sys.argv[1], int(sys.argv[2]))
+    _writer(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))

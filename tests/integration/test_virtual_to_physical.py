@@ -1,5 +1,11 @@
 """Π_misreg: physical commands Π c reproduce the ideal DM surface when the DM is
-mis-registered, far better than applying the ideal commands unchanged."""
+mis-registered as well as any command in the DM's modal space can (checked against a
+direct least-squares fit on a finer, independent grid), and far better than applying
+the ideal commands unchanged.
+
+What is left after Π is the part of the shifted/rotated ideal surface outside the
+physical modal space (mini's M4 controls 70 KL modes of 100 actuators), so the figure to
+meet is that optimum, not a fixed fraction of the uncompensated error."""
 
 from __future__ import annotations
 
@@ -40,7 +46,7 @@ def test_pi_compensates_a_known_misregistration(mini_cfg, tmp_path):
 
     bases = bases_from_product(store.read(store.entries("modal_basis")[0].key))
     pm = plane_models(cfg)["M4"]
-    pts, w, _, _ = plane_grid_samples(pm.metapupil_m, pm.inner_diameter_m, 0.1)
+    pts, w, _, _ = plane_grid_samples(pm.metapupil_m, pm.inner_diameter_m, 0.05)
     m2c = bases["M4"].m2c
     ideal = influence_matrix(pm.positions, pm.influence, pts) @ m2c
     seen = dm_misregistration(dms[0]).beam_to_dm()(pts)
@@ -51,4 +57,8 @@ def test_pi_compensates_a_known_misregistration(mini_cfg, tmp_path):
         r = physical @ cmd - ideal @ c
         return np.sqrt(w @ r**2 / (w @ (ideal @ c) ** 2))
 
-    assert err(pi @ c) < 0.3 * err(c), (err(pi @ c), err(c))
+    # the optimum in the physical modal space, by a second method on this grid
+    sw = np.sqrt(w)
+    best = np.linalg.lstsq(physical * sw[:, None], (ideal @ c) * sw, rcond=None)[0]
+    assert err(pi @ c) <= 1.01 * err(best), (err(pi @ c), err(best))
+    assert err(pi @ c) < 0.5 * err(c), (err(pi @ c), err(c))
