@@ -5,7 +5,9 @@ Exit codes (documented in README.md and docs/cli.md):
 * ``0`` — success;
 * ``1`` — a validation ran and failed (closed-loop gate, invalid estimate);
 * ``2`` — usage or configuration error (bad YAML, unknown key, unphysical value);
-* ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema).
+* ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema);
+* ``4`` — a stage failed while computing (a numerical failure or a bug: the input was
+  accepted, the maths did not go through; nothing was written for that stage).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ EXIT_OK = 0
 EXIT_VALIDATION_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTEGRITY = 3
+EXIT_STAGE_FAILED = 4
 
 
 class MorfeoError(Exception):

@@ -24,6 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from morfeo_calib.config.conditions import elevation_from_zenith
 from morfeo_calib.config.models import (
     DeformableMirror,
     DirectionRing,
@@ -276,7 +277,7 @@ def summary(cfg: SystemConfig, zenith_angle_deg: float | None = None) -> dict:
         }
     return {
         "zenith_angle_deg": z,
-        "elevation_deg": 90.0 - z,
+        "elevation_deg": elevation_from_zenith(z),
         "airmass": airmass(cfg, z),
         "lgs_range_m": lgs_range_m(cfg, z),
         "r0_zenith_m": r0_zenith_m(cfg),

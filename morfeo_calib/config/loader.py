@@ -9,7 +9,6 @@ together as one :class:`~morfeo_calib.errors.ConfigError`.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ from pydantic import ValidationError
 
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import ConfigError, ConfigProblem
+from morfeo_calib.products.canonical import canonical_json
 
 
 class _Loader(yaml.SafeLoader):
@@ -143,11 +143,6 @@ def load_config(path: str | Path) -> SystemConfig:
             [ConfigProblem((), f"cannot read the file: {exc}", has_value=False)], str(p)
         ) from None
     return parse_config(text, str(p))
-
-
-def canonical_json(obj: Any) -> str:
-    """Deterministic JSON (sorted keys, no spaces) used for hashing."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
 def config_sha256(cfg: SystemConfig) -> str:

@@ -17,6 +17,7 @@ from morfeo_calib.control.filters import gain_ramp
 from morfeo_calib.control.transfer import from_controller
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
+from morfeo_calib.products.registry import DatasetSpec, ProductType
 
 
 def _loops(cfg) -> dict:
@@ -54,9 +55,22 @@ def compute(ctx: StageContext) -> StageResult:
     )
 
 
+TEMPORAL_FILTERS = ProductType(
+    "temporal_filters",
+    1,
+    "Temporal controller coefficients (integrator, IIR, complementary filters) per loop.",
+    datasets=(
+        DatasetSpec("*/num", "1", ("z_inverse_power",), "controller numerator (gain included)"),
+        DatasetSpec("*/den", "1", ("z_inverse_power",), "controller denominator, den[0] = 1"),
+        DatasetSpec("*/gain_ramp", "1", ("frame",), "closure gain ramp"),
+        DatasetSpec("*/rate_hz", "Hz", (), "loop frame rate"),
+        DatasetSpec("*/delay_frames", "frame", (), "plant delay"),
+    ),
+)
+
 STAGE = Stage(
     name="temporal_filters",
-    product="temporal_filters",
+    product_type=TEMPORAL_FILTERS,
     compute=compute,
     reads=("loops",),
     description="Controllers of the HO, LO and Ref loops, with their closure ramps.",

@@ -42,6 +42,7 @@ from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.products.registry import DatasetSpec, ProductType
 
 WFS_READS = (
     "telescope",
@@ -150,9 +151,51 @@ def _estimate(cfg, modes: int) -> Estimate:
     return Estimate(memory_bytes=float(slopes * modes * item), flops=float(2 * slopes * modes * 50))
 
 
+def _csr_specs(prefix: str, units: str, what: str, required: bool) -> tuple[DatasetSpec, ...]:
+    return (
+        DatasetSpec(f"{prefix}/data", units, ("nonzero",), f"{what} (CSR values)", required),
+        DatasetSpec(f"{prefix}/indices", "1", ("nonzero",), "CSR column indices", required),
+        DatasetSpec(f"{prefix}/indptr", "1", ("row_pointer",), "CSR row pointers", required),
+        DatasetSpec(f"{prefix}/shape", "1", ("axis",), "CSR shape", required),
+    )
+
+
+#: Datasets both interaction products hold for their planes and every WFS.
+_GEOMETRY_SPECS = (
+    DatasetSpec("geometry/*/*/affine", "1|m", ("row", "column"), "lenslet -> plane [A | b]"),
+    DatasetSpec("geometry/*/*/footprint", "m", ("x_y_diameter",), "footprint on the plane"),
+    DatasetSpec("wfs/*/valid", "1", ("row", "column"), "valid-subaperture map"),
+    DatasetSpec("wfs/*/centres", "m", ("subaperture", "xy"), "subaperture centres"),
+    DatasetSpec("wfs/*/centroids", "m", ("subaperture", "xy"), "centroids of the lit parts"),
+    DatasetSpec("wfs/*/fully_lit", "1", ("subaperture",), "fully illuminated subapertures"),
+)
+
+INTERACTION = ProductType(
+    "interaction",
+    1,
+    "Synthetic interaction matrices D_DM[slope, mode] per (WFS, DM) block [rad/m], zonal "
+    "blocks and the LGS mis-registration sensitivities.",
+    datasets=(
+        DatasetSpec("dm/*/*/modal", "rad/m", ("slope", "mode"), "D_DM on the DM's modes"),
+        *_csr_specs("dm/*/*/zonal", "rad/m", "zonal block", True),
+        *_csr_specs("sensitivity/*/*/*", "rad/m per unit", "dD_zonal/dp (LGS only)", False),
+        *_GEOMETRY_SPECS,
+    ),
+)
+LAYER_INTERACTION = ProductType(
+    "layer_interaction",
+    1,
+    "Synthetic interaction matrices D[slope, mode] per (WFS, reconstruction layer) block "
+    "[rad/m], with the WFS subaperture geometry.",
+    datasets=(
+        DatasetSpec("layer/*/*/modal", "rad/m", ("slope", "mode"), "D on the layer's modes"),
+        *_GEOMETRY_SPECS,
+    ),
+)
+
 STAGE = Stage(
     name="interaction",
-    product="interaction",
+    product_type=INTERACTION,
     compute=compute,
     reads=READS,
     inputs=("modal_bases",),
@@ -162,7 +205,7 @@ STAGE = Stage(
 )
 LAYER_STAGE = Stage(
     name="layer_interaction",
-    product="layer_interaction",
+    product_type=LAYER_INTERACTION,
     compute=compute_layers,
     reads=LAYER_READS,
     inputs=("modal_bases",),

@@ -16,6 +16,7 @@ from morfeo_calib.config.models import DeformableMirror
 from morfeo_calib.modes.planes import ModalBasis, modal_basis, plane_models
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.products.registry import DatasetSpec, ProductType
 
 #: Every DM field but its mis-registration: the bases are those of the ideal (virtual) DMs,
 #: so a new mis-registration estimate does not rebuild them.
@@ -85,9 +86,21 @@ def _estimate(cfg) -> Estimate:
     )
 
 
+MODAL_BASIS = ProductType(
+    "modal_basis",
+    1,
+    "Modes-to-commands M2C[actuator, mode] of every DM and reconstruction layer [m per m "
+    "RMS], with the actuator positions [m] and the KL modal variances [m²].",
+    datasets=(
+        DatasetSpec("*/m2c", "m/m", ("actuator", "mode"), "modes to commands of one plane"),
+        DatasetSpec("*/positions", "m", ("actuator", "xy"), "actuator grid, plane frame"),
+        DatasetSpec("*/variances", "m^2", ("mode",), "KL modal variances at zenith", False),
+    ),
+)
+
 STAGE = Stage(
     name="modal_bases",
-    product="modal_basis",
+    product_type=MODAL_BASIS,
     compute=compute,
     reads=READS,
     description="KL / Zernike / zonal modal bases of every DM and layer.",

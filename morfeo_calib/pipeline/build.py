@@ -14,19 +14,25 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from morfeo_calib.config.loader import canonical_json, config_sha256
+from morfeo_calib.config.conditions import Conditions
+from morfeo_calib.config.loader import config_sha256
 from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.errors import MorfeoError
+from morfeo_calib.errors import EXIT_STAGE_FAILED, MorfeoError
 from morfeo_calib.pipeline.executors import Executor
 from morfeo_calib.pipeline.graph import StageGraph
 from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
+from morfeo_calib.pipeline.view import restricted
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.product import Product
 from morfeo_calib.products.store import Store
 
 
 class StageFailed(MorfeoError):
-    """A stage raised while computing; nothing was written for it."""
+    """A stage raised while computing (a numerical failure, a bug, or a read of a
+    configuration field it does not declare); nothing was written for it. Exit code 4."""
+
+    exit_code = EXIT_STAGE_FAILED
 
 
 @dataclass
@@ -57,7 +63,7 @@ def elevation_nodes(
     """Condition nodes from ``--elevation DEG`` or ``--elevations START:STOP:STEP``.
 
     The grid includes STOP when it falls on the grid. Without either, the single node is
-    the configuration's own elevation (90° − ``atmosphere.zenith_angle_deg``).
+    the configuration's own elevation (from ``atmosphere.zenith_angle_deg``).
     """
     if elevation is not None and grid is not None:
         raise MorfeoError("give --elevation or --elevations, not both")
@@ -73,11 +79,16 @@ def elevation_nodes(
         n = int((stop - start) / step + 1e-9) + 1
         values = [round(start + i * step, 9) for i in range(n)]
     else:
-        values = [90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation]
+        values = [Conditions.of_config(cfg).elevation_deg if elevation is None else elevation]
+    nodes = []
     for v in values:
-        if not 10.0 < v <= 90.0:
-            raise MorfeoError(f"elevation {v:g}° is outside (10°, 90°] (zenith angle < 80°)")
-    return [{"elevation_deg": float(v)} for v in values]
+        c = Conditions(float(v))
+        try:
+            c.check()
+        except ValueError as exc:
+            raise MorfeoError(str(exc)) from None
+        nodes.append(c.as_node())
+    return nodes
 
 
 def plan(
@@ -103,11 +114,13 @@ def plan(
         variant_keys: dict[tuple[str, str], str] = {}
         for st in stages:
             slice_ = config_slice(cfg, st.reads)
-            for variant in st.variants(cfg) if st.variants is not None else [{}]:
+            schema = st.schema_version
+            view = restricted(cfg, st.reads, f"stage {st.name!r} (variants)")
+            for variant in st.variants(view) if st.variants is not None else [{}]:
                 tag = canonical_json(variant)
                 inputs = {dep: variant_keys.get((dep, tag), keys.get(dep)) for dep in st.inputs}
                 conds = normalise_conditions({**node, **variant}, st.conditions)
-                key = stage_key(st.name, st.version, slice_, inputs, conds)
+                key = stage_key(st.name, st.version, slice_, inputs, conds, schema_version=schema)
                 keys[st.name] = key
                 variant_keys[(st.name, tag)] = key
                 if key in seen:
@@ -148,7 +161,7 @@ def run_plan(
             continue
         inputs = {name: product_for(k) for name, k in item.input_keys.items()}
         ctx = StageContext(
-            cfg,
+            restricted(cfg, item.stage.reads, f"stage {item.stage.name!r}"),
             item.conditions,
             inputs,
             executor.map,

@@ -1,6 +1,8 @@
 """Content-hash product keys.
 
-``key = sha256(canonical JSON of {stage, version, config slice, input keys, conditions})``.
+``key = sha256(canonical JSON of {stage, version, schema_version, config slice, input keys,
+conditions})`` — ``schema_version`` is that of the product type the stage writes, so a
+layout change rebuilds its products (DESIGN: "Product keys").
 The config slice holds only the fields the stage declares it reads (dotted paths into
 the resolved configuration, defaults included; ``*`` maps over a list's elements); the
 conditions only those the stage depends on. Building twice therefore finds every key in
@@ -14,8 +16,8 @@ import hashlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from morfeo_calib.config.loader import canonical_json
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.products.canonical import canonical_json
 
 #: Condition values are rounded before hashing so that 57.3 and 57.300000000001 agree.
 CONDITION_DECIMALS = 9
@@ -64,10 +66,13 @@ def stage_key(
     slice_: Mapping[str, Any],
     input_keys: Mapping[str, str],
     conditions: Mapping[str, Any],
+    *,
+    schema_version: int,
 ) -> str:
     doc = {
         "stage": stage,
         "version": version,
+        "schema_version": schema_version,
         "config": dict(slice_),
         "inputs": dict(sorted(input_keys.items())),
         "conditions": dict(conditions),

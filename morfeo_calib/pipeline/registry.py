@@ -1,7 +1,8 @@
-"""The default stage graph: every stage the project ships, in one place.
+"""The default stage graph: every stage the project ships.
 
-Each stage module defines a module-level ``STAGE`` (a :class:`Stage`) or ``STAGES`` (a
-tuple of them); the list below is the only place that knows them all.
+Each concept package's ``stage`` module defines a module-level ``STAGE`` (a
+:class:`Stage`) or ``STAGES`` (a tuple of them); :func:`morfeo_calib.plugins.stage_modules`
+finds them by name, so a new stage touches its own package only.
 """
 
 from __future__ import annotations
@@ -9,21 +10,16 @@ from __future__ import annotations
 import importlib
 
 from morfeo_calib.pipeline.graph import StageGraph
+from morfeo_calib.plugins import stage_modules, stages_of
 
-#: Modules defining ``STAGE``, in no particular order (the graph orders them).
-STAGE_MODULES: tuple[str, ...] = (
-    "morfeo_calib.control.stage",
-    "morfeo_calib.modes.stage",
-    "morfeo_calib.interaction.stage",
-    "morfeo_calib.tomography.stage",
-    "morfeo_calib.tomography.ngs_stage",
-    "morfeo_calib.projection.stage",
-)
+
+def stage_module_names() -> tuple[str, ...]:
+    """The modules the default graph is made of (discovered, sorted)."""
+    return stage_modules()
 
 
 def default_graph() -> StageGraph:
     stages = []
-    for name in STAGE_MODULES:
-        mod = importlib.import_module(name)
-        stages.extend(getattr(mod, "STAGES", None) or (mod.STAGE,))
+    for name in stage_module_names():
+        stages.extend(stages_of(importlib.import_module(name)))
     return StageGraph(stages)

@@ -2,18 +2,26 @@
 
 A :class:`Stage` declares
 
-* ``name`` and the ``product`` type it writes (one product per condition node);
+* ``name`` and the ``product_type`` it writes (one product per condition node): the
+  :class:`~morfeo_calib.products.registry.ProductType` declared next to the stage, with
+  its datasets (names or patterns, units, dims) and schema version — the registry and
+  ``schemas/products.json`` are generated from these declarations; a bare type name is
+  accepted for a type registered elsewhere (tests, plugins);
 * ``inputs``: the stages whose products it consumes;
 * ``reads``: the configuration fields it reads, as dotted paths into the resolved
   configuration (``"telescope"``, ``"atmosphere.outer_scale_m"``, ``"wfs"``). Only these
   enter its key, so changing any other field leaves it cached;
 * ``conditions``: which observing conditions it depends on (``"elevation_deg"``…);
   the others are dropped from its key and its product's ``conditions`` attribute;
-* ``version``: bumped when the stage's algorithm or product layout changes;
-* ``compute(ctx) -> StageResult``: the maths; it sees only ``ctx`` (its slice of the
-  configuration, its conditions, its inputs, and ``ctx.map`` for independent blocks);
+* ``version``: bumped when the stage's algorithm changes (the product type's
+  ``schema_version``, bumped when its layout changes, enters the key as well);
+* ``compute(ctx) -> StageResult``: the maths; it sees only ``ctx``: ``ctx.cfg`` is a
+  read-only view of the configuration restricted to ``reads``
+  (:class:`~morfeo_calib.pipeline.view.ConfigView`: reading any other field raises
+  :class:`~morfeo_calib.pipeline.view.UndeclaredRead`), its conditions, its inputs, and
+  ``ctx.map`` for independent blocks;
 * ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``;
-* ``variants(cfg) -> list[dict]`` (optional): a fan-out — the stage writes one product
+* ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a fan-out — the stage writes one product
   per variant, each variant's entries merged into the node's conditions (e.g. one
   reconstructor per sensor-validity pattern, catalogued by ``validity``). A fan-out
   stage cannot be the input of another stage (its products are looked up by their
@@ -28,8 +36,11 @@ from typing import Any
 
 import numpy as np
 
+from morfeo_calib.config.conditions import zenith_from_elevation
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.products import registry
 from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.products.registry import ProductType
 
 
 @dataclass(frozen=True)
@@ -58,7 +69,7 @@ class StageContext:
 
     def __init__(
         self,
-        cfg: SystemConfig,
+        cfg: Any,
         conditions: Mapping[str, Any],
         inputs: Mapping[str, Product],
         mapper: Callable[[Callable, list], list],
@@ -82,15 +93,15 @@ class StageContext:
 
     @property
     def zenith_angle_deg(self) -> float:
-        """Zenith angle [deg] of this node (90° − elevation), or the configuration's."""
+        """Zenith angle [deg] of this node (from its elevation), or the configuration's."""
         el = self.conditions.get("elevation_deg")
-        return self.cfg.atmosphere.zenith_angle_deg if el is None else 90.0 - float(el)
+        return self.cfg.atmosphere.zenith_angle_deg if el is None else zenith_from_elevation(el)
 
 
 @dataclass(frozen=True)
 class Stage:
     name: str
-    product: str
+    product_type: ProductType | str
     compute: Callable[[StageContext], StageResult]
     reads: tuple[str, ...]
     inputs: tuple[str, ...] = ()
@@ -103,3 +114,19 @@ class Stage:
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:
             raise ValueError(f"stage {self.name!r} reads nothing: its key would be constant")
+
+    @property
+    def product(self) -> str:
+        """Name of the product type the stage writes."""
+        pt = self.product_type
+        return pt.name if isinstance(pt, ProductType) else pt
+
+    @property
+    def spec(self) -> ProductType:
+        """The product type (the declared one, else the registered one of that name)."""
+        pt = self.product_type
+        return pt if isinstance(pt, ProductType) else registry.get(pt)
+
+    @property
+    def schema_version(self) -> int:
+        return self.spec.schema_version

@@ -67,9 +67,9 @@ import h5py
 import numpy as np
 
 import morfeo_calib
-from morfeo_calib.config.loader import canonical_json
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.products import registry
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.product import Dataset, Product, canonical_dtype
 
 #: Target size of one HDF5 chunk (see the measurements in the module docstring).

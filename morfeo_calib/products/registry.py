@@ -1,4 +1,4 @@
-"""Registry of product types: name, schema version, required datasets and conditions.
+"""Registry of product types: name, schema version, datasets and required conditions.
 
 Every product file names its type and the schema version it was written with. A reader
 refuses a type it does not know and a schema version newer than the registered one
@@ -6,25 +6,36 @@ refuses a type it does not know and a schema version newer than the registered o
 read as they are (stages that need a newer layout rebuild them, since the schema version
 is part of the product key).
 
-The pipeline's own product types are registered when this module is imported. Plugins and
-tests add more with :func:`register`. :func:`products_schema` describes every registered
-type and the file format; ``morfeo-calib config schema`` writes it to
+A product type is declared once, next to the stage that writes it: each concept
+package's ``stage`` module (``morfeo_calib/<concept>/stage.py``, found by
+:func:`morfeo_calib.plugins.stage_modules`) gives its stages a :class:`ProductType` with
+its :class:`DatasetSpec` list. The built-in types are those declarations (plus the few
+types no stage writes yet, :data:`_NO_STAGE`), registered the first time the registry is
+consulted; the stage modules are found by name, so this package imports none of them.
+Plugins and tests add more with :func:`register`. :func:`products_schema` describes every
+registered type and the file format; ``morfeo-calib config schema`` writes it to
 ``schemas/products.json``.
 
 ``required_datasets`` holds dataset names or shell-style patterns (:mod:`fnmatch`,
 case-sensitive; ``*`` also matches ``/``, so ``"blocks/*/D"`` matches
 ``"blocks/LGSWFS1/M4/D"``): each pattern must match at least one dataset.
 ``required_conditions`` lists the condition names a product of that type must carry
-(``elevation_deg`` …). Both are checked on write, and on read for files of the current
-schema version.
+(``elevation_deg`` …). A type that declares ``datasets`` (:class:`DatasetSpec`: a name
+or pattern, its units and dims) requires every spec marked ``required`` (they are added
+to ``required_datasets``), refuses a dataset that matches no spec (``closed``, the
+default) and checks the units and dims of each dataset against the first spec it
+matches. All of it is checked on write, and on read for files of the current schema
+version.
 """
 
 from __future__ import annotations
 
 import fnmatch
+import importlib
 import threading
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 from morfeo_calib import CONVENTIONS_VERSION
 from morfeo_calib.errors import ProductIntegrityError
@@ -32,6 +43,40 @@ from morfeo_calib.products.product import TYPE_NAME_RE
 
 #: Version of the on-disk layout (root and dataset attributes), independent of the types.
 FILE_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One dataset (or family of datasets) of a product type.
+
+    ``pattern``: the dataset name or an :mod:`fnmatch` pattern (``dm/*/*/modal``);
+    ``units``: its SI unit string, or a tuple of the allowed ones (a type whose units
+    depend on the instance, e.g. LO ``1/rad`` vs Ref ``m/rad``); ``dims``: one name per
+    axis (``()`` for a scalar) or ``None`` when the rank varies; ``required``: whether
+    every product of the type carries at least one dataset matching it.
+    """
+
+    pattern: str
+    units: str | tuple[str, ...]
+    dims: tuple[str, ...] | None
+    description: str = ""
+    required: bool = True
+
+    @property
+    def allowed_units(self) -> tuple[str, ...]:
+        return (self.units,) if isinstance(self.units, str) else tuple(self.units)
+
+    def matches(self, name: str) -> bool:
+        return fnmatch.fnmatchcase(name, self.pattern)
+
+    def to_json(self) -> dict:
+        return {
+            "pattern": self.pattern,
+            "units": self.units if isinstance(self.units, str) else list(self.units),
+            "dims": None if self.dims is None else list(self.dims),
+            "description": self.description,
+            "required": self.required,
+        }
 
 
 @dataclass(frozen=True)
@@ -43,38 +88,80 @@ class ProductType:
     description: str
     required_datasets: tuple[str, ...] = ()
     required_conditions: tuple[str, ...] = ()
+    datasets: tuple[DatasetSpec, ...] = field(default=())
+    closed: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.schema_version, int) or isinstance(self.schema_version, bool):
             raise TypeError(f"schema_version must be an int, got {self.schema_version!r}")
         if self.schema_version < 1:
             raise ValueError(f"schema_version must be >= 1, got {self.schema_version}")
-        object.__setattr__(self, "required_datasets", tuple(self.required_datasets))
+        specs = tuple(self.datasets)
+        required = list(self.required_datasets)
+        required += [d.pattern for d in specs if d.required and d.pattern not in required]
+        object.__setattr__(self, "datasets", specs)
+        object.__setattr__(self, "required_datasets", tuple(required))
         object.__setattr__(self, "required_conditions", tuple(self.required_conditions))
 
-    def problems(self, dataset_names: Iterable[str], conditions: Mapping) -> list[str]:
-        """What a product with these datasets and conditions lacks (empty when complete)."""
-        names = list(dataset_names)
+    def spec_for(self, name: str) -> DatasetSpec | None:
+        """The first declared :class:`DatasetSpec` matching dataset ``name``."""
+        return next((d for d in self.datasets if d.matches(name)), None)
+
+    def problems(
+        self, datasets: Iterable[str] | Mapping[str, Any], conditions: Mapping
+    ) -> list[str]:
+        """What is wrong with a product of these datasets and conditions (empty when none).
+
+        ``datasets`` is either the dataset names or a mapping name → dataset (anything
+        with ``units`` and ``dims``); with the mapping, units and dims are checked too.
+        """
+        names = list(datasets)
         out = []
         for pattern in self.required_datasets:
             if not any(fnmatch.fnmatchcase(n, pattern) for n in names):
                 out.append(f"missing required dataset {pattern!r}")
+        if self.datasets:
+            for n in names:
+                spec = self.spec_for(n)
+                if spec is None:
+                    if self.closed:
+                        out.append(
+                            f"dataset {n!r} is not declared by product type {self.name!r} "
+                            "(declare it in the type's DatasetSpec list)"
+                        )
+                    continue
+                ds = datasets[n] if isinstance(datasets, Mapping) else None
+                units = getattr(ds, "units", None)
+                if units is not None and units not in spec.allowed_units:
+                    out.append(
+                        f"dataset {n!r} has units {units!r}, declared "
+                        f"{' or '.join(repr(u) for u in spec.allowed_units)}"
+                    )
+                dims = getattr(ds, "dims", None)
+                if dims is not None and spec.dims is not None and tuple(dims) != spec.dims:
+                    out.append(f"dataset {n!r} has dims {list(dims)}, declared {list(spec.dims)}")
         for cond in self.required_conditions:
             if cond not in conditions:
                 out.append(f"missing required condition {cond!r}")
         return out
 
     def to_json(self) -> dict:
-        return {
+        out: dict[str, Any] = {
             "schema_version": self.schema_version,
             "description": self.description,
             "required_datasets": list(self.required_datasets),
             "required_conditions": list(self.required_conditions),
         }
+        if self.datasets:
+            out["datasets"] = [d.to_json() for d in self.datasets]
+            out["closed"] = self.closed
+        return out
 
 
 _lock = threading.Lock()
 _types: dict[str, ProductType] = {}
+_builtin_lock = threading.RLock()
+_builtin_loaded = False
 
 
 def register(pt: ProductType, *, replace: bool = False) -> ProductType:
@@ -109,6 +196,7 @@ def unregister(name: str) -> None:
 
 def get(name: str) -> ProductType:
     """The registered type ``name``; unknown → :class:`ProductIntegrityError` (exit 3)."""
+    _load_builtin()
     with _lock:
         pt = _types.get(name)
         if pt is None:
@@ -119,12 +207,14 @@ def get(name: str) -> ProductType:
 
 def names() -> list[str]:
     """Names of all registered types, sorted."""
+    _load_builtin()
     with _lock:
         return sorted(_types)
 
 
 def products_schema() -> dict:
     """JSON-serialisable description of the product file format and every registered type."""
+    _load_builtin()
     with _lock:
         types = {name: _types[name].to_json() for name in sorted(_types)}
     return {
@@ -163,96 +253,80 @@ def products_schema() -> dict:
     }
 
 
-_BUILTIN = (
-    ProductType(
-        "modal_basis",
-        1,
-        "Modes-to-commands M2C[actuator, mode] of every DM and reconstruction layer [m per m "
-        "RMS], with the actuator positions [m] and the KL modal variances [m²].",
-    ),
-    ProductType(
-        "virtual_to_physical",
-        1,
-        "Π_misreg per DM: physical modal commands from ideal ones [m/m].",
-    ),
-    ProductType(
-        "interaction",
-        1,
-        "Synthetic interaction matrices D_DM[slope, mode] per (WFS, DM) block [rad/m], zonal "
-        "blocks and the LGS mis-registration sensitivities.",
-    ),
-    ProductType(
-        "layer_interaction",
-        1,
-        "Synthetic interaction matrices D[slope, mode] per (WFS, reconstruction layer) block "
-        "[rad/m], with the WFS subaperture geometry.",
-    ),
+#: Types that no stage writes (yet): ``misregistration`` is written by the SPRINT
+#: estimation (:mod:`morfeo_calib.misregistration.product`, open: its layout is still
+#: evolving); ``ncpa_lut`` and ``validation_report`` are reserved names, with no writer
+#: and no dataset declared until their stage lands.
+_NO_STAGE = (
     ProductType(
         "misregistration",
         1,
         "SPRINT estimate: per (WFS, DM) pair the parameters (shift [m], rotation [rad], "
         "magnification, anamorphosis), their noise covariance and iteration history; the "
         "combined per-DM placement and per-WFS pupil terms, validity and degeneracies.",
-    ),
-    ProductType(
-        "reconstructor",
-        1,
-        "Tomographic MMSE reconstructor R[mode, slope] from LGS slopes to layer modes [m/rad].",
-    ),
-    ProductType(
-        "projection",
-        1,
-        "Projection P[dm_command, layer_mode] from reconstructed layers to DM commands over "
-        "the projection directions.",
-    ),
-    ProductType(
-        "ttf_filter",
-        1,
-        "Tip-tilt-focus filter of LGS slopes, stored as its low-rank projector (never the "
-        "dense identity-minus-projector).",
-    ),
-    ProductType(
-        "command_matrix",
-        1,
-        "High-order command matrix Mc[dm_command, slope] [m/rad].",
-    ),
-    ProductType(
-        "polc",
-        1,
-        "Pseudo-open-loop control data: DM-to-slope matrices used to rebuild open-loop slopes.",
-    ),
-    ProductType(
-        "lo_reconstructor",
-        1,
-        "Low-order (NGS tip-tilt / focus) reconstructor from LO WFS slopes to LO modes.",
-    ),
-    ProductType(
-        "ref_reconstructor",
-        1,
-        "Reference (truth-sensing) reconstructor from reference WFS slopes to slow offsets.",
-    ),
-    ProductType(
-        "temporal_filters",
-        1,
-        "Temporal controller coefficients (integrator, IIR, complementary filters) per loop.",
-    ),
-    ProductType(
-        "multirate_lut",
-        1,
-        "Look-up tables indexed by sensor-validity pattern and integration-time tables.",
+        datasets=(
+            DatasetSpec("pairs/*/*/values", "SI", ("parameter",), "estimated parameters"),
+            DatasetSpec("pairs/*/*/std", "SI", ("parameter",), "1-sigma noise", False),
+            DatasetSpec(
+                "pairs/*/*/covariance", "SI", ("parameter", "parameter"), "noise covariance", False
+            ),
+            DatasetSpec("pairs/*/*/history", "SI", ("iteration", "parameter"), "", False),
+            DatasetSpec("pairs/*/*/optical_gains", "1", ("probe",), "per probe mode", False),
+            DatasetSpec("dms/*/misregistration", "SI", ("field",), "combined placement", False),
+            DatasetSpec("dms/*/covariance", "SI", ("parameter", "parameter"), "", False),
+            DatasetSpec("wfs/*/pupil", "SI", ("parameter",), "per-WFS pupil terms", False),
+            DatasetSpec("wfs/*/covariance", "SI", ("parameter", "parameter"), "", False),
+        ),
+        closed=False,
     ),
     ProductType(
         "ncpa_lut",
         1,
-        "Non-common-path aberration look-up tables and truth-sensing offsets [m].",
+        "Non-common-path aberration look-up tables and truth-sensing offsets [m] (reserved).",
     ),
     ProductType(
         "validation_report",
         1,
-        "Closed-loop validation of products against the independent reference runner.",
+        "Closed-loop validation of products against the independent reference runner (reserved).",
     ),
 )
 
-for _pt in _BUILTIN:
-    register(_pt)
-del _pt
+#: Types with no writer yet (they declare no dataset).
+RESERVED = ("ncpa_lut", "validation_report")
+
+
+def builtin_types() -> list[ProductType]:
+    """Every product type the project declares: those of the stages found by
+    :func:`morfeo_calib.plugins.stage_modules`, then :data:`_NO_STAGE`."""
+    from morfeo_calib.plugins import stage_modules, stages_of
+
+    out: dict[str, ProductType] = {}
+    for modname in stage_modules():
+        for st in stages_of(importlib.import_module(modname)):
+            pt = getattr(st, "product_type", None)
+            if not isinstance(pt, ProductType):
+                continue
+            old = out.get(pt.name)
+            if old is not None and old != pt:
+                raise ValueError(f"product type {pt.name!r} is declared twice, differently")
+            out[pt.name] = pt
+    for pt in _NO_STAGE:
+        out.setdefault(pt.name, pt)
+    return list(out.values())
+
+
+def _load_builtin() -> None:
+    """Register :func:`builtin_types` once (on the first lookup)."""
+    global _builtin_loaded
+    if _builtin_loaded:
+        return
+    with _builtin_lock:
+        if _builtin_loaded:
+            return
+        _builtin_loaded = True  # set first: a stage module's import may look a type up
+        try:
+            for pt in builtin_types():
+                register(pt)
+        except BaseException:
+            _builtin_loaded = False
+            raise

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from morfeo_calib.config.loader import canonical_json
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.hdf5io import (
     BLOCK_BYTES,
     TMP_RE,

@@ -1,4 +1,21 @@
-"""Stage ``virtual_to_physical``: ``Π_misreg`` per DM (seed Eq. comm_mat).
+"""Stages of the projection onto the DMs: ``virtual_to_physical``, ``projection``,
+``command_matrix``, ``polc`` and ``degraded_command_matrix`` (seed Eq. comm_mat,
+Appendix C).
+
+* ``projection``: ``P[dm_mode, layer_mode]`` over the seed Table 4 directions
+  (conditions-free: layers and DMs sit at fixed distances along the line of sight).
+* ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
+  identity until a mis-registration estimate exists.
+* ``polc``: ``H = I − Π P R D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs)
+  and the steady-state gain check.
+* ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
+  LGS missing, reading ``degraded_reconstructor`` variant by variant; product type
+  ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
+  slope width, with zero columns for the missing WFS; ``H`` is its POLC matrix. The MMSE
+  solves depend on the layer interaction only, so a new DM placement rebuilds ``Mc`` and
+  ``H`` and keeps every reconstructor.
+
+``virtual_to_physical``: ``Π_misreg`` per DM.
 
 The projection works on ideal (virtual) DMs — the nominal actuator grids. A physical DM
 is mis-registered by ``dms[i].misregistration`` (or, later, a SPRINT estimate); ``Π``
@@ -14,14 +31,33 @@ import math
 
 import numpy as np
 
+from morfeo_calib.config import derived
 from morfeo_calib.modes.influence import influence_matrix
 from morfeo_calib.modes.low_order import plane_grid_samples
 from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.optics.misregistration import Misregistration
-from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
-from morfeo_calib.products.product import Dataset
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.projection.command import command_matrix, polc_matrix
+from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
+from morfeo_calib.tomography.stage import (
+    degraded_ttf,
+    layer_names,
+    lgs_names,
+    lgs_patterns,
+    lgs_sizes,
+    stacked,
+    ttf_from_product,
+    valid_lgs,
+)
+
+
+def dm_names(cfg) -> list[str]:
+    """Names of the DMs, config order."""
+    return [dm.name for dm in cfg.dms]
 
 
 def dm_misregistration(dm) -> Misregistration:
@@ -61,11 +97,220 @@ def _compute(ctx: StageContext) -> StageResult:
     return StageResult(out, {"dms": meta})
 
 
+# ----------------------------------------------------------------------- projection
+
+
+def _pupil_points(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Pupil sample points (n, 2) [m] and their transmission weights."""
+    n = cfg.telescope.pupil_samples
+    mask = derived.pupil(cfg).mask(n)
+    c = (np.arange(n) - 0.5 * (n - 1)) * (cfg.telescope.diameter_m / n)
+    xx, yy = np.meshgrid(c, c)
+    return np.column_stack([xx[mask], yy[mask]]), np.ones(int(mask.sum()))
+
+
+def _projection(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    planes = plane_models(cfg)
+    pts, w = _pupil_points(cfg)
+
+    def maps(theta_x: float, theta_y: float):
+        def block(names):
+            cols = []
+            for name in names:
+                pm = planes[name]
+                shifted = pts + np.array([theta_x, theta_y]) * pm.distance_m
+                f = influence_matrix(pm.positions, pm.influence, shifted)
+                cols.append(np.asarray(f @ bases[name].m2c))
+            return np.hstack(cols)
+
+        return block(layer_names(cfg)), block(dm_names(cfg))
+
+    proj = projection_from_config(cfg, maps, pixel_weights=w)
+    return StageResult(
+        {"P": Dataset(proj.p, "m/m", ("dm_mode", "layer_mode"))},
+        {
+            "lambda_max": proj.lambda_max,
+            "tikhonov": proj.tikhonov,
+            "directions": int(len(derived.projection_directions(cfg)[1])),
+        },
+    )
+
+
+# ----------------------------------------------------------------------- command matrix
+
+
+def pi_block(cfg, product: Product) -> np.ndarray | None:
+    """Block-diagonal ``Π_misreg`` over the DMs (``None`` when every block is identity)."""
+    import scipy.linalg as sla
+
+    if all(product.metadata["dms"][d]["identity"] for d in dm_names(cfg)):
+        return None
+    return sla.block_diag(*[product.datasets[f"{d}/Pi"].data for d in dm_names(cfg)])
+
+
+def _command(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    r = ctx.input_array("reconstructor", "R")
+    p = ctx.input_array("projection", "P")
+    ttf = ttf_from_product(cfg, ctx.inputs["layer_interaction"])
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    mc = command_matrix(r, p=p, pi=pi, ttf=ttf)
+    return StageResult(
+        {"Mc": Dataset(np.ascontiguousarray(mc), "m/rad", ("dm_mode", "slope"))},
+        {
+            "factors": ["Pi_misreg" if pi is not None else "Pi_misreg = I", "P", "R", "F_TTF"],
+            "wfs": lgs_names(cfg),
+            "dms": dm_names(cfg),
+        },
+    )
+
+
+def _polc(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    r = ctx.input_array("reconstructor", "R")
+    p = ctx.input_array("projection", "P")
+    d_dm = stacked(ctx.inputs["interaction"], "dm", lgs_names(cfg), dm_names(cfg))
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    h = polc_matrix(p if pi is None else pi @ p, r, d_dm)
+    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
+    return StageResult(
+        {
+            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
+            "D_DM": Dataset(d_dm, "rad/m", ("slope", "dm_mode")),
+        },
+        {
+            "prd_eigenvalue_max_abs": float(np.max(np.abs(ev))),
+            "prd_eigenvalue_min_real": float(np.min(ev.real)),
+        },
+    )
+
+
+def _degraded(ctx: StageContext) -> StageResult:
+    """Mc (full slope width, zero columns for the missing LGS) and H of one pattern."""
+    cfg = ctx.cfg
+    keep = valid_lgs(cfg, ctx)
+    lgs = lgs_names(cfg)
+    layers = ctx.inputs["layer_interaction"]
+    r = ctx.input_array("degraded_reconstructor", "R")
+    ttf = degraded_ttf(cfg, layers, keep)
+    p = ctx.input_array("projection", "P")
+    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
+    pp = p if pi is None else pi @ p
+    mc_valid = command_matrix(r, p=pp, ttf=ttf)
+    h = polc_matrix(pp, r, stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg)))
+    sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
+    mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
+    col = src = 0
+    for w, n in zip(lgs, sizes, strict=True):
+        if w in keep:
+            mc[:, col : col + n] = mc_valid[:, src : src + n]
+            src += n
+        col += n
+    rec = ctx.inputs["degraded_reconstructor"].metadata
+    return StageResult(
+        {
+            "Mc": Dataset(mc, "m/rad", ("dm_mode", "slope")),
+            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
+        },
+        {
+            "missing": [w for w in lgs if w not in keep],
+            "diagnostics": rec["diagnostics"],
+            "condition_estimate": rec["condition_estimate"],
+        },
+    )
+
+
+def _est_mc(cfg) -> Estimate:
+    m, n, k, b = lgs_sizes(cfg)
+    return Estimate(float(b * (m * n + k * n + k * m)), float(2 * k * n * m))
+
+
+VIRTUAL_TO_PHYSICAL = ProductType(
+    "virtual_to_physical",
+    1,
+    "Π_misreg per DM: physical modal commands from ideal ones [m/m].",
+    datasets=(DatasetSpec("*/Pi", "m/m", ("physical_mode", "ideal_mode"), "Π_misreg of one DM"),),
+)
+PROJECTION = ProductType(
+    "projection",
+    1,
+    "Projection P[dm_command, layer_mode] from reconstructed layers to DM commands over "
+    "the projection directions.",
+    datasets=(DatasetSpec("P", "m/m", ("dm_mode", "layer_mode"), "layer modes -> DM modes"),),
+)
+COMMAND_MATRIX = ProductType(
+    "command_matrix",
+    1,
+    "High-order command matrix Mc[dm_command, slope] [m/rad].",
+    datasets=(
+        DatasetSpec("Mc", "m/rad", ("dm_mode", "slope"), "Mc = Π P R F_TTF"),
+        DatasetSpec(
+            "H", "1", ("dm_mode", "dm_mode"), "POLC matrix (degraded patterns only)", False
+        ),
+    ),
+)
+POLC = ProductType(
+    "polc",
+    1,
+    "Pseudo-open-loop control data: DM-to-slope matrices used to rebuild open-loop slopes.",
+    datasets=(
+        DatasetSpec("H", "1", ("dm_mode", "dm_mode"), "H = I - Π P R D_DM"),
+        DatasetSpec("D_DM", "rad/m", ("slope", "dm_mode"), "stacked LGS x DM interaction"),
+    ),
+)
+
 STAGE = Stage(
     "virtual_to_physical",
-    "virtual_to_physical",
+    VIRTUAL_TO_PHYSICAL,
     _compute,
     reads=("telescope", "dms"),
     inputs=("modal_bases",),
     description="Π_misreg: ideal to physical DM commands.",
 )
+PROJECTION_STAGE = Stage(
+    "projection",
+    PROJECTION,
+    _projection,
+    reads=("telescope", "projection"),
+    inputs=("modal_bases",),
+    description="Projection of layer modes onto DM modes (Table 4).",
+)
+COMMAND_STAGE = Stage(
+    "command_matrix",
+    COMMAND_MATRIX,
+    _command,
+    reads=("wfs",),
+    inputs=("reconstructor", "projection", "layer_interaction", "virtual_to_physical"),
+    conditions=("elevation_deg",),
+    description="Mc = Π · P · R · F_TTF.",
+    estimate=_est_mc,
+)
+POLC_STAGE = Stage(
+    "polc",
+    POLC,
+    _polc,
+    reads=("wfs", "dms"),
+    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
+    conditions=("elevation_deg",),
+    description="Pseudo-open-loop matrix H = I − P R D_DM.",
+)
+DEGRADED_STAGE = Stage(
+    "degraded_command_matrix",
+    COMMAND_MATRIX,
+    _degraded,
+    reads=("wfs",),
+    inputs=(
+        "degraded_reconstructor",
+        "layer_interaction",
+        "interaction",
+        "projection",
+        "virtual_to_physical",
+    ),
+    conditions=("elevation_deg", "lgs_validity"),
+    variants=lgs_patterns,
+    description="Command matrices (and POLC H) with one or two LGS missing.",
+    estimate=_est_mc,
+)
+STAGES = (STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE, DEGRADED_STAGE)

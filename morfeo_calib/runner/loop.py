@@ -274,7 +274,7 @@ def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) ->
 def load_truth_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> TruthProducts:
     """The Ref loop's products (:mod:`~morfeo_calib.runner.truth_loop`); raises
     :class:`ProductNotFoundError` when the store lacks one."""
-    from morfeo_calib.tomography.stage import pi_block
+    from morfeo_calib.projection.stage import pi_block
 
     sensors = tuple(w.name for w in cfg.wfs if w.kind == "ref")
     if not sensors:

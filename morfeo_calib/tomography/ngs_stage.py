@@ -1,6 +1,6 @@
-"""Stages of the NGS loops: ``lo_reconstructor``, ``ref_reconstructor`` and the multirate
-look-up tables ``multirate_lut`` (seed Sec. "Multi-rate Control and Partial
-Reconstruction").
+"""Stages of the NGS loops: ``lo_reconstructor`` and ``ref_reconstructor`` (listed by
+:mod:`morfeo_calib.tomography.stage`; their per-validity-pattern look-up tables are the
+``multirate_lut`` stage of :mod:`morfeo_calib.multirate.stage`).
 
 * ``lo_reconstructor``: ``R[lo_mode, slope]`` over the LO WFS slopes (config order) for
   all sensors valid, the LO interaction ``D[slope, lo_mode]``, the combiner
@@ -8,12 +8,6 @@ Reconstruction").
   scale as M4/DM1 counter-compensated quadratics) and the tip-tilt DC weights.
 * ``ref_reconstructor``: ``R[layer_mode, slope]`` over the Ref WFS slopes, ~50 modes per
   layer (those the three Ref WFS can separate), all sensors valid.
-* ``multirate_lut``: a fan-out, one product per (loop, validity pattern), catalogued by
-  the conditions ``loop`` (``lo`` | ``ref``) and ``validity`` (one bool per sensor of that
-  loop, config order): the matrix the RTC applies when exactly those sensors delivered a
-  frame. The 10× rule is applied: a sensor slower than the fastest valid one by more
-  than 10× is dropped from the fast modes (``effective_validity``). Rows of modes the
-  pattern cannot observe are exactly zero.
 """
 
 from __future__ import annotations
@@ -21,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
-from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
+from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
     lo_dc_weights,
@@ -83,14 +77,14 @@ def _lo(ctx: StageContext) -> StageResult:
     )
 
 
-def _layer_m2c(ctx: StageContext) -> list[np.ndarray]:
+def layer_m2c(ctx: StageContext) -> list[np.ndarray]:
     bases = bases_from_product(ctx.inputs["modal_bases"])
     return [bases[f"L{i}"].m2c for i in range(len(ctx.cfg.reconstruction))]
 
 
 def _ref(ctx: StageContext) -> StageResult:
     cfg = ctx.cfg
-    m2c = _layer_m2c(ctx)
+    m2c = layer_m2c(ctx)
     r, kept = ref_reconstructor(cfg, layer_m2c=m2c)
     _, _, counts = ref_interaction(cfg, layer_m2c=m2c)
     return StageResult(
@@ -103,59 +97,41 @@ def _ref(ctx: StageContext) -> StageResult:
     )
 
 
-def _variants(cfg) -> list[dict]:
-    out = []
-    for loop, sensors in (("lo", lo_sensors(cfg)), ("ref", ref_sensors(cfg))):
-        out += [{"loop": loop, "validity": list(p)} for p in all_patterns(len(sensors))]
-    return out
-
-
-def _lut(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
-    loop = ctx.conditions["loop"]
-    validity = tuple(bool(v) for v in ctx.conditions["validity"])
-    sensors = lo_sensors(cfg) if loop == "lo" else ref_sensors(cfg)
-    eff = fast_pattern(validity, [w.frame_rate_hz for w in sensors])
-    if loop == "lo":
-        r, observed = lo_reconstructor(cfg, eff)
-    else:
-        r, observed = ref_reconstructor(cfg, eff, layer_m2c=_layer_m2c(ctx))
-    out = {
-        "R": Dataset(r, "1/rad" if loop == "lo" else "m/rad", ("mode", "slope")),
-        "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
-        "effective_validity": Dataset(np.asarray(eff), "1", ("sensor",)),
-    }
-    if loop == "lo":
-        out["dc_weights"] = Dataset(lo_dc_weights(cfg, validity), "1", ("sensor",))
-    return StageResult(
-        out, {"wfs": [w.name for w in sensors], "diagnostics": conditioning(r, observed)}
-    )
-
-
-STAGES = (
-    Stage(
-        "lo_reconstructor",
-        "lo_reconstructor",
-        _lo,
-        reads=NGS_READS,
-        description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
+LO_RECONSTRUCTOR = ProductType(
+    "lo_reconstructor",
+    1,
+    "Low-order (NGS tip-tilt / focus) reconstructor from LO WFS slopes to LO modes.",
+    datasets=(
+        DatasetSpec("R", "1/rad", ("lo_mode", "slope"), "LO reconstructor, all sensors valid"),
+        DatasetSpec("D", "rad", ("slope", "lo_mode"), "LO interaction matrix"),
+        DatasetSpec("observed", "1", ("mode",), "indices of the observed LO modes"),
+        DatasetSpec("dc_weights", "1", ("sensor",), "tip-tilt DC weights"),
+        DatasetSpec("combiner/*", "m", ("actuator", "lo_mode"), "LO modes -> DM commands"),
     ),
-    Stage(
-        "ref_reconstructor",
-        "ref_reconstructor",
-        _ref,
-        reads=NGS_READS + ("reconstruction",),
-        inputs=("modal_bases",),
-        description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
+)
+REF_RECONSTRUCTOR = ProductType(
+    "ref_reconstructor",
+    1,
+    "Reference (truth-sensing) reconstructor from reference WFS slopes to slow offsets.",
+    datasets=(
+        DatasetSpec("R", "m/rad", ("layer_mode", "slope"), "Ref reconstructor"),
+        DatasetSpec("observed", "1", ("mode",), "indices of the kept layer modes"),
+        DatasetSpec("modes_per_layer", "1", ("layer",), "modes kept per layer"),
     ),
-    Stage(
-        "multirate_lut",
-        "multirate_lut",
-        _lut,
-        reads=NGS_READS + ("reconstruction",),
-        inputs=("modal_bases",),
-        conditions=("loop", "validity"),
-        variants=_variants,
-        description="One LO / Ref reconstructor per sensor-validity pattern.",
-    ),
+)
+
+LO_STAGE = Stage(
+    "lo_reconstructor",
+    LO_RECONSTRUCTOR,
+    _lo,
+    reads=NGS_READS,
+    description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
+)
+REF_STAGE = Stage(
+    "ref_reconstructor",
+    REF_RECONSTRUCTOR,
+    _ref,
+    reads=NGS_READS + ("reconstruction",),
+    inputs=("modal_bases",),
+    description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
 )

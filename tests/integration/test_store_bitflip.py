@@ -23,6 +23,15 @@ from morfeo_calib.products.store import Store
 N_FLIPS = 150
 
 
+@pytest.fixture(autouse=True)
+def _test_store_type():
+    from tests.product_types import register_test_store, unregister_test_store
+
+    register_test_store()
+    yield
+    unregister_test_store()
+
+
 def _payload_ranges(path) -> dict[str, list[tuple[int, int]]]:
     """Dataset name → [(byte offset, length)] of its stored payload in the file."""
     out = {}
@@ -56,7 +65,7 @@ def stored(tmp_path, monkeypatch):
         "valid": Dataset(rng.random(40000) > 0.3, "1", ("subaperture",)),
         "gain": Dataset(np.float64(0.42), "1", ()),
     }
-    product = Product("interaction", "flipme", datasets, "2" * 64, {}, {}, {"elevation_deg": 45.0})
+    product = Product("test_store", "flipme", datasets, "2" * 64, {}, {}, {"elevation_deg": 45.0})
     store = Store(tmp_path / "store")
     path = store.write(product)
     return store, path

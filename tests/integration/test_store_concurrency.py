@@ -12,9 +12,19 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 N_OWN = 12
 SHARED = ("shared-0", "shared-1")
+
+
+@pytest.fixture(autouse=True)
+def _test_store_type():
+    from tests.product_types import register_test_store, unregister_test_store
+
+    register_test_store()
+    yield
+    unregister_test_store()
 
 
 def _product(key: str, seed: int, big: bool = False):
@@ -23,7 +33,7 @@ def _product(key: str, seed: int, big: bool = False):
     rng = np.random.default_rng(seed)
     shape = (1024, 512) if big else (48, 32)
     return Product(
-        product="reconstructor",
+        product="test_store",
         key=key,
         datasets={
             "R": Dataset(rng.standard_normal(shape).astype(np.float32), "m/rad", ("mode", "slope")),
@@ -38,6 +48,10 @@ def _product(key: str, seed: int, big: bool = False):
 
 def _writer(root: str, wid: int) -> None:
     """Child process: wait for 'go' on stdin, then write this writer's products."""
+    from morfeo_calib.products import registry
+
+    # run as a script: the loose test type of tests/product_types.py, registered here
+    registry.register(registry.ProductType("test_store", 1, "store test (child process)"))
     from morfeo_calib.products.store import Store
 
     store = Store(root)

@@ -24,11 +24,20 @@ TRIALS = 24
 N_KEYS = 3
 
 
+@pytest.fixture(autouse=True)
+def _test_store_type():
+    from tests.product_types import register_test_store, unregister_test_store
+
+    register_test_store()
+    yield
+    unregister_test_store()
+
+
 def _product(key: str, i: int, base: np.ndarray, aux: np.ndarray):
     from morfeo_calib.products.product import Dataset, Product
 
     return Product(
-        product="interaction",
+        product="test_store",
         key=key,
         datasets={
             "D": Dataset(base * (i + 1), "rad/m", ("slope", "mode")),
@@ -44,6 +53,10 @@ def _product(key: str, i: int, base: np.ndarray, aux: np.ndarray):
 
 def _writer(root: str, seed: int) -> None:
     """Child process: write products forever (until killed)."""
+    from morfeo_calib.products import registry
+
+    # run as a script: the loose test type of tests/product_types.py, registered here
+    registry.register(registry.ProductType("test_store", 1, "store test (child process)"))
     from morfeo_calib.products.store import Store
 
     store = Store(root)

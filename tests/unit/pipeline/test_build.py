@@ -159,13 +159,25 @@ def test_dask_local_and_serial_agree(mini_cfg, tmp_path):
 
 
 def test_key_depends_on_everything_declared():
-    base = stage_key("s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0})
-    assert base == stage_key("s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0})
-    assert base != stage_key("s", 2, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0})
-    assert base != stage_key("s", 1, {"a": 2}, {"x": "k"}, {"elevation_deg": 60.0})
-    assert base != stage_key("s", 1, {"a": 1}, {"x": "j"}, {"elevation_deg": 60.0})
-    assert base != stage_key("s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 61.0})
-    assert base != stage_key("t", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0})
+    base = stage_key("s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0}, schema_version=1)
+    assert base == stage_key(
+        "s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0}, schema_version=1
+    )
+    assert base != stage_key(
+        "s", 2, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0}, schema_version=1
+    )
+    assert base != stage_key(
+        "s", 1, {"a": 2}, {"x": "k"}, {"elevation_deg": 60.0}, schema_version=1
+    )
+    assert base != stage_key(
+        "s", 1, {"a": 1}, {"x": "j"}, {"elevation_deg": 60.0}, schema_version=1
+    )
+    assert base != stage_key(
+        "s", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 61.0}, schema_version=1
+    )
+    assert base != stage_key(
+        "t", 1, {"a": 1}, {"x": "k"}, {"elevation_deg": 60.0}, schema_version=1
+    )
 
 
 def test_config_slice_reads_dotted_paths(mini_cfg):

@@ -7,6 +7,15 @@ import pytest
 
 from morfeo_calib.products import registry
 from morfeo_calib.products.product import Dataset, Product
+from tests.product_types import register_test_store, unregister_test_store
+
+
+@pytest.fixture(autouse=True)
+def test_store_type():
+    """The loose ``test_store`` type the synthetic products of these tests are written as."""
+    pt = register_test_store()
+    yield pt
+    unregister_test_store()
 
 
 @pytest.fixture
@@ -26,9 +35,9 @@ def dummy_type():
 
 @pytest.fixture
 def make_product():
-    """Factory of small ``interaction`` products whose data depend on ``seed``."""
+    """Factory of small ``test_store`` products whose data depend on ``seed``."""
 
-    def make(key="k0001", product="interaction", seed=0, conditions=None, **extra):
+    def make(key="k0001", product="test_store", seed=0, conditions=None, **extra):
         rng = np.random.default_rng(seed)
         datasets = {
             "D": Dataset(rng.standard_normal((40, 30)), "rad/m", ("slope", "mode")),

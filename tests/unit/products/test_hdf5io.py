@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import morfeo_calib
-from morfeo_calib.config.loader import canonical_json
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.products import hdf5io, registry
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.hdf5io import (
     array_sha256,
     chunk_shape,
@@ -77,7 +77,7 @@ def test_root_and_dataset_attributes(tmp_path, make_product):
     write_product(p, path)
     with h5py.File(path, "r") as f:
         a = dict(f.attrs)
-        assert a["product"] == "interaction"
+        assert a["product"] == "test_store"
         assert a["schema_version"] == 1
         assert a["key"] == p.key
         created = datetime.fromisoformat(a["created_utc"])

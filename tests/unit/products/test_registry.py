@@ -32,8 +32,64 @@ def test_pipeline_types_are_registered_at_version_1():
         pt = registry.get(name)
         assert pt.schema_version == 1
         assert pt.description
-    assert registry.get("interaction").required_datasets == ()
+    assert "dm/*/*/modal" in registry.get("interaction").required_datasets
     assert registry.get("interaction").required_conditions == ()
+
+
+def test_every_builtin_type_describes_its_datasets():
+    """Each type a writer exists for declares its datasets with units and dims; only the
+    reserved names (no writer yet) declare none."""
+    builtin = {pt.name: pt for pt in registry.builtin_types()}
+    assert set(builtin) <= set(registry.names())
+    for name, pt in builtin.items():
+        if name in registry.RESERVED:
+            assert pt.datasets == (), name
+            continue
+        assert pt.datasets, f"{name} declares no dataset"
+        assert pt.required_datasets, f"{name} requires no dataset"
+        for spec in pt.datasets:
+            assert spec.allowed_units and all(spec.allowed_units), (name, spec.pattern)
+            assert spec.dims is None or all(spec.dims) or spec.dims == (), (name, spec.pattern)
+        assert registry.get(name) == pt
+
+
+def test_declared_datasets_are_checked_names_units_and_dims():
+    spec = registry.DatasetSpec
+    pt = registry.ProductType(
+        "test_declared",
+        1,
+        "",
+        datasets=(
+            spec("R", ("1/rad", "m/rad"), ("mode", "slope")),
+            spec("blocks/*/D", "rad/m", ("slope", "mode"), required=False),
+        ),
+    )
+    assert pt.required_datasets == ("R",)
+
+    class D:
+        def __init__(self, units, dims):
+            self.units, self.dims = units, dims
+
+    ok = {"R": D("m/rad", ("mode", "slope")), "blocks/W/M4/D": D("rad/m", ("slope", "mode"))}
+    assert pt.problems(ok, {}) == []
+    assert pt.problems(list(ok), {}) == []  # names only: no units/dims to check
+    bad = {"R": D("m", ("slope", "mode")), "extra": D("1", ())}
+    assert pt.problems(bad, {}) == [
+        "dataset 'R' has units 'm', declared '1/rad' or 'm/rad'",
+        "dataset 'R' has dims ['slope', 'mode'], declared ['mode', 'slope']",
+        "dataset 'extra' is not declared by product type 'test_declared' "
+        "(declare it in the type's DatasetSpec list)",
+    ]
+    open_ = registry.ProductType("test_open", 1, "", datasets=pt.datasets, closed=False)
+    assert open_.problems({"R": D("m/rad", ("mode", "slope")), "extra": D("1", ())}, {}) == []
+    doc = pt.to_json()
+    assert doc["datasets"][0] == {
+        "pattern": "R",
+        "units": ["1/rad", "m/rad"],
+        "dims": ["mode", "slope"],
+        "description": "",
+        "required": True,
+    }
 
 
 def test_unknown_type_is_an_integrity_error_listing_known_types():

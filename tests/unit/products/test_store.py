@@ -22,11 +22,11 @@ def test_write_read_and_catalog_entry(tmp_path, make_product):
     store = Store(tmp_path / "st")
     p = make_product(key="abc", inputs={"pupil": "p1", "dm": "d1"})
     path = store.write(p)
-    assert path == tmp_path / "st" / "products" / "interaction" / "abc.h5"
+    assert path == tmp_path / "st" / "products" / "test_store" / "abc.h5"
     assert store.has("abc") and not store.has("other")
     [e] = store.entries()
-    assert (e.key, e.product, e.schema_version) == ("abc", "interaction", 1)
-    assert e.path == "products/interaction/abc.h5"
+    assert (e.key, e.product, e.schema_version) == ("abc", "test_store", 1)
+    assert e.path == "products/test_store/abc.h5"
     assert e.conditions == {"elevation_deg": 60.0}
     assert e.inputs == {"pupil": "p1", "dm": "d1"}
     assert e.config_sha256 == "c" * 64
@@ -36,7 +36,7 @@ def test_write_read_and_catalog_entry(tmp_path, make_product):
     assert doc["format"] == "morfeo_calib.catalog" and list(doc["entries"]) == ["abc"]
     q = store.read("abc")
     np.testing.assert_array_equal(q.datasets["D"].data, p.datasets["D"].data)
-    assert store.entries("command_matrix") == []
+    assert store.entries("test_store_b") == []
     with pytest.raises(ProductNotFoundError, match="no product with key nope"):
         store.read("nope")
 
@@ -54,14 +54,14 @@ def test_rewriting_a_key_is_idempotent(tmp_path, make_product):
     [third] = store.entries()
     assert third.datasets != first.datasets
     assert store.verify() == []
-    assert sorted(p.name for p in (tmp_path / "products" / "interaction").iterdir()) == ["k.h5"]
+    assert sorted(p.name for p in (tmp_path / "products" / "test_store").iterdir()) == ["k.h5"]
 
 
 def test_key_of_another_type_is_refused(tmp_path, make_product):
     store = Store(tmp_path)
     store.write(make_product(key="k"))
-    with pytest.raises(ValueError, match="already used by a 'interaction' product"):
-        store.write(make_product(key="k", product="command_matrix"))
+    with pytest.raises(ValueError, match="already used by a 'test_store' product"):
+        store.write(make_product(key="k", product="test_store_b"))
 
 
 def test_missing_file_is_reported(tmp_path, make_product):
@@ -112,7 +112,7 @@ def grid_store(tmp_path, make_product):
             store.write(
                 make_product(
                     key=f"cm{i}{validity}",
-                    product="command_matrix",
+                    product="test_store_b",
                     conditions={"elevation_deg": elev, "validity": validity},
                 )
             )
@@ -122,59 +122,57 @@ def grid_store(tmp_path, make_product):
 
 def test_lookup_exact_and_nearest_within_tolerance(grid_store):
     look = grid_store.lookup
-    assert look("command_matrix", {"elevation_deg": 45, "validity": "all"}).key == "cm1all"
-    e = look(
-        "command_matrix", {"elevation_deg": 57.3, "validity": "lgs1_off"}, {"elevation_deg": 5}
-    )
+    assert look("test_store_b", {"elevation_deg": 45, "validity": "all"}).key == "cm1all"
+    e = look("test_store_b", {"elevation_deg": 57.3, "validity": "lgs1_off"}, {"elevation_deg": 5})
     assert e.key == "cm2lgs1_off" and e.conditions["elevation_deg"] == 60.0
-    e = look("command_matrix", {"elevation_deg": 52.0, "validity": "all"}, {"elevation_deg": 10})
+    e = look("test_store_b", {"elevation_deg": 52.0, "validity": "all"}, {"elevation_deg": 10})
     assert e.key == "cm1all"
-    e = look("command_matrix", {"elevation_deg": 52.5, "validity": "all"}, {"elevation_deg": 10})
+    e = look("test_store_b", {"elevation_deg": 52.5, "validity": "all"}, {"elevation_deg": 10})
     assert e.key == "cm1all"  # tie between 45 and 60 goes to the smaller elevation
-    assert look("interaction", {"elevation_deg": np.float64(60.0)}).key == "im"
+    assert look("test_store", {"elevation_deg": np.float64(60.0)}).key == "im"
 
 
 def test_lookup_errors_list_the_available_nodes(grid_store):
     with pytest.raises(ProductNotFoundError) as ei:
         grid_store.lookup(
-            "command_matrix", {"elevation_deg": 57.3, "validity": "all"}, {"elevation_deg": 2}
+            "test_store_b", {"elevation_deg": 57.3, "validity": "all"}, {"elevation_deg": 2}
         )
     msg = str(ei.value)
-    assert "'command_matrix'" in msg and '{"elevation_deg":57.3,"validity":"all"}' in msg
+    assert "'test_store_b'" in msg and '{"elevation_deg":57.3,"validity":"all"}' in msg
     assert 'within tolerances {"elevation_deg":2.0}' in msg
     assert "available nodes (8)" in msg
     assert '{"elevation_deg":30.0,"validity":"all"}' in msg
     assert '{"elevation_deg":75.0,"validity":"lgs1_off"}' in msg
     assert ei.value.exit_code == 2
     with pytest.raises(ProductNotFoundError, match="exact match"):
-        grid_store.lookup("command_matrix", {"elevation_deg": 60.001, "validity": "all"})
+        grid_store.lookup("test_store_b", {"elevation_deg": 60.001, "validity": "all"})
     with pytest.raises(ProductNotFoundError, match="available nodes"):
-        grid_store.lookup("command_matrix", {"elevation_deg": 60.0, "validity": "none"}, {})
+        grid_store.lookup("test_store_b", {"elevation_deg": 60.0, "validity": "none"}, {})
     with pytest.raises(ProductNotFoundError, match="available nodes"):  # condition names differ
-        grid_store.lookup("command_matrix", {"elevation_deg": 60.0})
-    with pytest.raises(ProductNotFoundError, match="product types present: command_matrix, inter"):
+        grid_store.lookup("test_store_b", {"elevation_deg": 60.0})
+    with pytest.raises(
+        ProductNotFoundError, match="product types present: test_store, test_store_b"
+    ):
         grid_store.lookup("reconstructor", {"elevation_deg": 60.0})
 
 
 def test_lookup_argument_checks(grid_store):
     with pytest.raises(ValueError, match="not a numeric condition"):
-        grid_store.lookup("command_matrix", {"elevation_deg": 60, "validity": "all"}, {"x": 1})
+        grid_store.lookup("test_store_b", {"elevation_deg": 60, "validity": "all"}, {"x": 1})
     with pytest.raises(ValueError, match="not a numeric condition"):
-        grid_store.lookup(
-            "command_matrix", {"elevation_deg": 60, "validity": "all"}, {"validity": 1}
-        )
+        grid_store.lookup("test_store_b", {"elevation_deg": 60, "validity": "all"}, {"validity": 1})
     with pytest.raises(ValueError, match="finite and >= 0"):
         grid_store.lookup(
-            "command_matrix", {"elevation_deg": 60, "validity": "a"}, {"elevation_deg": -1}
+            "test_store_b", {"elevation_deg": 60, "validity": "a"}, {"elevation_deg": -1}
         )
 
 
 def test_lookup_does_not_treat_booleans_as_numbers(tmp_path, make_product):
     store = Store(tmp_path)
     store.write(make_product(key="t", conditions={"derotated": True}))
-    assert store.lookup("interaction", {"derotated": True}).key == "t"
+    assert store.lookup("test_store", {"derotated": True}).key == "t"
     with pytest.raises(ProductNotFoundError):
-        store.lookup("interaction", {"derotated": 1})
+        store.lookup("test_store", {"derotated": 1})
 
 
 def test_resolve_key_prefix(grid_store):
@@ -195,7 +193,7 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path, make_product):
         check=True,
     )
     dead_pid = int(dead.stdout)
-    d = tmp_path / "products" / "interaction"
+    d = tmp_path / "products" / "test_store"
     stale = [d / f".k.h5.{dead_pid}.tmp", tmp_path / f".catalog.json.{dead_pid}.tmp"]
     live = d / f".x.h5.{os.getpid()}.tmp"
     unrelated = d / ".notes.tmp"
@@ -210,7 +208,7 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path, make_product):
 def test_orphans_are_files_the_catalog_does_not_list(tmp_path, make_product):
     store = Store(tmp_path)
     store.write(make_product(key="listed"))
-    orphan = store.path_for("interaction", "orphan")
+    orphan = store.path_for("test_store", "orphan")
     write_product(make_product(key="orphan"), orphan)
     assert store.orphans() == [orphan]
     assert not store.has("orphan")

@@ -38,7 +38,7 @@ def store(tmp_path, make_product):
     st.write(
         make_product(
             key="ffee0011",
-            product="command_matrix",
+            product="test_store_b",
             seed=2,
             conditions={"elevation_deg": 45.0},
             datasets={"Mc": Dataset(np.ones((3, 4), np.float32), "m/rad", ("dm", "slope"))},
@@ -52,11 +52,11 @@ def test_list(store, make_product):
     assert r.exit_code == 0
     assert "2 products" in r.output
     assert "a1b2c3d4e5f6" in r.output and "a1b2c3d4e5f60718" not in r.output
-    assert "command_matrix" in r.output and '{"elevation_deg":45.0}' in r.output
+    assert "test_store_b" in r.output and '{"elevation_deg":45.0}' in r.output
     store.write(make_product(key="patterned", conditions={"validity": [True, False]}))
     r = invoke("list", "--store", store.root)
     assert '{"validity":[true,false]}' in r.output  # shown verbatim, not read as markup
-    r = invoke("list", "--store", store.root, "--product", "reconstructor")
+    r = invoke("list", "--store", store.root, "--product", "test_store_c")
     assert r.exit_code == 0 and "no products" in r.output
     r = invoke("list", "--store", store.root / "absent")
     assert r.exit_code == 2 and "no product store here" in r.output
@@ -65,9 +65,9 @@ def test_list(store, make_product):
 def test_inspect_by_key_prefix_and_by_path(store):
     r = invoke("inspect", "ffee", "--store", store.root)
     assert r.exit_code == 0, r.output
-    for text in ("command_matrix", "schema_version", "Mc", "3×4", "<f4", "m/rad", "fletcher32"):
+    for text in ("test_store_b", "schema_version", "Mc", "3×4", "<f4", "m/rad", "fletcher32"):
         assert text in r.output
-    path = store.path_for("interaction", "a1b2c3d4e5f60718")
+    path = store.path_for("test_store", "a1b2c3d4e5f60718")
     r = invoke("inspect", path, "--verify")
     assert r.exit_code == 0 and "every checksum verified" in r.output
     assert "slope, mode" in r.output and "|b1" in r.output
@@ -94,7 +94,7 @@ def test_inspect_garbage_file_exits_3(tmp_path):
 def test_verify_ok_then_exit_3_naming_file_and_dataset(store):
     r = invoke("verify", "--store", store.root)
     assert r.exit_code == 0 and "ok 2 products" in r.output
-    path = store.path_for("command_matrix", "ffee0011")
+    path = store.path_for("test_store_b", "ffee0011")
     with h5py.File(path, "r+") as f:
         f["Mc"][1, 2] = -1.0
     r = invoke("verify", "--store", store.root)
@@ -106,7 +106,7 @@ def test_verify_ok_then_exit_3_naming_file_and_dataset(store):
 
 
 def test_verify_detects_a_flipped_payload_bit(store):
-    path = store.path_for("interaction", "a1b2c3d4e5f60718")
+    path = store.path_for("test_store", "a1b2c3d4e5f60718")
     with h5py.File(path, "r") as f:
         offset = f["D"].id.get_chunk_info(0).byte_offset
     data = bytearray(path.read_bytes())
@@ -120,8 +120,8 @@ def test_verify_detects_a_flipped_payload_bit(store):
 
 
 def test_verify_reports_missing_files_and_orphans(store, make_product):
-    store.path_for("command_matrix", "ffee0011").unlink()
-    write_product(make_product(key="orphan"), store.path_for("interaction", "orphan"))
+    store.path_for("test_store_b", "ffee0011").unlink()
+    write_product(make_product(key="orphan"), store.path_for("test_store", "orphan"))
     r = invoke("verify", "--store", store.root)
     assert r.exit_code == 3
     assert "listed in the catalog but missing" in r.output

@@ -1,0 +1,78 @@
+"""Stage ``multirate_lut``: one NGS-loop reconstructor per sensor-validity pattern (seed
+Sec. "Multi-rate Control and Partial Reconstruction").
+
+A fan-out, one product per (loop, validity pattern), catalogued by the conditions
+``loop`` (``lo`` | ``ref``) and ``validity`` (one bool per sensor of that loop, config
+order): the matrix the RTC applies when exactly those sensors delivered a frame. The 10×
+rule is applied: a sensor slower than the fastest valid one by more than 10× is dropped
+from the fast modes (``effective_validity``, :func:`~morfeo_calib.multirate.lut.fast_pattern`).
+Rows of modes the pattern cannot observe are exactly zero. The reconstructors themselves
+are those of the LO and Ref stages (:mod:`morfeo_calib.tomography.ngs_stage`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from morfeo_calib.multirate.lut import all_patterns, fast_pattern
+from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset
+from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.tomography.low_order import lo_dc_weights, lo_reconstructor, lo_sensors
+from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c
+from morfeo_calib.tomography.truth import ref_reconstructor, ref_sensors
+
+
+def _variants(cfg) -> list[dict]:
+    out = []
+    for loop, sensors in (("lo", lo_sensors(cfg)), ("ref", ref_sensors(cfg))):
+        out += [{"loop": loop, "validity": list(p)} for p in all_patterns(len(sensors))]
+    return out
+
+
+def _lut(ctx: StageContext) -> StageResult:
+    cfg = ctx.cfg
+    loop = ctx.conditions["loop"]
+    validity = tuple(bool(v) for v in ctx.conditions["validity"])
+    sensors = lo_sensors(cfg) if loop == "lo" else ref_sensors(cfg)
+    eff = fast_pattern(validity, [w.frame_rate_hz for w in sensors])
+    if loop == "lo":
+        r, observed = lo_reconstructor(cfg, eff)
+    else:
+        r, observed = ref_reconstructor(cfg, eff, layer_m2c=layer_m2c(ctx))
+    out = {
+        "R": Dataset(r, "1/rad" if loop == "lo" else "m/rad", ("mode", "slope")),
+        "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
+        "effective_validity": Dataset(np.asarray(eff), "1", ("sensor",)),
+    }
+    if loop == "lo":
+        out["dc_weights"] = Dataset(lo_dc_weights(cfg, validity), "1", ("sensor",))
+    return StageResult(
+        out, {"wfs": [w.name for w in sensors], "diagnostics": conditioning(r, observed)}
+    )
+
+
+MULTIRATE_LUT = ProductType(
+    "multirate_lut",
+    1,
+    "Look-up tables indexed by sensor-validity pattern and integration-time tables.",
+    datasets=(
+        DatasetSpec(
+            "R", ("1/rad", "m/rad"), ("mode", "slope"), "reconstructor (LO: 1/rad, Ref: m/rad)"
+        ),
+        DatasetSpec("observed", "1", ("mode",), "indices of the modes this pattern observes"),
+        DatasetSpec("effective_validity", "1", ("sensor",), "pattern after the 10x rule"),
+        DatasetSpec("dc_weights", "1", ("sensor",), "tip-tilt DC weights (LO only)", False),
+    ),
+)
+
+STAGE = Stage(
+    "multirate_lut",
+    MULTIRATE_LUT,
+    _lut,
+    reads=NGS_READS + ("reconstruction",),
+    inputs=("modal_bases",),
+    conditions=("loop", "validity"),
+    variants=_variants,
+    description="One LO / Ref reconstructor per sensor-validity pattern.",
+)

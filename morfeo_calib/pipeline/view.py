@@ -1,0 +1,85 @@
+"""A read-only view of the configuration restricted to the fields a stage declares.
+
+A stage's key hashes only the configuration fields it declares in ``Stage.reads``, so a
+read of any other field would be a stale-cache bug (the product would not be rebuilt
+when that field changes). :class:`ConfigView` makes the declaration binding: the stage's
+``ctx.cfg`` is a view that returns a declared field (or anything below it) as it is,
+walks into a model or list that holds declared fields, and raises
+:class:`UndeclaredRead` (naming the stage and the dotted field) on anything else.
+
+Paths are those of ``Stage.reads``: dotted field names, ``*`` for every element of a
+list (``dms.*.pitch_m``). Views are read-only (assignment raises) and picklable (they
+travel to the build's dask workers inside the blocks' closures).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+from pydantic import BaseModel
+
+
+class UndeclaredRead(RuntimeError):
+    """A stage read a configuration field it does not declare in ``reads``."""
+
+
+def _parse(reads: Iterable[str]) -> frozenset[tuple[str, ...]]:
+    return frozenset(tuple(p.split(".")) for p in reads)
+
+
+class ConfigView:
+    """The fields ``reads`` of ``obj`` (a :class:`SystemConfig` or a model inside it)."""
+
+    def __init__(
+        self,
+        obj: Any,
+        reads: Iterable[str] | frozenset[tuple[str, ...]],
+        owner: str = "stage",
+        prefix: tuple[str, ...] = (),
+    ):
+        paths = reads if isinstance(reads, frozenset) else _parse(reads)
+        object.__setattr__(self, "_obj", obj)
+        object.__setattr__(self, "_paths", paths)
+        object.__setattr__(self, "_owner", owner)
+        object.__setattr__(self, "_prefix", prefix)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):  # pickling and copy probe private names: not fields
+            raise AttributeError(name)
+        full = (*self._prefix, name)
+        if any(full[: len(p)] == p for p in self._paths):  # declared (or below one)
+            return getattr(self._obj, name)
+        if any(p[: len(full)] == full for p in self._paths):  # holds declared fields
+            return _wrap(getattr(self._obj, name), self._paths, self._owner, full)
+        dotted = ".".join(full)
+        kind = (
+            "configuration field"
+            if name in getattr(type(self._obj), "model_fields", {})
+            else "attribute (not a declared field)"
+        )
+        raise UndeclaredRead(
+            f"{self._owner} read {kind} {dotted!r}, which its reads do not declare "
+            f"(declared: {', '.join(sorted('.'.join(p) for p in self._paths)) or 'none'}); "
+            f"add it to the stage's reads so that its key depends on it"
+        )
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise TypeError(f"the configuration seen by {self._owner} is read-only")
+
+    def __repr__(self) -> str:
+        where = ".".join(self._prefix) or type(self._obj).__name__
+        return f"ConfigView({where}, {len(self._paths)} declared paths, {self._owner})"
+
+
+def _wrap(value: Any, paths: frozenset[tuple[str, ...]], owner: str, full: tuple[str, ...]) -> Any:
+    if isinstance(value, BaseModel):
+        return ConfigView(value, paths, owner, full)
+    if isinstance(value, list | tuple):
+        return tuple(_wrap(v, paths, owner, (*full, "*")) for v in value)
+    return value
+
+
+def restricted(cfg: Any, reads: Iterable[str], owner: str = "stage") -> ConfigView:
+    """``cfg`` seen through ``reads`` (see :class:`ConfigView`)."""
+    return ConfigView(cfg, reads, owner)
