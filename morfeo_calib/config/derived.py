@@ -129,6 +129,12 @@ def sources(cfg: SystemConfig, zenith_angle_deg: float | None = None) -> dict[st
 def wfs_source(
     cfg: SystemConfig, wfs: WavefrontSensor, zenith_angle_deg: float | None = None
 ) -> Source:
+    """The guide star of ``wfs``. An NGS WFS reads only the NGS asterism (not the LGS
+    constellation or the zenith angle, which fix the LGS range only)."""
+    if wfs.kind != "lgs":
+        ngs = {s.name: s for s in ngs_sources(cfg)}
+        if wfs.source in ngs:
+            return ngs[wfs.source]
     return sources(cfg, zenith_angle_deg)[wfs.source]
 
 

@@ -98,8 +98,10 @@ def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
 
     from morfeo_calib.projection.stage import dm_misregistration
 
-    mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
-    mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
+    mis = {}  # the physical DMs' placement; layers are virtual (and do not read it)
+    if kind_wanted == "dm":
+        mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
+        mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
 
     def one(pair):
         w, p = pair

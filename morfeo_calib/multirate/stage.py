@@ -70,7 +70,9 @@ STAGE = Stage(
     "multirate_lut",
     MULTIRATE_LUT,
     _lut,
-    reads=NGS_READS + ("reconstruction",),
+    # compute.dtype: the Ref interaction blocks are cast to it (interaction_block);
+    # zenith angle: the Ref slope-noise weights (r0 along the line of sight)
+    reads=NGS_READS + ("reconstruction", "compute.dtype", "atmosphere.zenith_angle_deg"),
     inputs=("modal_bases",),
     conditions=("loop", "validity"),
     variants=_variants,

@@ -44,6 +44,9 @@ class PlanItem:
     input_keys: dict[str, str]
     cached: bool
     estimate: Estimate
+    #: Configuration fields the stage may read: its own ``reads`` and those of its inputs,
+    #: transitively (they enter its key through the input keys).
+    visible: tuple[str, ...] = ()
 
 
 @dataclass
@@ -91,13 +94,30 @@ def elevation_nodes(
     return nodes
 
 
+def visible_reads(stages: Iterable[Stage]) -> dict[str, tuple[str, ...]]:
+    """Per stage, the configuration fields its compute may read: its ``reads`` and, since
+    an input's key is part of its key, every field its inputs may read (``stages`` in
+    dependency order, as :meth:`StageGraph.order` gives them)."""
+    out: dict[str, set[str]] = {}
+    for st in stages:
+        seen = set(st.reads)
+        for dep in st.inputs:
+            seen |= out[dep]
+        out[st.name] = seen
+    return {name: tuple(sorted(v)) for name, v in out.items()}
+
+
 def plan(
     cfg: SystemConfig,
     graph: StageGraph,
     store: Store,
     targets: Iterable[str] | None = None,
     nodes: list[Mapping[str, Any]] | None = None,
+    trace: dict[str, set[str]] | None = None,
 ) -> list[PlanItem]:
+    """Plan ``targets`` (default: every stage) at every node. With ``trace``, the
+    variants' undeclared configuration reads are recorded per stage instead of raising
+    (see :func:`~morfeo_calib.pipeline.view.restricted`)."""
     stages = graph.order(targets)
     fanned = {st.name: st for st in stages if st.variants is not None}
     for st in stages:
@@ -106,7 +126,10 @@ def plan(
         bad = [d for d in st.inputs if d in fanned and fanned[d].variants is not st.variants]
         if bad:
             raise ValueError(f"stage {st.name!r} reads fan-out stage(s) {sorted(bad)}")
-    nodes = [dict(n) for n in (nodes or [{}])]
+    visible = visible_reads(stages)
+    # no node given: the configuration's own conditions (a stage that depends on the
+    # elevation must find it in its key, not read it from the configuration)
+    nodes = [dict(n) for n in (nodes or elevation_nodes(cfg))]
     items: list[PlanItem] = []
     seen: set[str] = set()  # a stage independent of the node is planned once
     for node in nodes:
@@ -115,7 +138,8 @@ def plan(
         for st in stages:
             slice_ = config_slice(cfg, st.reads)
             schema = st.schema_version
-            view = restricted(cfg, st.reads, f"stage {st.name!r} (variants)")
+            rec = None if trace is None else trace.setdefault(st.name, set())
+            view = restricted(cfg, visible[st.name], f"stage {st.name!r} (variants)", rec)
             for variant in st.variants(view) if st.variants is not None else [{}]:
                 tag = canonical_json(variant)
                 inputs = {dep: variant_keys.get((dep, tag), keys.get(dep)) for dep in st.inputs}
@@ -127,7 +151,16 @@ def plan(
                     continue
                 seen.add(key)
                 items.append(
-                    PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
+                    PlanItem(
+                        st,
+                        node,
+                        conds,
+                        key,
+                        inputs,
+                        store.has(key),
+                        st.estimate(cfg),
+                        visible[st.name],
+                    )
                 )
     return items
 
@@ -141,8 +174,12 @@ def run_plan(
     store: Store,
     executor: Executor,
     listener: Listener | None = None,
+    trace: dict[str, set[str]] | None = None,
 ) -> BuildReport:
-    """Compute the misses of ``items`` in order, writing each product to ``store``."""
+    """Compute the misses of ``items`` in order, writing each product to ``store``.
+
+    Each stage sees the configuration through its declared reads; with ``trace``, its
+    undeclared reads are recorded (``trace[stage]``) instead of failing the stage."""
     report = BuildReport(items)
     made: dict[str, Product] = {}  # products of this build, kept to avoid re-reading
     cfg_hash = config_sha256(cfg)
@@ -160,8 +197,9 @@ def run_plan(
             notify("cached", item, {})
             continue
         inputs = {name: product_for(k) for name, k in item.input_keys.items()}
+        rec = None if trace is None else trace.setdefault(item.stage.name, set())
         ctx = StageContext(
-            restricted(cfg, item.stage.reads, f"stage {item.stage.name!r}"),
+            restricted(cfg, item.visible or item.stage.reads, f"stage {item.stage.name!r}", rec),
             item.conditions,
             inputs,
             executor.map,

@@ -37,8 +37,10 @@ class ConfigView:
         reads: Iterable[str] | frozenset[tuple[str, ...]],
         owner: str = "stage",
         prefix: tuple[str, ...] = (),
+        record: set[str] | None = None,
     ):
         paths = reads if isinstance(reads, frozenset) else _parse(reads)
+        object.__setattr__(self, "_record", record)
         object.__setattr__(self, "_obj", obj)
         object.__setattr__(self, "_paths", paths)
         object.__setattr__(self, "_owner", owner)
@@ -51,8 +53,14 @@ class ConfigView:
         if any(full[: len(p)] == p for p in self._paths):  # declared (or below one)
             return getattr(self._obj, name)
         if any(p[: len(full)] == full for p in self._paths):  # holds declared fields
-            return _wrap(getattr(self._obj, name), self._paths, self._owner, full)
+            return _wrap(getattr(self._obj, name), self._paths, self._owner, full, self._record)
         dotted = ".".join(full)
+        if self._record is not None:  # tracing: note the leaf reads, do not stop
+            value = getattr(self._obj, name)
+            if isinstance(value, BaseModel | list | tuple):
+                return _wrap(value, self._paths, self._owner, full, self._record)
+            self._record.add(dotted.replace(".*", ""))
+            return value
         kind = (
             "configuration field"
             if name in getattr(type(self._obj), "model_fields", {})
@@ -72,14 +80,24 @@ class ConfigView:
         return f"ConfigView({where}, {len(self._paths)} declared paths, {self._owner})"
 
 
-def _wrap(value: Any, paths: frozenset[tuple[str, ...]], owner: str, full: tuple[str, ...]) -> Any:
+def _wrap(
+    value: Any,
+    paths: frozenset[tuple[str, ...]],
+    owner: str,
+    full: tuple[str, ...],
+    record: set[str] | None,
+) -> Any:
     if isinstance(value, BaseModel):
-        return ConfigView(value, paths, owner, full)
+        return ConfigView(value, paths, owner, full, record)
     if isinstance(value, list | tuple):
-        return tuple(_wrap(v, paths, owner, (*full, "*")) for v in value)
+        return tuple(_wrap(v, paths, owner, (*full, "*"), record) for v in value)
     return value
 
 
-def restricted(cfg: Any, reads: Iterable[str], owner: str = "stage") -> ConfigView:
-    """``cfg`` seen through ``reads`` (see :class:`ConfigView`)."""
-    return ConfigView(cfg, reads, owner)
+def restricted(
+    cfg: Any, reads: Iterable[str], owner: str = "stage", record: set[str] | None = None
+) -> ConfigView:
+    """``cfg`` seen through ``reads`` (see :class:`ConfigView`). With ``record`` (a set),
+    an undeclared read does not raise: its dotted path (list indices dropped) is added to
+    ``record`` and the value returned — a tracer for finding what a stage really reads."""
+    return ConfigView(cfg, reads, owner, record=record)

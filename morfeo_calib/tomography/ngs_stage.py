@@ -131,7 +131,9 @@ REF_STAGE = Stage(
     "ref_reconstructor",
     REF_RECONSTRUCTOR,
     _ref,
-    reads=NGS_READS + ("reconstruction",),
+    # compute.dtype: the Ref interaction blocks are cast to it (interaction_block);
+    # zenith angle: the Ref slope-noise weights (r0 along the line of sight)
+    reads=NGS_READS + ("reconstruction", "compute.dtype", "atmosphere.zenith_angle_deg"),
     inputs=("modal_bases",),
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
 )
