@@ -14,8 +14,8 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.errors import EXIT_INTEGRITY
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.hdf5io import inspect_file, verify_file
 from morfeo_calib.products.store import Store, diff
 

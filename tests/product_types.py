@@ -2,8 +2,8 @@
 
 The store tests write synthetic products (datasets ``D``, ``valid`` …) that are not the
 layout of any pipeline product; the built-in types now declare their datasets and refuse
-such products, so these tests use ``test_store`` (and ``test_store_b``) instead. Child processes of the
-integration tests call :func:`register_test_store` themselves.
+such products, so these tests use ``test_store`` (and ``test_store_b``) instead. Child
+processes of the integration tests register the type themselves.
 """
 
 from __future__ import annotations

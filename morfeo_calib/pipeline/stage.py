@@ -16,14 +16,15 @@ A :class:`Stage` declares
 * ``version``: bumped when the stage's algorithm changes (the product type's
   ``schema_version``, bumped when its layout changes, enters the key as well);
 * ``compute(ctx) -> StageResult``: the maths; it sees only ``ctx``: ``ctx.cfg`` is a
-  read-only view of the configuration restricted to ``reads``
+  read-only view of the configuration restricted to ``reads`` and its inputs' reads
+  (transitively: they enter its key through the input keys)
   (:class:`~morfeo_calib.pipeline.view.ConfigView`: reading any other field raises
   :class:`~morfeo_calib.pipeline.view.UndeclaredRead`), its conditions, its inputs, and
   ``ctx.map`` for independent blocks;
 * ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``;
-* ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a fan-out — the stage writes one product
-  per variant, each variant's entries merged into the node's conditions (e.g. one
-  reconstructor per sensor-validity pattern, catalogued by ``validity``). A fan-out
+* ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a
+  fan-out — the stage writes one product per variant, each variant's entries merged
+  into the node's conditions (e.g. one reconstructor per sensor-validity pattern, catalogued by ``validity``). A fan-out
   stage cannot be the input of another stage (its products are looked up by their
   conditions instead).
 """
