@@ -24,8 +24,8 @@ A :class:`Stage` declares
 * ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``;
 * ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a
   fan-out — the stage writes one product per variant, each variant's entries merged
-  into the node's conditions (e.g. one reconstructor per sensor-validity pattern, catalogued by ``validity``). A fan-out
-  stage cannot be the input of another stage (its products are looked up by their
+  into the node's conditions (e.g. one reconstructor per sensor-validity pattern,
+  catalogued by ``validity``). A fan-out stage cannot be the input of another stage (its products are looked up by their
   conditions instead).
 """
 
