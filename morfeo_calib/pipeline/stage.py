@@ -25,8 +25,8 @@ A :class:`Stage` declares
 * ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a
   fan-out — the stage writes one product per variant, each variant's entries merged
   into the node's conditions (e.g. one reconstructor per sensor-validity pattern,
-  catalogued by ``validity``). A fan-out stage cannot be the input of another stage (its products are looked up by their
-  conditions instead).
+  catalogued by ``validity``). A fan-out stage cannot be the input of another stage
+  (its products are looked up by their conditions instead).
 """
 
 from __future__ import annotations
