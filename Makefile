@@ -10,7 +10,7 @@ CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
 
-.PHONY: run test bench schemas lint clean venv
+.PHONY: run test bench schemas lint typecheck clean venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,10 @@ bench: $(STAMP)
 ## Regenerate the JSON Schemas from the models (a test checks they are current).
 schemas: $(STAMP)
 	$(BIN)/morfeo-calib config schema --out schemas
+
+## Static types of the package (mypy, config in pyproject.toml [tool.mypy]).
+typecheck: $(STAMP)
+	$(BIN)/python -m mypy
 
 lint: $(STAMP)
 	$(BIN)/ruff check morfeo_calib cli tests bench

@@ -40,6 +40,7 @@ from morfeo_calib.interaction.blocks import (
 )
 from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
@@ -98,10 +99,12 @@ def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
 
     from morfeo_calib.projection.stage import dm_misregistration
 
-    mis = {}  # the physical DMs' placement; layers are virtual (and do not read it)
+    # the physical DMs' placement (None: nominal); layers are virtual and do not read it
+    mis: dict[str, Misregistration | None] = {}
     if kind_wanted == "dm":
-        mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
-        mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
+        for dm in cfg.dms:
+            placement = dm_misregistration(dm)
+            mis[dm.name] = None if placement.is_identity else placement
 
     def one(pair):
         w, p = pair
@@ -177,6 +180,7 @@ INTERACTION = ProductType(
     1,
     "Synthetic interaction matrices D_DM[slope, mode] per (WFS, DM) block [rad/m], zonal "
     "blocks and the LGS mis-registration sensitivities.",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("dm/*/*/modal", "rad/m", ("slope", "mode"), "D_DM on the DM's modes"),
         *_csr_specs("dm/*/*/zonal", "rad/m", "zonal block", True),
@@ -189,6 +193,7 @@ LAYER_INTERACTION = ProductType(
     1,
     "Synthetic interaction matrices D[slope, mode] per (WFS, reconstruction layer) block "
     "[rad/m], with the WFS subaperture geometry.",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("layer/*/*/modal", "rad/m", ("slope", "mode"), "D on the layer's modes"),
         *_GEOMETRY_SPECS,

@@ -56,6 +56,7 @@ MULTIRATE_LUT = ProductType(
     "multirate_lut",
     1,
     "Look-up tables indexed by sensor-validity pattern and integration-time tables.",
+    required_conditions=("loop", "validity"),
     datasets=(
         DatasetSpec(
             "R", ("1/rad", "m/rad"), ("mode", "slope"), "reconstructor (LO: 1/rad, Ref: m/rad)"

@@ -129,10 +129,10 @@ def plan(
     visible = visible_reads(stages)
     # no node given: the configuration's own conditions (a stage that depends on the
     # elevation must find it in its key, not read it from the configuration)
-    nodes = [dict(n) for n in (nodes or elevation_nodes(cfg))]
+    node_list: list[dict[str, Any]] = [dict(n) for n in (nodes or elevation_nodes(cfg))]
     items: list[PlanItem] = []
     seen: set[str] = set()  # a stage independent of the node is planned once
-    for node in nodes:
+    for node in node_list:
         keys: dict[str, str] = {}
         variant_keys: dict[tuple[str, str], str] = {}
         for st in stages:
@@ -142,7 +142,8 @@ def plan(
             view = restricted(cfg, visible[st.name], f"stage {st.name!r} (variants)", rec)
             for variant in st.variants(view) if st.variants is not None else [{}]:
                 tag = canonical_json(variant)
-                inputs = {dep: variant_keys.get((dep, tag), keys.get(dep)) for dep in st.inputs}
+                # the same variant of a fan-out input, else the input's (single) product
+                inputs = {dep: variant_keys.get((dep, tag)) or keys[dep] for dep in st.inputs}
                 conds = normalise_conditions({**node, **variant}, st.conditions)
                 key = stage_key(st.name, st.version, slice_, inputs, conds, schema_version=schema)
                 keys[st.name] = key
@@ -198,14 +199,16 @@ def run_plan(
             continue
         inputs = {name: product_for(k) for name, k in item.input_keys.items()}
         rec = None if trace is None else trace.setdefault(item.stage.name, set())
+
+        def progress(done: int, total: int, it: PlanItem = item) -> None:
+            notify("progress", it, {"done": done, "total": total})
+
         ctx = StageContext(
             restricted(cfg, item.visible or item.stage.reads, f"stage {item.stage.name!r}", rec),
             item.conditions,
             inputs,
             executor.map,
-            progress=lambda done, total, it=item: notify(
-                "progress", it, {"done": done, "total": total}
-            ),
+            progress=progress,
         )
         notify("start", item, {})
         t0 = time.perf_counter()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from morfeo_calib.errors import MorfeoError
 
@@ -25,7 +26,7 @@ class Executor:
     kind: str = "local"
     workers: int = 1
     address: str | None = None
-    _client: object = None
+    _client: Any = None
 
     def map(self, fn: Callable, items: list) -> list:
         if not items:

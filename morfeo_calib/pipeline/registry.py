@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 
 from morfeo_calib.pipeline.graph import StageGraph
+from morfeo_calib.pipeline.stage import Stage
 from morfeo_calib.plugins import stage_modules, stages_of
 
 
@@ -19,7 +20,7 @@ def stage_module_names() -> tuple[str, ...]:
 
 
 def default_graph() -> StageGraph:
-    stages = []
+    stages: list[Stage] = []
     for name in stage_module_names():
         stages.extend(stages_of(importlib.import_module(name)))
     return StageGraph(stages)

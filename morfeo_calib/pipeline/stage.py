@@ -110,7 +110,8 @@ class Stage:
     version: int = 1
     description: str = ""
     estimate: Callable[[SystemConfig], Estimate] = lambda cfg: Estimate()
-    variants: Callable[[SystemConfig], list[dict[str, Any]]] | None = None
+    #: given the restricted view of the configuration (a ConfigView, duck-typed)
+    variants: Callable[[Any], list[dict[str, Any]]] | None = None
 
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:

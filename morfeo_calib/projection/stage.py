@@ -244,6 +244,7 @@ COMMAND_MATRIX = ProductType(
     "command_matrix",
     1,
     "High-order command matrix Mc[dm_command, slope] [m/rad].",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("Mc", "m/rad", ("dm_mode", "slope"), "Mc = Π P R F_TTF"),
         DatasetSpec(
@@ -255,6 +256,7 @@ POLC = ProductType(
     "polc",
     1,
     "Pseudo-open-loop control data: DM-to-slope matrices used to rebuild open-loop slopes.",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("H", "1", ("dm_mode", "dm_mode"), "H = I - Π P R D_DM"),
         DatasetSpec("D_DM", "rad/m", ("slope", "dm_mode"), "stacked LGS x DM interaction"),

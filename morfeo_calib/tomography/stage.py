@@ -201,6 +201,7 @@ TTF_FILTER = ProductType(
     1,
     "Tip-tilt-focus filter of LGS slopes, stored as its low-rank projector (never the "
     "dense identity-minus-projector).",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("basis", "1", ("slope", "component"), "U: F_TTF = I - U U^T"),
         DatasetSpec(
@@ -215,6 +216,7 @@ RECONSTRUCTOR = ProductType(
     "reconstructor",
     1,
     "Tomographic MMSE reconstructor R[mode, slope] from LGS slopes to layer modes [m/rad].",
+    required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("R", "m/rad", ("layer_mode", "slope"), "MMSE reconstructor"),
         DatasetSpec("prior_variance", "m^2", ("layer_mode",), "diagonal of C_phi"),

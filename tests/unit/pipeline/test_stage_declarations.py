@@ -204,3 +204,12 @@ def test_every_shipped_stage_module_is_a_concept_stage_module():
     assert where["reconstructor"] == where["lo_reconstructor"] == "morfeo_calib.tomography.stage"
     for name in g.names():
         assert isinstance(g[name].product_type, ProductType), name  # declared, not a bare name
+
+
+def test_required_conditions_are_those_every_writing_stage_has():
+    g = default_graph()
+    for name in g.names():
+        st = g[name]
+        missing = set(st.spec.required_conditions) - set(st.conditions)
+        assert not missing, f"{name} writes {st.product} without {sorted(missing)}"
+    assert registry.get("reconstructor").required_conditions == ("elevation_deg",)
