@@ -24,6 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from morfeo_calib.config.conditions import elevation_from_zenith
 from morfeo_calib.config.models import (
     DeformableMirror,
     DirectionRing,
@@ -128,6 +129,12 @@ def sources(cfg: SystemConfig, zenith_angle_deg: float | None = None) -> dict[st
 def wfs_source(
     cfg: SystemConfig, wfs: WavefrontSensor, zenith_angle_deg: float | None = None
 ) -> Source:
+    """The guide star of ``wfs``. An NGS WFS reads only the NGS asterism (not the LGS
+    constellation or the zenith angle, which fix the LGS range only)."""
+    if wfs.kind != "lgs":
+        ngs = {s.name: s for s in ngs_sources(cfg)}
+        if wfs.source in ngs:
+            return ngs[wfs.source]
     return sources(cfg, zenith_angle_deg)[wfs.source]
 
 
@@ -276,7 +283,7 @@ def summary(cfg: SystemConfig, zenith_angle_deg: float | None = None) -> dict:
         }
     return {
         "zenith_angle_deg": z,
-        "elevation_deg": 90.0 - z,
+        "elevation_deg": elevation_from_zenith(z),
         "airmass": airmass(cfg, z),
         "lgs_range_m": lgs_range_m(cfg, z),
         "r0_zenith_m": r0_zenith_m(cfg),

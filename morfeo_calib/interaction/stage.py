@@ -40,8 +40,10 @@ from morfeo_calib.interaction.blocks import (
 )
 from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.products.registry import DatasetSpec, ProductType
 
 WFS_READS = (
     "telescope",
@@ -97,8 +99,12 @@ def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
 
     from morfeo_calib.projection.stage import dm_misregistration
 
-    mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
-    mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
+    # the physical DMs' placement (None: nominal); layers are virtual and do not read it
+    mis: dict[str, Misregistration | None] = {}
+    if kind_wanted == "dm":
+        for dm in cfg.dms:
+            placement = dm_misregistration(dm)
+            mis[dm.name] = None if placement.is_identity else placement
 
     def one(pair):
         w, p = pair
@@ -150,9 +156,53 @@ def _estimate(cfg, modes: int) -> Estimate:
     return Estimate(memory_bytes=float(slopes * modes * item), flops=float(2 * slopes * modes * 50))
 
 
+def _csr_specs(prefix: str, units: str, what: str, required: bool) -> tuple[DatasetSpec, ...]:
+    return (
+        DatasetSpec(f"{prefix}/data", units, ("nonzero",), f"{what} (CSR values)", required),
+        DatasetSpec(f"{prefix}/indices", "1", ("nonzero",), "CSR column indices", required),
+        DatasetSpec(f"{prefix}/indptr", "1", ("row_pointer",), "CSR row pointers", required),
+        DatasetSpec(f"{prefix}/shape", "1", ("axis",), "CSR shape", required),
+    )
+
+
+#: Datasets both interaction products hold for their planes and every WFS.
+_GEOMETRY_SPECS = (
+    DatasetSpec("geometry/*/*/affine", "1|m", ("row", "column"), "lenslet -> plane [A | b]"),
+    DatasetSpec("geometry/*/*/footprint", "m", ("x_y_diameter",), "footprint on the plane"),
+    DatasetSpec("wfs/*/valid", "1", ("row", "column"), "valid-subaperture map"),
+    DatasetSpec("wfs/*/centres", "m", ("subaperture", "xy"), "subaperture centres"),
+    DatasetSpec("wfs/*/centroids", "m", ("subaperture", "xy"), "centroids of the lit parts"),
+    DatasetSpec("wfs/*/fully_lit", "1", ("subaperture",), "fully illuminated subapertures"),
+)
+
+INTERACTION = ProductType(
+    "interaction",
+    1,
+    "Synthetic interaction matrices D_DM[slope, mode] per (WFS, DM) block [rad/m], zonal "
+    "blocks and the LGS mis-registration sensitivities.",
+    required_conditions=("elevation_deg",),
+    datasets=(
+        DatasetSpec("dm/*/*/modal", "rad/m", ("slope", "mode"), "D_DM on the DM's modes"),
+        *_csr_specs("dm/*/*/zonal", "rad/m", "zonal block", True),
+        *_csr_specs("sensitivity/*/*/*", "rad/m per unit", "dD_zonal/dp (LGS only)", False),
+        *_GEOMETRY_SPECS,
+    ),
+)
+LAYER_INTERACTION = ProductType(
+    "layer_interaction",
+    1,
+    "Synthetic interaction matrices D[slope, mode] per (WFS, reconstruction layer) block "
+    "[rad/m], with the WFS subaperture geometry.",
+    required_conditions=("elevation_deg",),
+    datasets=(
+        DatasetSpec("layer/*/*/modal", "rad/m", ("slope", "mode"), "D on the layer's modes"),
+        *_GEOMETRY_SPECS,
+    ),
+)
+
 STAGE = Stage(
     name="interaction",
-    product="interaction",
+    product_type=INTERACTION,
     compute=compute,
     reads=READS,
     inputs=("modal_bases",),
@@ -162,7 +212,7 @@ STAGE = Stage(
 )
 LAYER_STAGE = Stage(
     name="layer_interaction",
-    product="layer_interaction",
+    product_type=LAYER_INTERACTION,
     compute=compute_layers,
     reads=LAYER_READS,
     inputs=("modal_bases",),

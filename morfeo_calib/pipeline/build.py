@@ -14,19 +14,25 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from morfeo_calib.config.loader import canonical_json, config_sha256
+from morfeo_calib.config.conditions import Conditions
+from morfeo_calib.config.loader import config_sha256
 from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.errors import MorfeoError
+from morfeo_calib.errors import EXIT_STAGE_FAILED, MorfeoError
 from morfeo_calib.pipeline.executors import Executor
 from morfeo_calib.pipeline.graph import StageGraph
 from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
+from morfeo_calib.pipeline.view import restricted
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.product import Product
 from morfeo_calib.products.store import Store
 
 
 class StageFailed(MorfeoError):
-    """A stage raised while computing; nothing was written for it."""
+    """A stage raised while computing (a numerical failure, a bug, or a read of a
+    configuration field it does not declare); nothing was written for it. Exit code 4."""
+
+    exit_code = EXIT_STAGE_FAILED
 
 
 @dataclass
@@ -38,6 +44,9 @@ class PlanItem:
     input_keys: dict[str, str]
     cached: bool
     estimate: Estimate
+    #: Configuration fields the stage may read: its own ``reads`` and those of its inputs,
+    #: transitively (they enter its key through the input keys).
+    visible: tuple[str, ...] = ()
 
 
 @dataclass
@@ -57,7 +66,7 @@ def elevation_nodes(
     """Condition nodes from ``--elevation DEG`` or ``--elevations START:STOP:STEP``.
 
     The grid includes STOP when it falls on the grid. Without either, the single node is
-    the configuration's own elevation (90° − ``atmosphere.zenith_angle_deg``).
+    the configuration's own elevation (from ``atmosphere.zenith_angle_deg``).
     """
     if elevation is not None and grid is not None:
         raise MorfeoError("give --elevation or --elevations, not both")
@@ -73,11 +82,29 @@ def elevation_nodes(
         n = int((stop - start) / step + 1e-9) + 1
         values = [round(start + i * step, 9) for i in range(n)]
     else:
-        values = [90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation]
+        values = [Conditions.of_config(cfg).elevation_deg if elevation is None else elevation]
+    nodes = []
     for v in values:
-        if not 10.0 < v <= 90.0:
-            raise MorfeoError(f"elevation {v:g}° is outside (10°, 90°] (zenith angle < 80°)")
-    return [{"elevation_deg": float(v)} for v in values]
+        c = Conditions(float(v))
+        try:
+            c.check()
+        except ValueError as exc:
+            raise MorfeoError(str(exc)) from None
+        nodes.append(c.as_node())
+    return nodes
+
+
+def visible_reads(stages: Iterable[Stage]) -> dict[str, tuple[str, ...]]:
+    """Per stage, the configuration fields its compute may read: its ``reads`` and, since
+    an input's key is part of its key, every field its inputs may read (``stages`` in
+    dependency order, as :meth:`StageGraph.order` gives them)."""
+    out: dict[str, set[str]] = {}
+    for st in stages:
+        seen = set(st.reads)
+        for dep in st.inputs:
+            seen |= out[dep]
+        out[st.name] = seen
+    return {name: tuple(sorted(v)) for name, v in out.items()}
 
 
 def plan(
@@ -86,7 +113,11 @@ def plan(
     store: Store,
     targets: Iterable[str] | None = None,
     nodes: list[Mapping[str, Any]] | None = None,
+    trace: dict[str, set[str]] | None = None,
 ) -> list[PlanItem]:
+    """Plan ``targets`` (default: every stage) at every node. With ``trace``, the
+    variants' undeclared configuration reads are recorded per stage instead of raising
+    (see :func:`~morfeo_calib.pipeline.view.restricted`)."""
     stages = graph.order(targets)
     fanned = {st.name: st for st in stages if st.variants is not None}
     for st in stages:
@@ -95,26 +126,42 @@ def plan(
         bad = [d for d in st.inputs if d in fanned and fanned[d].variants is not st.variants]
         if bad:
             raise ValueError(f"stage {st.name!r} reads fan-out stage(s) {sorted(bad)}")
-    nodes = [dict(n) for n in (nodes or [{}])]
+    visible = visible_reads(stages)
+    # no node given: the configuration's own conditions (a stage that depends on the
+    # elevation must find it in its key, not read it from the configuration)
+    node_list: list[dict[str, Any]] = [dict(n) for n in (nodes or elevation_nodes(cfg))]
     items: list[PlanItem] = []
     seen: set[str] = set()  # a stage independent of the node is planned once
-    for node in nodes:
+    for node in node_list:
         keys: dict[str, str] = {}
         variant_keys: dict[tuple[str, str], str] = {}
         for st in stages:
             slice_ = config_slice(cfg, st.reads)
-            for variant in st.variants(cfg) if st.variants is not None else [{}]:
+            schema = st.schema_version
+            rec = None if trace is None else trace.setdefault(st.name, set())
+            view = restricted(cfg, visible[st.name], f"stage {st.name!r} (variants)", rec)
+            for variant in st.variants(view) if st.variants is not None else [{}]:
                 tag = canonical_json(variant)
-                inputs = {dep: variant_keys.get((dep, tag), keys.get(dep)) for dep in st.inputs}
+                # the same variant of a fan-out input, else the input's (single) product
+                inputs = {dep: variant_keys.get((dep, tag)) or keys[dep] for dep in st.inputs}
                 conds = normalise_conditions({**node, **variant}, st.conditions)
-                key = stage_key(st.name, st.version, slice_, inputs, conds)
+                key = stage_key(st.name, st.version, slice_, inputs, conds, schema_version=schema)
                 keys[st.name] = key
                 variant_keys[(st.name, tag)] = key
                 if key in seen:
                     continue
                 seen.add(key)
                 items.append(
-                    PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
+                    PlanItem(
+                        st,
+                        node,
+                        conds,
+                        key,
+                        inputs,
+                        store.has(key),
+                        st.estimate(cfg),
+                        visible[st.name],
+                    )
                 )
     return items
 
@@ -128,8 +175,12 @@ def run_plan(
     store: Store,
     executor: Executor,
     listener: Listener | None = None,
+    trace: dict[str, set[str]] | None = None,
 ) -> BuildReport:
-    """Compute the misses of ``items`` in order, writing each product to ``store``."""
+    """Compute the misses of ``items`` in order, writing each product to ``store``.
+
+    Each stage sees the configuration through its declared reads; with ``trace``, its
+    undeclared reads are recorded (``trace[stage]``) instead of failing the stage."""
     report = BuildReport(items)
     made: dict[str, Product] = {}  # products of this build, kept to avoid re-reading
     cfg_hash = config_sha256(cfg)
@@ -147,14 +198,17 @@ def run_plan(
             notify("cached", item, {})
             continue
         inputs = {name: product_for(k) for name, k in item.input_keys.items()}
+        rec = None if trace is None else trace.setdefault(item.stage.name, set())
+
+        def progress(done: int, total: int, it: PlanItem = item) -> None:
+            notify("progress", it, {"done": done, "total": total})
+
         ctx = StageContext(
-            cfg,
+            restricted(cfg, item.visible or item.stage.reads, f"stage {item.stage.name!r}", rec),
             item.conditions,
             inputs,
             executor.map,
-            progress=lambda done, total, it=item: notify(
-                "progress", it, {"done": done, "total": total}
-            ),
+            progress=progress,
         )
         notify("start", item, {})
         t0 = time.perf_counter()
