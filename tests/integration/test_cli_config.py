@@ -16,7 +16,8 @@ EXE = shutil.which("morfeo-calib") or str(Path(sys.executable).parent / "morfeo-
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=120)
+    # a hang guard, not a speed threshold: `run` on mini takes ~2 min on a loaded machine
+    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=900)
 
 
 def test_validate_morfeo_ok():
