@@ -276,9 +276,16 @@ class HOLoop(Loop):
 
 
 class LOLoop(Loop):
-    """LO loop: ``controller`` drives tip-tilt; ``focus_controller`` the other LO modes."""
+    """LO loop: ``controller`` drives tip-tilt; ``focus_controller`` the other LO modes.
+
+    ``tracking_gain``: g_track of the multirate complementary filter's offset integrator
+    (seed App. B), per LO cycle (time constant 1/(g·f): 0.1 s at 500 Hz); it closes an
+    extra integrator around the tip-tilt filter whenever the LO WFSs run at different
+    rates, and enters the tip-tilt loop analysis then.
+    """
 
     focus_controller: Controller
+    tracking_gain: Annotated[float, Field(gt=0, lt=1)] = 0.02
 
 
 class Loops(Frozen):
@@ -364,6 +371,9 @@ class Validation(Frozen):
     max_command_growth: PositiveFloat = 2.0
     max_residual_growth: PositiveFloat = 2.0
     max_dm_interaction_mismatch: PositiveFloat = 0.06
+    #: Limit on the worst mode's ‖S‖∞ of every loop the products close (the
+    #: multivariable loop analysis, :mod:`morfeo_calib.control.multivariable`).
+    max_sensitivity_peak: Annotated[float, Field(gt=1)] = 2.0
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
 
 

@@ -13,6 +13,8 @@ from collections.abc import Iterator
 
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import Controller, IIRFilter, Loop, SystemConfig
+from morfeo_calib.control import analysis
+from morfeo_calib.control.transfer import complementary_equivalent, iir, integrator
 from morfeo_calib.errors import ConfigProblem
 
 #: Tolerances of the checks, stated once.
@@ -156,6 +158,14 @@ def _wfs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 f"sub-multiple of the HO cycle ({cycle * 1e3:g} ms)",
                 w.frame_rate_hz,
             )
+        elif w.kind != "lgs" and w.frame_rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
+            yield ConfigProblem(
+                loc + ("frame_rate_hz",),
+                f"integration time {t * 1e3:g} ms is shorter than the HO cycle "
+                f"({cycle * 1e3:g} ms): NGS frames are read on the HO cycle, use a whole "
+                "number of HO cycles",
+                w.frame_rate_hz,
+            )
         if w.kind == "lgs" and abs(w.frame_rate_hz - cfg.loops.ho.rate_hz) > 1e-9:
             yield ConfigProblem(
                 loc + ("frame_rate_hz",),
@@ -244,13 +254,14 @@ def _controller(loc: tuple, c: Controller) -> Iterator[ConfigProblem]:
                 yield ConfigProblem(loc + ("poles", j), "pole outside the unit circle", p)
 
 
-def _sensitivity(loc: tuple, loop: Loop, c: Controller) -> Iterator[ConfigProblem]:
-    """ESO robustness: ‖S‖∞ < 2 for the controller ``c`` closing ``loop``."""
-    # Imported here: the control package imports these models.
-    from morfeo_calib.control import analysis
-    from morfeo_calib.control.transfer import from_controller
+def _transfer(c: Controller):
+    if isinstance(c, IIRFilter):
+        return iir(c.gain, c.zeros, c.poles)
+    return integrator(c.gain, c.leak)
 
-    tf = from_controller(c)
+
+def _sensitivity(loc: tuple, loop: Loop, c: Controller, tf) -> Iterator[ConfigProblem]:
+    """ESO robustness: ‖S‖∞ < 2 for the controller ``tf`` (of ``c``) closing ``loop``."""
     s_inf = analysis.sensitivity_peak(tf, loop.delay_frames)
     limit = analysis.ESO_SENSITIVITY_LIMIT
     if s_inf < limit:
@@ -267,6 +278,12 @@ def _sensitivity(loc: tuple, loop: Loop, c: Controller) -> Iterator[ConfigProble
     )
 
 
+def _lo_multirate(cfg: SystemConfig) -> bool:
+    """The LO WFSs run at different rates: the runner's complementary filter is on."""
+    rates = sorted(w.frame_rate_hz for w in cfg.wfs if w.kind == "lo")
+    return any(abs(b - a) > 1e-9 * b for a, b in zip(rates[:-1], rates[1:], strict=True))
+
+
 def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     cycle = 1.0 / cfg.loops.ho.rate_hz
     for name in ("lo", "ref"):
@@ -278,20 +295,38 @@ def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 f"({cycle * 1e3:g} ms)",
                 loop.rate_hz,
             )
+        elif loop.rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
+            yield ConfigProblem(
+                ("loops", name, "rate_hz"),
+                f"faster than the HO loop: the NGS loops run on the HO cycle "
+                f"({cycle * 1e3:g} ms), so their period must be a whole number of HO cycles",
+                loop.rate_hz,
+            )
+    for name in ("ho", "lo", "ref"):
+        d = getattr(cfg.loops, name).delay_frames
+        if d < 1.0:
+            yield ConfigProblem(
+                ("loops", name, "delay_frames"),
+                "below one frame: a frame's command acts from the next frame on (d ≥ 1)",
+                d,
+            )
     yield from _controller(("loops", "ho", "controller"), cfg.loops.ho.controller)
     yield from _controller(("loops", "lo", "controller"), cfg.loops.lo.controller)
     yield from _controller(("loops", "lo", "focus_controller"), cfg.loops.lo.focus_controller)
     yield from _controller(("loops", "ref", "controller"), cfg.loops.ref.controller)
     if not cfg.loops.allow_sensitivity_violation:
         lo = cfg.loops.lo
-        for loc, loop, c in (
-            (("loops", "ho", "controller"), cfg.loops.ho, cfg.loops.ho.controller),
-            (("loops", "lo", "controller"), lo, lo.controller),
-            (("loops", "lo", "focus_controller"), lo, lo.focus_controller),
+        tt = _transfer(lo.controller)
+        if _lo_multirate(cfg):  # the tip-tilt filter inside the complementary filter
+            tt = complementary_equivalent(tt, lo.tracking_gain)
+        for loc, loop, c, tf in (
+            (("loops", "ho", "controller"), cfg.loops.ho, cfg.loops.ho.controller, None),
+            (("loops", "lo", "controller"), lo, lo.controller, tt),
+            (("loops", "lo", "focus_controller"), lo, lo.focus_controller, None),
         ):
             # A controller that is not causal has already been refused above.
             if not any(True for _ in _controller(loc, c)):
-                yield from _sensitivity(loc, loop, c)
+                yield from _sensitivity(loc, loop, c, _transfer(c) if tf is None else tf)
 
 
 def _misregistration(cfg: SystemConfig) -> Iterator[ConfigProblem]:

@@ -54,11 +54,9 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from morfeo_calib.config.models import Controller, Loop, Loops
 from morfeo_calib.control.transfer import (
     TransferFunction,
     delay,
-    from_controller,
     padded_sum,
     polyval_zinv,
 )
@@ -457,6 +455,40 @@ def rejection_bandwidth_hz(
     return w * rate_hz / (2.0 * np.pi)
 
 
+# ------------------------------------------------------------------ noise variance
+
+
+def noise_variance_gain(
+    controller: TransferFunction, delay_frames: float, gain_scale: float = 1.0
+) -> float:
+    """‖N‖₂² = (1/2π)∫|N(e^{jω})|² dω = Σₖ nₖ² (nₖ: impulse response of N): the variance
+    of the applied correction per unit variance of white measurement noise; +∞ when the
+    loop is unstable. Exact, from the discrete Lyapunov equation of a state-space
+    realisation of N."""
+    import scipy.linalg as sla
+    from scipy.signal import tf2ss
+
+    lp = _polys(controller, delay_frames)
+    if not lp.stable(gain_scale):
+        return math.inf
+    num = gain_scale * lp.B
+    den = lp.char_poly(gain_scale)
+    n = max(num.size, den.size)
+    b = np.zeros(n)
+    a = np.zeros(n)
+    b[: num.size] = num
+    a[: den.size] = den
+    if n == 1:
+        return float((b[0] / a[0]) ** 2)
+    import warnings
+
+    with warnings.catch_warnings():  # leading zeros of b (the delay) are stripped: fine
+        warnings.simplefilter("ignore")
+        am, bm, cm, dm = tf2ss(b, a)  # z⁻¹ coefficients padded to one length: proper in z
+    p = sla.solve_discrete_lyapunov(am, bm @ bm.T)
+    return float((cm @ p @ cm.T + dm @ dm.T)[0, 0])
+
+
 # ------------------------------------------------------------------ the summary
 
 
@@ -478,6 +510,7 @@ class LoopAnalysis:
     sensitivity_peak_frequency_hz: float
     noise_peak: float
     noise_peak_frequency_hz: float
+    noise_variance_gain: float
     gain_margin_factor: float
     gain_margin_db: float
     lower_gain_margin_db: float
@@ -554,6 +587,7 @@ def analyze(
         sensitivity_peak_frequency_hz=s_w * to_hz,
         noise_peak=n_peak,
         noise_peak_frequency_hz=n_w * to_hz,
+        noise_variance_gain=noise_variance_gain(controller, delay_frames),
         gain_margin_factor=k_hi,
         gain_margin_db=_db(k_hi),
         lower_gain_margin_db=_db(k_lo),
@@ -568,22 +602,6 @@ def analyze(
         robust_gain_max=r_hi * g,
         robust_gain_intervals=tuple((lo * g, hi * g) for lo, hi in robust),
     )
-
-
-def analyze_loop(loop: Loop, controller: Controller | None = None) -> LoopAnalysis:
-    """:func:`analyze` for a configured loop (its ``controller`` unless one is given)."""
-    c = loop.controller if controller is None else controller
-    return analyze(from_controller(c), loop.delay_frames, loop.rate_hz)
-
-
-def analyze_loops(loops: Loops) -> dict[str, LoopAnalysis]:
-    """The four configured loops: ``ho``, ``lo_tip_tilt``, ``lo_focus`` and ``ref``."""
-    return {
-        "ho": analyze_loop(loops.ho),
-        "lo_tip_tilt": analyze_loop(loops.lo),
-        "lo_focus": analyze_loop(loops.lo, loops.lo.focus_controller),
-        "ref": analyze_loop(loops.ref),
-    }
 
 
 def frequency_responses(
@@ -603,3 +621,13 @@ def frequency_responses(
     with np.errstate(divide="ignore", invalid="ignore"):
         lo = np.where(a != 0, b / np.where(a != 0, a, 1.0), np.inf)
     return {"freq_hz": f, "open_loop": lo, "rejection": a / (a + b), "noise": b / (a + b)}
+
+
+def __getattr__(name: str):
+    # The configuration adapters moved to :mod:`morfeo_calib.control.adapters` (this
+    # module stays free of the configuration models); the old names still resolve.
+    if name in ("analyze_loop", "analyze_loops"):
+        from morfeo_calib.control import adapters
+
+        return getattr(adapters, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

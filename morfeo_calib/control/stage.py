@@ -5,16 +5,23 @@ powers, ``den[0] = 1``; the controller maps the measured residual e[k] to the co
 c[k] (difference equation c[k] = Σ bᵢ e[k−i] − Σ_{j≥1} aⱼ c[k−j]); the plant is a delay
 of ``delay_frames`` frames. For each loop the product also holds the closure gain ramp
 (the factor multiplying the controller input, frame by frame) and, in its metadata, the
-loop analysis (‖S‖∞, margins, bandwidth, maximum stable gain, robust gain interval).
+loop analysis (‖S‖∞, margins, bandwidth, maximum stable gain, robust gain interval,
+noise variance gain) of the loops *as the runner closes them* (the LO tip-tilt filter
+inside the multirate complementary filter when the LO WFSs run at different rates;
+``lo_tip_tilt/tracking_gain`` is its g_track, ``loops.lo.tracking_gain``).
+
+:func:`polc_result` is the ``polc`` stage's adapter: ``H = I − Mc D_DM`` from the stored
+command matrix, and the multivariable analysis of the HO loop it closes
+(:mod:`morfeo_calib.control.multivariable`) in the metadata (``loop_analysis``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from morfeo_calib.control.analysis import analyze_loop
+from morfeo_calib.control.adapters import analyze_config, from_controller
 from morfeo_calib.control.filters import gain_ramp
-from morfeo_calib.control.transfer import from_controller
+from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 
@@ -31,7 +38,10 @@ def _loops(cfg) -> dict:
 
 def compute(ctx: StageContext) -> StageResult:
     datasets: dict[str, Dataset] = {}
-    analysis = {}
+    analysis = {k: a.to_dict() for k, a in analyze_config(ctx.cfg).items()}
+    datasets["lo_tip_tilt/tracking_gain"] = Dataset(
+        np.asarray(ctx.cfg.loops.lo.tracking_gain), "1", ()
+    )
     for name, (loop, controller) in _loops(ctx.cfg).items():
         tf = from_controller(controller)
         num = np.asarray(tf.num, dtype=float)  # the gain is already in num
@@ -43,7 +53,6 @@ def compute(ctx: StageContext) -> StageResult:
         datasets[f"{name}/gain_ramp"] = Dataset(ramp, "1", ("frame",))
         datasets[f"{name}/rate_hz"] = Dataset(np.asarray(loop.rate_hz), "Hz", ())
         datasets[f"{name}/delay_frames"] = Dataset(np.asarray(loop.delay_frames), "frame", ())
-        analysis[name] = analyze_loop(loop, controller).to_dict()
     return StageResult(
         datasets,
         {
@@ -58,7 +67,42 @@ STAGE = Stage(
     name="temporal_filters",
     product="temporal_filters",
     compute=compute,
-    reads=("loops",),
+    reads=("loops", "wfs", "validation.max_sensitivity_peak"),
     description="Controllers of the HO, LO and Ref loops, with their closure ramps.",
     estimate=lambda cfg: Estimate(memory_bytes=1e5, flops=1e6),
 )
+
+
+def ho_loop_analysis(cfg, mc: np.ndarray, d_dm: np.ndarray, h: np.ndarray | None):
+    """The multivariable analysis of the HO loop ``cfg.loops.ho`` closes with these
+    products (:func:`~morfeo_calib.control.multivariable.loop_matrix` of its law)."""
+    ho = cfg.loops.ho
+    return analyze_loop_matrix(
+        from_controller(ho.controller),
+        ho.delay_frames,
+        loop_matrix(ho.law, mc, d_dm, h),
+        s_max=cfg.validation.max_sensitivity_peak,
+    )
+
+
+def polc_result(cfg, mc: np.ndarray, d_dm: np.ndarray) -> StageResult:
+    """The ``polc`` product: ``H = I − Mc D_DM``, ``D_DM`` and the HO loop analysis."""
+    from morfeo_calib.projection.command import polc_from_command
+
+    h = polc_from_command(mc, d_dm)
+    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of Mc D_DM
+    return StageResult(
+        {
+            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
+            "D_DM": Dataset(np.asarray(d_dm), "rad/m", ("slope", "dm_mode")),
+        },
+        {
+            "definition": "H = I - Mc D_DM",
+            "mc_d_eigenvalue_max_abs": float(np.max(np.abs(ev))),
+            "mc_d_eigenvalue_min_real": float(np.min(ev.real)),
+            "loop_analysis": {
+                "law": cfg.loops.ho.law,
+                **ho_loop_analysis(cfg, mc, d_dm, h).to_dict(),
+            },
+        },
+    )

@@ -24,6 +24,14 @@ normalised so that a₀ = 1 at construction.
   f of the frame after the start of the exposure: the measured correction is the
   exposure-weighted mean (1 − f)·c[k−n] + f·c[k−n−1]. It keeps every transfer function
   rational, so the closed-loop poles remain the roots of a polynomial.
+  **The one delay rule** (:func:`delay_taps`): the taps of z⁻ᵈ, used by the analysis
+  (:func:`delay`) and, as a command delay line, by the runner
+  (:class:`~morfeo_calib.control.filters.DelayLine`: the DM holds the tap-weighted
+  mean of the last commands during each frame). No rounding anywhere; within
+  ``DELAY_INTEGER_TOL`` of an integer the delay is that integer.
+* The **multirate complementary filter** (seed App. B) around a fast controller C_f is,
+  in the seed's baseband LTI approximation (every sensor measuring the same tracking
+  error), C_f·(1 + g_track/(1 − z⁻¹)) (:func:`complementary_equivalent`).
 
 Poles and zeros are reported in the z-plane (roots of z^deg·polynomial), so a pure
 delay has its poles at z = 0.
@@ -36,8 +44,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from morfeo_calib.config.models import Controller, IIRFilter, Integrator
 
 #: Fractional delays closer than this to an integer are treated as that integer.
 DELAY_INTEGER_TOL = 1e-9
@@ -186,23 +192,41 @@ def iir(gain: float, zeros: Sequence[float], poles: Sequence[float]) -> Transfer
     return TransferFunction(gain * num.real, den.real, gain)
 
 
-def delay(frames: float) -> TransferFunction:
-    """The plant P(z) = z⁻ᵈ; fractional d by linear interpolation (module docstring)."""
+def delay_taps(frames: float) -> np.ndarray:
+    """Coefficients of z⁻ʲ, j = 0, 1, …, of the plant z⁻ᵈ (module docstring): 1 at ``d``
+    for an integer ``d``; (1 − f) at n and f at n + 1 for ``d = n + f``."""
     if not (math.isfinite(frames) and frames >= 0):
         raise ValueError(f"delay must be finite and ≥ 0 frames, got {frames!r}")
     n = math.floor(frames)
     f = frames - n
     if f < DELAY_INTEGER_TOL:
-        return TransferFunction(np.concatenate([np.zeros(n), [1.0]]), np.array([1.0]))
+        return np.concatenate([np.zeros(n), [1.0]])
     if f > 1 - DELAY_INTEGER_TOL:
-        return TransferFunction(np.concatenate([np.zeros(n + 1), [1.0]]), np.array([1.0]))
-    return TransferFunction(np.concatenate([np.zeros(n), [1.0 - f, f]]), np.array([1.0]))
+        return np.concatenate([np.zeros(n + 1), [1.0]])
+    return np.concatenate([np.zeros(n), [1.0 - f, f]])
 
 
-def from_controller(controller: Controller) -> TransferFunction:
-    """The transfer function of a configured controller (``Integrator`` or ``IIRFilter``)."""
-    if isinstance(controller, Integrator):
-        return integrator(controller.gain, controller.leak)
-    if isinstance(controller, IIRFilter):
-        return iir(controller.gain, controller.zeros, controller.poles)
-    raise TypeError(f"unknown controller type {type(controller).__name__}")
+def delay(frames: float) -> TransferFunction:
+    """The plant P(z) = z⁻ᵈ; fractional d by linear interpolation (:func:`delay_taps`)."""
+    return TransferFunction(delay_taps(frames), np.array([1.0]))
+
+
+def complementary_equivalent(fast: TransferFunction, tracking_gain: float) -> TransferFunction:
+    """C_f·(1 + g/(1 − z⁻¹)) = C_f·((1 + g) − z⁻¹)/(1 − z⁻¹): the multirate complementary
+    filter's LTI equivalent (seed App. B, module docstring); ``fast.gain`` is kept."""
+    g = float(tracking_gain)
+    if not (math.isfinite(g) and g > 0):
+        raise ValueError(f"tracking gain must be positive, got {tracking_gain!r}")
+    return TransferFunction(
+        np.convolve(fast.num, [1.0 + g, -1.0]), np.convolve(fast.den, [1.0, -1.0]), fast.gain
+    )
+
+
+def __getattr__(name: str):
+    # ``from_controller`` reads the configuration models: it lives with the adapters, so
+    # that this module (and config.validators, which uses it) stays free of them.
+    if name == "from_controller":
+        from morfeo_calib.control.adapters import from_controller
+
+        return from_controller
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

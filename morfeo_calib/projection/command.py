@@ -9,6 +9,19 @@ POLC (pseudo-open-loop control): ``H = I − P R D_DM`` propagates the DM comman
 the pseudo-open-loop slopes; with an integrator the closed loop's static gain is
 ``T_ss = H⁻¹ P R = (I − P R D_DM)⁻¹ P R``. With ``P = I`` and ``D_DM = D`` it reduces to
 ``Cφ Dᵀ Cn⁻¹`` (seed Eq. final_result).
+
+The seed writes ``H = I − P R D_DM`` for a reconstructor ``R`` applied to raw slopes. The
+runner applies the POLC law as ``e = −Mc s − H m``, which is the pseudo-open-loop
+estimate minus the applied command, ``−Mc (s − D_DM m) − m``, only when
+
+    H = I − Mc D_DM,      Mc = Π P R F_TTF,
+
+i.e. with the same factors (``Π`` and ``F_TTF`` included) in ``H`` as in ``Mc``. Since
+``R`` is computed for TTF-filtered slopes and ``Cn`` is not white, ``R (I − F_TTF) D_DM``
+does not vanish and ``I − Π P R D_DM`` differs from it (12 % on mini): the loop matrix
+``H + Mc D_DM`` would then not be the identity. :func:`polc_from_command` and
+:func:`command_and_polc` build ``H`` from ``Mc`` itself, so the two are consistent by
+construction; :func:`polc_matrix` is the seed's form (equal to them without ``F_TTF``).
 """
 
 from __future__ import annotations
@@ -40,8 +53,36 @@ def command_matrix(
     return mc
 
 
+def polc_from_command(mc: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
+    """``H = I − Mc D_DM`` (n_dm × n_dm), float64: the POLC matrix consistent with ``Mc``
+    (module docstring), so that ``−Mc s − H m = −Mc (s − D_DM m) − m`` exactly."""
+    mc = np.asarray(mc, dtype=np.float64)
+    d_dm = np.asarray(d_dm, dtype=np.float64)
+    if mc.shape[1] != d_dm.shape[0] or mc.shape[0] != d_dm.shape[1]:
+        raise ValueError(f"Mc {mc.shape} and D_DM {d_dm.shape} do not close a loop")
+    return np.eye(mc.shape[0]) - mc @ d_dm
+
+
+def command_and_polc(
+    r: np.ndarray,
+    d_dm: np.ndarray,
+    *,
+    p: np.ndarray | None = None,
+    pi: np.ndarray | None = None,
+    ttf: TTFFilter | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Mc, H)`` from the same factors: ``Mc = Π P R F_TTF`` (:func:`command_matrix`)
+    and ``H = I − Mc D_DM`` (:func:`polc_from_command`)."""
+    mc = command_matrix(r, p=p, pi=pi, ttf=ttf)
+    return mc, polc_from_command(mc, d_dm)
+
+
 def polc_matrix(p: np.ndarray | None, r: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
-    """``H = I − P R D_DM`` (n_dm × n_dm); ``p=None`` means ``P = I``."""
+    """The seed's ``H = I − P R D_DM`` (n_dm × n_dm); ``p=None`` means ``P = I``.
+
+    Consistent with the command matrix ``P R`` only when that has no ``F_TTF`` (and no
+    ``Π`` beyond what ``p`` holds): the stages use :func:`polc_from_command`.
+    """
     rd = r @ d_dm
     prd = rd if p is None else p @ rd
     return np.eye(prd.shape[0]) - prd

@@ -15,8 +15,11 @@
   (conditions-free: layers and DMs sit at fixed distances along the line of sight).
 * ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
   identity until a mis-registration estimate exists (issue 8).
-* ``polc``: ``H = I − Π P R D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs)
-  and the steady-state gain check.
+* ``polc``: ``H = I − Mc D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs), built
+  from the stored ``Mc`` so that the runner's ``−Mc s − H m`` is exactly
+  ``−Mc (s − D_DM m) − m`` (:func:`~morfeo_calib.projection.command.polc_from_command`),
+  and, in its metadata, the multivariable analysis of the HO loop it closes
+  (:func:`~morfeo_calib.control.stage.polc_result`).
 * ``degraded_reconstructor`` / ``degraded_command_matrix``: fan-outs over the LGS
   validity patterns with one or two LGS missing (seed: the HO loop keeps running, at
   lower performance); product types ``reconstructor`` / ``command_matrix`` with the extra
@@ -39,7 +42,7 @@ from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.projection.command import command_matrix, polc_matrix
+from morfeo_calib.projection.command import command_and_polc, command_matrix
 from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.mmse import mmse_reconstructor
@@ -189,23 +192,10 @@ def _command(ctx: StageContext) -> StageResult:
 
 
 def _polc(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
-    r = ctx.input_array("reconstructor", "R")
-    p = ctx.input_array("projection", "P")
-    d_dm = stacked(ctx.inputs["interaction"], "dm", _lgs(cfg), _dms(cfg))
-    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
-    h = polc_matrix(p if pi is None else pi @ p, r, d_dm)
-    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
-    return StageResult(
-        {
-            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
-            "D_DM": Dataset(d_dm, "rad/m", ("slope", "dm_mode")),
-        },
-        {
-            "prd_eigenvalue_max_abs": float(np.max(np.abs(ev))),
-            "prd_eigenvalue_min_real": float(np.min(ev.real)),
-        },
-    )
+    from morfeo_calib.control.stage import polc_result
+
+    d_dm = stacked(ctx.inputs["interaction"], "dm", _lgs(ctx.cfg), _dms(ctx.cfg))
+    return polc_result(ctx.cfg, ctx.input_array("command_matrix", "Mc"), d_dm)
 
 
 def _lgs_patterns(cfg) -> list[dict]:
@@ -268,8 +258,8 @@ def _degraded(ctx: StageContext) -> StageResult:
     p = ctx.input_array("projection", "P")
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
     pp = p if pi is None else pi @ p
-    mc_valid = command_matrix(r, p=pp, ttf=ttf)
-    h = polc_matrix(pp, r, stacked(ctx.inputs["interaction"], "dm", keep, _dms(cfg)))
+    d_keep = stacked(ctx.inputs["interaction"], "dm", keep, _dms(cfg))
+    mc_valid, h = command_and_polc(r, d_keep, p=pp, ttf=ttf)
     sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
     mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
     col = src = 0
@@ -366,10 +356,10 @@ POLC_STAGE = Stage(
     "polc",
     "polc",
     _polc,
-    reads=("wfs", "dms"),
-    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
+    reads=("wfs", "dms", "loops.ho", "validation.max_sensitivity_peak"),
+    inputs=("command_matrix", "interaction"),
     conditions=("elevation_deg",),
-    description="Pseudo-open-loop matrix H = I − P R D_DM.",
+    description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
 )
 DEGRADED_RECONSTRUCTOR_STAGE = Stage(
     "degraded_reconstructor",
