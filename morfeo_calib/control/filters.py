@@ -4,6 +4,8 @@
   (or per-mode coefficients) on many modes at once, one frame per :meth:`~DiscreteFilter.step`,
   in transposed direct form II — the realisation of ``scipy.signal.lfilter``, whose
   output it reproduces.
+* :class:`DelayLine` is the plant z⁻ᵈ of the analysis as the runner applies it (the one
+  delay rule, :func:`~morfeo_calib.control.transfer.delay_taps`).
 * :func:`gain_ramp` is the progressive loop closure of the seed (Sec. "Gain Scheduling").
 * :func:`wiener_steady_state_gain`, :func:`polc_steady_state_gain` and
   :func:`polc_update` are the pseudo-open-loop relations of seed Appendix C.
@@ -18,7 +20,7 @@ import math
 
 import numpy as np
 
-from morfeo_calib.control.transfer import TransferFunction
+from morfeo_calib.control.transfer import TransferFunction, delay_taps
 
 
 class DiscreteFilter:
@@ -110,6 +112,41 @@ class DiscreteFilter:
         for k in range(x2.shape[0]):
             y[k] = self.step(x2[k])
         return y[:, 0] if squeeze else y
+
+
+class DelayLine:
+    """The command latency z⁻ᵈ of a loop, in frames of that loop (d ≥ 1, fractional
+    allowed: the one rule of :func:`~morfeo_calib.control.transfer.delay_taps`).
+
+    :meth:`push` takes the command c[k] computed at the end of frame k and returns what
+    acts during frame k + 1: Σ_{j ≥ 1} t_j·c[k + 1 − j] with t_j the taps of z⁻ᵈ — for an
+    integer d the command of d − 1 frames before, for d = n + f the mean
+    (1 − f)·c[k + 1 − n] + f·c[k − n] that a WFS integrating over frame k + 1 sees when
+    the DM moves a fraction f into the frame. The measurement of frame k + 1 therefore
+    sees exactly P(z) = z⁻ᵈ applied to the commands, as the analysis assumes.
+    """
+
+    def __init__(self, delay_frames: float, shape) -> None:
+        taps = delay_taps(float(delay_frames))
+        if taps[0] != 0.0:
+            raise ValueError(
+                f"a delay of {delay_frames!r} frames is below one frame: a frame's command "
+                "acts from the next frame on (d ≥ 1)"
+            )
+        self.delay_frames = float(delay_frames)
+        self.taps = taps[1:]  # t_1, t_2, ...
+        self._hist = [np.zeros(shape) for _ in range(self.taps.size)]  # c[k], c[k−1], …
+        self.output = np.zeros(shape)
+
+    def push(self, command: np.ndarray) -> np.ndarray:
+        """Add c[k]; return (and keep in :attr:`output`) what acts during frame k + 1."""
+        self._hist = [np.array(command, dtype=float), *self._hist[:-1]]
+        out = self.taps[0] * self._hist[0]
+        for t, c in zip(self.taps[1:], self._hist[1:], strict=True):
+            if t != 0.0:
+                out = out + t * c
+        self.output = out
+        return out
 
 
 def gain_ramp(

@@ -60,10 +60,17 @@ from morfeo_calib.control.transfer import TransferFunction
 WEIGHT_SUM_TOL = 1e-6
 
 
-def _check(periods: Sequence[int], weights: Sequence[float]) -> tuple[tuple[int, ...], np.ndarray]:
-    per = tuple(int(n) for n in periods)
-    if any(n < 1 or n != p for n, p in zip(per, periods, strict=True)):
-        raise ValueError(f"slow periods must be positive integers of frames, got {periods!r}")
+def _check(
+    periods: Sequence[float], weights: Sequence[float], integer: bool = True
+) -> tuple[tuple, np.ndarray]:
+    if integer:
+        per = tuple(int(n) for n in periods)
+        if any(n < 1 or n != p for n, p in zip(per, periods, strict=True)):
+            raise ValueError(f"slow periods must be positive integers of frames, got {periods!r}")
+    else:
+        per = tuple(float(n) for n in periods)
+        if any(not (math.isfinite(n) and n >= 1 - 1e-12) for n in per):
+            raise ValueError(f"slow periods must be ≥ 1 fast frame, got {periods!r}")
     w = np.asarray(weights, dtype=float)
     if w.shape != (len(per) + 1,):
         raise ValueError(f"need {len(per) + 1} weights (fast first), got {w.shape}")
@@ -76,11 +83,12 @@ class _Scheme:
     def __init__(
         self,
         fast_controller: TransferFunction,
-        slow_periods_frames: Sequence[int],
+        slow_periods_frames: Sequence[float],
         weights: Sequence[float],
         n_modes: int,
+        integer: bool = True,
     ) -> None:
-        self.slow_periods_frames, self.weights = _check(slow_periods_frames, weights)
+        self.slow_periods_frames, self.weights = _check(slow_periods_frames, weights, integer)
         self.n_modes = n_modes
         self._controller = DiscreteFilter(fast_controller, n_modes=n_modes)
 
@@ -102,6 +110,13 @@ class ComplementaryFilter(_Scheme):
     ``fast_controller`` is C_f (e.g. ``transfer.integrator(g_f)``), ``tracking_gain`` is
     g_track. :meth:`step` takes the fast measurement of the frame and, per slow sensor,
     its fresh measurement or ``None``; it returns the command u[k].
+
+    ``slow_periods_frames`` are the period ratios ``N_i = T_i / T_f`` and need not be
+    integers (incommensurate periods on a common base period, e.g. 6 ms / 4 ms = 1.5): a
+    slow frame is fed at the first fast frame after its arrival, and over a beat period
+    (lcm of the periods) sensor i delivers ``P_base / T_i`` frames, so its increments
+    ``W_i N_i y_i`` sum to the same ``W_i·(beat in fast frames)·y_i`` as an integer
+    ratio's: the DC balance Δ = 0 of the module docstring holds unchanged.
     """
 
     def __init__(
@@ -112,7 +127,7 @@ class ComplementaryFilter(_Scheme):
         tracking_gain: float,
         n_modes: int = 1,
     ) -> None:
-        super().__init__(fast_controller, slow_periods_frames, weights, n_modes)
+        super().__init__(fast_controller, slow_periods_frames, weights, n_modes, integer=False)
         if not (math.isfinite(tracking_gain) and tracking_gain > 0):
             raise ValueError(f"tracking gain must be positive, got {tracking_gain!r}")
         self.tracking_gain = float(tracking_gain)

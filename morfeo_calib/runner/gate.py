@@ -64,6 +64,7 @@ import numpy as np
 from morfeo_calib.config.models import DMMisregistration, SystemConfig
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.loop import LoopProducts, LoopResult, load_products, run_loop
+from morfeo_calib.runner.loop_analysis import loop_analysis_checks
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 from morfeo_calib.runner.propagation import Misregistration
 
@@ -405,7 +406,8 @@ def validate_products(
     for name in inhibited:
         pm.inhibit(name)
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames)
-    checks = checks_of(result, steps, th)
+    # The loop analysis of what the products close (worst mode's ‖S‖∞, unstable modes).
+    checks = checks_of(result, steps, th) + loop_analysis_checks(cfg, products)
     if products.d_dm is not None:
         checks = checks + tuple(
             _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")

@@ -24,13 +24,20 @@ their stacked slopes [rad, lenslet axes, zeros where not fresh]:
   (``R_fast s``); each slower valid sensor ``i`` contributes, when fresh, the tip/tilt of
   its own single-sensor pattern, at its period ``N_i`` in fast cycles, with the DC
   weights of the all-valid pattern's product (fast weight: the sum over the fast
-  sensors). The offset's tracking gain ``tracking_gain`` (per fast cycle) is the
-  runner's choice, not a product. With no slower valid sensor the ``lo_tip_tilt`` filter
-  alone is used. Inputs are multiplied by the ``lo_tip_tilt`` gain ramp.
+  sensors). The period ratio ``N_i = T_i / T_fast`` need not be an integer (4/4/6 ms:
+  ``N = 1.5``): the fusion runs on the fast cycles of the common base period (the HO
+  cycle), a slow frame enters at the first fast cycle after it arrived, and its weight
+  ``W_i N_i`` keeps the offset's DC balance over the beat period (seed App. B). The
+  offset's tracking gain is ``temporal_filters``' ``lo_tip_tilt/tracking_gain``
+  (``loops.lo.tracking_gain``, per fast cycle). With no slower valid sensor the
+  ``lo_tip_tilt`` filter alone is used. Inputs are multiplied by the ``lo_tip_tilt``
+  gain ramp.
 
 The LO mode commands are turned into actuator strokes by the combiner (DMs in
-configuration order) and applied after the ``lo_tip_tilt`` delay (whole HO frames of a
-command FIFO, as the HO loop). A cycle without fresh fast data holds every command.
+configuration order) and applied after the ``lo_tip_tilt`` delay, in LO frames (a
+:class:`~morfeo_calib.control.filters.DelayLine` stepped once per LO cycle, the same rule
+as the HO loop and the analysis; held in between). A cycle without fresh fast data holds
+every command.
 A sensor inhibited (its NGS lost) is dropped from the patterns; when the set of valid
 sensors changes the tip/tilt filter is rebuilt for the new groups, continuing from the
 command it had reached.
@@ -38,11 +45,11 @@ command it had reached.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.multirate.complementary import ComplementaryFilter
 from morfeo_calib.runner.masked_controller import MaskedController
@@ -51,7 +58,7 @@ from morfeo_calib.runner.physical_model import PhysicalModel
 
 TIP_TILT = (0, 1)
 #: Default tracking gain of the complementary filter's offset, per fast LO cycle
-#: (time constant 1/(g·f) = 0.1 s at 500 Hz).
+#: (time constant 1/(g·f) = 0.1 s at 500 Hz): ``loops.lo.tracking_gain``'s default.
 TRACKING_GAIN = 0.02
 
 Pattern = tuple[bool, ...]
@@ -100,10 +107,7 @@ class LOLoop:
         self._tt_cmd = np.zeros(2)
         self._groups = None
         self._tt = None
-        self.delay = max(int(round(products.tip_tilt.delay_frames)), 1)
-        self.fifo: deque[np.ndarray] = deque(
-            [np.zeros(pm.n_commands) for _ in range(self.delay)], maxlen=self.delay
-        )
+        self.delay = DelayLine(products.tip_tilt.delay_frames, pm.n_commands)
         self.modes = np.zeros(n)
         self.pattern_counts: dict[Pattern, int] = {}
         self.cycles = 0
@@ -115,9 +119,7 @@ class LOLoop:
         fast_period = int(per[v].min())
         fast = tuple(bool(x) for x in v & (per == fast_period))
         slow = [i for i in range(v.size) if v[i] and not fast[i]]
-        slow_n = [per[i] / fast_period for i in slow]
-        if any(abs(x - round(x)) > 1e-9 for x in slow_n):
-            slow, slow_n = [], []  # incommensurate: fast pattern alone
+        slow_n = [float(per[i]) / fast_period for i in slow]  # rational, ≥ 1
         self._groups = (valid, fast, slow)
         self._tt_base = self._tt_cmd.copy()
         s = self._tt_spec
@@ -127,9 +129,7 @@ class LOLoop:
             weights += [float(w[i]) for i in slow]
             weights = list(np.asarray(weights) / np.sum(weights))
             tf = TransferFunction(np.asarray(s.num), np.asarray(s.den))
-            self._tt = ComplementaryFilter(
-                tf, [int(round(x)) for x in slow_n], weights, self.p.tracking_gain, n_modes=2
-            )
+            self._tt = ComplementaryFilter(tf, slow_n, weights, self.p.tracking_gain, n_modes=2)
         else:
             self._tt = MaskedController(s.num, s.den, 2)
 
@@ -143,13 +143,13 @@ class LOLoop:
     # ------------------------------------------------------------------ one HO frame
     def step(self, geometric: np.ndarray) -> np.ndarray:
         """Feed HO frame ``k``'s geometric slopes [rad]; returns the LO actuator strokes [m]
-        to apply from the next frame on (the FIFO's oldest: computed ``delay`` frames ago)."""
+        to apply from the next frame on (through the delay line, in LO frames)."""
         self.bank.integrate(geometric)
         k = self.bank.frame - 1
         if (k + 1) % self.cycle == 0:
             self._cycle()
-        self.fifo.append(self.combiner @ self.modes)
-        return self.fifo[0]
+            self.delay.push(self.combiner @ self.modes)
+        return self.delay.output
 
     def _cycle(self) -> None:
         valid = self.bank.valid()

@@ -25,9 +25,11 @@ The controller of ``temporal_filters`` (``ho/num``, ``ho/den``, ``ho/gain_ramp``
 gain ``g`` multiplying the controller input; the integrator is ``num = [g], den = [1,
 −1]``), so an IIR works too. The actuator commands are ``M2C_blockdiag · m``
 (``modal_basis`` ``<DM>/m2c``, DMs in configuration order). The latency
-``ho/delay_frames`` (rounded to whole frames, at least 1) is a command FIFO: ``m_k`` is
-applied from frame ``k + delay`` on, i.e. the plant is ``z^−delay`` as in the product's
-loop analysis.
+``ho/delay_frames`` (≥ 1, fractional allowed) is a command delay line
+(:class:`~morfeo_calib.control.filters.DelayLine`): for an integer delay ``m_k`` is
+applied from frame ``k + delay`` on; for ``n + f`` the DM holds the mean
+``(1 − f)·m_{k−n} + f·m_{k−n−1}`` during frame ``k`` — the plant is ``z^−delay`` exactly as
+in the product's loop analysis (one rule: :func:`~morfeo_calib.control.transfer.delay_taps`).
 
 While *every* LGS WFS is inhibited (no laser propagation) the HO controller is held
 (:meth:`LinearController.hold`): the DM shape stays as it was — with the integrator law
@@ -77,6 +79,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.errors import ProductNotFoundError
 from morfeo_calib.multirate.lut import all_patterns
 from morfeo_calib.products.store import Store
@@ -164,9 +167,10 @@ class ControllerSpec:
         )
 
     @property
-    def delay(self) -> int:
-        """Whole frames of latency, at least 1 (a frame's command acts from the next)."""
-        return max(int(round(self.delay_frames)), 1)
+    def delay(self) -> float:
+        """Latency [frames of this loop], as the delay line applies it
+        (:class:`~morfeo_calib.control.filters.DelayLine`: fractional, ≥ 1)."""
+        return self.delay_frames
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,8 +271,15 @@ def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) ->
         },
         tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
         focus=ControllerSpec.from_product(filters, "lo_focus"),
+        tracking_gain=_tracking_gain(cfg, filters),
         keys=keys,
     )
+
+
+def _tracking_gain(cfg: SystemConfig, filters) -> float:
+    """g_track of ``temporal_filters`` (older products: the configuration's)."""
+    d = filters.datasets.get("lo_tip_tilt/tracking_gain")
+    return float(cfg.loops.lo.tracking_gain if d is None else d.data)
 
 
 def load_truth_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> TruthProducts:
@@ -530,9 +541,7 @@ def run_loop(
         settle_frames = min(products.ho.gain_ramp.size + steps // 4, steps // 2)
     settle_frames = int(settle_frames)
     ho = LinearController(products.ho.num, products.ho.den, n_modes, products.ho.gain_ramp)
-    fifo: deque[np.ndarray] = deque(
-        [np.zeros(n_modes) for _ in range(products.ho.delay)], maxlen=products.ho.delay
-    )
+    fifo = DelayLine(products.ho.delay_frames, n_modes)
 
     lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
     lo = LOLoop(pm, products.lo, rate) if lo_on else None
@@ -558,9 +567,7 @@ def run_loop(
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
         spec = products.lo_tip_tilt
         tt_ctl = LinearController(spec.num, spec.den, 2, spec.gain_ramp)
-        tt_fifo: deque[np.ndarray] = deque(
-            [np.zeros(2) for _ in range(spec.delay)], maxlen=spec.delay
-        )
+        tt_fifo = DelayLine(spec.delay_frames, 2)
         tt_cols = pm.command_slices[tt_dm]
     cov = _tt_plane_cov(pm)
 
@@ -612,16 +619,14 @@ def run_loop(
                 if truth_on:
                     e += r_off
             m = ho.step(e)
-        # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
-        # so a command computed at frame k acts from frame k + delay (plant z^-delay).
-        fifo.append(m.copy())
-        nxt_m = fifo[0]
+        # The delay line: what acts during the next frame (plant z^-delay, the one
+        # delay rule of control.transfer.delay_taps, fractional delays included).
+        nxt_m = fifo.push(m)
         c = b @ m
         nxt = b @ nxt_m
         if tt_on:
             lo_s = pm.read(geo, wfs_names=lo_names)
-            tt_fifo.append(tt_ctl.step(-(r_tt @ lo_s)).copy())
-            nxt[tt_cols] += tt_vec @ tt_fifo[0]
+            nxt[tt_cols] += tt_vec @ tt_fifo.push(tt_ctl.step(-(r_tt @ lo_s)))
         if lo_on:
             nxt = nxt + lo.step(geo)
         if truth_on:

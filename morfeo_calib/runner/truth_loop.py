@@ -30,11 +30,11 @@ loop's.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
@@ -83,9 +83,8 @@ class TruthLoop:
         self.cycle = cycle_period(spec.rate_hz, ho_rate_hz)
         n = products.to_dm.shape[1]
         self.ctl = MaskedController(spec.num, spec.den, n, spec.gain_ramp)
-        delay = max(int(round(spec.delay_frames)), 1)
         n_dm = products.to_dm.shape[0]
-        self.fifo: deque[np.ndarray] = deque([np.zeros(n_dm) for _ in range(delay)], delay)
+        self.delay = DelayLine(spec.delay_frames, n_dm)  # in Ref frames
         self.offset = np.zeros(n_dm)
         self.pattern_counts: dict[Pattern, int] = {}
 
@@ -102,6 +101,5 @@ class TruthLoop:
                 x = self.ctl.step(-w, mask)
             else:
                 x = self.ctl.command
-            self.fifo.append(self.p.to_dm @ x)
-            self.offset = self.fifo[0]
+            self.offset = self.delay.push(self.p.to_dm @ x)
         return self.offset
