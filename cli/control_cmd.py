@@ -14,8 +14,9 @@ from rich.table import Table
 
 from morfeo_calib.config import load_config
 from morfeo_calib.config.models import Loops
-from morfeo_calib.control.analysis import analyze_loops, frequency_responses
-from morfeo_calib.control.transfer import from_controller
+from morfeo_calib.control.adapters import analyze_config, loop_transfers
+from morfeo_calib.control.adapters import lo_multirate as _lo_multirate
+from morfeo_calib.control.analysis import frequency_responses
 from morfeo_calib.errors import EXIT_USAGE
 
 from .common import console, fail, handles_errors
@@ -48,16 +49,11 @@ def _interval(lo: float, hi: float) -> str:
     return f"({_fmt(lo, '.3g')}, {_fmt(hi, '.3g')})"
 
 
-def _loop_parts(loops: Loops) -> dict:
-    return {
-        "ho": (loops.ho, loops.ho.controller),
-        "lo_tip_tilt": (loops.lo, loops.lo.controller),
-        "lo_focus": (loops.lo, loops.lo.focus_controller),
-        "ref": (loops.ref, loops.ref.controller),
-    }
+def _intervals(ivs) -> str:
+    return " ∪ ".join(_interval(lo, hi) for lo, hi in ivs) or "none"
 
 
-def _plot(loops: Loops, png: Path) -> None:
+def _plot(loops: Loops, png: Path, lo_multirate: bool) -> None:
     try:
         import matplotlib
     except ImportError:
@@ -66,10 +62,10 @@ def _plot(loops: Loops, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_s, ax_n) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-    for key, (loop, ctrl) in _loop_parts(loops).items():
-        f = np.logspace(math.log10(loop.rate_hz * 1e-6), math.log10(loop.rate_hz / 2), 2000)
-        r = frequency_responses(from_controller(ctrl), loop.delay_frames, loop.rate_hz, f)
-        label = f"{LABELS[key]} ({loop.rate_hz:g} Hz, d={loop.delay_frames:g})"
+    for key, (tf, d, rate) in loop_transfers(loops, lo_multirate=lo_multirate).items():
+        f = np.logspace(math.log10(rate * 1e-6), math.log10(rate / 2), 2000)
+        r = frequency_responses(tf, d, rate, f)
+        label = f"{LABELS[key]} ({rate:g} Hz, d={d:g})"
         for name, ax in (("rejection", ax_s), ("noise", ax_n)):
             ax.semilogx(f, 20 * np.log10(np.abs(r[name])), label=label)
     ax_s.axhline(20 * math.log10(2.0), color="k", ls=":", lw=1, label="‖S‖∞ = 2 (ESO)")
@@ -86,6 +82,38 @@ def _plot(loops: Loops, png: Path) -> None:
     plt.close(fig)
 
 
+def _products_analysis(cfg, store: Path, elevation: float | None) -> dict:
+    """The multivariable analysis of the store's loop products (runner/loop_analysis.py)."""
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.runner.loop import load_products
+    from morfeo_calib.runner.loop_analysis import analyze_products
+
+    elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+    products = load_products(cfg, Store(store, create=False), elev)
+    return {k: a for k, a in analyze_products(cfg, products).items()}
+
+
+def _print_products(res: dict, name: str) -> None:
+    t = Table(title=f"Loops the products close (loop matrix diagonalised) — {name}")
+    t.add_column("", no_wrap=True)
+    for key in res:
+        t.add_column(LABELS[key], justify="right")
+    rows = (
+        ("modes", lambda a: str(a.loop_gains.size)),
+        ("loop gain Re min", lambda a: _fmt(float(a.loop_gains.real.min()), ".4g")),
+        ("loop gain Re max", lambda a: _fmt(float(a.loop_gains.real.max()), ".4g")),
+        ("max |Im loop gain|", lambda a: _fmt(float(abs(a.loop_gains.imag).max()), ".3g")),
+        ("worst-mode ‖S‖∞", lambda a: _fmt(a.worst_sensitivity_peak, ".3f")),
+        ("scalar ‖S‖∞ (gain 1)", lambda a: _fmt(a.scalar_sensitivity_peak, ".3f")),
+        ("modes ‖S‖∞ > limit", lambda a: f"{a.n_above_limit} (limit {a.sensitivity_limit:g})"),
+        ("unstable modes", lambda a: str(a.n_unstable)),
+        ("eigenvector condition", lambda a: _fmt(a.eigenvector_condition, ".3g")),
+    )
+    for label, cell in rows:
+        t.add_row(escape(label), *(cell(a) for a in res.values()))
+    console.print(t)
+
+
 @app.command("analyze")
 @handles_errors
 def analyze(
@@ -94,20 +122,33 @@ def analyze(
     png: Annotated[
         Path | None, typer.Option("--png", help="Write |S| and |N| versus frequency here.")
     ] = None,
+    store: Annotated[
+        Path | None,
+        typer.Option("--store", help="Also analyse the loops this store's products close."),
+    ] = None,
+    elevation: Annotated[
+        float | None, typer.Option("--elevation", help="Products' elevation [deg].")
+    ] = None,
 ) -> None:
-    """‖S‖∞, margins, −3 dB bandwidth and gain limits of the HO, LO and Ref loops."""
+    """‖S‖∞, margins, −3 dB bandwidth, noise variance gain and gain limits of the HO, LO
+    and Ref loops as the runner closes them; with ``--store``, the multivariable analysis
+    of the products (per-mode loop gains, worst-mode ‖S‖∞, unstable modes)."""
     cfg = load_config(config)
-    res = analyze_loops(cfg.loops)
+    res = analyze_config(cfg)
+    prod = _products_analysis(cfg, store, elevation) if store is not None else None
     if png is not None:
-        _plot(cfg.loops, png)
+        _plot(cfg.loops, png, _lo_multirate(cfg))
     if as_json:
         doc = {k: a.to_dict() for k, a in res.items()}
+        if prod is not None:
+            doc["products"] = {k: a.to_dict() for k, a in prod.items()}
         typer.echo(json.dumps(doc, indent=2, ensure_ascii=False))
         return
     t = Table(title=f"Temporal control — {cfg.name}")
     t.add_column("", no_wrap=True)
     for key in res:
         t.add_column(LABELS[key], justify="right")
+    lim = f"{cfg.validation.max_sensitivity_peak:g}"
     rows = (
         ("rate [Hz]", lambda a: f"{a.rate_hz:g}"),
         ("delay [frames]", lambda a: f"{a.delay_frames:g}"),
@@ -116,11 +157,21 @@ def analyze(
         ("gain margin [dB]", lambda a: _fmt(a.gain_margin_db, ".2f")),
         ("phase margin [deg]", lambda a: _fmt(a.phase_margin_deg, ".1f")),
         ("−3 dB bandwidth [Hz]", lambda a: _fmt(a.rejection_bandwidth_hz, ".4g")),
+        ("noise variance gain", lambda a: _fmt(a.noise_variance_gain, ".4g")),
         ("max stable gain", lambda a: _fmt(a.max_stable_gain)),
-        ("gains for ‖S‖∞ < 2", lambda a: _interval(a.robust_gain_min, a.robust_gain_max)),
+        ("stable gains", lambda a: _interval(a.min_stable_gain, a.max_stable_gain)),
+        (f"gains for ‖S‖∞ < {lim}", lambda a: _interval(a.robust_gain_min, a.robust_gain_max)),
+        (f"all bands ‖S‖∞ < {lim}", lambda a: _intervals(a.robust_gain_intervals)),
     )
     for label, cell in rows:
         t.add_row(escape(label), *(cell(a) for a in res.values()))
     console.print(t)
+    if _lo_multirate(cfg):
+        console.print(
+            f"LO tip-tilt: the filter inside the multirate complementary filter "
+            f"(g_track = {cfg.loops.lo.tracking_gain:g})"
+        )
+    if prod is not None:
+        _print_products(prod, cfg.name)
     if png is not None:
         console.print(f"wrote {png}")

@@ -260,7 +260,9 @@ def _transfer(c: Controller):
     return integrator(c.gain, c.leak)
 
 
-def _sensitivity(loc: tuple, loop: Loop, c: Controller, tf) -> Iterator[ConfigProblem]:
+def _sensitivity(
+    loc: tuple, loop: Loop, c: Controller, tf, note: str = ""
+) -> Iterator[ConfigProblem]:
     """ESO robustness: ‖S‖∞ < 2 for the controller ``tf`` (of ``c``) closing ``loop``."""
     s_inf = analysis.sensitivity_peak(tf, loop.delay_frames)
     limit = analysis.ESO_SENSITIVITY_LIMIT
@@ -271,7 +273,7 @@ def _sensitivity(loc: tuple, loop: Loop, c: Controller, tf) -> Iterator[ConfigPr
     what = "the closed loop is unstable" if math.isinf(s_inf) else f"‖S‖∞ = {s_inf:.4g} ≥ {limit:g}"
     yield ConfigProblem(
         loc + ("gain",),
-        f"{what} with {loop.delay_frames:g} frames of delay (ESO robustness requires "
+        f"{what} with {loop.delay_frames:g} frames of delay{note} (ESO robustness requires "
         f"‖S‖∞ < {limit:g}); gains meeting it: {allowed}; set "
         "loops.allow_sensitivity_violation: true to accept",
         c.gain,
@@ -316,17 +318,22 @@ def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     yield from _controller(("loops", "ref", "controller"), cfg.loops.ref.controller)
     if not cfg.loops.allow_sensitivity_violation:
         lo = cfg.loops.lo
-        tt = _transfer(lo.controller)
+        tt, note = _transfer(lo.controller), ""
         if _lo_multirate(cfg):  # the tip-tilt filter inside the complementary filter
             tt = complementary_equivalent(tt, lo.tracking_gain)
-        for loc, loop, c, tf in (
-            (("loops", "ho", "controller"), cfg.loops.ho, cfg.loops.ho.controller, None),
-            (("loops", "lo", "controller"), lo, lo.controller, tt),
-            (("loops", "lo", "focus_controller"), lo, lo.focus_controller, None),
+            note = (
+                " inside the multirate complementary filter "
+                f"(loops.lo.tracking_gain = {lo.tracking_gain:g})"
+            )
+        for loc, loop, c, tf, why in (
+            (("loops", "ho", "controller"), cfg.loops.ho, cfg.loops.ho.controller, None, ""),
+            (("loops", "lo", "controller"), lo, lo.controller, tt, note),
+            (("loops", "lo", "focus_controller"), lo, lo.focus_controller, None, ""),
         ):
             # A controller that is not causal has already been refused above.
             if not any(True for _ in _controller(loc, c)):
-                yield from _sensitivity(loc, loop, c, _transfer(c) if tf is None else tf)
+                tf = _transfer(c) if tf is None else tf
+                yield from _sensitivity(loc, loop, c, tf, why)
 
 
 def _misregistration(cfg: SystemConfig) -> Iterator[ConfigProblem]:

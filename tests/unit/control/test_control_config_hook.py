@@ -8,7 +8,7 @@ import pytest
 
 from morfeo_calib.config import load_config, parse_config
 from morfeo_calib.config.validators import _loops as loop_checks
-from morfeo_calib.control.analysis import analyze_loop
+from morfeo_calib.control.adapters import analyze_loop
 from morfeo_calib.errors import ConfigError
 from tests.conftest import MINI, MORFEO, mutated_yaml
 
@@ -68,7 +68,17 @@ def test_lo_focus_unstable_and_tip_tilt_violations():
         parse_config(mutated_yaml(MINI, _edit_loops(lo=LO_BAD_TT)), "mini.yaml")
     (p,) = exc.value.problems
     assert p.loc == ("loops", "lo", "controller", "gain")
-    assert "(0.1738, 0.4613)" in p.message  # seed IIR with 3 frames
+    # mini's LO WFSs run at 500/500/250 Hz: the runner closes the seed IIR inside the
+    # multirate complementary filter (g_track = 0.02), which no IIR gain makes robust
+    # with 3 frames of delay (the IIR alone would: (0.1738, 0.4613)).
+    assert "‖S‖∞ = 2.782" in p.message and "gains meeting it: none" in p.message
+    assert "loops.lo.tracking_gain = 0.02" in p.message
+    # with a slower offset tracking (g_track = 0.01) a band of IIR gains meets it again
+    lo_ok = {**LO_BAD_TT, "tracking_gain": 0.01}
+    with pytest.raises(ConfigError) as exc:
+        parse_config(mutated_yaml(MINI, _edit_loops(lo=lo_ok)), "mini.yaml")
+    (p,) = exc.value.problems
+    assert "(0.2612, 0.4377)" in p.message
 
 
 def test_violation_accepted_when_allowed():

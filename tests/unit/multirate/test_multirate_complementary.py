@@ -99,13 +99,55 @@ def test_naive_scheme_renormalises_over_the_delivering_sensors():
         ((3,), (0.5, 0.4)),
         ((3,), (0.5, 0.5, 0.1)),
         ((0,), (0.5, 0.5)),
-        ((2.5,), (0.5, 0.5)),
+        ((0.5,), (0.5, 0.5)),
         ((3,), (1.2, -0.2)),
     ],
 )
 def test_bad_periods_or_weights_are_refused(periods, weights):
     with pytest.raises(ValueError):
         ComplementaryFilter(integrator(0.3), periods, weights, 0.05)
+
+
+def test_non_integer_period_ratio_is_for_the_complementary_filter_only():
+    # 6 ms / 4 ms: incommensurate periods fused on a common base period (lo_loop.py)
+    assert ComplementaryFilter(integrator(0.3), (1.5,), (0.5, 0.5), 0.05).slow_periods_frames == (
+        1.5,
+    )
+    with pytest.raises(ValueError):
+        NaiveMultirate(integrator(0.3), (2.5,), (0.5, 0.5))
+
+
+def test_incommensurate_periods_settle_on_the_weighted_average():
+    """Base clock 2 ms; fast sensor every 2 base frames (4 ms), slow every 3 (6 ms): the
+    slow frame enters at the first fast frame after its arrival with weight W·1.5. With
+    static biases the pointing settles where the barycentric estimate over a beat period
+    (12 ms) vanishes: the seed's zero differential tracking error (App. B)."""
+    w = (0.6, 0.4)
+    b_f, b_s, x = 0.3, -0.5, 1.0
+    comp = ComplementaryFilter(integrator(0.3), (1.5,), w, 0.05)
+    u_hist = [np.zeros(1)]  # fast-cycle delay of one cycle
+    acc_s, n_s, fresh = 0.0, 0, None
+    ys, yf = [], []
+    for k in range(6000):  # base frames
+        e = x - u_hist[0][0]
+        acc_s += e
+        n_s += 1
+        if (k + 1) % 3 == 0:  # slow exposure ends
+            fresh = acc_s / n_s + b_s
+            acc_s, n_s = 0.0, 0
+        if (k + 1) % 2 == 0:  # fast cycle: fast frame, fusion step
+            y_f = e + b_f
+            u = comp.step(np.array([y_f]), [None if fresh is None else np.array([fresh])])
+            if fresh is not None:
+                ys.append(fresh)
+            fresh = None
+            yf.append(y_f)
+            u_hist = [u.copy()]
+    # over the last beat periods: 3 fast frames and 2 slow frames each
+    delta = w[0] * np.mean(yf[-300:]) + w[1] * np.mean(ys[-200:])
+    assert abs(delta) < 1e-9
+    # and not the fast sensor alone: the pointing is between the two biases' targets
+    assert abs(np.mean(yf[-300:])) > 0.1
 
 
 def test_step_and_simulation_checks():
