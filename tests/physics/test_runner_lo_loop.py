@@ -58,3 +58,60 @@ def test_a_lost_ngs_uses_the_remaining_sensors_pattern(mini_cfg, ngs_loop_produc
     assert not r.diverged and r.command_growth < 2.0 and r.residual_growth < 2.0
     # Measured, seed 0: 0.60 (LOWFS3 lost), 0.58 (LOWFS1 lost); all three: 0.40.
     assert _tt_ratio(r) < 0.7, _tt_ratio(r)
+
+
+def _lo_rates_cfg(cfg, periods_ms, loop_rate_hz):
+    """``cfg`` with LOWFS1/2/3 at these frame periods and the LO loop at ``loop_rate_hz``."""
+    from morfeo_calib.config import parse_config
+    from tests.conftest import MINI, mutated_yaml
+
+    def mutate(d):
+        lo = [w for w in d["wfs"] if w["kind"] == "lo"]
+        for w, t in zip(lo, periods_ms, strict=True):
+            w["frame_rate_hz"] = 1e3 / t
+        d.setdefault("loops", {}).setdefault("lo", dict(cfg.loops.lo.model_dump()))
+        d["loops"]["lo"]["rate_hz"] = loop_rate_hz
+
+    return parse_config(mutated_yaml(MINI, mutate), "mini.yaml")
+
+
+def _lo_products_at(products, rate_hz):
+    from dataclasses import replace
+
+    lo = products.lo
+    return replace(products, lo=replace(lo, tip_tilt=replace(lo.tip_tilt, rate_hz=rate_hz)))
+
+
+@pytest.mark.parametrize("periods", [(4, 4, 6), (4, 6, 8)])
+def test_incommensurate_lo_periods_fuse_every_sensor(mini_cfg, ngs_loop_products, periods):
+    """Seed Tables 2-3 pairs such as 4/6 ms: no sensor is dropped from the fusion (the
+    slow ones enter the complementary filter with the period ratios 1.5 and 2)."""
+    from morfeo_calib.multirate.complementary import ComplementaryFilter
+    from morfeo_calib.runner.lo_loop import LOLoop
+
+    cfg = _lo_rates_cfg(mini_cfg, periods, 250.0)
+    pm = PhysicalModel(cfg, seed=0, options=RunnerOptions(duration_s=0.2))
+    lo = LOLoop(pm, _lo_products_at(ngs_loop_products, 250.0).lo, 500.0)
+    geo = np.zeros(sum(s.stop - s.start for s in pm.slope_slices.values()))
+    for _ in range(48):
+        lo.step(geo)
+    _, fast, slow = lo._groups
+    assert fast == (True, True, False) if periods[1] == 4 else (True, False, False)
+    assert isinstance(lo._tt, ComplementaryFilter)
+    assert sorted(slow) == ([2] if periods[1] == 4 else [1, 2])
+    ratios = [t / periods[0] for t in periods if t != periods[0]]
+    assert lo._tt.slow_periods_frames == tuple(ratios)
+    # every LO cycle has its fast frames; each slow frame is used once it arrived
+    assert lo.cycles == 24
+    fresh3 = sum(n for p, n in lo.pattern_counts.items() if p[2])
+    assert fresh3 == 48 * 2 // periods[2]
+
+
+def test_4_4_6_ms_lo_set_closes_the_loop(mini_cfg, ngs_loop_products):
+    cfg = _lo_rates_cfg(mini_cfg, (4, 4, 6), 250.0)
+    r = _run(cfg, _lo_products_at(ngs_loop_products, 250.0))
+    assert r.ngs["lo_loop"] == "products"
+    assert set(r.ngs["lo_patterns"]) == {"110", "111"}
+    assert r.ngs["lo_patterns"]["111"] == STEPS // 3
+    assert not r.diverged and r.command_growth < 2.0 and r.residual_growth < 2.0
+    assert _tt_ratio(r) < 0.7, _tt_ratio(r)
