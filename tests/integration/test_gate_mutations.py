@@ -75,7 +75,8 @@ def test_correct_products_pass_the_gate(good_reports, seed):
     assert set(psd["dms"]) == {"M4", "DM2", "DM1"} and len(psd["frequency_hz"]) > 8
     assert all(np.all(np.asarray(v) >= 0) for v in psd["dms"].values())
     doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
-    assert doc["passed"] is True and len(doc["checks"]) == 5 + 3  # + one per DM
+    # 5 closed-loop checks, 2 per analysed loop (HO, LO tip-tilt, LO focus, Ref), 1 per DM
+    assert doc["passed"] is True and len(doc["checks"]) == 5 + 2 * 4 + 3
 
 
 def _fails(report, *names):

@@ -94,12 +94,19 @@ def test_command_matrix_is_the_product_of_its_factors_and_blind_to_ttf(mini_cfg,
 
 
 def test_polc_matrix(mini_cfg, built):
+    """H = I − Mc D_DM from the stored Mc (issue 15): the runner's −Mc s − H m is then the
+    pseudo-open-loop estimate minus the command. The seed's I − P R D_DM is not: R was
+    computed for TTF-filtered slopes and Cn is not white, so R (I − F_TTF) D_DM ≠ 0."""
     _, _, prod = built
     h = prod["polc"].datasets["H"].data
     d_dm = prod["polc"].datasets["D_DM"].data
+    mc = prod["command_matrix"].datasets["Mc"].data
     p = prod["projection"].datasets["P"].data
     r = prod["reconstructor"].datasets["R"].data
-    np.testing.assert_allclose(h, np.eye(len(h)) - p @ r @ d_dm, atol=1e-12)
+    eye = np.eye(len(h))
+    assert np.linalg.norm(h - (eye - mc @ d_dm)) <= 1e-10 * np.linalg.norm(h)
+    seed_form = eye - p @ r @ d_dm
+    assert np.linalg.norm(h - seed_form) > 0.05 * np.linalg.norm(h)  # 0.124 on mini
 
 
 def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, built):

@@ -44,6 +44,25 @@ def test_polc_steady_state_is_cphi_dt_cn_inv(seed):
     assert np.abs(t_ss_p - expect).max() <= 1e-8 * np.abs(expect).max()
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_command_and_polc_keep_the_seed_identity_and_close_a_unit_loop(seed):
+    """Without F_TTF and Π (P = I, D_DM = D) the consistent pair (Mc, H) of
+    command_and_polc is the seed's: H = I − R D and H⁻¹ Mc = Cφ Dᵀ Cn⁻¹ (Eq. final_result);
+    and the loop it closes, H + Mc D_DM, is the identity (every mode at loop gain 1)."""
+    from scipy.linalg import block_diag
+
+    from morfeo_calib.projection.command import command_and_polc, polc_matrix
+
+    d, noise, blocks = _system(seed)
+    r, _ = mmse_reconstructor(d, noise, invert_prior_blocks(blocks))
+    mc, h = command_and_polc(r, d)
+    np.testing.assert_allclose(h, polc_matrix(None, r, d), atol=1e-12)
+    expect = block_diag(*blocks) @ d.T @ noise.inverse_sparse().toarray()
+    t_ss = np.linalg.solve(h, mc)
+    assert np.abs(t_ss - expect).max() <= 1e-8 * np.abs(expect).max()
+    np.testing.assert_allclose(h + mc @ d, np.eye(h.shape[0]), atol=1e-12)
+
+
 def test_mmse_equals_wiener_on_a_block_layer_prior():
     d, noise, blocks = _system(5)
     from scipy.linalg import block_diag

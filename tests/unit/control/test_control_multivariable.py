@@ -76,8 +76,8 @@ def test_complex_loop_gain_stability_matches_a_time_domain_run():
         a = analyze_loop_matrix(ctrl, d, m)
         assert (a.n_unstable > 0) == grows(m), theta
     # θ = 2 rad: Re λ < 0, the integrator pushes the mode away
-    assert analyze_loop_matrix(ctrl, d, 0.9 * np.array([[math.cos(2), -math.sin(2)],
-                                                        [math.sin(2), math.cos(2)]])).n_unstable == 2  # fmt: skip
+    rot = np.array([[math.cos(2), -math.sin(2)], [math.sin(2), math.cos(2)]])
+    assert analyze_loop_matrix(ctrl, d, 0.9 * rot).n_unstable == 2
 
 
 def test_unseen_and_negative_modes_are_unstable_with_an_integrator():
