@@ -168,8 +168,9 @@ def analyze(
     console.print(t)
     if _lo_multirate(cfg):
         console.print(
-            f"LO tip-tilt: the filter inside the multirate complementary filter "
-            f"(g_track = {cfg.loops.lo.tracking_gain:g})"
+            f"LO tip-tilt: inside the complementary filter, g_track = "
+            f"{cfg.loops.lo.tracking_gain:g}",
+            soft_wrap=True,
         )
     if prod is not None:
         _print_products(prod, cfg.name)

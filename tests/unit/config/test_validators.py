@@ -287,3 +287,60 @@ def test_malformed_yaml_and_duplicates():
     with pytest.raises(ConfigError) as exc:
         parse_config("- a\n- b\n", "x.yaml")
     assert "mapping" in exc.value.problems[0].message
+
+
+def _lo_at_1khz(d):
+    """The seed's bright-NGS case: LO WFS and loop at 1 kHz (1 ms), d = 3 frames."""
+    for w in d["wfs"]:
+        if w["kind"] == "lo":
+            w["frame_rate_hz"] = 1000.0
+    d.setdefault("loops", {})["lo"] = {
+        "rate_hz": 1000,
+        "delay_frames": 3,
+        "controller": {"kind": "iir", "gain": 0.3},
+        "focus_controller": {"kind": "integrator", "gain": 0.2},
+    }
+
+
+def test_lo_at_1_khz_is_refused_with_the_reason():
+    """Issue 15 finding 4: it used to pass here and crash ``validate`` in the runner."""
+    probs = problems_after(_lo_at_1khz)
+    by_path = {p.path: p.message for p in probs}
+    assert (
+        "loops.lo.rate_hz" in by_path and "faster than the HO loop" in by_path["loops.lo.rate_hz"]
+    )
+    lo_wfs = [
+        p for p in probs if p.path.startswith("wfs[") and "shorter than the HO cycle" in p.message
+    ]
+    assert len(lo_wfs) == 3
+    assert all("\n" not in p.message for p in probs)
+
+
+@pytest.mark.parametrize("loop", ["ho", "lo", "ref"])
+def test_delay_below_one_frame_is_refused(loop):
+    def mutate(d):
+        from morfeo_calib.config.models import Loops
+
+        base = Loops().model_dump(mode="json")[loop]
+        base["delay_frames"] = 0.5
+        d.setdefault("loops", {})[loop] = base
+        d["loops"]["allow_sensitivity_violation"] = True
+
+    probs = problems_after(mutate)
+    assert [p.path for p in probs] == [f"loops.{loop}.delay_frames"]
+    assert "below one frame" in probs[0].message
+
+
+def test_seed_lo_and_ref_integration_times_are_accepted():
+    """Tables 2-3 with the 2 ms HO cycle: 2, 4, 6, 8 ms LO (incommensurate sets run, the
+    fusion takes rational period ratios) and 10-72 ms Ref frames are valid; 1 ms is not."""
+
+    def mutate(d):
+        lo = [w for w in d["wfs"] if w["kind"] == "lo"]
+        for w, t in zip(lo, (4, 6, 8), strict=True):
+            w["frame_rate_hz"] = 1e3 / t
+        ref = [w for w in d["wfs"] if w["kind"] == "ref"]
+        for w, t in zip(ref, (12, 50, 72), strict=True):
+            w["frame_rate_hz"] = 1e3 / t
+
+    parse_config(mutated_yaml(MINI, mutate), "mini.yaml")

@@ -58,3 +58,35 @@ def test_invalid_config_exits_2(tmp_path):
     bad.write_text(mutated_yaml(MORFEO, mutate))
     r = runner.invoke(app, ["analyze", "--config", str(bad)])
     assert r.exit_code == 2
+
+
+def test_table_has_noise_variance_gain_and_gain_bands():
+    r = runner.invoke(app, ["analyze", "--config", str(MORFEO)])
+    assert r.exit_code == 0, r.output
+    for word in ("noise variance gain", "stable gains", "all bands ‖S‖∞ < 2", "0.2468"):
+        assert word in r.output, word
+    # MORFEO's LO WFSs run at 500/500/250 Hz: the complementary filter is analysed
+    assert "g_track = 0.02" in r.output
+
+
+def test_store_analysis_of_the_products(gate_store):
+    from tests.conftest import MINI
+
+    args = ["analyze", "--config", str(MINI), "--store", str(gate_store.root)]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "worst-mode ‖S‖∞" in r.output and "unstable modes" in r.output
+    r = runner.invoke(app, [*args, "--json"])
+    doc = json.loads(r.output)
+    ho = doc["products"]["ho"]
+    assert ho["n_modes"] == 150 and ho["n_unstable"] == 0
+    assert ho["worst_sensitivity_peak"] == pytest.approx(doc["ho"]["sensitivity_peak"], rel=0.01)
+    assert doc["ho"]["noise_variance_gain"] == pytest.approx(0.24675, rel=1e-4)
+
+
+def test_store_without_products_is_a_clear_error(tmp_path):
+    from tests.conftest import MINI
+
+    (tmp_path / "empty").mkdir()
+    r = runner.invoke(app, ["analyze", "--config", str(MINI), "--store", str(tmp_path / "empty")])
+    assert r.exit_code != 0 and "Traceback" not in r.output
