@@ -168,3 +168,23 @@ def test_closed_loop_poles_of_the_delay_line_loop():
     # one more check of the shared rule: the poles of A + B with the interpolated plant
     p = closed_loop_poles(integrator(0.3), 2.5)
     assert p.size == 3 and np.max(np.abs(p)) < 1
+
+
+def test_the_control_maths_do_not_import_the_configuration():
+    """config.validators imports the pure control maths: no import cycle through the
+    configuration models (the adapters live in control/adapters.py)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import morfeo_calib.control.analysis, morfeo_calib.control.multivariable\n"
+        "import morfeo_calib.control.filters, morfeo_calib.control.transfer\n"
+        "print(sorted(m for m in sys.modules if m.startswith('morfeo_calib.config')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    from morfeo_calib.control import from_controller  # the old names still resolve
+    from morfeo_calib.control.transfer import from_controller as f2
+
+    assert from_controller is f2
