@@ -26,12 +26,25 @@ from morfeo_calib.control.transfer import TransferFunction, delay_taps
 class DiscreteFilter:
     """A causal IIR filter Σbᵢz⁻ⁱ / Σaⱼz⁻ʲ stepped frame by frame on ``n_modes`` channels.
 
+    The one difference-equation controller of the package: the runner's HO, LO and Ref
+    controllers (:class:`~morfeo_calib.runner.masked_controller.MaskedController`, also
+    exported as :class:`~morfeo_calib.runner.loop.LinearController`), the multirate
+    fusion and the closed-loop simulation all step it.
+
     ``num`` and ``den`` are either 1-D (shared by every mode) or 2-D of shape
     ``(n_coefficients, n_modes)`` (one filter per mode, e.g. modal gains); ``den[0]`` must
     be non-zero and is normalised to 1. The state is that of the transposed direct form
     II: ``state[i]`` is the part of the next outputs already determined by past inputs
     and outputs, so :meth:`free_response` (= ``state[0]``) is the output the filter would
     give for a zero input at this frame — what a loop with an algebraic path needs.
+
+    ``gain_ramp`` (optional): the input of channel ``i`` at its ``n``-th update is
+    multiplied by ``gain_ramp[min(n, len − 1)]`` (a progressive loop closure,
+    :func:`gain_ramp`; the input-side gain keeps the command built so far when the gain
+    changes). :meth:`step` with a ``mask`` updates only those channels — the others keep
+    their state, their output and their ramp position (a mode the current sensor pattern
+    does not observe is *held*, not fed a zero); :meth:`hold` skips a frame for every
+    channel while the ramp advances (no measurement at all).
     """
 
     def __init__(
@@ -39,6 +52,7 @@ class DiscreteFilter:
         num: np.ndarray | TransferFunction,
         den: np.ndarray | None = None,
         n_modes: int | None = None,
+        gain_ramp: np.ndarray | None = None,
     ) -> None:
         if isinstance(num, TransferFunction):
             if den is not None:
@@ -75,15 +89,26 @@ class DiscreteFilter:
         self.a = aa
         self.n_modes = n_modes
         self.state = np.zeros((n - 1, n_modes))
+        ramp = None if gain_ramp is None else np.asarray(gain_ramp, dtype=float).ravel()
+        self.ramp = None if ramp is None or ramp.size == 0 else ramp
+        self.frames = np.zeros(n_modes, dtype=int)  # updates per channel (ramp position)
+        self._out = np.zeros(n_modes)
 
     @property
     def direct_gain(self) -> np.ndarray:
         """b₀ per mode: the part of the output proportional to the current input."""
         return self.b[0]
 
+    @property
+    def command(self) -> np.ndarray:
+        """The latest output of every channel (held channels keep theirs)."""
+        return self._out
+
     def reset(self) -> None:
-        """Zero the state (filter at rest)."""
+        """Zero the state (filter at rest), the outputs and the ramp positions."""
         self.state[:] = 0.0
+        self.frames[:] = 0
+        self._out = np.zeros(self.n_modes)
 
     def free_response(self) -> np.ndarray:
         """The output this frame would have for a zero input (does not advance)."""
@@ -91,17 +116,44 @@ class DiscreteFilter:
             return np.zeros(self.n_modes)
         return self.state[0].copy()
 
-    def step(self, x: np.ndarray | float) -> np.ndarray:
-        """Advance one frame with input ``x`` (shape ``(n_modes,)`` or scalar); return y."""
-        x = np.broadcast_to(np.asarray(x, dtype=float), (self.n_modes,))
-        b, a, z = self.b, self.a, self.state
+    def _advance(self, x: np.ndarray, cols) -> np.ndarray:
+        b, a = self.b[:, cols], self.a[:, cols]
+        z = self.state[:, cols]
         if z.shape[0] == 0:
             return b[0] * x
         y = b[0] * x + z[0]
+        new = np.empty_like(z)
         if z.shape[0] > 1:
-            z[:-1] = b[1:-1] * x + z[1:] - a[1:-1] * y
-        z[-1] = b[-1] * x - a[-1] * y
+            new[:-1] = b[1:-1] * x + z[1:] - a[1:-1] * y
+        new[-1] = b[-1] * x - a[-1] * y
+        self.state[:, cols] = new
         return y
+
+    def step(self, x: np.ndarray | float, mask: np.ndarray | None = None) -> np.ndarray:
+        """Advance one frame with input ``x`` (shape ``(n_modes,)`` or scalar) on the
+        channels of ``mask`` (all when ``None``); return every channel's output."""
+        x = np.broadcast_to(np.asarray(x, dtype=float), (self.n_modes,))
+        if self.ramp is not None:
+            x = x * self.ramp[np.minimum(self.frames, self.ramp.size - 1)]
+        if mask is None:
+            y = self._advance(x, slice(None))
+            self.frames += 1
+            self._out = y
+            return y
+        m = np.asarray(mask, dtype=bool)
+        if not m.any():
+            return self._out
+        out = self._out.copy()
+        out[m] = self._advance(x[m], m)
+        self.frames[m] += 1
+        self._out = out
+        return out
+
+    def hold(self) -> np.ndarray:
+        """Skip this frame on every channel (no measurement): state and outputs kept, the
+        gain ramp advances; returns the outputs."""
+        self.frames += 1
+        return self._out
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """Filter a sequence ``x[frame, mode]`` (or ``x[frame]``), continuing from the state."""

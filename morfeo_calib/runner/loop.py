@@ -72,7 +72,6 @@ flagged ``diverged``.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,6 +83,7 @@ from morfeo_calib.errors import ProductNotFoundError
 from morfeo_calib.multirate.lut import all_patterns
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.lo_loop import LOLoop, LOProducts
+from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.physical_model import PhysicalModel
 from morfeo_calib.runner.science import marechal_strehl
 from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embedding
@@ -91,58 +91,10 @@ from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embed
 NM = 1e-9
 
 
-class LinearController:
-    """The difference equation ``c_k = Σ b_i u_{k−i} − Σ_{j≥1} a_j c_{k−j}`` per channel.
-
-    ``u_k = g_k · e_k`` is the gain-ramped input (``gain_ramp``: frame-by-frame factor,
-    its last value held after its end; ``None`` is 1). ``den[0]`` must be non-zero
-    (coefficients are normalised by it).
-    """
-
-    def __init__(
-        self,
-        num: np.ndarray,
-        den: np.ndarray,
-        n_channels: int,
-        gain_ramp: np.ndarray | None = None,
-    ) -> None:
-        num = np.atleast_1d(np.asarray(num, dtype=float))
-        den = np.atleast_1d(np.asarray(den, dtype=float))
-        if num.ndim != 1 or den.ndim != 1 or num.size == 0 or den.size == 0:
-            raise ValueError("num and den must be non-empty 1-D coefficient arrays")
-        if den[0] == 0.0 or not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
-            raise ValueError("den[0] must be non-zero and all coefficients finite")
-        self.num = num / den[0]
-        self.den = den / den[0]
-        self.ramp = None if gain_ramp is None else np.asarray(gain_ramp, dtype=float).ravel()
-        self._u: deque[np.ndarray] = deque(
-            [np.zeros(n_channels) for _ in range(self.num.size)], maxlen=self.num.size
-        )
-        self._c: deque[np.ndarray] = deque(
-            [np.zeros(n_channels) for _ in range(max(self.den.size - 1, 1))],
-            maxlen=max(self.den.size - 1, 1),
-        )
-        self.frame = 0
-
-    def gain(self, k: int) -> float:
-        if self.ramp is None or self.ramp.size == 0:
-            return 1.0
-        return float(self.ramp[min(k, self.ramp.size - 1)])
-
-    def hold(self) -> np.ndarray:
-        """Skip this frame (no measurement): the state is kept, the last command returned."""
-        self.frame += 1
-        return self._c[0]
-
-    def step(self, e: np.ndarray) -> np.ndarray:
-        """Feed the residual ``e_k``; returns the command ``c_k``."""
-        self._u.appendleft(self.gain(self.frame) * np.asarray(e, dtype=float))
-        c = sum(b * u for b, u in zip(self.num, self._u, strict=False))
-        for a, cj in zip(self.den[1:], self._c, strict=False):
-            c = c - a * cj
-        self._c.appendleft(np.asarray(c, dtype=float))
-        self.frame += 1
-        return self._c[0]
+#: The HO (and legacy tip-tilt) controller: the package's one difference-equation class
+#: (:class:`~morfeo_calib.control.filters.DiscreteFilter` with the runner's constructor,
+#: ``LinearController(num, den, n_channels, gain_ramp)``; ``hold()`` skips a frame).
+LinearController = MaskedController
 
 
 @dataclass(frozen=True, eq=False)

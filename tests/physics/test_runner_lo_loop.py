@@ -27,15 +27,31 @@ def _tt_ratio(r) -> float:
 
 
 def test_masked_controller_is_the_difference_equation_and_holds():
+    """The runner's one controller class against scipy's lfilter of the ramped input."""
+    from scipy.signal import lfilter
+
     rng = np.random.default_rng(1)
     num, den, ramp = np.array([0.4, -0.52, 0.153]), np.array([1.0, -1.995, 0.995]), [0, 0.5, 1]
-    a, b = MaskedController(num, den, 3, ramp), LinearController(num, den, 3, ramp)
-    for _ in range(30):
-        e = rng.normal(size=3)
-        np.testing.assert_allclose(a.step(e), b.step(e), rtol=1e-12, atol=1e-15)
+    a = MaskedController(num, den, 3, ramp)
+    assert LinearController is MaskedController
+    e = rng.normal(size=(30, 3))
+    g = np.minimum(np.arange(30), 2)[:, None] * 0.5
+    out = np.array([a.step(ek).copy() for ek in e])
+    np.testing.assert_allclose(out, lfilter(num, den, g * e, axis=0), rtol=1e-10, atol=1e-13)
     before = a.command.copy()
     after = a.step(rng.normal(size=3), np.array([True, False, True]))
     assert after[1] == before[1] and after[0] != before[0]
+    # a channel held while the others step continues its own difference equation
+    b = MaskedController(num, den, 2)
+    x = rng.normal(size=(20, 2))
+    ys = [b.step(xk, np.array([True, k % 2 == 0])).copy() for k, xk in enumerate(x)]
+    np.testing.assert_allclose(ys[-1][1], lfilter(num, den, x[::2, 1])[-1], rtol=1e-10)
+    # hold(): nothing moves but the ramp position
+    c = MaskedController(num, den, 1, ramp)
+    c.step(np.ones(1))
+    held = c.hold().copy()
+    np.testing.assert_array_equal(c.command, held)
+    assert c.frames[0] == 2
 
 
 def test_lo_loop_of_the_products_corrects_the_field_tip_tilt(mini_cfg, ngs_loop_products):
