@@ -6,8 +6,11 @@ Appendix C).
   (conditions-free: layers and DMs sit at fixed distances along the line of sight).
 * ``command_matrix``: ``Mc = Π · P · R · F_TTF`` [m RMS of DM mode per rad]; ``Π`` is the
   identity until a mis-registration estimate exists.
-* ``polc``: ``H = I − Π P R D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs)
-  and the steady-state gain check.
+* ``polc``: ``H = I − Mc D_DM`` (DM modes × DM modes; ``D_DM`` of the physical DMs), built
+  from the stored ``Mc`` so that the runner's ``−Mc s − H m`` is exactly
+  ``−Mc (s − D_DM m) − m`` (:func:`~morfeo_calib.projection.command.polc_from_command`),
+  and, in its metadata, the multivariable analysis of the HO loop it closes
+  (:func:`~morfeo_calib.control.stage.polc_result`).
 * ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
   LGS missing, reading ``degraded_reconstructor`` variant by variant; product type
   ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
@@ -40,7 +43,7 @@ from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
-from morfeo_calib.projection.command import command_matrix, polc_matrix
+from morfeo_calib.projection.command import command_and_polc, command_matrix
 from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
 from morfeo_calib.tomography.stage import (
@@ -168,23 +171,10 @@ def _command(ctx: StageContext) -> StageResult:
 
 
 def _polc(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
-    r = ctx.input_array("reconstructor", "R")
-    p = ctx.input_array("projection", "P")
-    d_dm = stacked(ctx.inputs["interaction"], "dm", lgs_names(cfg), dm_names(cfg))
-    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
-    h = polc_matrix(p if pi is None else pi @ p, r, d_dm)
-    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
-    return StageResult(
-        {
-            "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
-            "D_DM": Dataset(d_dm, "rad/m", ("slope", "dm_mode")),
-        },
-        {
-            "prd_eigenvalue_max_abs": float(np.max(np.abs(ev))),
-            "prd_eigenvalue_min_real": float(np.min(ev.real)),
-        },
-    )
+    from morfeo_calib.control.stage import polc_result
+
+    d_dm = stacked(ctx.inputs["interaction"], "dm", lgs_names(ctx.cfg), dm_names(ctx.cfg))
+    return polc_result(ctx.cfg, ctx.input_array("command_matrix", "Mc"), d_dm)
 
 
 def _degraded(ctx: StageContext) -> StageResult:
@@ -198,8 +188,8 @@ def _degraded(ctx: StageContext) -> StageResult:
     p = ctx.input_array("projection", "P")
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
     pp = p if pi is None else pi @ p
-    mc_valid = command_matrix(r, p=pp, ttf=ttf)
-    h = polc_matrix(pp, r, stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg)))
+    d_keep = stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg))
+    mc_valid, h = command_and_polc(r, d_keep, p=pp, ttf=ttf)
     sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
     mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
     col = src = 0
@@ -258,7 +248,7 @@ POLC = ProductType(
     "Pseudo-open-loop control data: DM-to-slope matrices used to rebuild open-loop slopes.",
     required_conditions=("elevation_deg",),
     datasets=(
-        DatasetSpec("H", "1", ("dm_mode", "dm_mode"), "H = I - Π P R D_DM"),
+        DatasetSpec("H", "1", ("dm_mode", "dm_mode"), "H = I - Mc D_DM"),
         DatasetSpec("D_DM", "rad/m", ("slope", "dm_mode"), "stacked LGS x DM interaction"),
     ),
 )
@@ -293,10 +283,10 @@ POLC_STAGE = Stage(
     "polc",
     POLC,
     _polc,
-    reads=("wfs", "dms"),
-    inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
+    reads=("wfs", "dms", "loops.ho", "validation.max_sensitivity_peak"),
+    inputs=("command_matrix", "interaction"),
     conditions=("elevation_deg",),
-    description="Pseudo-open-loop matrix H = I − P R D_DM.",
+    description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
 )
 DEGRADED_STAGE = Stage(
     "degraded_command_matrix",

@@ -25,9 +25,11 @@ The controller of ``temporal_filters`` (``ho/num``, ``ho/den``, ``ho/gain_ramp``
 gain ``g`` multiplying the controller input; the integrator is ``num = [g], den = [1,
 −1]``), so an IIR works too. The actuator commands are ``M2C_blockdiag · m``
 (``modal_basis`` ``<DM>/m2c``, DMs in configuration order). The latency
-``ho/delay_frames`` (rounded to whole frames, at least 1) is a command FIFO: ``m_k`` is
-applied from frame ``k + delay`` on, i.e. the plant is ``z^−delay`` as in the product's
-loop analysis.
+``ho/delay_frames`` (≥ 1, fractional allowed) is a command delay line
+(:class:`~morfeo_calib.control.filters.DelayLine`): for an integer delay ``m_k`` is
+applied from frame ``k + delay`` on; for ``n + f`` the DM holds the mean
+``(1 − f)·m_{k−n} + f·m_{k−n−1}`` during frame ``k`` — the plant is ``z^−delay`` exactly as
+in the product's loop analysis (one rule: :func:`~morfeo_calib.control.transfer.delay_taps`).
 
 While *every* LGS WFS is inhibited (no laser propagation) the HO controller is held
 (:meth:`LinearController.hold`): the DM shape stays as it was — with the integrator law
@@ -70,17 +72,18 @@ flagged ``diverged``.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.errors import ProductNotFoundError
 from morfeo_calib.multirate.lut import all_patterns
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.lo_loop import LOLoop, LOProducts
+from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.physical_model import PhysicalModel
 from morfeo_calib.runner.science import marechal_strehl
 from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embedding
@@ -88,58 +91,10 @@ from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embed
 NM = 1e-9
 
 
-class LinearController:
-    """The difference equation ``c_k = Σ b_i u_{k−i} − Σ_{j≥1} a_j c_{k−j}`` per channel.
-
-    ``u_k = g_k · e_k`` is the gain-ramped input (``gain_ramp``: frame-by-frame factor,
-    its last value held after its end; ``None`` is 1). ``den[0]`` must be non-zero
-    (coefficients are normalised by it).
-    """
-
-    def __init__(
-        self,
-        num: np.ndarray,
-        den: np.ndarray,
-        n_channels: int,
-        gain_ramp: np.ndarray | None = None,
-    ) -> None:
-        num = np.atleast_1d(np.asarray(num, dtype=float))
-        den = np.atleast_1d(np.asarray(den, dtype=float))
-        if num.ndim != 1 or den.ndim != 1 or num.size == 0 or den.size == 0:
-            raise ValueError("num and den must be non-empty 1-D coefficient arrays")
-        if den[0] == 0.0 or not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
-            raise ValueError("den[0] must be non-zero and all coefficients finite")
-        self.num = num / den[0]
-        self.den = den / den[0]
-        self.ramp = None if gain_ramp is None else np.asarray(gain_ramp, dtype=float).ravel()
-        self._u: deque[np.ndarray] = deque(
-            [np.zeros(n_channels) for _ in range(self.num.size)], maxlen=self.num.size
-        )
-        self._c: deque[np.ndarray] = deque(
-            [np.zeros(n_channels) for _ in range(max(self.den.size - 1, 1))],
-            maxlen=max(self.den.size - 1, 1),
-        )
-        self.frame = 0
-
-    def gain(self, k: int) -> float:
-        if self.ramp is None or self.ramp.size == 0:
-            return 1.0
-        return float(self.ramp[min(k, self.ramp.size - 1)])
-
-    def hold(self) -> np.ndarray:
-        """Skip this frame (no measurement): the state is kept, the last command returned."""
-        self.frame += 1
-        return self._c[0]
-
-    def step(self, e: np.ndarray) -> np.ndarray:
-        """Feed the residual ``e_k``; returns the command ``c_k``."""
-        self._u.appendleft(self.gain(self.frame) * np.asarray(e, dtype=float))
-        c = sum(b * u for b, u in zip(self.num, self._u, strict=False))
-        for a, cj in zip(self.den[1:], self._c, strict=False):
-            c = c - a * cj
-        self._c.appendleft(np.asarray(c, dtype=float))
-        self.frame += 1
-        return self._c[0]
+#: The HO (and legacy tip-tilt) controller: the package's one difference-equation class
+#: (:class:`~morfeo_calib.control.filters.DiscreteFilter` with the runner's constructor,
+#: ``LinearController(num, den, n_channels, gain_ramp)``; ``hold()`` skips a frame).
+LinearController = MaskedController
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,9 +119,10 @@ class ControllerSpec:
         )
 
     @property
-    def delay(self) -> int:
-        """Whole frames of latency, at least 1 (a frame's command acts from the next)."""
-        return max(int(round(self.delay_frames)), 1)
+    def delay(self) -> float:
+        """Latency [frames of this loop], as the delay line applies it
+        (:class:`~morfeo_calib.control.filters.DelayLine`: fractional, ≥ 1)."""
+        return self.delay_frames
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,8 +223,15 @@ def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) ->
         },
         tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
         focus=ControllerSpec.from_product(filters, "lo_focus"),
+        tracking_gain=_tracking_gain(cfg, filters),
         keys=keys,
     )
+
+
+def _tracking_gain(cfg: SystemConfig, filters) -> float:
+    """g_track of ``temporal_filters`` (older products: the configuration's)."""
+    d = filters.datasets.get("lo_tip_tilt/tracking_gain")
+    return float(cfg.loops.lo.tracking_gain if d is None else d.data)
 
 
 def load_truth_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> TruthProducts:
@@ -530,9 +493,7 @@ def run_loop(
         settle_frames = min(products.ho.gain_ramp.size + steps // 4, steps // 2)
     settle_frames = int(settle_frames)
     ho = LinearController(products.ho.num, products.ho.den, n_modes, products.ho.gain_ramp)
-    fifo: deque[np.ndarray] = deque(
-        [np.zeros(n_modes) for _ in range(products.ho.delay)], maxlen=products.ho.delay
-    )
+    fifo = DelayLine(products.ho.delay_frames, n_modes)
 
     lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
     lo = LOLoop(pm, products.lo, rate) if lo_on else None
@@ -558,9 +519,7 @@ def run_loop(
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
         spec = products.lo_tip_tilt
         tt_ctl = LinearController(spec.num, spec.den, 2, spec.gain_ramp)
-        tt_fifo: deque[np.ndarray] = deque(
-            [np.zeros(2) for _ in range(spec.delay)], maxlen=spec.delay
-        )
+        tt_fifo = DelayLine(spec.delay_frames, 2)
         tt_cols = pm.command_slices[tt_dm]
     cov = _tt_plane_cov(pm)
 
@@ -612,16 +571,14 @@ def run_loop(
                 if truth_on:
                     e += r_off
             m = ho.step(e)
-        # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
-        # so a command computed at frame k acts from frame k + delay (plant z^-delay).
-        fifo.append(m.copy())
-        nxt_m = fifo[0]
+        # The delay line: what acts during the next frame (plant z^-delay, the one
+        # delay rule of control.transfer.delay_taps, fractional delays included).
+        nxt_m = fifo.push(m)
         c = b @ m
         nxt = b @ nxt_m
         if tt_on:
             lo_s = pm.read(geo, wfs_names=lo_names)
-            tt_fifo.append(tt_ctl.step(-(r_tt @ lo_s)).copy())
-            nxt[tt_cols] += tt_vec @ tt_fifo[0]
+            nxt[tt_cols] += tt_vec @ tt_fifo.push(tt_ctl.step(-(r_tt @ lo_s)))
         if lo_on:
             nxt = nxt + lo.step(geo)
         if truth_on:

@@ -27,15 +27,31 @@ def _tt_ratio(r) -> float:
 
 
 def test_masked_controller_is_the_difference_equation_and_holds():
+    """The runner's one controller class against scipy's lfilter of the ramped input."""
+    from scipy.signal import lfilter
+
     rng = np.random.default_rng(1)
     num, den, ramp = np.array([0.4, -0.52, 0.153]), np.array([1.0, -1.995, 0.995]), [0, 0.5, 1]
-    a, b = MaskedController(num, den, 3, ramp), LinearController(num, den, 3, ramp)
-    for _ in range(30):
-        e = rng.normal(size=3)
-        np.testing.assert_allclose(a.step(e), b.step(e), rtol=1e-12, atol=1e-15)
+    a = MaskedController(num, den, 3, ramp)
+    assert LinearController is MaskedController
+    e = rng.normal(size=(30, 3))
+    g = np.minimum(np.arange(30), 2)[:, None] * 0.5
+    out = np.array([a.step(ek).copy() for ek in e])
+    np.testing.assert_allclose(out, lfilter(num, den, g * e, axis=0), rtol=1e-10, atol=1e-13)
     before = a.command.copy()
     after = a.step(rng.normal(size=3), np.array([True, False, True]))
     assert after[1] == before[1] and after[0] != before[0]
+    # a channel held while the others step continues its own difference equation
+    b = MaskedController(num, den, 2)
+    x = rng.normal(size=(20, 2))
+    ys = [b.step(xk, np.array([True, k % 2 == 0])).copy() for k, xk in enumerate(x)]
+    np.testing.assert_allclose(ys[-1][1], lfilter(num, den, x[::2, 1])[-1], rtol=1e-10)
+    # hold(): nothing moves but the ramp position
+    c = MaskedController(num, den, 1, ramp)
+    c.step(np.ones(1))
+    held = c.hold().copy()
+    np.testing.assert_array_equal(c.command, held)
+    assert c.frames[0] == 2
 
 
 def test_lo_loop_of_the_products_corrects_the_field_tip_tilt(mini_cfg, ngs_loop_products):
@@ -57,4 +73,61 @@ def test_a_lost_ngs_uses_the_remaining_sensors_pattern(mini_cfg, ngs_loop_produc
     assert set(r.ngs["lo_patterns"]) == patterns
     assert not r.diverged and r.command_growth < 2.0 and r.residual_growth < 2.0
     # Measured, seed 0: 0.60 (LOWFS3 lost), 0.58 (LOWFS1 lost); all three: 0.40.
+    assert _tt_ratio(r) < 0.7, _tt_ratio(r)
+
+
+def _lo_rates_cfg(cfg, periods_ms, loop_rate_hz):
+    """``cfg`` with LOWFS1/2/3 at these frame periods and the LO loop at ``loop_rate_hz``."""
+    from morfeo_calib.config import parse_config
+    from tests.conftest import MINI, mutated_yaml
+
+    def mutate(d):
+        lo = [w for w in d["wfs"] if w["kind"] == "lo"]
+        for w, t in zip(lo, periods_ms, strict=True):
+            w["frame_rate_hz"] = 1e3 / t
+        d.setdefault("loops", {}).setdefault("lo", dict(cfg.loops.lo.model_dump()))
+        d["loops"]["lo"]["rate_hz"] = loop_rate_hz
+
+    return parse_config(mutated_yaml(MINI, mutate), "mini.yaml")
+
+
+def _lo_products_at(products, rate_hz):
+    from dataclasses import replace
+
+    lo = products.lo
+    return replace(products, lo=replace(lo, tip_tilt=replace(lo.tip_tilt, rate_hz=rate_hz)))
+
+
+@pytest.mark.parametrize("periods", [(4, 4, 6), (4, 6, 8)])
+def test_incommensurate_lo_periods_fuse_every_sensor(mini_cfg, ngs_loop_products, periods):
+    """Seed Tables 2-3 pairs such as 4/6 ms: no sensor is dropped from the fusion (the
+    slow ones enter the complementary filter with the period ratios 1.5 and 2)."""
+    from morfeo_calib.multirate.complementary import ComplementaryFilter
+    from morfeo_calib.runner.lo_loop import LOLoop
+
+    cfg = _lo_rates_cfg(mini_cfg, periods, 250.0)
+    pm = PhysicalModel(cfg, seed=0, options=RunnerOptions(duration_s=0.2))
+    lo = LOLoop(pm, _lo_products_at(ngs_loop_products, 250.0).lo, 500.0)
+    geo = np.zeros(sum(s.stop - s.start for s in pm.slope_slices.values()))
+    for _ in range(48):
+        lo.step(geo)
+    _, fast, slow = lo._groups
+    assert fast == (True, True, False) if periods[1] == 4 else (True, False, False)
+    assert isinstance(lo._tt, ComplementaryFilter)
+    assert sorted(slow) == ([2] if periods[1] == 4 else [1, 2])
+    ratios = [t / periods[0] for t in periods if t != periods[0]]
+    assert lo._tt.slow_periods_frames == tuple(ratios)
+    # every LO cycle has its fast frames; each slow frame is used once it arrived
+    assert lo.cycles == 24
+    fresh3 = sum(n for p, n in lo.pattern_counts.items() if p[2])
+    assert fresh3 == 48 * 2 // periods[2]
+
+
+def test_4_4_6_ms_lo_set_closes_the_loop(mini_cfg, ngs_loop_products):
+    cfg = _lo_rates_cfg(mini_cfg, (4, 4, 6), 250.0)
+    r = _run(cfg, _lo_products_at(ngs_loop_products, 250.0))
+    assert r.ngs["lo_loop"] == "products"
+    assert set(r.ngs["lo_patterns"]) == {"110", "111"}
+    assert r.ngs["lo_patterns"]["111"] == STEPS // 3
+    assert not r.diverged and r.command_growth < 2.0 and r.residual_growth < 2.0
     assert _tt_ratio(r) < 0.7, _tt_ratio(r)
