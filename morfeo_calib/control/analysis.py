@@ -621,13 +621,3 @@ def frequency_responses(
     with np.errstate(divide="ignore", invalid="ignore"):
         lo = np.where(a != 0, b / np.where(a != 0, a, 1.0), np.inf)
     return {"freq_hz": f, "open_loop": lo, "rejection": a / (a + b), "noise": b / (a + b)}
-
-
-def __getattr__(name: str):
-    # The configuration adapters moved to :mod:`morfeo_calib.control.adapters` (this
-    # module stays free of the configuration models); the old names still resolve.
-    if name in ("analyze_loop", "analyze_loops"):
-        from morfeo_calib.control import adapters
-
-        return getattr(adapters, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -74,6 +74,9 @@ TEMPORAL_FILTERS = ProductType(
         DatasetSpec("*/gain_ramp", "1", ("frame",), "closure gain ramp"),
         DatasetSpec("*/rate_hz", "Hz", (), "loop frame rate"),
         DatasetSpec("*/delay_frames", "frame", (), "plant delay"),
+        DatasetSpec(
+            "lo_tip_tilt/tracking_gain", "1", (), "g_track of the complementary tip-tilt filter"
+        ),
     ),
 )
 

@@ -220,13 +220,3 @@ def complementary_equivalent(fast: TransferFunction, tracking_gain: float) -> Tr
     return TransferFunction(
         np.convolve(fast.num, [1.0 + g, -1.0]), np.convolve(fast.den, [1.0, -1.0]), fast.gain
     )
-
-
-def __getattr__(name: str):
-    # ``from_controller`` reads the configuration models: it lives with the adapters, so
-    # that this module (and config.validators, which uses it) stays free of them.
-    if name == "from_controller":
-        from morfeo_calib.control.adapters import from_controller
-
-        return from_controller
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

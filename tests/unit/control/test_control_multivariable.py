@@ -184,7 +184,3 @@ def test_the_control_maths_do_not_import_the_configuration():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
-    from morfeo_calib.control import from_controller  # the old names still resolve
-    from morfeo_calib.control.transfer import from_controller as f2
-
-    assert from_controller is f2
