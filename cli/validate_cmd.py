@@ -28,6 +28,9 @@ def print_report(report: GateReport) -> None:
         )
     console.print(t)
     m = report.metrics
+    if not m:
+        console.print("the closed loop was not run: an algebraic check failed")
+        return
     console.print(
         f"field WFE TT-removed {m['field_wfe_tt_removed_nm']:.0f} nm "
         f"(open loop {m['field_open_loop_wfe_tt_removed_nm']:.0f} nm), "
@@ -62,7 +65,7 @@ def execute(
         from morfeo_calib.runner.report import write_figures, write_report
 
         write_report(report, report_path)
-        figs = write_figures(report, report_path.with_suffix(""))
+        figs = write_figures(report, report_path.with_suffix("")) if report.metrics else []
         console.print(f"report written to {report_path}" + "".join(f", {f}" for f in figs))
     if not report.passed:
         raise ValidationFailed(

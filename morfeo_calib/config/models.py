@@ -364,6 +364,15 @@ class Validation(Frozen):
     max_command_growth: PositiveFloat = 2.0
     max_residual_growth: PositiveFloat = 2.0
     max_dm_interaction_mismatch: PositiveFloat = 0.06
+    max_field_tip_tilt_ratio: PositiveFloat = 0.8
+    #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
+    #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
+    oversampling: Annotated[int, Field(ge=1, le=4)] = 2
+    #: LGS-only disturbances of the gate's run: uplink tip-tilt jitter, RMS per axis and
+    #: per LGS [arcsec] (white, frame to frame), and a differential sodium-altitude ramp
+    #: [m] reached at the end of the run (LGS i at (i/(n−1) − 1/2) of it).
+    lgs_jitter_rms_arcsec: NonNegFloat = 0.05
+    sodium_differential_m: NonNegFloat = 10.0
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
 
 

@@ -62,7 +62,17 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from morfeo_calib.config.models import DMMisregistration, SystemConfig
+from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.store import Store
+from morfeo_calib.runner.algebraic_checks import (
+    AlgebraicThresholds,
+    ProductSet,
+    algebraic_checks,
+    load_product_set,
+)
+from morfeo_calib.runner.checks import GateCheck  # noqa: F401
+from morfeo_calib.runner.checks import check as _check
+from morfeo_calib.runner.lgs_disturbances import LGSDisturbance
 from morfeo_calib.runner.loop import LoopProducts, LoopResult, load_products, run_loop
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 from morfeo_calib.runner.propagation import Misregistration
@@ -86,6 +96,9 @@ class GateThresholds:
       0.005 (DM1), the runner's first-order sampling error; products of the 30° node at
       60°: 0.036 / 0.091 / 0.161; an M4 really shifted by half a pitch: 0.77, by a tenth
       of a pitch: 0.16.
+    * ``max_field_tip_tilt_ratio``: the tip-tilt part of the closed-loop WFE (the
+      quadrature difference of total and tip-tilt-removed), RMS over the field, over the
+      open loop's — ≤ 0.8 (the NGS loops, checked on their own).
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -100,6 +113,7 @@ class GateThresholds:
     max_command_growth: float = 2.0
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
+    max_field_tip_tilt_ratio: float = 0.8
     steps: int = 400
     settle_frames: int | None = None
 
@@ -113,6 +127,7 @@ class GateThresholds:
             max_command_growth=float(v.max_command_growth),
             max_residual_growth=float(v.max_residual_growth),
             max_dm_interaction_mismatch=float(v.max_dm_interaction_mismatch),
+            max_field_tip_tilt_ratio=float(v.max_field_tip_tilt_ratio),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -164,40 +179,6 @@ def runner_options(cfg: SystemConfig, base: RunnerOptions | None = None) -> Runn
     )
 
 
-@dataclass(frozen=True)
-class GateCheck:
-    """One check: its value, the threshold, the comparison (``<=`` or ``>=``), verdict."""
-
-    name: str
-    value: float
-    threshold: float
-    comparison: str
-    passed: bool
-    unit: str = "1"
-
-    def describe(self) -> str:
-        verdict = "pass" if self.passed else "FAIL"
-        return (
-            f"{verdict}: {self.name} = {_fmt(self.value)} {self.unit} "
-            f"(must be {self.comparison} {_fmt(self.threshold)})"
-        )
-
-
-def _fmt(x: float) -> str:
-    return f"{x:.4g}" if math.isfinite(x) else str(x)
-
-
-def _check(name: str, value: float, threshold: float, comparison: str, unit: str = "1"):
-    v = float(value)
-    if not math.isfinite(v) and not math.isinf(v):
-        ok = False
-    elif comparison == "<=":
-        ok = v <= threshold
-    else:
-        ok = v >= threshold
-    return GateCheck(name, v, float(threshold), comparison, bool(ok), unit)
-
-
 def _json_number(x):
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
@@ -240,7 +221,10 @@ class GateReport:
         return clean(
             {
                 "passed": self.passed,
-                "checks": [asdict(c) for c in self.checks],
+                "checks": [
+                    {**asdict(c), "margin": c.margin, "relative_margin": c.relative_margin}
+                    for c in self.checks
+                ],
                 "metrics": self.metrics,
                 "run": self.run,
                 "thresholds": asdict(self.thresholds),
@@ -291,7 +275,42 @@ def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateC
         _check("field_strehl_k_tt_removed_min", strehl, th.min_field_strehl, ">="),
         _check("command_growth", result.command_growth, th.max_command_growth, "<="),
         _check("residual_growth", result.residual_growth, th.max_residual_growth, "<="),
+        _check("field_tip_tilt_ratio", field_tip_tilt_ratio(result),
+               th.max_field_tip_tilt_ratio, "<="),
     )  # fmt: skip
+
+
+def field_tip_tilt_ratio(result: LoopResult) -> float:
+    """Closed/open-loop tip-tilt WFE, RMS over the field; ``inf`` if diverged."""
+    if result.diverged:
+        return math.inf
+    ol = result.field_mean(result.open_loop_tip_tilt_nm)
+    return result.field_mean(result.tip_tilt_nm) / ol if ol > 0 else math.inf
+
+
+def config_plant(cfg: SystemConfig, products: LoopProducts) -> LoopProducts:
+    """``products`` with every loop's rate and delay taken from the configuration: the
+    runner simulates the telescope's plant, never the one a product claims (the claims
+    are checked by :mod:`~morfeo_calib.runner.algebraic_checks`)."""
+
+    def plant(spec, loop):
+        if spec is None:
+            return None
+        return replace(spec, rate_hz=float(loop.rate_hz), delay_frames=float(loop.delay_frames))
+
+    lo, tr = products.lo, products.truth
+    if lo is not None:
+        lo = replace(lo, tip_tilt=plant(lo.tip_tilt, cfg.loops.lo),
+                     focus=plant(lo.focus, cfg.loops.lo))  # fmt: skip
+    if tr is not None:
+        tr = replace(tr, controller=plant(tr.controller, cfg.loops.ref))
+    return replace(
+        products,
+        ho=plant(products.ho, cfg.loops.ho),
+        lo_tip_tilt=plant(products.lo_tip_tilt, cfg.loops.lo),
+        lo=lo,
+        truth=tr,
+    )
 
 
 def field_uniformity(result: LoopResult) -> dict:
@@ -387,8 +406,21 @@ def validate_products(
     thresholds: GateThresholds | None = None,
     options: RunnerOptions | None = None,
     inhibited: tuple[str, ...] = (),
-) -> tuple[GateReport, LoopResult]:
-    """Run the loop on ``products`` and check it (what :func:`validate` does after lookup).
+    product_set: ProductSet | None = None,
+    algebraic: AlgebraicThresholds | None = None,
+    lgs_disturbances: bool = True,
+    loop_after_algebraic_failure: bool = False,
+) -> tuple[GateReport, LoopResult | None]:
+    """Check ``products`` and run the loop on them (what :func:`validate` does after lookup).
+
+    Order: the runner's model is built; with a ``product_set``
+    (:func:`~morfeo_calib.runner.algebraic_checks.load_product_set`) the algebraic
+    checks run first, and when one fails the loop is not run (``result`` is ``None``)
+    unless ``loop_after_algebraic_failure``; then the closed loop, on the configuration's
+    plant (:func:`config_plant`), with the LGS-only disturbances of ``cfg.validation``
+    (:class:`~morfeo_calib.runner.lgs_disturbances.LGSDisturbance`) unless
+    ``lgs_disturbances`` is false. Without a ``product_set`` the DM interaction check runs
+    alone before the loop, as it always did.
 
     ``thresholds`` default to the configuration's (:meth:`GateThresholds.from_config`);
     ``options`` are used as given (:func:`runner_options` adds the config's true DM
@@ -397,40 +429,65 @@ def validate_products(
     """
     th = thresholds or GateThresholds.from_config(cfg)
     steps = int(th.steps)
+    products = config_plant(cfg, products)
     rate = products.ho.rate_hz
-    base = options or RunnerOptions()
+    base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     duration = max(base.duration_s, steps / rate)
     opt = replace(base, duration_s=duration)
     pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=opt)
     for name in inhibited:
         pm.inhibit(name)
-    result = run_loop(pm, products, steps, settle_frames=th.settle_frames)
-    checks = checks_of(result, steps, th)
-    if products.d_dm is not None:
-        checks = checks + tuple(
-            _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")
-            for dm, v in dm_interaction_mismatch(cfg, pm, products).items()
+    if product_set is not None:
+        alg = replace(
+            algebraic or AlgebraicThresholds(),
+            max_dm_interaction_mismatch=th.max_dm_interaction_mismatch,
         )
+        pre = algebraic_checks(cfg, pm, product_set, alg)
+    elif products.d_dm is not None:
+        pre = tuple(
+            _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")
+            for dm, v in _dm_mismatch(cfg, pm, products.m2c, products.d_dm).items()
+        )
+    else:
+        pre = ()
+    run = {
+        "config": cfg.name,
+        "elevation_deg": float(elevation_deg),
+        "seed": int(seed),
+        "steps": steps,
+        "rate_hz": rate,
+        "law": products.law,
+        "delay_frames": products.ho.delay,
+        "plant": "configuration",
+        "noise": opt.noise,
+        "oversampling": opt.oversampling,
+        "lgs_jitter_rms_arcsec": cfg.validation.lgs_jitter_rms_arcsec if lgs_disturbances else 0,
+        "sodium_differential_m": cfg.validation.sodium_differential_m if lgs_disturbances else 0,
+        "true_dm_misregistration": {name: asdict(m) for name, m in opt.dm_misregistration.items()},
+        "loop_run": True,
+    }
+    keys = dict(product_set.keys if product_set is not None else products.keys)
+    if not all(c.passed for c in pre) and not loop_after_algebraic_failure:
+        run["loop_run"] = False
+        report = GateReport(checks=pre, metrics={}, run=run, thresholds=th, products=keys)
+        return report, None
+    dist = None
+    if lgs_disturbances:
+        v = cfg.validation
+        dist = LGSDisturbance(pm, steps, jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
+                              sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
+    result = run_loop(pm, products, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
+    checks = pre + checks_of(result, steps, th)
     report = GateReport(
-        checks=checks,
-        metrics=metrics_of(result),
-        run={
-            "config": cfg.name,
-            "elevation_deg": float(elevation_deg),
-            "seed": int(seed),
-            "steps": steps,
-            "rate_hz": rate,
-            "law": products.law,
-            "delay_frames": products.ho.delay,
-            "noise": opt.noise,
-            "true_dm_misregistration": {
-                name: asdict(m) for name, m in opt.dm_misregistration.items()
-            },
-        },
-        thresholds=th,
-        products=dict(products.keys),
+        checks=checks, metrics=metrics_of(result), run=run, thresholds=th, products=keys
     )
     return report, result
+
+
+def _dm_mismatch(cfg, pm, m2c, d_dm):
+    from morfeo_calib.runner.algebraic_checks import dm_interaction_mismatch as f
+
+    return f(cfg, pm, m2c, d_dm)
 
 
 def validate(
@@ -442,29 +499,44 @@ def validate(
     *,
     thresholds: GateThresholds | None = None,
     options: RunnerOptions | None = None,
+    lgs_disturbances: bool = True,
 ) -> GateReport:
-    """Validate the store's HO products for ``cfg`` at ``elevation_deg`` (default: the
-    configuration's own, 90° − zenith angle) in closed loop on the runner.
+    """Validate the store's products for ``cfg`` at ``elevation_deg`` (default: the
+    configuration's own, 90° − zenith angle): the algebraic checks, then (when they pass)
+    the closed loop on the runner.
 
     Thresholds and run length come from ``cfg.validation``
     (:meth:`GateThresholds.from_config`) unless ``thresholds`` is given; ``steps``
     overrides either's ``steps``. The physical model's true DM placement comes from the
     configuration (:func:`true_dm_misregistration`: ``validation.true_dm_misregistration``,
     else each DM's ``misregistration``); ``options`` sets the physical model (its
-    ``duration_s`` is raised to cover the run), and a DM its ``dm_misregistration``
-    names takes that placement instead (:func:`runner_options`).
+    ``duration_s`` is raised to cover the run; default: ``validation.oversampling``), and a
+    DM its ``dm_misregistration`` names takes that placement instead
+    (:func:`runner_options`).
+
+    A malformed product set (a dataset missing or of the wrong shape) raises
+    :class:`~morfeo_calib.errors.ProductIntegrityError` naming the product (CLI exit 3).
     """
     th = thresholds or GateThresholds.from_config(cfg)
     if steps is not None:
         th = replace(th, steps=int(steps))
     elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation_deg is None else elevation_deg
-    products = load_products(cfg, store, elev)
+    try:
+        products = load_products(cfg, store, elev)
+    except (KeyError, ValueError, IndexError) as exc:
+        raise ProductIntegrityError(
+            f"the product set for elevation {elev:g}° is malformed: {exc}"
+        ) from None
+    product_set = load_product_set(cfg, store, elev, products)
+    base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     report, _ = validate_products(
         cfg,
         products,
         elevation_deg=elev,
         seed=seed,
         thresholds=th,
-        options=runner_options(cfg, options),
+        options=runner_options(cfg, base),
+        product_set=product_set,
+        lgs_disturbances=lgs_disturbances,
     )
     return report

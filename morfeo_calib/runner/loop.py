@@ -476,6 +476,7 @@ def run_loop(
     lgs_slope_bias: np.ndarray | None = None,
     probe=None,
     on_measurement=None,
+    lgs_disturbance=None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -498,6 +499,11 @@ def run_loop(
     ``k`` without the controllers knowing (a calibration signal injected at the DMs, e.g.
     SPRINT's sinusoidal probes); ``on_measurement(k, s)`` receives each frame's LGS slopes
     (rad, config order) — the telemetry of such a run.
+
+    ``lgs_disturbance(k)`` is called before frame ``k``'s LGS read: it may change the
+    model's LGS state (e.g. each LGS's sodium altitude error) and returns ``None`` or a
+    slope vector [rad, the LGS slopes] added to the frame of every non-inhibited LGS WFS
+    (what the LGS alone see: uplink tip-tilt jitter; the science path does not).
     """
     cfg = pm.cfg
     if steps < 8:
@@ -545,14 +551,11 @@ def run_loop(
     if truth_on and products.truth.to_dm.shape[0] != n_modes:
         raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
     bias = None
+    lgs_rows = [(n, pm.slope_slices[n].stop - pm.slope_slices[n].start) for n in lgs]
     if lgs_slope_bias is not None:
         bias = np.asarray(lgs_slope_bias, dtype=float).ravel()
         if bias.size != n_lgs:
             raise ValueError(f"lgs_slope_bias has {bias.size} values, the LGS slopes {n_lgs}")
-        lgs_rows = []
-        for n in lgs:
-            sl = pm.slope_slices[n]
-            lgs_rows.append((n, sl.stop - sl.start))
     if tt_on:
         tt_dm = cfg.dms[0].name
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
@@ -592,11 +595,15 @@ def run_loop(
         opd = opd_frozen if frozen else pm.layer_opd(t)
         on_dm = applied if probe is None else applied + probe(k)
         geo = pm.geometric_slopes(t, on_dm, opd)
+        extra = None if lgs_disturbance is None else lgs_disturbance(k)
         s = pm.read(geo, wfs_names=lgs)
-        if bias is not None:
+        if bias is not None or extra is not None:
             live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in lgs_rows],
                              [size for _, size in lgs_rows])  # fmt: skip
-            s = s + np.where(live, bias, 0.0)
+            if bias is not None:
+                s = s + np.where(live, bias, 0.0)
+            if extra is not None:
+                s = s + np.where(live, np.asarray(extra, dtype=float).ravel(), 0.0)
         if on_measurement is not None:
             on_measurement(k, s)
         if all(pm.wfs_by_name(n).inhibited for n in lgs):

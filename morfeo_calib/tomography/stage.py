@@ -194,7 +194,10 @@ def _polc(ctx: StageContext) -> StageResult:
     p = ctx.input_array("projection", "P")
     d_dm = stacked(ctx.inputs["interaction"], "dm", _lgs(cfg), _dms(cfg))
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
-    h = polc_matrix(p if pi is None else pi @ p, r, d_dm)
+    # H = I − Mc·D_DM with Mc = Π P R F_TTF: the pseudo-open-loop estimate of the modes
+    # the LGS see, consistent with the command matrix (the gate checks it)
+    r_f = ttf_from_product(cfg, ctx.inputs["interaction"]).apply_right(r)
+    h = polc_matrix(p if pi is None else pi @ p, r_f, d_dm)
     ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of P R D_DM
     return StageResult(
         {

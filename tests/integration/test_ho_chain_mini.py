@@ -98,8 +98,8 @@ def test_polc_matrix(mini_cfg, built):
     h = prod["polc"].datasets["H"].data
     d_dm = prod["polc"].datasets["D_DM"].data
     p = prod["projection"].datasets["P"].data
-    r = prod["reconstructor"].datasets["R"].data
-    np.testing.assert_allclose(h, np.eye(len(h)) - p @ r @ d_dm, atol=1e-12)
+    mc = prod["command_matrix"].datasets["Mc"].data
+    np.testing.assert_allclose(h, np.eye(len(h)) - mc @ d_dm, atol=1e-12)  # Mc = P R F_TTF
 
 
 def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, built):
