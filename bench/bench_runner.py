@@ -207,6 +207,7 @@ def main() -> dict:
         "steps": STEPS,
         "diverged": result.diverged,
     }
+    figures.update(gate_timing())
     for fn in ("full_scale_measured", "full_scale"):
         code = f"import json; from bench.bench_runner import {fn}; print(json.dumps({fn}()))"
         figures.update(run_isolated(code))
@@ -214,5 +215,59 @@ def main() -> dict:
     return figures
 
 
+def gate_timing(seeds=(0,), elevations=None) -> dict:
+    """Wall time of the mini gate (``validate``: algebraic checks, then the closed loop
+    with every product loop, ``validation.steps`` frames) on products the pipeline builds
+    at each elevation, and every check's relative margin (``gate_margins``)."""
+    from morfeo_calib.config import load_config
+    from morfeo_calib.pipeline.build import plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.runner.gate import validate
+    from morfeo_calib.runner.loop import GATE_STAGES
+
+    cfg = load_config(CONFIG)
+    elevations = elevations or (90.0 - cfg.atmosphere.zenith_angle_deg,)
+    out: dict = {"gate_runs": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(tmp)
+        nodes = [{"elevation_deg": float(e)} for e in elevations]
+        run_plan(cfg, plan(cfg, default_graph(), store, GATE_STAGES, nodes),
+                 store, make_executor(workers=cfg.compute.n_workers))  # fmt: skip
+        for e in elevations:
+            for seed in seeds:
+                t0 = time.perf_counter()
+                r = validate(cfg, store, float(e), seed=seed)
+                dt = time.perf_counter() - t0
+                out["gate_runs"].append({
+                    "elevation_deg": float(e), "seed": int(seed), "passed": r.passed,
+                    "gate_s": dt,
+                    "margins": {c.name: c.relative_margin for c in r.checks},
+                })  # fmt: skip
+    out["gate_s"] = out["gate_runs"][0]["gate_s"]
+    return out
+
+
+def record_gate(seeds=(0,), elevations=None) -> dict:
+    """:func:`gate_timing` merged into an existing ``runner.json`` (``make bench`` writes
+    the whole file; this updates the gate's figures alone)."""
+    import json
+
+    from bench.common import RESULTS
+
+    path = RESULTS / "runner.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    doc = {k: v for k, v in doc.items() if k not in ("benchmark", "machine")}
+    doc.update(gate_timing(seeds, elevations))
+    write_result("runner", doc)
+    return doc
+
+
 if __name__ == "__main__":  # pragma: no cover
-    print(main())
+    import sys
+
+    if sys.argv[1:2] == ["gate"]:
+        print(record_gate())
+    else:
+        print(main())

@@ -288,6 +288,16 @@ def field_tip_tilt_ratio(result: LoopResult) -> float:
     return result.field_mean(result.tip_tilt_nm) / ol if ol > 0 else math.inf
 
 
+def strehl_threshold_at(cfg: SystemConfig, strehl_min: float, elevation_deg: float) -> float:
+    """The Strehl threshold (given at the configuration's own zenith angle) at another
+    elevation: the residual variance of a turbulence-limited loop scales with the
+    airmass ``X``, so a Maréchal Strehl ``exp(−σ²)`` scales as ``S^(X/X_ref)`` (0.02 at
+    60° is 0.0012 at 30°; the campaign's false positive at 30° was 0.0186 < 0.02)."""
+    x = 1.0 / math.cos(math.radians(90.0 - elevation_deg))
+    x_ref = 1.0 / math.cos(math.radians(cfg.atmosphere.zenith_angle_deg))
+    return float(strehl_min ** (x / x_ref)) if strehl_min > 0 else 0.0
+
+
 def config_plant(cfg: SystemConfig, products: LoopProducts) -> LoopProducts:
     """``products`` with every loop's rate and delay taken from the configuration: the
     runner simulates the telescope's plant, never the one a product claims (the claims
@@ -428,6 +438,7 @@ def validate_products(
     slopes for the whole run (e.g. the LGS a degraded command matrix was built without).
     """
     th = thresholds or GateThresholds.from_config(cfg)
+    th = replace(th, min_field_strehl=strehl_threshold_at(cfg, th.min_field_strehl, elevation_deg))
     steps = int(th.steps)
     products = config_plant(cfg, products)
     rate = products.ho.rate_hz

@@ -75,7 +75,12 @@ def test_correct_products_pass_the_gate(good_reports, seed):
     assert set(psd["dms"]) == {"M4", "DM2", "DM1"} and len(psd["frequency_hz"]) > 8
     assert all(np.all(np.asarray(v) >= 0) for v in psd["dms"].values())
     doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
-    assert doc["passed"] is True and len(doc["checks"]) == 5 + 3  # + one per DM
+    assert (
+        doc["passed"] is True and doc["run"]["loop_run"] and doc["run"]["plant"] == "configuration"
+    )
+    names = [c["name"] for c in doc["checks"]]
+    assert names[0] == "mc_factors" and "field_tip_tilt_ratio" in names  # algebraic, then loop
+    assert all("margin" in c and c["margin"] >= 0 for c in doc["checks"])
 
 
 def _fails(report, *names):
@@ -86,7 +91,7 @@ def _fails(report, *names):
 
 def test_sign_flipped_command_matrix_fails(mini_cfg, built, tmp_path):
     st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": -d["Mc"].data})
-    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "mc_factors")
 
 
 def test_x_y_slope_swap_fails(mini_cfg, built, tmp_path):
@@ -98,7 +103,7 @@ def test_x_y_slope_swap_fails(mini_cfg, built, tmp_path):
         return {"Mc": mc}
 
     st = _mutated_store(built, tmp_path, "command_matrix", swap)
-    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "mc_factors")
 
 
 def test_two_lgs_wfs_swapped_fails(mini_cfg, built, tmp_path):
@@ -112,7 +117,7 @@ def test_two_lgs_wfs_swapped_fails(mini_cfg, built, tmp_path):
         return {"Mc": mc}
 
     st = _mutated_store(built, tmp_path, "command_matrix", swap)
-    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "mc_factors")
 
 
 def test_gain_three_times_the_configured_one_fails(mini_cfg, built, tmp_path):
@@ -125,7 +130,36 @@ def test_gain_three_times_the_configured_one_fails(mini_cfg, built, tmp_path):
         return {"ho/num": num * (g / num[0])}
 
     st = _mutated_store(built, tmp_path, "temporal_filters", gain)
-    _fails(validate(mini_cfg, st, ELEV, seed=0), "loop_stable_frames")
+    _fails(validate(mini_cfg, st, ELEV, seed=0), "temporal_filters_ho_response",
+           "temporal_filters_ho_stability")  # fmt: skip
+
+
+def test_gain_claiming_a_shorter_delay_is_simulated_on_the_configured_plant(
+    mini_cfg, built, tmp_path
+):
+    # weakness 1: an HO gain of 0.9 claiming a 1-frame delay. The claim is rejected by the
+    # algebraic checks, and the loop (run anyway) uses the configuration's 3 frames, on
+    # which a gain of 0.9 diverges.
+    from morfeo_calib.runner.gate import validate_products
+    from morfeo_calib.runner.loop import load_products
+
+    st = _mutated_store(built, tmp_path, "temporal_filters",
+                        lambda d: {"ho/num": [0.9], "ho/delay_frames": 1.0})  # fmt: skip
+    report = validate(mini_cfg, st, ELEV, seed=0)
+    _fails(report, "temporal_filters_ho_delay", "temporal_filters_ho_stability")
+    assert report.run["loop_run"] is False
+    products = load_products(mini_cfg, st, ELEV)
+    report, result = validate_products(mini_cfg, products, elevation_deg=ELEV, seed=0)
+    assert report.run["delay_frames"] == 3 and result.diverged
+    _fails(report, "loop_stable_frames")
+
+
+def test_malformed_product_set_exits_3_naming_the_product(mini_path, built, tmp_path):
+    st = _mutated_store(built, tmp_path, "command_matrix", lambda d: {"Mc": d["Mc"].data[:, :-2]})
+    res = CliRunner().invoke(app, ["validate", "--config", str(mini_path), "--store", str(st.root)])
+    assert res.exit_code == 3, res.output
+    assert "command_matrix" in res.output and "Mc" in res.output
+    assert "Traceback" not in res.output
 
 
 def test_wrong_elevation_node_fails(mini_cfg, built, good_reports, tmp_path):
@@ -155,14 +189,11 @@ def test_wrong_elevation_node_fails(mini_cfg, built, good_reports, tmp_path):
             provenance={},
         )
     )
-    for seed in (0, 1):
-        report = validate(mini_cfg, st, ELEV, seed=seed)
-        assert not report.passed
-        failed = {c.name for c in report.failed}
-        assert {"dm_interaction_DM2", "dm_interaction_DM1"} <= failed, failed
-        bad = {c.name: c for c in report.checks}["field_residual_ratio_tt_removed"]
-        good = {c.name: c for c in good_reports[seed].checks}["field_residual_ratio_tt_removed"]
-        assert bad.value > 1.03 * good.value, (seed, bad.value, good.value)
+    report = validate(mini_cfg, st, ELEV, seed=0)
+    assert not report.passed
+    failed = {c.name for c in report.failed}
+    assert {"dm_interaction_DM2", "dm_interaction_DM1"} <= failed, failed
+    assert {"mc_factors", "polc_h_consistent"}.isdisjoint(failed)  # consistent, wrong node
 
 
 def test_misregistration_stale_by_half_a_pitch_fails(mini_cfg, built):
@@ -193,7 +224,7 @@ def test_cli_validate_passes_and_fails_with_the_failing_check(mini_path, built, 
         app, ["validate", "--config", str(mini_path), "--store", str(st.root), "--report", str(bad)]
     )
     assert res.exit_code == 1, res.output
-    assert "loop_stable_frames" in res.output
+    assert "mc_factors" in res.output
     doc = json.loads(bad.read_text())
-    assert not doc["passed"]
-    assert [c["name"] for c in doc["checks"] if not c["passed"]][0] == "loop_stable_frames"
+    assert not doc["passed"] and doc["run"]["loop_run"] is False
+    assert [c["name"] for c in doc["checks"] if not c["passed"]][0] == "mc_factors"
