@@ -365,6 +365,11 @@ class Validation(Frozen):
     max_residual_growth: PositiveFloat = 2.0
     max_dm_interaction_mismatch: PositiveFloat = 0.06
     max_field_tip_tilt_ratio: PositiveFloat = 0.8
+    #: Paired reference (runner/reference.py): the products' field residual over that of
+    #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
+    paired_reference: bool = True
+    max_reference_residual_ratio: PositiveFloat = 1.25
+    reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
     oversampling: Annotated[int, Field(ge=1, le=4)] = 2

@@ -21,6 +21,9 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
   ``H`` the POLC residual is ``−Mc (s − D_DM m) − m``, exactly the pseudo-open loop).
 * ``dm_interaction_<DM>``: the products' ``D_DM`` against the runner's own noise-free
   measurement of the same DM modes (:func:`dm_interaction_mismatch`) — ≤ 0.06.
+* ``dm_interaction_modes_<DM>``: the same, mode by mode, the largest — ≤ 0.15 (correct
+  mini products: 0.057 on M4's last mode, 0.018 / 0.009 on DM2 / DM1 at 30°–85°; M4's
+  tip and tilt columns of M2C swapped: 1.41, while the whole-DM ratio stays at 0.03).
 * ``mc_ttf_blind_<LGS>``: the largest of ``‖Mc a‖ / (‖Mc‖₂ ‖a‖)`` over the runner's own
   slope signatures ``a`` of tip, tilt and focus at that LGS WFS (the sampled gradient of
   ``x``, ``y``, ``r²/2`` through its SH model; uplink jitter and sodium altitude are
@@ -79,6 +82,7 @@ class AlgebraicThresholds:
     max_mc_factor_error: float = 1e-6
     max_h_error: float = 1e-6
     max_dm_interaction_mismatch: float = 0.06
+    max_dm_mode_mismatch: float = 0.15
     max_ttf_leak: float = 5e-3
     max_plant_claim_error: float = 1e-9
     max_filter_response_error: float = 1e-6
@@ -341,21 +345,32 @@ def runner_ttf_signatures(pm: PhysicalModel, wfs: str) -> np.ndarray:
     return out
 
 
-def ttf_leak(mc: np.ndarray, signatures: np.ndarray) -> float:
-    """Largest ``‖Mc a‖ / (‖Mc‖₂ ‖a‖)`` over the columns ``a`` of ``signatures``."""
-    n2 = float(np.linalg.norm(mc, 2))
+def spectral_norm(m: np.ndarray) -> float:
+    """``‖M‖₂``, from the largest eigenvalue of the smaller Gram matrix."""
+    g = m @ m.T if m.shape[0] <= m.shape[1] else m.T @ m
+    return float(np.sqrt(max(np.linalg.eigvalsh(g)[-1], 0.0)))
+
+
+def ttf_leak(mc: np.ndarray, signatures: np.ndarray, norm: float | None = None) -> float:
+    """Largest ``‖Mc a‖ / (‖Mc‖₂ ‖a‖)`` over the columns ``a`` of ``signatures``
+    (``norm``: ``‖Mc‖₂`` when already known)."""
+    n2 = spectral_norm(mc) if norm is None else float(norm)
     if not (n2 > 0 and math.isfinite(n2)):
         return math.inf
     return max(float(np.linalg.norm(mc @ a) / (n2 * np.linalg.norm(a))) for a in signatures.T)
 
 
-def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, m2c: dict, d_dm) -> dict:
+def dm_interaction_mismatch(
+    cfg: SystemConfig, pm: PhysicalModel, m2c: dict, d_dm, *, per_mode: bool = False
+) -> dict:
     """Per DM: ‖D_product − D_runner‖_F / ‖D_runner‖_F over the LGS slopes.
 
     ``D_runner`` is the runner's own linear, noise-free response of the products' DM modes
     (their M2C) on its independent DM and SH models — a calibration check: a product
     built for the wrong geometry (elevation node, mis-registration) disagrees with what
-    the telescope-side model measures.
+    the telescope-side model measures. ``per_mode``: the largest of the same ratio
+    taken mode by mode (column by column), which a low-order error cannot hide in (the
+    slopes of a unit-RMS tip are small beside a high-order mode's).
     """
     rows = _rows(pm, [w.name for w in cfg.wfs if w.kind == "lgs"])
     out, col = {}, 0
@@ -364,7 +379,11 @@ def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, m2c: dict, d_d
         theirs = pm.dm_to_slopes[rows][:, pm.command_slices[dm.name]] @ m
         ours = d_dm[:, col : col + m.shape[1]]
         col += m.shape[1]
-        out[dm.name] = float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
+        if per_mode:
+            err = np.linalg.norm(ours - theirs, axis=0) / np.linalg.norm(theirs, axis=0)
+            out[dm.name] = float(np.max(err))
+        else:
+            out[dm.name] = float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
     return out
 
 
@@ -573,10 +592,15 @@ def algebraic_checks(
     mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm)
     out += [check(f"dm_interaction_{d}", v, th.max_dm_interaction_mismatch, "<=")
             for d, v in mis.items()]  # fmt: skip
+    mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, per_mode=True)
+    out += [check(f"dm_interaction_modes_{d}", v, th.max_dm_mode_mismatch, "<=")
+            for d, v in mis.items()]  # fmt: skip
     rows = _rows(pm, lgs)
+    n2 = spectral_norm(ps.mc)
     for w in lgs:
         sig = runner_ttf_signatures(pm, w)[rows]
-        out.append(check(f"mc_ttf_blind_{w}", ttf_leak(ps.mc, sig), th.max_ttf_leak, "<="))
+        leak = ttf_leak(ps.mc, sig, n2)
+        out.append(check(f"mc_ttf_blind_{w}", leak, th.max_ttf_leak, "<="))
     out += filter_checks(cfg, ps.filters, th)
     if ps.lo_matrices is not None:
         sensors = [w.name for w in cfg.wfs if w.kind == "lo"]

@@ -99,6 +99,10 @@ class GateThresholds:
     * ``max_field_tip_tilt_ratio``: the tip-tilt part of the closed-loop WFE (the
       quadrature difference of total and tip-tilt-removed), RMS over the field, over the
       open loop's — ≤ 0.8 (the NGS loops, checked on their own).
+    * ``max_reference_residual_ratio``: the products' field WFE (tip-tilt removed) over
+      that of the paired reference (:mod:`~morfeo_calib.runner.reference`: the runner's
+      own reconstructor, same seed, screens, noise and disturbances) — check
+      ``reference_residual_ratio``.
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -114,6 +118,7 @@ class GateThresholds:
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
+    max_reference_residual_ratio: float = 1.25
     steps: int = 400
     settle_frames: int | None = None
 
@@ -128,6 +133,7 @@ class GateThresholds:
             max_residual_growth=float(v.max_residual_growth),
             max_dm_interaction_mismatch=float(v.max_dm_interaction_mismatch),
             max_field_tip_tilt_ratio=float(v.max_field_tip_tilt_ratio),
+            max_reference_residual_ratio=float(v.max_reference_residual_ratio),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -420,6 +426,7 @@ def validate_products(
     algebraic: AlgebraicThresholds | None = None,
     lgs_disturbances: bool = True,
     loop_after_algebraic_failure: bool = False,
+    paired_reference: bool | None = None,
 ) -> tuple[GateReport, LoopResult | None]:
     """Check ``products`` and run the loop on them (what :func:`validate` does after lookup).
 
@@ -429,7 +436,10 @@ def validate_products(
     unless ``loop_after_algebraic_failure``; then the closed loop, on the configuration's
     plant (:func:`config_plant`), with the LGS-only disturbances of ``cfg.validation``
     (:class:`~morfeo_calib.runner.lgs_disturbances.LGSDisturbance`) unless
-    ``lgs_disturbances`` is false. Without a ``product_set`` the DM interaction check runs
+    ``lgs_disturbances`` is false; then, unless ``paired_reference`` is false (default:
+    ``validation.paired_reference``) or a WFS is ``inhibited``, the paired reference
+    (:func:`paired_reference_run`) and the ratio check ``reference_residual_ratio``.
+    Without a ``product_set`` the DM interaction check runs
     alone before the loop, as it always did.
 
     ``thresholds`` default to the configuration's (:meth:`GateThresholds.from_config`);
@@ -439,6 +449,8 @@ def validate_products(
     """
     th = thresholds or GateThresholds.from_config(cfg)
     th = replace(th, min_field_strehl=strehl_threshold_at(cfg, th.min_field_strehl, elevation_deg))
+    if paired_reference is None:
+        paired_reference = bool(cfg.validation.paired_reference)
     steps = int(th.steps)
     products = config_plant(cfg, products)
     rate = products.ho.rate_hz
@@ -489,10 +501,57 @@ def validate_products(
                               sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
     checks = pre + checks_of(result, steps, th)
-    report = GateReport(
-        checks=checks, metrics=metrics_of(result), run=run, thresholds=th, products=keys
-    )
+    metrics = metrics_of(result)
+    if paired_reference and not inhibited:
+        ref = paired_reference_run(cfg, products, elevation_deg, seed, opt, steps, th,
+                                   lgs_disturbances)  # fmt: skip
+        ratio = _ratio(result, ref)
+        metrics["reference"] = {
+            "field_wfe_tt_removed_nm": ref.field_mean(ref.wfe_tt_removed_nm)
+            if not ref.diverged
+            else math.inf,
+            "field_tip_tilt_nm": ref.field_mean(ref.tip_tilt_nm) if not ref.diverged else math.inf,
+            "diverged": ref.diverged,
+            "tikhonov": float(cfg.validation.reference_tikhonov),
+        }
+        checks = checks + (
+            _check("reference_residual_ratio", ratio, th.max_reference_residual_ratio, "<="),
+        )
+    report = GateReport(checks=checks, metrics=metrics, run=run, thresholds=th, products=keys)
     return report, result
+
+
+def _ratio(result: LoopResult, ref: LoopResult) -> float:
+    if result.diverged:
+        return math.inf
+    if ref.diverged:
+        return 0.0  # the reference failed, not the products (the other checks judge them)
+    den = ref.field_mean(ref.wfe_tt_removed_nm)
+    return result.field_mean(result.wfe_tt_removed_nm) / den if den > 0 else math.inf
+
+
+def paired_reference_run(
+    cfg: SystemConfig,
+    products: LoopProducts,
+    elevation_deg: float,
+    seed: int,
+    options: RunnerOptions,
+    steps: int,
+    th: GateThresholds,
+    lgs_disturbances: bool = True,
+) -> LoopResult:
+    """The paired reference's closed loop (:mod:`~morfeo_calib.runner.reference`) on a
+    model of the same seed (same screens, noise sequence and disturbances)."""
+    from morfeo_calib.runner.reference import reference_products
+
+    pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=options)
+    ref = reference_products(cfg, pm, products, float(cfg.validation.reference_tikhonov))
+    dist = None
+    if lgs_disturbances:
+        v = cfg.validation
+        dist = LGSDisturbance(pm, steps, jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
+                              sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
+    return run_loop(pm, ref, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
 
 
 def _dm_mismatch(cfg, pm, m2c, d_dm):

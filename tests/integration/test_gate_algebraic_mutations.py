@@ -132,7 +132,7 @@ MUTATIONS = [
     # modal_basis
     ("m2c_m4_tip_tilt_swapped", lambda ps, pm, cfg: {
         "m2c": {**ps.m2c, "M4": ps.m2c["M4"][:, [1, 0, *range(2, 70)]]}
-    }, ["dm_interaction_M4"]),
+    }, ["dm_interaction_modes_M4"]),
     ("m2c_dm1_scaled_1_1", lambda ps, pm, cfg: {"m2c": {**ps.m2c, "DM1": 1.1 * ps.m2c["DM1"]}},
      ["dm_interaction_DM1"]),
     # temporal_filters: plant claims, controllers, ramps
