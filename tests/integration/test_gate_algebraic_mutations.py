@@ -126,8 +126,10 @@ MUTATIONS = [
     ("r_scaled_0_9", lambda ps, pm, cfg: {"r": 0.9 * ps.r}, ["mc_factors"]),
     ("p_dm_rows_swapped", lambda ps, pm, cfg: {"p": _swap_rows(ps.p, 72, 112)}, ["mc_factors"]),
     ("pi_not_applied_to_mc", lambda ps, pm, cfg: {"pi": _rotated_pi(ps, cfg)}, ["mc_factors"]),
-    ("centroids_shifted", lambda ps, pm, cfg: {
-        "lgs_centroids": {k: v + 0.3 for k, v in ps.lgs_centroids.items()}
+    # (a shift or a scaling of the centroids leaves the TT/focus span unchanged: x and y
+    # exchanged does not)
+    ("centroids_x_y_swapped", lambda ps, pm, cfg: {
+        "lgs_centroids": {k: v[:, ::-1] for k, v in ps.lgs_centroids.items()}
     }, ["mc_factors"]),
     # modal_basis
     ("m2c_m4_tip_tilt_swapped", lambda ps, pm, cfg: {

@@ -1,0 +1,55 @@
+"""Correct products pass the gate at every elevation (issue 18: no false positive).
+
+Products built by the pipeline at 30°, 45°, 60° and 85° elevation, validated at their
+own elevation with every check (algebraic, closed loop with the LGS-only disturbances,
+paired reference): two seeds each in the default run (``slow``), eight behind
+``fullscale`` (the sweep of the issue's acceptance; ``make bench`` records the margins
+of the mini gate in bench/results/runner.json).
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from morfeo_calib.pipeline.build import plan, run_plan
+from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.registry import default_graph
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.gate import validate
+from morfeo_calib.runner.loop import GATE_STAGES
+
+ELEVATIONS = (30.0, 45.0, 60.0, 85.0)
+
+
+@pytest.fixture(scope="module")
+def store(mini_cfg, gate_store, tmp_path_factory):
+    """The session's gate store (60°) with the other elevation nodes added."""
+    st = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("elev") / "s"))
+    nodes = [{"elevation_deg": e} for e in ELEVATIONS]
+    run_plan(mini_cfg, plan(mini_cfg, default_graph(), st, GATE_STAGES, nodes), st,
+             make_executor(workers=2))  # fmt: skip
+    return st
+
+
+def _passes(cfg, store, elevation, seed):
+    r = validate(cfg, store, elevation, seed=seed)
+    worst = sorted(r.checks, key=lambda c: c.relative_margin)[:3]
+    assert r.passed, (elevation, seed, r.summary())
+    assert r.run["loop_run"] and "reference_residual_ratio" in {c.name for c in r.checks}
+    return worst
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("elevation", ELEVATIONS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_correct_products_pass_at_every_elevation(mini_cfg, store, elevation, seed):
+    _passes(mini_cfg, store, elevation, seed)
+
+
+@pytest.mark.fullscale
+@pytest.mark.parametrize("elevation", ELEVATIONS)
+@pytest.mark.parametrize("seed", range(2, 8))
+def test_correct_products_pass_on_eight_seeds(mini_cfg, store, elevation, seed):
+    _passes(mini_cfg, store, elevation, seed)
