@@ -71,6 +71,8 @@ from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.runner.checks import GateCheck, check
 from morfeo_calib.runner.physical_model import PhysicalModel
 
+#: Rows of ``Mc`` recomputed at once by :func:`mc_factor_error`.
+ROW_BLOCK = 512
 #: The loops of ``temporal_filters`` and the configuration loop/controller of each.
 FILTER_LOOPS = ("ho", "lo_tip_tilt", "lo_focus", "ref")
 
@@ -312,12 +314,16 @@ def ttf_basis(centroids: list[np.ndarray]) -> np.ndarray:
 
 
 def mc_factor_error(mc, r, p, pi, u) -> float:
-    """``‖Mc − Π P R (I − U Uᵀ)‖_F / ‖Mc‖_F`` (``pi=None``: Π = I)."""
-    pr = p @ r
-    if pi is not None:
-        pr = pi @ pr
-    expected = pr - (pr @ u) @ u.T
-    return _rel(mc, expected, np.linalg.norm(mc))
+    """``‖Mc − Π P R (I − U Uᵀ)‖_F / ‖Mc‖_F`` (``pi=None``: Π = I), by blocks of
+    :data:`ROW_BLOCK` DM modes (no full-size temporary: 2 GB at full scale)."""
+    pp = p if pi is None else pi @ p
+    err2 = 0.0
+    for a in range(0, mc.shape[0], ROW_BLOCK):
+        pr = pp[a : a + ROW_BLOCK] @ r
+        pr -= (pr @ u) @ u.T
+        err2 += float(np.sum((mc[a : a + ROW_BLOCK] - pr) ** 2))
+    scale = float(np.linalg.norm(mc))
+    return math.sqrt(err2) / scale if scale > 0 and math.isfinite(scale) else math.inf
 
 
 def polc_h_error(h, mc, d_dm) -> float:

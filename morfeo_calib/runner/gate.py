@@ -503,8 +503,7 @@ def validate_products(
     checks = pre + checks_of(result, steps, th)
     metrics = metrics_of(result)
     if paired_reference and not inhibited:
-        ref = paired_reference_run(cfg, products, elevation_deg, seed, opt, steps, th,
-                                   lgs_disturbances)  # fmt: skip
+        ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances)
         ratio = _ratio(result, ref)
         metrics["reference"] = {
             "field_wfe_tt_removed_nm": ref.field_mean(ref.wfe_tt_removed_nm)
@@ -532,19 +531,20 @@ def _ratio(result: LoopResult, ref: LoopResult) -> float:
 
 def paired_reference_run(
     cfg: SystemConfig,
+    pm: PhysicalModel,
     products: LoopProducts,
-    elevation_deg: float,
     seed: int,
-    options: RunnerOptions,
     steps: int,
     th: GateThresholds,
     lgs_disturbances: bool = True,
 ) -> LoopResult:
-    """The paired reference's closed loop (:mod:`~morfeo_calib.runner.reference`) on a
-    model of the same seed (same screens, noise sequence and disturbances)."""
+    """The paired reference's closed loop (:mod:`~morfeo_calib.runner.reference`) on the
+    products' model ``pm`` (same screens; its noise sequence restarted, the LGS-only
+    disturbances drawn again from the same seed): one model in memory, not two."""
     from morfeo_calib.runner.reference import reference_products
 
-    pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=options)
+    pm.reset_noise()
+    pm.set_sodium_altitude_error(0.0)
     ref = reference_products(cfg, pm, products, float(cfg.validation.reference_tikhonov))
     dist = None
     if lgs_disturbances:

@@ -117,6 +117,7 @@ class PhysicalModel:
         self.pixel_m = screen_pixel_m(cfg, opt.oversampling)
         self.layers = atmosphere_layers(cfg, z)
         seeds = np.random.SeedSequence(seed).spawn(len(self.layers) + 1)
+        self._noise_seed = seeds[-1]
         self._noise_rng = np.random.default_rng(seeds[-1])
 
         # ---------------------------------------------------------------- sensors
@@ -239,6 +240,11 @@ class PhysicalModel:
         raise KeyError(name)
 
     # ------------------------------------------------------------------ states
+
+    def reset_noise(self) -> None:
+        """Restart the WFS noise sequence from the model's seed (the screens are functions
+        of time alone): a second run on the same model sees the same noise draws."""
+        self._noise_rng = np.random.default_rng(self._noise_seed)
 
     def inhibit(self, wfs_name: str, inhibited: bool = True) -> None:
         """Inhibit (or restore) a WFS: an inhibited WFS reads zero slopes."""
