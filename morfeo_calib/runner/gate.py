@@ -118,7 +118,7 @@ class GateThresholds:
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
-    max_reference_residual_ratio: float = 1.25
+    max_reference_residual_ratio: float = 1.2
     steps: int = 400
     settle_frames: int | None = None
 
