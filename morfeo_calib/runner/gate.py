@@ -52,6 +52,34 @@ LO and Ref loops of the products closed, the half-pitch M4 shift also fails the
 closed-loop checks (``make run``'s settings, seed 0: residual ratio 5.6, command growth
 8.1, dm_interaction_M4 0.79); after ``misreg estimate --from-runner`` and a rebuild: 0.50,
 0.96 and 0.035, a pass.
+
+Since issue 18 (a campaign of mutated products, 23 of 45 passed the loop-only gate) the
+gate is a list of named checks in three groups, each a :class:`GateCheck` with its
+margin (``to_dict``: ``margin``, ``relative_margin``):
+
+1. **Algebraic checks** (:mod:`~morfeo_calib.runner.algebraic_checks`), before any loop:
+   ``Mc``/``H`` from their factors, ``Mc`` blind to the runner's own LGS tip/tilt/focus,
+   ``D_DM`` per DM and per mode, each filter against the configuration (rate, delay,
+   response, ramp, closed-loop stability on the *configured* plant), each LO and Ref
+   look-up-table pattern against the runner's own NGS interaction. If one fails the loop
+   is not run (``run.loop_run`` false). A malformed set raises
+   :class:`~morfeo_calib.errors.ProductIntegrityError` (exit 3) naming the product.
+2. **Closed loop** (:func:`checks_of`) on the configuration's rate and delay
+   (:func:`config_plant`), with uplink jitter and a differential sodium ramp on the LGS
+   (:mod:`~morfeo_calib.runner.lgs_disturbances`), the tip-tilt residual checked on its
+   own (``field_tip_tilt_ratio``) and the Strehl threshold scaled with airmass
+   (:func:`strehl_threshold_at`).
+3. **Paired reference** (:mod:`~morfeo_calib.runner.reference`, :func:`paired_reference_run`):
+   ``reference_residual_ratio``, the products' field residual over that of the runner's
+   own reconstructor on the same screens and noise. Correct mini products: 1.06 (30°),
+   1.12 – 1.13 (60°, seeds 0 – 1), 1.06 (85°) → threshold 1.2. An HO gain ten times too
+   low: 1.46. A Cn² profile of 85 % ground layer (instead of 55 %) gives 1.03: on mini it
+   performs *better* than the configured profile's MMSE at 60° (301 against 326 nm), so
+   no closed-loop figure can reject it. The reference's elevation dependence (1.06 – 1.13)
+   leaves a 10 % degradation detectable at 60° (1.23 > 1.2) but not at 30° or 85° (1.17).
+
+More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
+entries of group 1 or 2.
 """
 
 from __future__ import annotations
