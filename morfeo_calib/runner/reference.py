@@ -51,15 +51,19 @@ def measured_interaction(pm: PhysicalModel) -> np.ndarray:
     return np.vstack(rows)
 
 
-def reference_reconstructor(pm: PhysicalModel, d: np.ndarray, tikhonov: float = TIKHONOV):
-    """``M = (D̃ᵀ D̃ + α I)⁻¹ D̃ᵀ`` (module docstring) for the zonal ``d``."""
+def reference_reconstructor(
+    pm: PhysicalModel, d: np.ndarray, tikhonov: float = TIKHONOV, *, overwrite: bool = False
+):
+    """``M = (D̃ᵀ D̃ + α I)⁻¹ D̃ᵀ`` (module docstring) for the zonal ``d``; ``overwrite``
+    filters ``d`` in place (``d`` becomes ``D̃``: 2 GB saved at full scale)."""
     lgs = [s.name for s in pm.wfs if s.kind == "lgs"]
     rows = np.concatenate(
         [np.arange(pm.slope_slices[n].start, pm.slope_slices[n].stop) for n in lgs]
     )
     u = np.hstack([np.linalg.qr(runner_ttf_signatures(pm, w)[rows])[0] for w in lgs])
     u = np.linalg.qr(u)[0]  # the blocks are disjoint: already orthonormal, kept exact
-    df = d - u @ (u.T @ d)
+    df = d if overwrite else d.copy()
+    df -= u @ (u.T @ df)
     n = df.T @ df
     alpha = tikhonov * float(np.linalg.eigvalsh(n)[-1])
     return np.linalg.solve(n + alpha * np.eye(n.shape[0]), df.T)
@@ -91,7 +95,8 @@ def reference_products(
 ) -> LoopProducts:
     """The runner's own HO loop (module docstring), sharing ``products``' LO loop."""
     d = measured_interaction(pm)
-    m = reference_reconstructor(pm, d, tikhonov)
+    m = reference_reconstructor(pm, d, tikhonov, overwrite=True)
+    # d is now D̃ = F D; M F = M (M is blind to the signatures), so M D̃ = M D
     zonal = {dm.name: np.eye(dm.n_actuators) for dm in pm.dms}
     return replace(
         products,
