@@ -17,13 +17,14 @@ from .common import console, handles_errors
 
 def print_report(report: GateReport) -> None:
     t = Table(title="Validation gate")
-    for col in ("check", "value", "threshold", "result"):
+    for col in ("check", "value", "threshold", "margin", "result"):
         t.add_column(col)
     for c in report.checks:
         t.add_row(
             c.name,
             f"{c.value:.4g}",
             f"{c.comparison} {c.threshold:.4g}",
+            f"{100 * c.relative_margin:.0f} %" if abs(c.relative_margin) < 1e6 else "-",
             "[green]pass[/]" if c.passed else "[bold red]FAIL[/]",
         )
     console.print(t)
