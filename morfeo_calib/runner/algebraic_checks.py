@@ -16,7 +16,8 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 * ``mc_factors``: ``‖Mc − Π P R F_TTF‖_F / ‖Mc‖_F`` from the command matrix's own input
   products (``reconstructor`` R, ``projection`` P, ``virtual_to_physical`` Π and the
   LGS centroids of ``layer_interaction`` for ``F_TTF = I − U Uᵀ``, ``U`` an orthonormal
-  basis of the tip, tilt and focus signatures built here) — ≤ 1e-6.
+  basis of the tip, tilt and focus signatures built here) — ≤ 1e-6 (1e-4 for a
+  reconstructor stored in float32, recomputed in its own precision).
 * ``polc_h_consistent``: ``‖H − (I − Mc D_DM)‖_F / ‖Mc D_DM‖_F`` — ≤ 1e-6 (with this
   ``H`` the POLC residual is ``−Mc (s − D_DM m) − m``, exactly the pseudo-open loop).
 * ``dm_interaction_<DM>``: the products' ``D_DM`` against the runner's own noise-free
@@ -82,6 +83,7 @@ class AlgebraicThresholds:
     """Limits of the algebraic checks (module docstring)."""
 
     max_mc_factor_error: float = 1e-6
+    max_mc_factor_error_float32: float = 1e-4
     max_h_error: float = 1e-6
     max_dm_interaction_mismatch: float = 0.06
     max_dm_mode_mismatch: float = 0.15
@@ -135,9 +137,12 @@ class ProductSet:
 # --------------------------------------------------------------------------- loading
 
 
-def _array(prod, product: str, name: str) -> np.ndarray:
+def _array(prod, product: str, name: str, *, stored_dtype: bool = False) -> np.ndarray:
     try:
-        return np.asarray(prod.datasets[name].data, dtype=float)
+        data = prod.datasets[name].data
+        if stored_dtype and np.asarray(data).dtype in (np.float32, np.float64):
+            return np.asarray(data)  # R at full scale: 5 GB in float32, 10 in float64
+        return np.asarray(data, dtype=float)
     except KeyError:
         raise ProductIntegrityError(
             f"product {product} (key {prod.key}) has no dataset {name!r}"
@@ -196,7 +201,7 @@ def load_product_set(cfg: SystemConfig, store, elevation_deg: float, loop_produc
         mc=loop_products.mc,
         h=loop_products.h,
         d_dm=loop_products.d_dm,
-        r=_array(rec, "reconstructor", "R"),
+        r=_array(rec, "reconstructor", "R", stored_dtype=True),
         p=_array(proj, "projection", "P"),
         pi=pi,
         lgs_centroids=cents,
@@ -317,9 +322,11 @@ def mc_factor_error(mc, r, p, pi, u) -> float:
     """``‖Mc − Π P R (I − U Uᵀ)‖_F / ‖Mc‖_F`` (``pi=None``: Π = I), by blocks of
     :data:`ROW_BLOCK` DM modes (no full-size temporary: 2 GB at full scale)."""
     pp = p if pi is None else pi @ p
+    dt = r.dtype if r.dtype in (np.float32, np.float64) else np.float64
+    u = u.astype(dt, copy=False)
     err2 = 0.0
     for a in range(0, mc.shape[0], ROW_BLOCK):
-        pr = pp[a : a + ROW_BLOCK] @ r
+        pr = pp[a : a + ROW_BLOCK].astype(dt) @ r  # in R's own precision: no copy of R
         pr -= (pr @ u) @ u.T
         err2 += float(np.sum((mc[a : a + ROW_BLOCK] - pr) ** 2))
     scale = float(np.linalg.norm(mc))
@@ -382,7 +389,8 @@ def dm_interaction_mismatch(
     out, col = {}, 0
     for dm in cfg.dms:
         m = m2c[dm.name]
-        theirs = pm.dm_to_slopes[rows][:, pm.command_slices[dm.name]] @ m
+        cols = pm.command_slices[dm.name]
+        theirs = pm.dm_to_slopes[np.ix_(rows, np.arange(cols.start, cols.stop))] @ m
         ours = d_dm[:, col : col + m.shape[1]]
         col += m.shape[1]
         if per_mode:
@@ -590,8 +598,10 @@ def algebraic_checks(
     check_shapes(cfg, pm, ps)
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     u = ttf_basis([ps.lgs_centroids[w] for w in lgs])
-    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u),
-                 th.max_mc_factor_error, "<=")]  # fmt: skip
+    tol = th.max_mc_factor_error
+    if ps.r.dtype == np.float32:  # products computed in float32 (compute.dtype)
+        tol = max(tol, th.max_mc_factor_error_float32)
+    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u), tol, "<=")]
     if ps.h is not None:
         out.append(check("polc_h_consistent", polc_h_error(ps.h, ps.mc, ps.d_dm),
                          th.max_h_error, "<="))  # fmt: skip

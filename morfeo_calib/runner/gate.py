@@ -494,13 +494,16 @@ def validate_products(
             max_dm_interaction_mismatch=th.max_dm_interaction_mismatch,
         )
         pre = algebraic_checks(cfg, pm, product_set, alg)
+        keys = dict(product_set.keys)
+        product_set = None  # R and P (5 + 2 GB at full scale) are not needed any more
     elif products.d_dm is not None:
+        keys = dict(products.keys)
         pre = tuple(
             _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")
             for dm, v in _dm_mismatch(cfg, pm, products.m2c, products.d_dm).items()
         )
     else:
-        pre = ()
+        keys, pre = dict(products.keys), ()
     run = {
         "config": cfg.name,
         "elevation_deg": float(elevation_deg),
@@ -517,7 +520,6 @@ def validate_products(
         "true_dm_misregistration": {name: asdict(m) for name, m in opt.dm_misregistration.items()},
         "loop_run": True,
     }
-    keys = dict(product_set.keys if product_set is not None else products.keys)
     if not all(c.passed for c in pre) and not loop_after_algebraic_failure:
         run["loop_run"] = False
         report = GateReport(checks=pre, metrics={}, run=run, thresholds=th, products=keys)
@@ -625,7 +627,6 @@ def validate(
         raise ProductIntegrityError(
             f"the product set for elevation {elev:g}° is malformed: {exc}"
         ) from None
-    product_set = load_product_set(cfg, store, elev, products)
     base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     report, _ = validate_products(
         cfg,
@@ -634,7 +635,7 @@ def validate(
         seed=seed,
         thresholds=th,
         options=runner_options(cfg, base),
-        product_set=product_set,
+        product_set=load_product_set(cfg, store, elev, products),  # freed after its checks
         lgs_disturbances=lgs_disturbances,
     )
     return report
