@@ -465,8 +465,9 @@ def validate_products(
     plant (:func:`config_plant`), with the LGS-only disturbances of ``cfg.validation``
     (:class:`~morfeo_calib.runner.lgs_disturbances.LGSDisturbance`) unless
     ``lgs_disturbances`` is false; then, unless ``paired_reference`` is false (default:
-    ``validation.paired_reference``) or a WFS is ``inhibited``, the paired reference
-    (:func:`paired_reference_run`) and the ratio check ``reference_residual_ratio``.
+    ``validation.paired_reference``), a WFS is ``inhibited`` or the loop diverged, the
+    paired reference (:func:`paired_reference_run`) and the ratio check
+    ``reference_residual_ratio``.
     Without a ``product_set`` the DM interaction check runs
     alone before the loop, as it always did.
 
@@ -532,7 +533,7 @@ def validate_products(
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
     checks = pre + checks_of(result, steps, th)
     metrics = metrics_of(result)
-    if paired_reference and not inhibited:
+    if paired_reference and not inhibited and not result.diverged:
         ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances)
         ratio = _ratio(result, ref)
         metrics["reference"] = {
