@@ -193,7 +193,7 @@ def test_wrong_elevation_node_fails(mini_cfg, built, good_reports, tmp_path):
     assert not report.passed
     failed = {c.name for c in report.failed}
     assert {"dm_interaction_DM2", "dm_interaction_DM1"} <= failed, failed
-    assert {"mc_factors", "polc_h_consistent"}.isdisjoint(failed)  # consistent, wrong node
+    assert "mc_factors" in failed  # the 30° Mc is not what its recorded 60° factors give
 
 
 def test_misregistration_stale_by_half_a_pitch_fails(mini_cfg, built):
