@@ -17,17 +17,21 @@ from .common import console, handles_errors
 
 def print_report(report: GateReport) -> None:
     t = Table(title="Validation gate")
-    for col in ("check", "value", "threshold", "result"):
+    for col in ("check", "value", "threshold", "margin", "result"):
         t.add_column(col)
     for c in report.checks:
         t.add_row(
             c.name,
             f"{c.value:.4g}",
             f"{c.comparison} {c.threshold:.4g}",
+            f"{100 * c.relative_margin:.0f} %" if abs(c.relative_margin) < 1e6 else "-",
             "[green]pass[/]" if c.passed else "[bold red]FAIL[/]",
         )
     console.print(t)
     m = report.metrics
+    if not m:
+        console.print("the closed loop was not run: an algebraic check failed")
+        return
     console.print(
         f"field WFE TT-removed {m['field_wfe_tt_removed_nm']:.0f} nm "
         f"(open loop {m['field_open_loop_wfe_tt_removed_nm']:.0f} nm), "
@@ -62,7 +66,7 @@ def execute(
         from morfeo_calib.runner.report import write_figures, write_report
 
         write_report(report, report_path)
-        figs = write_figures(report, report_path.with_suffix(""))
+        figs = write_figures(report, report_path.with_suffix("")) if report.metrics else []
         console.print(f"report written to {report_path}" + "".join(f", {f}" for f in figs))
     if not report.passed:
         raise ValidationFailed(

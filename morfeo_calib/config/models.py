@@ -374,6 +374,20 @@ class Validation(Frozen):
     #: Limit on the worst mode's ‖S‖∞ of every loop the products close (the
     #: multivariable loop analysis, :mod:`morfeo_calib.control.multivariable`).
     max_sensitivity_peak: Annotated[float, Field(gt=1)] = 2.0
+    max_field_tip_tilt_ratio: PositiveFloat = 0.8
+    #: Paired reference (runner/reference.py): the products' field residual over that of
+    #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
+    paired_reference: bool = True
+    max_reference_residual_ratio: PositiveFloat = 1.2
+    reference_tikhonov: PositiveFloat = 1e-2
+    #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
+    #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
+    oversampling: Annotated[int, Field(ge=1, le=4)] = 2
+    #: LGS-only disturbances of the gate's run: uplink tip-tilt jitter, RMS per axis and
+    #: per LGS [arcsec] (white, frame to frame), and a differential sodium-altitude ramp
+    #: [m] reached at the end of the run (LGS i at (i/(n−1) − 1/2) of it).
+    lgs_jitter_rms_arcsec: NonNegFloat = 0.05
+    sodium_differential_m: NonNegFloat = 10.0
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
 
 

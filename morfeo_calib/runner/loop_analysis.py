@@ -32,6 +32,7 @@ from morfeo_calib.control.multivariable import (
     loop_matrix,
 )
 from morfeo_calib.control.transfer import TransferFunction
+from morfeo_calib.runner.checks import check as _check
 
 
 def _tf(spec) -> TransferFunction:
@@ -66,8 +67,6 @@ def analyze_products(cfg, products) -> dict[str, ModalLoopAnalysis]:
 
 def loop_analysis_checks(cfg, products) -> tuple:
     """The gate's checks of :func:`analyze_products` (module docstring)."""
-    from morfeo_calib.runner.gate import _check
-
     limit = float(cfg.validation.max_sensitivity_peak)
     checks = []
     for name, a in analyze_products(cfg, products).items():

@@ -13,19 +13,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2] / "morfeo_calib"
 
-#: Known cycles, each as the set of modules of its strongly connected component.
-KNOWN_CYCLES = [
-    # config.models -> config.validators -> control.analysis / control.transfer ->
-    # config.models: the control maths take config models; another engineer is making
-    # them config-free (issue 17, "control maths free of the config"), which removes it.
-    {
-        "morfeo_calib.config.derived",
-        "morfeo_calib.config.models",
-        "morfeo_calib.config.validators",
-        "morfeo_calib.control.analysis",
-        "morfeo_calib.control.transfer",
-    },
-]
+#: Known cycles, each as the set of modules of its strongly connected component (none:
+#: the control maths no longer read the configuration models, see control/adapters.py).
+KNOWN_CYCLES: list[set[str]] = []
 
 
 def _modules() -> dict[str, Path]:
