@@ -506,8 +506,9 @@ def validate_products(
         )
     else:
         keys, pre = dict(products.keys), ()
-    # The loop analysis of what the products close (worst mode's ‖S‖∞, unstable modes).
-    pre = pre + loop_analysis_checks(cfg, products)
+    # The loop analysis of what the products close (worst mode's ‖S‖∞, unstable modes):
+    # reported always; the loop is still run when only these fail, to show the divergence.
+    analysis = loop_analysis_checks(cfg, products)
     run = {
         "config": cfg.name,
         "elevation_deg": float(elevation_deg),
@@ -526,7 +527,9 @@ def validate_products(
     }
     if not all(c.passed for c in pre) and not loop_after_algebraic_failure:
         run["loop_run"] = False
-        report = GateReport(checks=pre, metrics={}, run=run, thresholds=th, products=keys)
+        report = GateReport(
+            checks=pre + analysis, metrics={}, run=run, thresholds=th, products=keys
+        )
         return report, None
     dist = None
     if lgs_disturbances:
@@ -534,7 +537,7 @@ def validate_products(
         dist = LGSDisturbance(pm, steps, jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
                               sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
-    checks = pre + checks_of(result, steps, th)
+    checks = pre + analysis + checks_of(result, steps, th)
     metrics = metrics_of(result)
     if paired_reference and not inhibited and not result.diverged:
         ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from morfeo_calib.config.models import Loops
+from morfeo_calib.control.adapters import analyze_loops
 from morfeo_calib.control.analysis import (
     LoopAnalysis,
     analyze,
-    analyze_loops,
     closed_loop_poles,
     frequency_responses,
     is_stable,

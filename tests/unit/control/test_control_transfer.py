@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from morfeo_calib.config.models import IIRFilter, Integrator
+from morfeo_calib.control.adapters import from_controller
 from morfeo_calib.control.transfer import (
     TransferFunction,
     delay,
-    from_controller,
     iir,
     integrator,
 )

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from morfeo_calib.config.models import IIRFilter, Integrator
-from morfeo_calib.control.transfer import from_controller
+from morfeo_calib.control.adapters import from_controller
 from morfeo_calib.runner.algebraic_checks import (
     Filter,
     closed_loop_radius,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from morfeo_calib.control.transfer import from_controller
+from morfeo_calib.control.adapters import from_controller
 from morfeo_calib.runner.algebraic_checks import runner_ttf_signatures
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 from morfeo_calib.runner.reference import (
