@@ -15,11 +15,11 @@ from rich.markup import escape
 from rich.table import Table
 
 from morfeo_calib.config.loader import canonical_json
-from morfeo_calib.errors import EXIT_INTEGRITY
+from morfeo_calib.errors import EXIT_INTEGRITY, EXIT_USAGE
 from morfeo_calib.products.hdf5io import inspect_file, verify_file
 from morfeo_calib.products.store import Store, diff
 
-from .common import console, err_console, handles_errors
+from .common import console, err_console, fail, handles_errors
 
 app = typer.Typer(help="List, inspect, verify and compare stored products.", no_args_is_help=True)
 
@@ -194,3 +194,33 @@ def diff_cmd(
     console.print(t)
     n_diff = sum(r.status != "equal" for r in rows)
     console.print(f"{len(rows)} dataset{'s' * (len(rows) != 1)}, {n_diff} differing")
+
+
+@app.command("export")
+@handles_errors
+def export_cmd(
+    keys: Annotated[list[str], typer.Argument(help="Product keys (or unique prefixes).")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory.")],
+    store: StoreOpt = _DEFAULT_STORE,
+    fmt: Annotated[str, typer.Option("--format", help="Output format: specula.")] = "specula",
+    n_modes: Annotated[
+        list[str] | None,
+        typer.Option("--n-modes", help="LOOP=N: filters per temporal-filter loop (repeatable)."),
+    ] = None,
+) -> None:
+    """Write products in another tool's layout (SPECULA's FITS files; docs/specula.md)."""
+    from morfeo_calib.products.export_specula import export_specula
+
+    if fmt != "specula":
+        fail(f"--format: unknown format {fmt!r} (known: specula)", EXIT_USAGE)
+    modes = {}
+    for item in n_modes or []:
+        loop, _, n = item.partition("=")
+        if not loop or not n.isdigit() or int(n) < 1:
+            fail(f"--n-modes: expected LOOP=N with N >= 1, got {item!r}", EXIT_USAGE)
+        modes[loop] = int(n)
+    files = export_specula(Store(store, create=False), keys, out, n_modes=modes)
+    for f in files:
+        shape = "×".join(map(str, f.shape))
+        console.print(escape(f"{f.path}  {f.specula_class}  {shape}  ({f.product} {f.key[:12]})"))
+    console.print(f"[green]ok[/] {len(files)} file{'s' * (len(files) != 1)} in {escape(str(out))}")
