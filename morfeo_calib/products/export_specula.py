@@ -415,8 +415,9 @@ def _export_polc(w: _Writer, store, prod: Product) -> None:
     d = np.asarray(prod.datasets["D_DM"].data, dtype=float)
     h = np.asarray(prod.datasets["H"].data, dtype=float)
     geo = _lgs_slopes(store, prod, d.shape[0])
-    w.intmat(f"im/polc_intmat_{tag}.fits", prod, "D_DM", intmat_to_specula(d, geo),
-             _slope_header(geo))  # fmt: skip
+    w.intmat(
+        f"im/polc_intmat_{tag}.fits", prod, "D_DM", intmat_to_specula(d, geo), _slope_header(geo)
+    )
     w.recmat(f"rec/polc_hmat_{tag}.fits", prod, "H", h, "1 (DM modes per DM mode)")
     rk, pk = prod.inputs.get("reconstructor"), prod.inputs.get("projection")
     if rk and pk and store.has(rk) and store.has(pk):
@@ -425,10 +426,15 @@ def _export_polc(w: _Writer, store, prod: Product) -> None:
         vk = prod.inputs.get("virtual_to_physical")
         if vk and store.has(vk):
             p = _pi_blockdiag(store.read(vk), prod) @ p
-        w.recmat(f"rec/polc_recmat_{tag}.fits", prod, f"R of {rk[:12]}",
-                 recmat_to_specula(r, geo), "nm per half-FoV slope", _slope_header(geo))  # fmt: skip
-        w.recmat(f"rec/polc_projmat_{tag}.fits", prod, f"Pi*P of {pk[:12]}", p,
-                 "1 (nm per nm)")  # fmt: skip
+        w.recmat(
+            f"rec/polc_recmat_{tag}.fits",
+            prod,
+            f"R of {rk[:12]}",
+            recmat_to_specula(r, geo),
+            "nm per half-FoV slope",
+            _slope_header(geo),
+        )
+        w.recmat(f"rec/polc_projmat_{tag}.fits", prod, f"Pi*P of {pk[:12]}", p, "1 (nm per nm)")
 
 
 def _pi_blockdiag(v2p: Product, prod: Product) -> np.ndarray:
@@ -526,16 +532,33 @@ def export_specula(
             elif p.product == "reconstructor":
                 r = np.asarray(p.datasets["R"].data, dtype=float)
                 geo = _lgs_slopes(store, p, r.shape[1])
-                w.recmat(f"rec/recmat_{tag}.fits", p, "R", recmat_to_specula(r, geo),
-                         "nm per half-FoV slope", _slope_header(geo))  # fmt: skip
+                w.recmat(
+                    f"rec/recmat_{tag}.fits",
+                    p,
+                    "R",
+                    recmat_to_specula(r, geo),
+                    "nm per half-FoV slope",
+                    _slope_header(geo),
+                )
             elif p.product == "command_matrix":
                 mc = np.asarray(p.datasets["Mc"].data, dtype=float)
                 geo = _lgs_slopes(store, p, mc.shape[1])
-                w.recmat(f"rec/cmdmat_{tag}.fits", p, "Mc", recmat_to_specula(mc, geo),
-                         "nm per half-FoV slope", _slope_header(geo))  # fmt: skip
+                w.recmat(
+                    f"rec/cmdmat_{tag}.fits",
+                    p,
+                    "Mc",
+                    recmat_to_specula(mc, geo),
+                    "nm per half-FoV slope",
+                    _slope_header(geo),
+                )
             elif p.product == "projection":
-                w.recmat(f"rec/projmat_{tag}.fits", p, "P", np.asarray(p.datasets["P"].data),
-                         "1 (nm per nm)")  # fmt: skip
+                w.recmat(
+                    f"rec/projmat_{tag}.fits",
+                    p,
+                    "P",
+                    np.asarray(p.datasets["P"].data),
+                    "1 (nm per nm)",
+                )
             elif p.product == "polc":
                 _export_polc(w, store, p)
             elif p.product == "temporal_filters":
