@@ -10,7 +10,7 @@ CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
 
-.PHONY: run test bench schemas lint clean venv
+.PHONY: run test bench schemas lint clean venv venv-specula test-specula
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,9 +37,27 @@ bench: $(STAMP)
 schemas: $(STAMP)
 	$(BIN)/morfeo-calib config schema --out schemas
 
+## SPECULA (test-only peer) pins an older SynIM than the peer extra: it gets its own
+## environment, with this project installed without the peer extra (docs/specula.md).
+SPECULA_VENV  := .venv-specula
+SPECULA_STAMP := $(SPECULA_VENV)/.installed
+
+$(SPECULA_STAMP): pyproject.toml
+	test -x $(SPECULA_VENV)/bin/python || $(PYTHON) -m venv $(SPECULA_VENV)
+	$(SPECULA_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(SPECULA_VENV)/bin/python -m pip install --quiet 'specula==1.1.0'
+	$(SPECULA_VENV)/bin/python -m pip install --quiet -e '.[test,fits]'
+	touch $(SPECULA_STAMP)
+
+venv-specula: $(SPECULA_STAMP)
+
+## The SPECULA round-trip tests (they skip in .venv, where specula is not installed).
+test-specula: $(SPECULA_STAMP)
+	$(SPECULA_VENV)/bin/python -m pytest -q -m peer tests/peer/test_specula_export.py $(PYTEST_ARGS)
+
 lint: $(STAMP)
 	$(BIN)/ruff check morfeo_calib cli tests bench
 	$(BIN)/ruff format --check morfeo_calib cli tests bench
 
 clean:
-	rm -rf $(VENV) $(STORE) .pytest_cache build *.egg-info
+	rm -rf $(VENV) $(SPECULA_VENV) $(STORE) .pytest_cache build *.egg-info

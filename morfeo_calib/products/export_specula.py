@@ -261,6 +261,8 @@ def _write_fits(path: Path, primary: Mapping, images: Sequence[tuple[str, np.nda
     fits = _fits()
     hdu = fits.PrimaryHDU()
     for k, v in primary.items():
+        if isinstance(v, tuple) and len(str(v[0])) + len(v[1]) > 62:
+            v = v[0]  # a comment that does not fit on the card is left out
         hdu.header[k] = v
     hdul = fits.HDUList([hdu])
     for name, data in images:
@@ -304,8 +306,12 @@ def _valid_masks(store, prod: Product) -> dict[str, np.ndarray]:
     )
 
 
-def _lgs_slopes(store, prod: Product, n_cols: int) -> list[WfsSlopes]:
-    """The slope geometry of the LGS slope columns of a reconstructor-like product."""
+def slope_geometry(store, prod: Product, n_cols: int) -> list[WfsSlopes]:
+    """The slope geometry of the ``n_cols`` slopes of a reconstructor-like product.
+
+    WFSs: ``metadata['wfs']`` when the product lists them, else the LGS WFSs of its
+    configuration slice, in order; masks from the nearest input holding them.
+    """
     specs = _wfs_specs(prod)
     names = prod.metadata.get("wfs")
     if not isinstance(names, list):
@@ -414,7 +420,7 @@ def _export_polc(w: _Writer, store, prod: Product) -> None:
     tag = prod.key[:12]
     d = np.asarray(prod.datasets["D_DM"].data, dtype=float)
     h = np.asarray(prod.datasets["H"].data, dtype=float)
-    geo = _lgs_slopes(store, prod, d.shape[0])
+    geo = slope_geometry(store, prod, d.shape[0])
     w.intmat(
         f"im/polc_intmat_{tag}.fits", prod, "D_DM", intmat_to_specula(d, geo), _slope_header(geo)
     )
@@ -531,7 +537,7 @@ def export_specula(
                 _export_interaction(w, store, p)
             elif p.product == "reconstructor":
                 r = np.asarray(p.datasets["R"].data, dtype=float)
-                geo = _lgs_slopes(store, p, r.shape[1])
+                geo = slope_geometry(store, p, r.shape[1])
                 w.recmat(
                     f"rec/recmat_{tag}.fits",
                     p,
@@ -542,7 +548,7 @@ def export_specula(
                 )
             elif p.product == "command_matrix":
                 mc = np.asarray(p.datasets["Mc"].data, dtype=float)
-                geo = _lgs_slopes(store, p, mc.shape[1])
+                geo = slope_geometry(store, p, mc.shape[1])
                 w.recmat(
                     f"rec/cmdmat_{tag}.fits",
                     p,
