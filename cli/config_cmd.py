@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from morfeo_calib.config import derived, load_config
@@ -123,3 +124,45 @@ def schema(
     """Write the JSON Schemas generated from the models into OUT."""
     for p in write_schemas(out):
         console.print(f"wrote {p}")
+
+
+@app.command("import-specula")
+@handles_errors
+def import_specula_cmd(
+    files: list[Path] = typer.Argument(..., help="SPECULA PARAMS.yml, then CALIB/override files."),
+    out: Path = typer.Option(..., "--out", help="Configuration file to write (YAML)."),
+    name: str = typer.Option(None, "--name", help="Configuration name (default: file stem)."),
+) -> None:
+    """Map SPECULA parameter files onto a configuration; list what is not mapped, and why.
+
+    Exit 0 when the written configuration is valid, 2 (with its problems) when it is not
+    or when the SPECULA files cannot be mapped (the message names the YAML path).
+    """
+    import yaml
+
+    from morfeo_calib.config.loader import parse_config
+    from morfeo_calib.config.specula_import import import_specula, summarize
+    from morfeo_calib.errors import ConfigError
+
+    result = import_specula(files, name=name)
+    lines = summarize(result.unmapped)
+    header = [f"# imported from SPECULA: {', '.join(p.name for p in files)}", "#"]
+    header += ["# not mapped (path: reason):"] + [f"#   {ln}" for ln in lines]
+    header += ["#", "# assumptions:"] + [f"#   {n}" for n in result.notes]
+    text = "\n".join(header) + "\n" + yaml.safe_dump(result.config, sort_keys=False)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(out)
+    n = len(result.unmapped)
+    console.print(f"wrote {escape(str(out))}: {n} SPECULA field{'s' * (n != 1)} not mapped")
+    for ln in lines:
+        console.print("  " + escape(ln), soft_wrap=True)
+    console.print("assumptions:")
+    for note in result.notes:
+        console.print("  " + escape(note), soft_wrap=True)
+    try:
+        cfg = parse_config(text, source=str(out))
+    except ConfigError as exc:
+        exc.source = str(out)
+        raise
+    console.print(f"[green]ok[/] {escape(str(out))}: configuration '{escape(cfg.name)}' is valid")
