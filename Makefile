@@ -53,7 +53,7 @@ venv-specula: $(SPECULA_STAMP)
 
 ## The SPECULA round-trip tests (they skip in .venv, where specula is not installed).
 test-specula: $(SPECULA_STAMP)
-	$(SPECULA_VENV)/bin/python -m pytest -q -m peer tests/peer/test_specula_export.py $(PYTEST_ARGS)
+	$(SPECULA_VENV)/bin/python -m pytest -q -m peer tests/peer/test_specula_export.py tests/peer/test_specula_slopes.py $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check morfeo_calib cli tests bench
