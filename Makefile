@@ -10,7 +10,7 @@ CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
 
-.PHONY: run test bench schemas lint clean venv venv-specula test-specula
+.PHONY: run test bench schemas lint clean venv venv-specula test-specula bench-specula
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,10 @@ venv-specula: $(SPECULA_STAMP)
 ## The SPECULA round-trip tests (they skip in .venv, where specula is not installed).
 test-specula: $(SPECULA_STAMP)
 	$(SPECULA_VENV)/bin/python -m pytest -q -m peer tests/peer/test_specula_export.py tests/peer/test_specula_slopes.py $(PYTEST_ARGS)
+
+## The external closed loop in SPECULA (bench/results/specula.json).
+bench-specula: $(SPECULA_STAMP)
+	$(SPECULA_VENV)/bin/python -m bench.run specula
 
 lint: $(STAMP)
 	$(BIN)/ruff check morfeo_calib cli tests bench

@@ -339,6 +339,10 @@ def test_cli_writes_a_config_that_validates(tmp_path):
     cfg = load_config(out)
     assert math.isclose(cfg.wfs[0].fov_arcsec, 16.1)
     assert _run("config", "validate", str(out)).returncode == 0
+    # the full-scale build plans (cache, memory, FLOPs) without computing anything
+    r = _run("build", "--dry-run", "--config", str(out), "--store", str(tmp_path / "store"))
+    assert r.returncode == 0, r.stderr
+    assert "to build" in r.stdout and not (tmp_path / "store" / "products").exists()
 
 
 def test_cli_bad_input_exits_2_with_the_path(tmp_path):
