@@ -11,8 +11,9 @@ from rich.table import Table
 
 from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.schema import write_schemas
+from morfeo_calib.errors import EXIT_USAGE
 
-from .common import console, handles_errors
+from .common import console, fail, handles_errors
 
 app = typer.Typer(help="Validate and inspect system configurations.", no_args_is_help=True)
 
@@ -151,8 +152,13 @@ def import_specula_cmd(
     header += ["#", "# assumptions:"] + [f"#   {n}" for n in result.notes]
     text = "\n".join(header) + "\n" + yaml.safe_dump(result.config, sort_keys=False)
     tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    try:
+        tmp.write_text(text)
+        tmp.replace(out)
+    except OSError as exc:
+        if tmp.parent.is_dir():
+            tmp.unlink(missing_ok=True)
+        fail(f"--out {out}: cannot write ({exc.strerror})", EXIT_USAGE)
     n = len(result.unmapped)
     console.print(f"wrote {escape(str(out))}: {n} SPECULA field{'s' * (n != 1)} not mapped")
     for ln in lines:

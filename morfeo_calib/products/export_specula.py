@@ -527,8 +527,11 @@ def export_specula(
                 modes["ho"] = int(p.datasets["Mc"].shape[0])
             elif p.product == "polc":
                 modes["ho"] = int(p.datasets["H"].shape[0])
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".specula-export-", dir=out))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".specula-export-", dir=out))
+    except OSError as exc:
+        raise ExportError(f"--out {out}: cannot write there ({exc.strerror})") from None
     try:
         w = _Writer(tmp)
         for p in products:
