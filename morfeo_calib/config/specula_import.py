@@ -755,6 +755,11 @@ def map_specula(
         + [cfg.get("lgs", {}).get("radius_arcsec", 0)]
     )
     cfg["telescope"]["technical_fov_arcsec"] = max(160.0, math.ceil(technical + 10))
+    m.notes.append(
+        f"telescope.technical_fov_arcsec: {cfg['telescope']['technical_fov_arcsec']:g} (MORFEO's "
+        '160, or the guide-star field + 10"); polar_coordinates angles taken as our position '
+        "angles (x = array axis 1, towards y)"
+    )
     unmapped = dict(skipped)
     for obj, keys in m.used.items():
         cls = params[obj].get("class")
