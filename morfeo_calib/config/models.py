@@ -53,7 +53,15 @@ class Telescope(Frozen):
 
 
 class Site(Frozen):
-    latitude_deg: Annotated[float, Field(ge=-90, le=90)] = -24.59
+    """Observatory site (geodetic; ELT at Cerro Armazones by default, REFERENCES.md).
+
+    Longitude is positive east. Used by :mod:`morfeo_calib.schedule` for the elevation,
+    parallactic angle and darkness over a night.
+    """
+
+    latitude_deg: Annotated[float, Field(ge=-90, le=90)] = -24.589
+    longitude_deg: Annotated[float, Field(ge=-180, le=360)] = -70.192
+    altitude_m: Annotated[float, Field(ge=-500, le=9000)] = 3046.0
 
 
 # -------------------------------------------------------------------------- atmosphere
@@ -367,6 +375,47 @@ class Validation(Frozen):
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
 
 
+# ------------------------------------------------------------------- update schedule
+
+
+class Schedule(Frozen):
+    """Elevation- and time-indexed matrix updates (seed Sec. "Reconstruction Reference
+    System and Matrix Updates"; :mod:`morfeo_calib.schedule`, docs/schedule.md).
+
+    * ``ho_threshold_pitch``: an HO node is valid while the largest actuator displacement
+      at the meta-pupil edge (post-focal DM rotation + LGS footprint expansion) stays
+      below this fraction of the plane's pitch (DM actuators, reconstruction-layer grids).
+    * ``lo_tilt_error``: LO node spacing, the tip-tilt cross-coupling ``sin(Δρ)`` of the
+      field rotation Δρ (seed: 2 % → 1.15°).
+    * ``ref_threshold_subap``: Ref node spacing, the rotation that moves the pupil edge by
+      this fraction of a Ref subaperture (seed: 1/10).
+    * ``post_focal_dms``: the DMs inside MORFEO (rotating with the Nasmyth platform
+      relative to the de-rotated LGS WFS); ``None``: every DM but the first (M4).
+    * ``pfdm_reference_elevation_deg``: elevation at which the post-focal DMs sit as
+      configured (``dms[i].misregistration``): their rotation is
+      ``nasmyth_sign · (elevation − reference)``.
+    * ``min_elevation_deg``: lowest elevation a plan observes at (the horizon limit).
+    * ``sun_elevation_deg``: the Sun below this is night (−18°: astronomical darkness).
+    * ``ho_node_step_deg`` / ``lo_node_step_deg`` / ``ref_node_step_deg``: node grid
+      spacings (elevation; field rotation); ``None`` takes the largest spacing the
+      thresholds allow, a coarser one is refused.
+    * ``time_step_s``: sampling of the timeline (node switch times are interpolated).
+    """
+
+    ho_threshold_pitch: PositiveFloat = 0.1
+    lo_tilt_error: Annotated[float, Field(gt=0, lt=1)] = 0.02
+    ref_threshold_subap: PositiveFloat = 0.1
+    post_focal_dms: tuple[str, ...] | None = None
+    pfdm_reference_elevation_deg: Annotated[float, Field(ge=0, le=90)] = 90.0
+    nasmyth_sign: Literal[1, -1] = 1
+    min_elevation_deg: Annotated[float, Field(gt=10, lt=90)] = 30.0
+    sun_elevation_deg: Annotated[float, Field(ge=-30, le=0)] = -18.0
+    ho_node_step_deg: PositiveFloat | None = None
+    lo_node_step_deg: PositiveFloat | None = None
+    ref_node_step_deg: PositiveFloat | None = None
+    time_step_s: Annotated[float, Field(gt=0, le=600)] = 2.0
+
+
 # ------------------------------------------------------------------------ the system
 
 
@@ -388,6 +437,7 @@ class SystemConfig(Frozen):
     compute: Compute = Compute()
     misregistration: MisregistrationEstimation = MisregistrationEstimation()
     validation: Validation = Validation()
+    schedule: Schedule = Schedule()
 
     @model_validator(mode="after")
     def _physical(self) -> SystemConfig:

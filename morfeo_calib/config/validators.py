@@ -340,7 +340,27 @@ def _validation(cfg: SystemConfig) -> Iterator[ConfigProblem]:
             )
 
 
-CHECKS = (_atmosphere, _lgs, _ngs, _wfs, _modes, _projection, _loops, _misregistration, _validation)
+def _schedule(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    names = [dm.name for dm in cfg.dms]
+    for i, name in enumerate(cfg.schedule.post_focal_dms or ()):
+        if name not in names:
+            yield ConfigProblem(
+                ("schedule", "post_focal_dms", i), f"no DM of that name; DMs: {names}", name
+            )
+
+
+CHECKS = (
+    _atmosphere,
+    _lgs,
+    _ngs,
+    _wfs,
+    _modes,
+    _projection,
+    _loops,
+    _misregistration,
+    _validation,
+    _schedule,
+)
 
 
 def physical_problems(cfg: SystemConfig) -> list[ConfigProblem]:
