@@ -22,8 +22,9 @@ diameter [m]; and, for every WFS, ``wfs/<wfs>/valid`` (valid-subaperture map),
 ``wfs/<wfs>/centres`` and ``wfs/<wfs>/centroids`` (of the illuminated part) [m, lenslet
 frame], ``wfs/<wfs>/fully_lit``.
 
-DM blocks include the DM's configured mis-registration (``dms[i].misregistration``): they
-model the physical DMs; layers are virtual. Blocks are independent and run through
+DM blocks include the DM's configured mis-registration (``dms[i].misregistration``) and,
+for a post-focal DM, the node's ``pfdm_rotation_deg`` (:mod:`morfeo_calib.schedule.conditions`):
+they model the physical DMs; layers are virtual and do not depend on it. Blocks are independent and run through
 ``ctx.map`` (dask). Slopes are in the lenslet frame (x then y over valid subapertures in
 row-major order).
 """
@@ -52,7 +53,7 @@ WFS_READS = (
     "wfs",
     "compute.dtype",
 )
-READS = (*WFS_READS, "dms")
+READS = (*WFS_READS, "dms", "schedule.post_focal_dms")
 LAYER_READS = (*WFS_READS, "reconstruction")
 
 
@@ -95,9 +96,9 @@ def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
     pairs = [(w, p) for w in names for p in planes]
     done = [0]
 
-    from morfeo_calib.projection.stage import dm_misregistration
+    from morfeo_calib.schedule.conditions import dm_placement
 
-    mis = {dm.name: dm_misregistration(dm) for dm in cfg.dms}
+    mis = {dm.name: dm_placement(cfg, dm, ctx.conditions) for dm in cfg.dms}
     mis = {k: (None if v.is_identity else v) for k, v in mis.items()}
 
     def one(pair):
@@ -156,7 +157,7 @@ STAGE = Stage(
     compute=compute,
     reads=READS,
     inputs=("modal_bases",),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Synthetic interaction matrices of every (WFS, DM) pair, with sensitivities.",
     estimate=lambda cfg: _estimate(cfg, sum(dm.n_modes for dm in cfg.dms)),
 )

@@ -5,7 +5,9 @@ is mis-registered by ``dms[i].misregistration`` (or, later, a SPRINT estimate); 
 fits each ideal modal shape with the physical DM's modal shapes, in the least-squares
 sense over the DM's meta-pupil (:func:`~morfeo_calib.projection.misreg.virtual_to_physical`),
 so that physical commands ``Π c`` reproduce the ideal surface. Datasets ``<DM>/Pi``
-(physical mode × ideal mode, [m/m]); the identity when the DM is not mis-registered.
+(physical mode × ideal mode, [m/m]); the identity when the DM is not mis-registered. A
+post-focal DM is also turned by the node's ``pfdm_rotation_deg`` (the condition of this
+stage; :func:`~morfeo_calib.schedule.conditions.dm_placement`).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.projection.misreg import virtual_to_physical
+from morfeo_calib.schedule.conditions import dm_placement
 
 
 def dm_misregistration(dm) -> Misregistration:
@@ -46,7 +49,7 @@ def _compute(ctx: StageContext) -> StageResult:
     for dm in cfg.dms:
         pm = planes[dm.name]
         m2c = bases[dm.name].m2c
-        mis = dm_misregistration(dm)
+        mis = dm_placement(cfg, dm, ctx.conditions)
         if mis.is_identity:
             pi = np.eye(m2c.shape[1])
         else:
@@ -65,7 +68,8 @@ STAGE = Stage(
     "virtual_to_physical",
     "virtual_to_physical",
     _compute,
-    reads=("telescope", "dms"),
+    reads=("telescope", "dms", "schedule.post_focal_dms"),
     inputs=("modal_bases",),
+    conditions=("pfdm_rotation_deg",),
     description="Π_misreg: ideal to physical DM commands.",
 )

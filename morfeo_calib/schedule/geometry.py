@@ -51,7 +51,9 @@ class SiteLocation:
 
     @classmethod
     def from_config(cls, site) -> SiteLocation:
-        return cls(math.radians(site.latitude_deg), math.radians(site.longitude_deg), site.altitude_m)
+        return cls(
+            math.radians(site.latitude_deg), math.radians(site.longitude_deg), site.altitude_m
+        )
 
 
 @dataclass(frozen=True)
@@ -158,8 +160,9 @@ def _astropy_hour_angle(target: Target, site: SiteLocation, times):
     loc = EarthLocation.from_geodetic(
         site.longitude * u.rad, site.latitude * u.rad, site.altitude_m * u.m
     )
-    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp(
-        "iers_degraded_accuracy", "ignore"
+    with (
+        iers.conf.set_temp("auto_download", False),
+        iers.conf.set_temp("iers_degraded_accuracy", "ignore"),
     ):
         app = SkyCoord(ra=target.ra * u.rad, dec=target.dec * u.rad, frame="icrs").transform_to(
             TETE(obstime=times, location=loc)
@@ -208,8 +211,9 @@ def sun_elevation(site: SiteLocation, t0, seconds) -> np.ndarray:
         site.longitude * u.rad, site.latitude * u.rad, site.altitude_m * u.m
     )
     times = t0 + np.asarray(seconds, float) * u.s
-    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp(
-        "iers_degraded_accuracy", "ignore"
+    with (
+        iers.conf.set_temp("auto_download", False),
+        iers.conf.set_temp("iers_degraded_accuracy", "ignore"),
     ):
         aa = get_sun(times).transform_to(AltAz(obstime=times, location=loc, pressure=0 * u.hPa))
     return np.asarray(aa.alt.rad)

@@ -24,6 +24,7 @@ from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
+from morfeo_calib.schedule.conditions import ngs_frame
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
     lo_dc_weights,
@@ -62,7 +63,7 @@ NGS_READS = (
 
 
 def _lo(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     r, observed = lo_reconstructor(cfg)
     d, _ = lo_interaction(cfg)
     out = {
@@ -89,7 +90,7 @@ def _layer_m2c(ctx: StageContext) -> list[np.ndarray]:
 
 
 def _ref(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     m2c = _layer_m2c(ctx)
     r, kept = ref_reconstructor(cfg, layer_m2c=m2c)
     _, _, counts = ref_interaction(cfg, layer_m2c=m2c)
@@ -111,7 +112,7 @@ def _variants(cfg) -> list[dict]:
 
 
 def _lut(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     loop = ctx.conditions["loop"]
     validity = tuple(bool(v) for v in ctx.conditions["validity"])
     sensors = lo_sensors(cfg) if loop == "lo" else ref_sensors(cfg)
@@ -138,6 +139,7 @@ STAGES = (
         "lo_reconstructor",
         _lo,
         reads=NGS_READS,
+        conditions=("field_rotation_deg",),
         description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
     ),
     Stage(
@@ -146,6 +148,7 @@ STAGES = (
         _ref,
         reads=NGS_READS + ("reconstruction",),
         inputs=("modal_bases",),
+        conditions=("field_rotation_deg",),
         description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
     ),
     Stage(
@@ -154,7 +157,7 @@ STAGES = (
         _lut,
         reads=NGS_READS + ("reconstruction",),
         inputs=("modal_bases",),
-        conditions=("loop", "validity"),
+        conditions=("loop", "validity", "field_rotation_deg"),
         variants=_variants,
         description="One LO / Ref reconstructor per sensor-validity pattern.",
     ),

@@ -358,7 +358,7 @@ COMMAND_STAGE = Stage(
     _command,
     reads=("wfs",),
     inputs=("reconstructor", "projection", "layer_interaction", "virtual_to_physical"),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
 )
@@ -368,7 +368,7 @@ POLC_STAGE = Stage(
     _polc,
     reads=("wfs", "dms"),
     inputs=("reconstructor", "projection", "interaction", "virtual_to_physical"),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Pseudo-open-loop matrix H = I − P R D_DM.",
 )
 DEGRADED_RECONSTRUCTOR_STAGE = Stage(
@@ -394,7 +394,7 @@ DEGRADED_STAGE = Stage(
         "projection",
         "virtual_to_physical",
     ),
-    conditions=("elevation_deg", "lgs_validity"),
+    conditions=("elevation_deg", "pfdm_rotation_deg", "lgs_validity"),
     variants=_lgs_patterns,
     description="Command matrices (and POLC H) with one or two LGS missing.",
     estimate=_est_mc,
