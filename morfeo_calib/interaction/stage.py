@@ -24,9 +24,9 @@ frame], ``wfs/<wfs>/fully_lit``.
 
 DM blocks include the DM's configured mis-registration (``dms[i].misregistration``) and,
 for a post-focal DM, the node's ``pfdm_rotation_deg`` (:mod:`morfeo_calib.schedule.conditions`):
-they model the physical DMs; layers are virtual and do not depend on it. Blocks are independent and run through
-``ctx.map`` (dask). Slopes are in the lenslet frame (x then y over valid subapertures in
-row-major order).
+they model the physical DMs; layers are virtual and do not depend on it. Blocks are
+independent and run through ``ctx.map`` (dask). Slopes are in the lenslet frame (x then y
+over valid subapertures in row-major order).
 """
 
 from __future__ import annotations

@@ -1,0 +1,254 @@
+"""``morfeo-calib schedule plan|next|build``: the elevation- and time-indexed updates."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from morfeo_calib.errors import MorfeoError
+
+from .common import console, handles_errors
+
+app = typer.Typer(
+    help="Elevation- and time-indexed matrix updates: the night's nodes and their products.",
+    no_args_is_help=True,
+)
+
+
+def _target(values: tuple[float, float]):
+    from morfeo_calib.schedule.geometry import Target
+
+    ra, dec = values
+    if not (math.isfinite(ra) and 0.0 <= ra < 360.0):
+        raise MorfeoError(f"--target RA must be in [0, 360) degrees (got {ra:g})")
+    if not (math.isfinite(dec) and -90.0 <= dec <= 90.0):
+        raise MorfeoError(f"--target DEC must be in [-90, 90] degrees (got {dec:g})")
+    return Target.from_degrees(ra, dec)
+
+
+def _setup(config: Path, store_dir: Path):
+    from morfeo_calib.config import load_config
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.schedule.products import NodeCatalog
+
+    from .build_cmd import _EmptyStore, apply_estimates
+
+    cfg = load_config(config)
+    store = Store(store_dir) if store_dir.exists() else _EmptyStore()
+    if isinstance(store, Store):
+        cfg = apply_estimates(cfg, store)
+    return cfg, store, NodeCatalog(cfg, default_graph(), store)
+
+
+def _iso(t0, seconds: float) -> str:
+    import astropy.units as u
+
+    return (t0 + seconds * u.s).isot[:19] if math.isfinite(seconds) else "—"
+
+
+_SHORT = {"elevation_deg": "el", "pfdm_rotation_deg": "pfdm", "field_rotation_deg": "ρ"}
+
+
+def _cond(c: dict) -> str:
+    return " ".join(f"{_SHORT.get(k, k)} {v:g}°" for k, v in c.items())
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, default=float))
+    tmp.replace(path)
+    console.print(f"wrote {path}")
+
+
+def _grids_line(grids) -> str:
+    ref = "—" if grids.ref_step_deg is None else f"{grids.ref_step_deg:g}°"
+    return (
+        f"node spacing: HO {grids.ho_step_deg:g}° elevation (allowed {grids.ho_allowed_deg:.4f}°,"
+        f" bound by {grids.ho_binding_plane}), LO {grids.lo_step_deg:g}° and Ref {ref} of field"
+        " rotation"
+    )
+
+
+def register(parent: typer.Typer) -> None:
+    parent.add_typer(app, name="schedule")
+
+
+TARGET_HELP = "Target ICRS right ascension and declination [deg]."
+
+
+@app.command("plan")
+@handles_errors
+def plan_cmd(
+    config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
+    start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
+    end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
+    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    json_out: Path = typer.Option(None, "--json", help="Write the timeline as JSON."),
+) -> None:
+    """The night's timeline: each HO node (elevation, PFDM angle) and LO/Ref node (field
+    rotation), when it is needed, its product keys and whether the store has them."""
+    from morfeo_calib.schedule.timeline import LOOPS, night_plan
+
+    tgt = _target(target)
+    cfg, _, catalog = _setup(config, store)
+    p = night_plan(cfg, tgt, night, start, end)
+    t0 = p.t0
+    console.print(
+        f"target RA {target[0]:g}° Dec {target[1]:g}°, night {night}: dark "
+        f"{_iso(t0, p.dark_s[0])} – {_iso(t0, p.dark_s[1])} UTC; observed "
+        + ", ".join(f"{_iso(t0, a)} – {_iso(t0, b)}" for a, b in p.spans_s)
+    )
+    console.print(_grids_line(p.grids))
+    rows = []
+    table = Table(title="Update timeline (UTC)")
+    for col in ("loop", "node", "needed", "until", "products", "store"):
+        table.add_column(col)
+    for s in p.segments:
+        info = catalog.summary(s.loop, s.conditions)
+        rows.append(
+            {
+                "loop": s.loop,
+                "index": s.index,
+                "conditions": s.conditions,
+                "needed": _iso(t0, s.start_s),
+                "until": _iso(t0, s.end_s),
+                **info,
+            }
+        )
+        n_miss = len(info["missing"])
+        table.add_row(
+            s.loop,
+            _cond(s.conditions),
+            rows[-1]["needed"][11:],
+            rows[-1]["until"][11:],
+            str(info["n_products"]),
+            "[green]in store[/]" if not n_miss else f"[yellow]{n_miss} missing[/]",
+        )
+    console.print(table)
+    counts = {loop: len(p.nodes(loop)) for loop in LOOPS}
+    switches = {loop: sum(s.loop == loop for s in p.segments) for loop in LOOPS}
+    missing_ho = sum(not catalog.summary("ho", n)["in_store"] for n in p.nodes("ho"))
+    console.print(
+        "distinct nodes: "
+        + ", ".join(f"{k.upper()} {counts[k]} ({switches[k]} in use)" for k in LOOPS)
+        + f"; HO nodes missing from the store: {missing_ho}"
+    )
+    if json_out is not None:
+        _write_json(
+            json_out,
+            {
+                "target": {"ra_deg": target[0], "dec_deg": target[1]},
+                "night": night,
+                "dark": [_iso(t0, x) for x in p.dark_s],
+                "observed": [[_iso(t0, a), _iso(t0, b)] for a, b in p.spans_s],
+                "grids": asdict(p.grids),
+                "nodes": counts,
+                "switches": switches,
+                "timeline": rows,
+            },
+        )
+
+
+@app.command("next")
+@handles_errors
+def next_cmd(
+    config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    time: str = typer.Option(..., "--time", help="UTC ISO time, e.g. 2026-12-18T02:00:00."),
+    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    json_out: Path = typer.Option(None, "--json", help="Write the product set as JSON."),
+) -> None:
+    """The product set valid at TIME (one node per loop) and when it expires."""
+    from morfeo_calib.schedule.timeline import current_nodes
+
+    tgt = _target(target)
+    cfg, _, catalog = _setup(config, store)
+    t, segs = current_nodes(cfg, tgt, time)
+    doc = {"time": t.isot[:19], "loops": {}}
+    for s in segs:
+        info = catalog.summary(s.loop, s.conditions)
+        doc["loops"][s.loop] = {
+            "conditions": s.conditions,
+            "expires": _iso(t, s.end_s),
+            "expires_in_s": s.end_s,
+            **info,
+        }
+        state = "in store" if info["in_store"] else f"{len(info['missing'])} missing"
+        console.print(
+            f"{s.loop.upper():3s} {_cond(s.conditions)}: valid until {_iso(t, s.end_s)} UTC "
+            f"({s.end_s:.0f} s), {info['n_products']} products, {state}"
+        )
+        for stage, keys in info["keys"].items():
+            console.print(
+                f"    {stage:24s} "
+                + " ".join(k[:12] for k in keys[:8])
+                + (f" … ({len(keys)})" if len(keys) > 8 else "")
+            )
+    first = min(s.end_s for s in segs)
+    doc["expires"] = _iso(t, first)
+    doc["expires_in_s"] = first
+    console.print(f"the product set expires at {_iso(t, first)} UTC (in {first:.0f} s)")
+    if json_out is not None:
+        _write_json(json_out, doc)
+
+
+@app.command("build")
+@handles_errors
+def build_cmd(
+    config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
+    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
+    start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
+    end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
+    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    with_ngs: bool = typer.Option(
+        False, "--with-ngs", help="Also build the LO and Ref nodes (cheap; else on demand)."
+    ),
+    scheduler: str = typer.Option(
+        None, "--scheduler", help="Address of an existing dask.distributed scheduler."
+    ),
+) -> None:
+    """Build every HO node of the night missing from the store (nodes already there are
+    not recomputed; node-independent products are built once)."""
+    from morfeo_calib.pipeline.build import run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.schedule.products import nodes_items
+    from morfeo_calib.schedule.timeline import night_plan
+
+    tgt = _target(target)
+    cfg, _, catalog = _setup(config, store)
+    p = night_plan(cfg, tgt, night, start, end)
+    st = Store(store)
+    loops = ("ho", "lo", "ref") if with_ngs else ("ho",)
+    items = []
+    for loop in loops:
+        nodes = p.nodes(loop)
+        items += nodes_items(cfg, catalog.graph, st, loop, nodes)
+        todo = sum(not catalog.summary(loop, n)["in_store"] for n in nodes)
+        console.print(f"{loop.upper()}: {len(nodes)} nodes, {todo} to build")
+    seen, unique = set(), []
+    for it in items:
+        if it.key not in seen:
+            seen.add(it.key)
+            unique.append(it)
+    executor = make_executor(scheduler, cfg.compute.n_workers)
+    try:
+        report = run_plan(cfg, unique, st, executor)
+    finally:
+        executor.close()
+    secs = np.asarray(list(report.seconds.values()) or [0.0])
+    console.print(
+        f"[green]schedule build complete[/]: {report.summary()} in {store} "
+        f"({secs.sum():.1f} s of stage time)"
+    )
