@@ -201,8 +201,11 @@ GATE_STAGES = (
 )
 
 
-def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
-    """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg``.
+def planned_keys(
+    cfg: SystemConfig, store: Store, elevation_deg: float, node: dict | None = None
+) -> dict:
+    """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg`` (and the
+    further HO node conditions ``node``, e.g. ``pfdm_rotation_deg`` of a schedule node).
 
     ``{(product, canonical conditions): key}`` — what :func:`load_products` prefers over a
     conditions-only lookup, so that a store holding builds of several geometries (e.g.
@@ -213,7 +216,9 @@ def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     from morfeo_calib.pipeline.registry import default_graph
 
     targets = [*GATE_STAGES, "degraded_command_matrix", "projection", "virtual_to_physical"]
-    items = plan(cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg}])
+    items = plan(
+        cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg, **(node or {})}]
+    )
     return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
 
 
@@ -318,6 +323,7 @@ def load_products(
     lgs_validity: list[bool] | None = None,
     *,
     ngs_loops: bool = True,
+    node: dict | None = None,
 ) -> LoopProducts:
     """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
 
@@ -331,11 +337,15 @@ def load_products(
     (:func:`load_truth_products`) products; each set is left ``None`` when the store
     lacks one of its products (the runner then falls back to its own tip-tilt loop, and
     runs no Ref loop).
+
+    ``node``: further HO conditions of the command and POLC matrices (a schedule node's
+    ``pfdm_rotation_deg``).
     """
-    conds: dict = {"elevation_deg": float(elevation_deg)}
+    ho_node = {"elevation_deg": float(elevation_deg), **(node or {})}
+    conds: dict = dict(ho_node)
     if lgs_validity is not None:
         conds["lgs_validity"] = [bool(v) for v in lgs_validity]
-    planned = planned_keys(cfg, store, float(elevation_deg))
+    planned = planned_keys(cfg, store, float(elevation_deg), node)
     cm = _entry(store, planned, "command_matrix", conds)
     mb = _entry(store, planned, "modal_basis", {})
     tf = _entry(store, planned, "temporal_filters", {})
@@ -348,12 +358,12 @@ def load_products(
     if law == "polc" and "H" in mc.datasets:
         h = np.asarray(mc.datasets["H"].data, dtype=float)
     elif law == "polc":
-        pe = _entry(store, planned, "polc", {"elevation_deg": float(elevation_deg)})
+        pe = _entry(store, planned, "polc", ho_node)
         h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
         keys["polc"] = pe.key
     d_dm = None
     if lgs_validity is None:  # the interaction the products assume, for the gate's check
-        pe = _entry(store, planned, "polc", {"elevation_deg": float(elevation_deg)})
+        pe = _entry(store, planned, "polc", ho_node)
         d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
     lo_products = truth_products = None
     if ngs_loops:

@@ -1,0 +1,153 @@
+"""Schedule figures: nodes per night for three declinations, the build time of an HO node
+(mini) and of a PFDM-angle-only node, and the rebuild time of the LO products (the
+reconstructor and its 7 multirate patterns) for a new field rotation.
+
+Written to ``bench/results/schedule.json``. Times are wall-clock on this machine (shared
+cores: compare only figures of the same run).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from bench.common import timer, write_result
+
+ROOT = Path(__file__).resolve().parents[1]
+NIGHT = "2026-12-17"
+RA_DEG = 75.0  # transits near local midnight in mid-December
+DECS = (-60.0, -30.0, 10.0)
+
+
+def nodes_per_night(config: Path) -> dict:
+    from morfeo_calib.config import load_config
+    from morfeo_calib.schedule.geometry import Target
+    from morfeo_calib.schedule.timeline import LOOPS, night_plan
+
+    cfg = load_config(config)
+    out = {}
+    for dec in DECS:
+        with timer() as t:
+            p = night_plan(cfg, Target.from_degrees(RA_DEG, dec), NIGHT)
+        observed = sum(b - a for a, b in p.spans_s)
+        out[f"dec_{dec:+.0f}"] = {
+            "observed_h": observed / 3600.0,
+            "distinct_nodes": {loop: len(p.nodes(loop)) for loop in LOOPS},
+            "switches": {loop: sum(s.loop == loop for s in p.segments) for loop in LOOPS},
+            "shortest_interval_s": {
+                loop: min(
+                    (s.end_s - s.start_s for s in p.segments[1:-1] if s.loop == loop),
+                    default=None,
+                )
+                for loop in LOOPS
+            },
+            "plan_seconds": t["s"],
+        }
+    out["grids"] = {k: v for k, v in vars(p.grids).items() if not k.startswith("_")}
+    return out
+
+
+def ho_node_build(config: Path) -> dict:
+    """Build time of one HO node (Mc, POLC and the degraded matrices, with everything
+    node-dependent) once the node-independent products exist, and of a node that differs
+    only by its PFDM angle."""
+    from morfeo_calib.config import load_config
+    from morfeo_calib.pipeline.build import run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.schedule.products import node_items
+    from morfeo_calib.schedule.timeline import node_conditions, node_grids
+
+    cfg = load_config(config)
+    graph = default_graph()
+    grids = node_grids(cfg)
+    ex = make_executor(workers=cfg.compute.n_workers)
+    out = {}
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            store = Store(d)
+            first = node_conditions(cfg, grids, "ho", 20)
+            with timer() as t0:
+                run_plan(cfg, node_items(cfg, graph, store, "ho", first), store, ex)
+            second = node_conditions(cfg, grids, "ho", 21)
+            items = node_items(cfg, graph, store, "ho", second)
+            with timer() as t1:
+                rep = run_plan(cfg, items, store, ex)
+            pf_only = {**second, "pfdm_rotation_deg": second["pfdm_rotation_deg"] + 0.1}
+            items_pf = node_items(cfg, graph, store, "ho", pf_only)
+            with timer() as t2:
+                rep_pf = run_plan(cfg, items_pf, store, ex)
+            out = {
+                "first_node_with_shared_products_s": t0["s"],
+                "ho_node_s": t1["s"],
+                "ho_node_products_built": len(rep.computed),
+                "pfdm_angle_only_node_s": t2["s"],
+                "pfdm_angle_only_products_built": len(rep_pf.computed),
+                "pfdm_angle_only_stages": sorted(
+                    {it.stage.name for it in items_pf if it.key in set(rep_pf.computed)}
+                ),
+            }
+    finally:
+        ex.close()
+    return out
+
+
+def lo_node_rebuild(config: Path, repeats: int = 5) -> dict:
+    """Compute time of the LO products of a new field-rotation node (through the stages'
+    compute, no store): the 7 multirate patterns of the LO loop (``patterns_*``) and the
+    ``lo_reconstructor`` (``reconstructor_*``: all sensors, plus the LO → DM combiner,
+    which depends on the DM geometry only but is computed with it)."""
+    from morfeo_calib.config import load_config
+    from morfeo_calib.pipeline.stage import StageContext
+    from morfeo_calib.tomography import ngs_stage
+    from morfeo_calib.tomography.low_order import lo_sensors
+
+    cfg = load_config(config)
+    stages = {st.name: st for st in ngs_stage.STAGES}
+    variants = [v for v in ngs_stage._variants(cfg) if v["loop"] == "lo"]
+    n_sensors = len(lo_sensors(cfg))
+
+    serial = lambda fn, xs: [fn(x) for x in xs]  # noqa: E731
+
+    def patterns(rho: float) -> None:
+        for v in variants:
+            ctx = StageContext(cfg, {"field_rotation_deg": rho, **v}, {}, serial)
+            stages["multirate_lut"].compute(ctx)
+
+    def reconstructor(rho: float) -> None:
+        ctx = StageContext(cfg, {"field_rotation_deg": rho}, {}, serial)
+        stages["lo_reconstructor"].compute(ctx)
+
+    out = {"patterns": len(variants), "lo_sensors": n_sensors, "target_patterns_s": 0.05}
+    for name, fn, n in (("patterns", patterns, repeats), ("reconstructor", reconstructor, 2)):
+        fn(0.0)  # warm caches (valid-subaperture maps, imports)
+        times = []
+        for i in range(n):
+            t = time.perf_counter()
+            fn(1.145 * (i + 1))
+            times.append(time.perf_counter() - t)
+        out[f"{name}_seconds_min"] = min(times)
+        out[f"{name}_seconds_median"] = sorted(times)[len(times) // 2]
+    return out
+
+
+def main() -> dict:
+    mini = ROOT / "data" / "configs" / "mini.yaml"
+    morfeo = ROOT / "data" / "configs" / "morfeo.yaml"
+    figures = {
+        "night": NIGHT,
+        "ra_deg": RA_DEG,
+        "nodes_per_night_morfeo": nodes_per_night(morfeo),
+        "nodes_per_night_mini": nodes_per_night(mini),
+        "ho_node_build_mini": ho_node_build(mini),
+        "lo_node_rebuild_morfeo": lo_node_rebuild(morfeo, repeats=3),
+        "lo_node_rebuild_mini": lo_node_rebuild(mini),
+    }
+    write_result("schedule", figures)
+    return figures
+
+
+if __name__ == "__main__":
+    print(main())
