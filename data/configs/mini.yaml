@@ -14,7 +14,9 @@ telescope:
   science_fov_arcsec: 60.0
 
 site:
-  latitude_deg: -24.59
+  latitude_deg: -24.589
+  longitude_deg: -70.192
+  altitude_m: 3046.0
 
 atmosphere:
   seeing_arcsec: 0.65
