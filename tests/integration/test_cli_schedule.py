@@ -137,3 +137,11 @@ def test_build_makes_the_missing_ho_nodes_once(tmp_path):
         assert a[stage] == b[stage]
     for stage in ("interaction", "virtual_to_physical", "command_matrix", "polc"):
         assert a[stage] != b[stage]
+
+
+def test_next_refuses_a_target_below_the_horizon_limit(tmp_path):
+    code, text = invoke(
+        "schedule", "next", "--config", MINI, "--target", 60, -30,
+        "--time", "2026-12-18T16:00:00", "--store", tmp_path,
+    )  # fmt: skip
+    assert code == 2 and "below the horizon limit" in text, text
