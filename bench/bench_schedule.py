@@ -20,6 +20,18 @@ RA_DEG = 75.0  # transits near local midnight in mid-December
 DECS = (-60.0, -30.0, 10.0)
 
 
+def _shortest(p, loop: str) -> float | None:
+    """Shortest time a node of ``loop`` is in use, over the segments not cut by the start
+    or end of an observed span."""
+    edges = {t for span in p.spans_s for t in span}
+    full = [
+        s.end_s - s.start_s
+        for s in p.segments
+        if s.loop == loop and s.start_s not in edges and s.end_s not in edges
+    ]
+    return min(full, default=None)
+
+
 def nodes_per_night(config: Path) -> dict:
     from morfeo_calib.config import load_config
     from morfeo_calib.schedule.geometry import Target
@@ -35,13 +47,7 @@ def nodes_per_night(config: Path) -> dict:
             "observed_h": observed / 3600.0,
             "distinct_nodes": {loop: len(p.nodes(loop)) for loop in LOOPS},
             "switches": {loop: sum(s.loop == loop for s in p.segments) for loop in LOOPS},
-            "shortest_interval_s": {
-                loop: min(
-                    (s.end_s - s.start_s for s in p.segments[1:-1] if s.loop == loop),
-                    default=None,
-                )
-                for loop in LOOPS
-            },
+            "shortest_interval_s": {loop: _shortest(p, loop) for loop in LOOPS},
             "plan_seconds": t["s"],
         }
     out["grids"] = {k: v for k, v in vars(p.grids).items() if not k.startswith("_")}
