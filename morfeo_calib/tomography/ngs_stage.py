@@ -25,13 +25,13 @@ from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.schedule.conditions import ngs_frame
+from morfeo_calib.schedule.ngs_cache import lo_combiner
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
     lo_dc_weights,
     lo_interaction,
     lo_reconstructor,
     lo_sensors,
-    lo_to_dm_commands,
 )
 from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
 
@@ -72,7 +72,7 @@ def _lo(ctx: StageContext) -> StageResult:
         "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
         "dc_weights": Dataset(lo_dc_weights(cfg, (True,) * len(lo_sensors(cfg))), "1", ("sensor",)),
     }
-    for dm, c in lo_to_dm_commands(cfg).items():
+    for dm, c in lo_combiner(ctx.cfg).items():  # DM geometry only (memoised)
         out[f"combiner/{dm}"] = Dataset(c, "m", ("actuator", "lo_mode"))
     return StageResult(
         out,
