@@ -22,10 +22,11 @@ diameter [m]; and, for every WFS, ``wfs/<wfs>/valid`` (valid-subaperture map),
 ``wfs/<wfs>/centres`` and ``wfs/<wfs>/centroids`` (of the illuminated part) [m, lenslet
 frame], ``wfs/<wfs>/fully_lit``.
 
-DM blocks include the DM's configured mis-registration (``dms[i].misregistration``): they
-model the physical DMs; layers are virtual. Blocks are independent and run through
-``ctx.map`` (dask). Slopes are in the lenslet frame (x then y over valid subapertures in
-row-major order).
+DM blocks include the DM's configured mis-registration (``dms[i].misregistration``) and,
+for a post-focal DM, the node's ``pfdm_rotation_deg`` (:mod:`morfeo_calib.schedule.conditions`):
+they model the physical DMs; layers are virtual and do not depend on it. Blocks are
+independent and run through ``ctx.map`` (dask). Slopes are in the lenslet frame (x then y
+over valid subapertures in row-major order).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ WFS_READS = (
     "wfs",
     "compute.dtype",
 )
-READS = (*WFS_READS, "dms")
+READS = (*WFS_READS, "dms", "schedule.post_focal_dms")
 LAYER_READS = (*WFS_READS, "reconstruction")
 
 
@@ -97,13 +98,13 @@ def _compute(ctx: StageContext, kind_wanted: str) -> StageResult:
     pairs = [(w, p) for w in names for p in planes]
     done = [0]
 
-    from morfeo_calib.projection.stage import dm_misregistration
+    from morfeo_calib.schedule.conditions import dm_placement
 
     # the physical DMs' placement (None: nominal); layers are virtual and do not read it
     mis: dict[str, Misregistration | None] = {}
     if kind_wanted == "dm":
         for dm in cfg.dms:
-            placement = dm_misregistration(dm)
+            placement = dm_placement(cfg, dm, ctx.conditions)
             mis[dm.name] = None if placement.is_identity else placement
 
     def one(pair):
@@ -206,7 +207,7 @@ STAGE = Stage(
     compute=compute,
     reads=READS,
     inputs=("modal_bases",),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Synthetic interaction matrices of every (WFS, DM) pair, with sensitivities.",
     estimate=lambda cfg: _estimate(cfg, sum(dm.n_modes for dm in cfg.dms)),
 )

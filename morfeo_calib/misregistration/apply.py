@@ -28,7 +28,7 @@ from morfeo_calib.config.models import DMMisregistration, SystemConfig
 from morfeo_calib.misregistration.product import PRODUCT, geometry_sha256
 from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.products.store import CatalogEntry, Store
-from morfeo_calib.projection.stage import dm_misregistration
+from morfeo_calib.schedule.conditions import dm_misregistration
 
 
 @dataclass(frozen=True)

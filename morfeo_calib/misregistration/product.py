@@ -32,7 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from morfeo_calib.config.loader import canonical_json, config_sha256
+from morfeo_calib.config.loader import config_sha256
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.misregistration.combine import WFS_PARAMETERS
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
@@ -40,7 +41,7 @@ from morfeo_calib.misregistration.parameters import PairEstimate
 from morfeo_calib.modes.planes import ModalBasis
 from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.projection.stage import dm_misregistration
+from morfeo_calib.schedule.conditions import dm_misregistration
 
 PRODUCT = "misregistration"
 VERSION = 1

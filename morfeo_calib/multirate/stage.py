@@ -18,6 +18,7 @@ from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.schedule.conditions import ngs_frame
 from morfeo_calib.tomography.low_order import lo_dc_weights, lo_reconstructor, lo_sensors
 from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c
 from morfeo_calib.tomography.truth import ref_reconstructor, ref_sensors
@@ -31,7 +32,7 @@ def _variants(cfg) -> list[dict]:
 
 
 def _lut(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     loop = ctx.conditions["loop"]
     validity = tuple(bool(v) for v in ctx.conditions["validity"])
     sensors = lo_sensors(cfg) if loop == "lo" else ref_sensors(cfg)
@@ -75,7 +76,7 @@ STAGE = Stage(
     # zenith angle: the Ref slope-noise weights (r0 along the line of sight)
     reads=NGS_READS + ("reconstruction", "compute.dtype", "atmosphere.zenith_angle_deg"),
     inputs=("modal_bases",),
-    conditions=("loop", "validity"),
+    conditions=("loop", "validity", "field_rotation_deg"),
     variants=_variants,
     description="One LO / Ref reconstructor per sensor-validity pattern.",
 )

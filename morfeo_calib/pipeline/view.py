@@ -75,6 +75,20 @@ class ConfigView:
     def __setattr__(self, name: str, value: Any) -> None:
         raise TypeError(f"the configuration seen by {self._owner} is read-only")
 
+    def model_copy(self, *, update: dict[str, Any]) -> ConfigView:
+        """A view of a copy with ``update`` applied, as pydantic's ``model_copy``: every
+        updated field must be declared (a stage may derive a configuration, e.g. the NGS
+        asterism turned by the field rotation, only from fields its key depends on)."""
+        for name in update:
+            full = (*self._prefix, name)
+            if not any(full[: len(p)] == p for p in self._paths):
+                raise UndeclaredRead(
+                    f"{self._owner} derived a configuration with field "
+                    f"{'.'.join(full)!r}, which its reads do not declare"
+                )
+        copy = self._obj.model_copy(update=update)
+        return ConfigView(copy, self._paths, self._owner, self._prefix, self._record)
+
     def __repr__(self) -> str:
         where = ".".join(self._prefix) or type(self._obj).__name__
         return f"ConfigView({where}, {len(self._paths)} declared paths, {self._owner})"

@@ -25,12 +25,12 @@ is mis-registered by ``dms[i].misregistration`` (or, later, a SPRINT estimate); 
 fits each ideal modal shape with the physical DM's modal shapes, in the least-squares
 sense over the DM's meta-pupil (:func:`~morfeo_calib.projection.misreg.virtual_to_physical`),
 so that physical commands ``Π c`` reproduce the ideal surface. Datasets ``<DM>/Pi``
-(physical mode × ideal mode, [m/m]); the identity when the DM is not mis-registered.
+(physical mode × ideal mode, [m/m]); the identity when the DM is not mis-registered. A
+post-focal DM is also turned by the node's ``pfdm_rotation_deg`` (the condition of this
+stage; :func:`~morfeo_calib.schedule.conditions.dm_placement`).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -39,13 +39,13 @@ from morfeo_calib.modes.influence import influence_matrix
 from morfeo_calib.modes.low_order import plane_grid_samples
 from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
-from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.projection.command import command_and_polc, command_matrix
 from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
+from morfeo_calib.schedule.conditions import dm_placement
 from morfeo_calib.tomography.stage import (
     degraded_ttf,
     layer_names,
@@ -63,19 +63,6 @@ def dm_names(cfg) -> list[str]:
     return [dm.name for dm in cfg.dms]
 
 
-def dm_misregistration(dm) -> Misregistration:
-    """The configured mis-registration of a DM as a geometry object (SI: radians)."""
-    m = dm.misregistration
-    return Misregistration(
-        m.shift_x_m,
-        m.shift_y_m,
-        math.radians(m.rotation_deg),
-        m.magnification,
-        m.anamorphosis_0,
-        m.anamorphosis_45,
-    )
-
-
 def _compute(ctx: StageContext) -> StageResult:
     cfg = ctx.cfg
     bases = bases_from_product(ctx.inputs["modal_bases"])
@@ -85,7 +72,7 @@ def _compute(ctx: StageContext) -> StageResult:
     for dm in cfg.dms:
         pm = planes[dm.name]
         m2c = bases[dm.name].m2c
-        mis = dm_misregistration(dm)
+        mis = dm_placement(cfg, dm, ctx.conditions)
         if mis.is_identity:
             pi = np.eye(m2c.shape[1])
         else:
@@ -257,8 +244,9 @@ STAGE = Stage(
     "virtual_to_physical",
     VIRTUAL_TO_PHYSICAL,
     _compute,
-    reads=("telescope", "dms"),
+    reads=("telescope", "dms", "schedule.post_focal_dms"),
     inputs=("modal_bases",),
+    conditions=("pfdm_rotation_deg",),
     description="Π_misreg: ideal to physical DM commands.",
 )
 PROJECTION_STAGE = Stage(
@@ -275,7 +263,7 @@ COMMAND_STAGE = Stage(
     _command,
     reads=("wfs",),
     inputs=("reconstructor", "projection", "layer_interaction", "virtual_to_physical"),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
 )
@@ -285,7 +273,7 @@ POLC_STAGE = Stage(
     _polc,
     reads=("wfs", "dms", "loops.ho", "validation.max_sensitivity_peak"),
     inputs=("command_matrix", "interaction"),
-    conditions=("elevation_deg",),
+    conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
 )
 DEGRADED_STAGE = Stage(
@@ -300,7 +288,7 @@ DEGRADED_STAGE = Stage(
         "projection",
         "virtual_to_physical",
     ),
-    conditions=("elevation_deg", "lgs_validity"),
+    conditions=("elevation_deg", "pfdm_rotation_deg", "lgs_validity"),
     variants=lgs_patterns,
     description="Command matrices (and POLC H) with one or two LGS missing.",
     estimate=_est_mc,

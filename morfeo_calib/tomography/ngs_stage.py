@@ -18,13 +18,14 @@ from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.schedule.conditions import ngs_frame
+from morfeo_calib.schedule.ngs_cache import lo_combiner
 from morfeo_calib.tomography.low_order import (
     LO_MODES,
     lo_dc_weights,
     lo_interaction,
     lo_reconstructor,
     lo_sensors,
-    lo_to_dm_commands,
 )
 from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
 
@@ -56,7 +57,7 @@ NGS_READS = (
 
 
 def _lo(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     r, observed = lo_reconstructor(cfg)
     d, _ = lo_interaction(cfg)
     out = {
@@ -65,7 +66,7 @@ def _lo(ctx: StageContext) -> StageResult:
         "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
         "dc_weights": Dataset(lo_dc_weights(cfg, (True,) * len(lo_sensors(cfg))), "1", ("sensor",)),
     }
-    for dm, c in lo_to_dm_commands(cfg).items():
+    for dm, c in lo_combiner(ctx.cfg).items():  # DM geometry only (memoised)
         out[f"combiner/{dm}"] = Dataset(c, "m", ("actuator", "lo_mode"))
     return StageResult(
         out,
@@ -83,7 +84,7 @@ def layer_m2c(ctx: StageContext) -> list[np.ndarray]:
 
 
 def _ref(ctx: StageContext) -> StageResult:
-    cfg = ctx.cfg
+    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     m2c = layer_m2c(ctx)
     r, kept = ref_reconstructor(cfg, layer_m2c=m2c)
     _, _, counts = ref_interaction(cfg, layer_m2c=m2c)
@@ -125,6 +126,7 @@ LO_STAGE = Stage(
     LO_RECONSTRUCTOR,
     _lo,
     reads=NGS_READS,
+    conditions=("field_rotation_deg",),
     description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
 )
 REF_STAGE = Stage(
@@ -135,5 +137,6 @@ REF_STAGE = Stage(
     # zenith angle: the Ref slope-noise weights (r0 along the line of sight)
     reads=NGS_READS + ("reconstruction", "compute.dtype", "atmosphere.zenith_angle_deg"),
     inputs=("modal_bases",),
+    conditions=("field_rotation_deg",),
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
 )
