@@ -33,13 +33,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from morfeo_calib.config.loader import config_sha256
-from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.misregistration.combine import WFS_PARAMETERS
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.misregistration.parameters import PairEstimate
 from morfeo_calib.modes.planes import ModalBasis
 from morfeo_calib.optics.misregistration import Misregistration
+from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.schedule.conditions import dm_misregistration
 

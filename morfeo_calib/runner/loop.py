@@ -167,9 +167,9 @@ def planned_keys(
     conditions-only lookup, so that a store holding builds of several geometries (e.g.
     before and after a mis-registration update) yields the products of *this* one.
     """
-    from morfeo_calib.products.canonical import canonical_json
     from morfeo_calib.pipeline.build import plan
     from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.canonical import canonical_json
 
     targets = [*GATE_STAGES, "degraded_command_matrix", "projection", "virtual_to_physical"]
     items = plan(

@@ -17,9 +17,9 @@ from collections import OrderedDict
 
 import numpy as np
 
-from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.pipeline.keys import config_slice
+from morfeo_calib.products.canonical import canonical_json
 
 #: What the combiner reads (:func:`~morfeo_calib.tomography.low_order.lo_to_dm_commands`).
 COMBINER_READS = ("telescope", "dms")

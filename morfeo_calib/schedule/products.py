@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.pipeline.build import PlanItem, plan
 from morfeo_calib.pipeline.graph import StageGraph
+from morfeo_calib.products.canonical import canonical_json
 
 TARGETS = {
     "ho": ("command_matrix", "polc", "degraded_command_matrix"),
