@@ -5,16 +5,24 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from morfeo_calib.config import load_config
-from morfeo_calib.pipeline.build import BuildReport, PlanItem, elevation_nodes, plan, run_plan
+from morfeo_calib.pipeline.build import (
+    BuildReport,
+    PlanItem,
+    elevation_nodes,
+    plan,
+    recheck_cached,
+    run_plan,
+)
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
 
-from .common import console, handles_errors
+from .common import console, err_console, handles_errors
 
 
 def _cond(item: PlanItem) -> str:
@@ -62,6 +70,7 @@ def execute(
     dry_run: bool = False,
     quiet: bool = False,
     use_estimates: bool = True,
+    verify_cache: bool = False,
 ) -> BuildReport | None:
     cfg = load_config(config)
     graph = default_graph()
@@ -71,6 +80,16 @@ def execute(
     if use_estimates and isinstance(store, Store):
         cfg = apply_estimates(cfg, store)
     items = plan(cfg, graph, store, stages or None, nodes)
+    if isinstance(store, Store):
+        for item, problems in recheck_cached(items, store, full=verify_cache):
+            err_console.print(
+                f"[bold yellow]warning:[/] cached {escape(item.stage.name)} product is corrupt, "
+                + ("it will be rebuilt" if dry_run else "rebuilding it")
+                + ":",
+                soft_wrap=True,
+            )
+            for msg in problems:
+                err_console.print("  " + msg, markup=False, soft_wrap=True)
     if dry_run:
         print_plan(items)
         return None
@@ -145,6 +164,12 @@ def register(app: typer.Typer) -> None:
         dry_run: bool = typer.Option(
             False, "--dry-run", help="Print the plan (cache hits, memory, FLOPs); write nothing."
         ),
+        verify_cache: bool = typer.Option(
+            False,
+            "--verify-cache",
+            help="Re-hash every payload of the cached products before trusting them (by "
+            "default only their header checksums and catalog entries are checked).",
+        ),
         ignore_estimates: bool = typer.Option(
             False,
             "--ignore-estimates",
@@ -167,4 +192,5 @@ def register(app: typer.Typer) -> None:
             scheduler,
             dry_run,
             use_estimates=not ignore_estimates,
+            verify_cache=verify_cache,
         )

@@ -119,6 +119,27 @@ def plan(
     return items
 
 
+def recheck_cached(
+    items: list[PlanItem], store: Store, full: bool = False
+) -> list[tuple[PlanItem, list[str]]]:
+    """Check every cached product of the plan before trusting it (:meth:`Store.check`).
+
+    Cheap by default (header checksum and catalog entry, no payload read); ``full``
+    re-hashes the payloads too. A product that fails is marked to be rebuilt (its
+    ``cached`` becomes false); returns those items with what was wrong, so that the caller
+    can name the files.
+    """
+    bad = []
+    for item in items:
+        if not item.cached:
+            continue
+        problems = store.check(item.key, full=full)
+        if problems:
+            item.cached = False
+            bad.append((item, [p.format() for p in problems]))
+    return bad
+
+
 Listener = Callable[[str, PlanItem, dict[str, Any]], None]
 
 

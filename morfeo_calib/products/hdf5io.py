@@ -6,6 +6,11 @@ File layout (also described by :func:`~morfeo_calib.products.registry.products_s
   UTC), ``software_version``, ``conventions_version``, ``git_sha`` (only when the writing
   source tree is a git checkout), ``config_sha256``, and the JSON strings ``config_slice``
   (canonical JSON), ``inputs``, ``conditions``, ``metadata``;
+* ``header_sha256``: SHA-256 of everything a reader takes from the file besides the
+  payloads (:func:`header_digest`: every other root attribute as decoded, and per dataset
+  its name, shape, ``units``, ``dims``, ``dtype`` and ``sha256``). With the datasets'
+  ``sha256`` it puts every consumed byte under a checksum: a changed attribute, a renamed,
+  reshaped or vanished dataset, fails the header check, a changed payload its ``sha256``;
 * one HDF5 dataset per product dataset (``/`` in a name makes nested groups), with the
   attributes ``units``, ``dims`` (JSON list), ``dtype`` (little-endian numpy dtype string)
   and ``sha256`` (hex SHA-256 of the C-contiguous little-endian array bytes). Equal arrays
@@ -51,6 +56,7 @@ verified read of the full-scale D takes ~10 s.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -83,6 +89,11 @@ TMP_RE = re.compile(r"^\.(?P<final>.+)\.(?P<pid>\d+)\.tmp$")
 _ROOT_STR = ("product", "key", "created_utc", "software_version", "conventions_version")
 _ROOT_JSON = ("config_slice", "inputs", "conditions", "metadata")
 _DATASET_ATTRS = ("units", "dims", "dtype", "sha256")
+#: Root attribute holding :func:`header_digest`.
+HEADER_ATTR = "header_sha256"
+#: h5py raises many exception types on a damaged file (object headers, B-trees, heaps):
+#: each of them, met while reading a product, is an integrity error of that file.
+_H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError, ValueError, IndexError, SystemError)
 
 
 @dataclass(frozen=True)
@@ -148,6 +159,46 @@ def array_sha256(data: np.ndarray) -> str:
     """Hex SHA-256 of the C-contiguous little-endian bytes of ``data``."""
     arr = canonical_array(np.asarray(data))
     return hashlib.sha256(arr.reshape(-1).view(np.uint8)).hexdigest()
+
+
+def header_digest(attrs: dict, datasets: dict[str, dict]) -> str:
+    """SHA-256 of what a reader takes from a product file besides the payloads.
+
+    ``attrs``: the decoded root attributes (``HEADER_ATTR`` itself is left out);
+    ``datasets``: name → ``{"shape", "units", "dims", "dtype", "sha256"}``. Hashed as
+    canonical JSON, so it is the same for equal decoded values whatever their encoding.
+    """
+    doc = {
+        "attributes": {k: v for k, v in attrs.items() if k != HEADER_ATTR},
+        "datasets": {
+            name: {
+                "shape": [int(n) for n in m["shape"]],
+                "units": m["units"],
+                "dims": list(m["dims"]),
+                "dtype": np.dtype(m["dtype"]).str,
+                "sha256": m["sha256"],
+            }
+            for name, m in datasets.items()
+        },
+    }
+    return hashlib.sha256(canonical_json(doc).encode()).hexdigest()
+
+
+def header_problem(attrs: dict, datasets: dict[str, dict]) -> str | None:
+    """Why the recorded ``header_sha256`` does not match the file (``None`` when it does)."""
+    recorded = attrs.get(HEADER_ATTR)
+    if recorded is None:
+        return (
+            f"no header checksum (root attribute {HEADER_ATTR!r}; written by an older "
+            "morfeo_calib): rebuild the product"
+        )
+    actual = header_digest(attrs, datasets)
+    if actual != recorded:
+        return (
+            f"attributes or dataset layout changed since writing: header checksum mismatch "
+            f"(recorded {recorded[:16]}…, file gives {actual[:16]}…)"
+        )
+    return None
 
 
 @functools.lru_cache(maxsize=1)
@@ -291,11 +342,10 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
     tmp = tmp_path_for(final)
     attrs = root_attributes(product, pt.schema_version)
     checksums: dict[str, str] = {}
+    metas: dict[str, dict] = {}
     _claim(tmp)
     try:
         with h5py.File(tmp, "w") as f:
-            for name, value in attrs.items():
-                f.attrs[name] = canonical_json(value) if name in _ROOT_JSON else value
             for name in sorted(product.datasets):
                 ds = product.datasets[name]
                 arr = canonical_array(ds.data)
@@ -307,6 +357,20 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
                 h.attrs["dims"] = json.dumps(list(ds.dims))
                 h.attrs["dtype"] = arr.dtype.str
                 h.attrs["sha256"] = checksums[name]
+                metas[name] = {
+                    "shape": arr.shape,
+                    "units": ds.units,
+                    "dims": ds.dims,
+                    "dtype": arr.dtype,
+                    "sha256": checksums[name],
+                }
+            # the header digest is over the values as they read back (JSON round trip)
+            decoded = {
+                k: json.loads(canonical_json(v)) if k in _ROOT_JSON else v for k, v in attrs.items()
+            }
+            attrs[HEADER_ATTR] = header_digest(decoded, metas)
+            for name, value in attrs.items():
+                f.attrs[name] = canonical_json(value) if name in _ROOT_JSON else value
             f.flush()
         fsync_path(tmp)
     except BaseException:
@@ -332,7 +396,7 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
         raise ProductNotFoundError(f"{p}: no such product file")
     try:
         return h5py.File(p, "r")
-    except OSError as exc:
+    except _H5_ERRORS as exc:
         raise ProductIntegrityError(f"{p}: cannot be opened as HDF5 ({exc})") from None
 
 
@@ -348,7 +412,7 @@ def read_root_attributes(f: h5py.File, path: str | os.PathLike) -> dict:
     """Decoded root attributes of an open product file (ProductIntegrityError if malformed)."""
     try:
         present = set(f.attrs.keys())
-    except (OSError, RuntimeError, KeyError) as exc:
+    except _H5_ERRORS as exc:
         raise ProductIntegrityError(f"{path}: cannot read root attributes ({exc})") from None
     missing = [
         a for a in (*_ROOT_STR, "schema_version", "config_sha256", *_ROOT_JSON) if a not in present
@@ -372,7 +436,7 @@ def read_root_attributes(f: h5py.File, path: str | os.PathLike) -> dict:
                     raise ValueError(f"not a JSON object: {value!r}")
             else:
                 value = _str_attr(raw)
-        except (OSError, RuntimeError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+        except (*_H5_ERRORS, UnicodeDecodeError) as exc:
             raise ProductIntegrityError(
                 f"{path}: root attribute {name!r} is unreadable ({exc})"
             ) from None
@@ -405,7 +469,12 @@ def dataset_names(f: h5py.File) -> list[str]:
         if isinstance(obj, h5py.Dataset):
             names.append(name)
 
-    f.visititems(visit)
+    try:
+        f.visititems(visit)
+    except _H5_ERRORS as exc:
+        raise ProductIntegrityError(
+            f"{f.filename}: cannot list datasets, the file is corrupt ({exc})"
+        ) from None
     return sorted(names)
 
 
@@ -423,12 +492,13 @@ def _dataset_attrs(h: h5py.Dataset, path, name: str) -> dict:
             "dims": tuple(dims),
             "dtype": np.dtype(_str_attr(h.attrs["dtype"])),
             "sha256": _str_attr(h.attrs["sha256"]),
+            "shape": tuple(h.shape),
         }
         if len(out["dims"]) != h.ndim:
             raise ValueError(f"dims {dims!r} do not match the {h.ndim}-d shape {h.shape}")
         if canonical_dtype(h.dtype) != out["dtype"]:
             raise ValueError(f"stored dtype {h.dtype} differs from the recorded {out['dtype']}")
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+    except (*_H5_ERRORS, UnicodeDecodeError) as exc:
         raise ProductIntegrityError(f"{path}: dataset {name!r}: bad attributes ({exc})") from None
     return out
 
@@ -475,7 +545,7 @@ def hash_dataset(
     try:
         for block in iter_blocks(h, block_bytes):
             digest.update(canonical_array(np.asarray(block)).reshape(-1).view(np.uint8))
-    except (OSError, RuntimeError, ValueError) as exc:
+    except _H5_ERRORS as exc:
         raise _read_error(path, name or h.name, exc) from None
     return digest.hexdigest()
 
@@ -487,24 +557,30 @@ def read_product(path: str | os.PathLike, verify: bool = True) -> Product:
     a schema version newer than the registered one, malformed attributes, an unreadable
     payload (Fletcher32) and, with ``verify``, any dataset whose data do not hash to its
     recorded ``sha256``. A missing file raises ProductNotFoundError.
+
+    The header checksum (``header_sha256``: root attributes, dataset names, shapes and
+    attributes) is always checked, before any payload is read.
     """
-    with open_h5(path) as f:
+    with corrupt_is_integrity(path), open_h5(path) as f:
         attrs = read_root_attributes(f, path)
         pt = check_type(attrs, path)
         datasets: dict[str, Dataset] = {}
-        try:
-            names = dataset_names(f)
-        except (OSError, RuntimeError) as exc:
-            raise ProductIntegrityError(f"{path}: cannot list datasets ({exc})") from None
+        metas: dict[str, dict] = {}
+        names = dataset_names(f)
         for name in names:
             try:
                 h = f[name]
-            except (OSError, RuntimeError, KeyError) as exc:
+            except _H5_ERRORS as exc:
                 raise _read_error(path, name, exc) from None
-            meta = _dataset_attrs(h, path, name)
+            metas[name] = meta = _dataset_attrs(h, path, name)
+        problem = header_problem(attrs, metas)
+        if problem is not None:
+            raise ProductIntegrityError(f"{path}: {problem}")
+        for name in names:
+            meta = metas[name]
             try:
-                data = h[()]
-            except (OSError, RuntimeError, ValueError) as exc:
+                data = f[name][()]
+            except _H5_ERRORS as exc:
                 raise _read_error(path, name, exc) from None
             data = canonical_array(np.asarray(data))
             if verify:
@@ -544,12 +620,16 @@ def verify_file(path: str | os.PathLike, key: str | None = None) -> list[VerifyP
     dataset at once.
     """
     p = str(path)
-    out: list[VerifyProblem] = []
     try:
-        f = open_h5(path)
+        with corrupt_is_integrity(p):
+            return _verify_file(p, key)
     except (ProductIntegrityError, ProductNotFoundError) as exc:
         return [VerifyProblem(p, None, _strip_path(exc, p), key)]
-    with f:
+
+
+def _verify_file(p: str, key: str | None) -> list[VerifyProblem]:
+    out: list[VerifyProblem] = []
+    with open_h5(p) as f:
         try:
             attrs = read_root_attributes(f, p)
         except ProductIntegrityError as exc:
@@ -561,25 +641,39 @@ def verify_file(path: str | os.PathLike, key: str | None = None) -> list[VerifyP
             out.append(VerifyProblem(p, None, _strip_path(exc, p), key))
         try:
             names = dataset_names(f)
-        except (OSError, RuntimeError) as exc:
-            out.append(VerifyProblem(p, None, f"cannot list datasets ({exc})", key))
+        except ProductIntegrityError as exc:
+            out.append(VerifyProblem(p, None, _strip_path(exc, p), key))
             return out
         if pt is not None and attrs["schema_version"] == pt.schema_version:
             for msg in pt.problems(names, attrs["conditions"]):
                 out.append(VerifyProblem(p, None, msg, key))
+        metas: dict[str, dict] = {}
         for name in names:
             try:
                 h = f[name]
-                meta = _dataset_attrs(h, p, name)
+                metas[name] = meta = _dataset_attrs(h, p, name)
                 actual = hash_dataset(h, p, name)
                 if actual != meta["sha256"]:
                     raise _sha_error(p, name, meta["sha256"], actual)
             except ProductIntegrityError as exc:
                 msg = _strip_path(exc, p).removeprefix(f"dataset {name!r}: ")
                 out.append(VerifyProblem(p, name, msg, key))
-            except (OSError, RuntimeError, KeyError) as exc:
+            except _H5_ERRORS as exc:
                 out.append(VerifyProblem(p, name, f"unreadable ({exc})", key))
+        if len(metas) == len(names):  # every dataset's attributes decoded
+            problem = header_problem(attrs, metas)
+            if problem is not None:
+                out.append(VerifyProblem(p, None, problem, key))
     return out
+
+
+@contextlib.contextmanager
+def corrupt_is_integrity(path) -> Iterator[None]:
+    """Turn any h5py error escaping a read of ``path`` into ProductIntegrityError."""
+    try:
+        yield
+    except _H5_ERRORS as exc:
+        raise ProductIntegrityError(f"{path}: the file is corrupt (HDF5: {exc})") from None
 
 
 def _strip_path(exc: BaseException, path: str) -> str:
@@ -589,9 +683,12 @@ def _strip_path(exc: BaseException, path: str) -> str:
 def dataset_checksums(path: str | os.PathLike, recompute: bool = False) -> dict[str, str]:
     """Dataset name → sha256 of a product file: as recorded, or recomputed from the data."""
     out = {}
-    with open_h5(path) as f:
+    with corrupt_is_integrity(path), open_h5(path) as f:
         for name in dataset_names(f):
-            h = f[name]
+            try:
+                h = f[name]
+            except _H5_ERRORS as exc:
+                raise _read_error(path, name, exc) from None
             if recompute:
                 out[name] = hash_dataset(h, path, name)
             else:
@@ -605,20 +702,25 @@ def inspect_file(path: str | os.PathLike) -> dict:
     Returns ``{"attributes": {...}, "datasets": [...], "notes": [...]}``; each dataset is
     a dict with ``name``, ``shape``, ``dtype``, ``units``, ``dims``, ``chunks``,
     ``fletcher32``, ``nbytes`` and ``sha256``. ``notes`` holds type problems (unknown
-    type, newer schema) that would stop :func:`read_product`; a file that cannot be opened
+    type, newer schema) and a header checksum mismatch, which would stop
+    :func:`read_product`; a file that cannot be opened
     or whose attributes are malformed raises ProductIntegrityError.
     """
     notes: list[str] = []
-    with open_h5(path) as f:
+    with corrupt_is_integrity(path), open_h5(path) as f:
         attrs = read_root_attributes(f, path)
         try:
             check_type(attrs, path)
         except ProductIntegrityError as exc:
             notes.append(_strip_path(exc, str(path)))
         datasets = []
+        metas: dict[str, dict] = {}
         for name in dataset_names(f):
-            h = f[name]
-            meta = _dataset_attrs(h, path, name)
+            try:
+                h = f[name]
+            except _H5_ERRORS as exc:
+                raise _read_error(path, name, exc) from None
+            metas[name] = meta = _dataset_attrs(h, path, name)
             datasets.append(
                 {
                     "name": name,
@@ -632,4 +734,7 @@ def inspect_file(path: str | os.PathLike) -> dict:
                     "sha256": meta["sha256"],
                 }
             )
+        problem = header_problem(attrs, metas)
+        if problem is not None:
+            notes.append(problem)
     return {"attributes": attrs, "datasets": datasets, "notes": notes}

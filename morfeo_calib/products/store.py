@@ -37,13 +37,16 @@ from morfeo_calib.config.loader import canonical_json
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.products.hdf5io import (
     BLOCK_BYTES,
+    HEADER_ATTR,
     TMP_RE,
     VerifyProblem,
+    corrupt_is_integrity,
     dataset_names,
     fsync_path,
     inspect_file,
     open_h5,
     read_product,
+    read_root_attributes,
     stage_product,
     tmp_path_for,
     verify_file,
@@ -68,7 +71,9 @@ class CatalogEntry:
     """What the catalog records about one product file.
 
     ``path`` is relative to the store root (POSIX separators); ``datasets`` maps each
-    dataset name to its sha256 at the time of writing.
+    dataset name to its sha256 at the time of writing, ``header_sha256`` is the file's
+    header checksum (:func:`~morfeo_calib.products.hdf5io.header_digest`; empty in
+    entries written before it existed, which then fail verification).
     """
 
     key: str
@@ -80,6 +85,7 @@ class CatalogEntry:
     created_utc: str
     config_sha256: str
     datasets: dict
+    header_sha256: str = ""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -96,6 +102,7 @@ class CatalogEntry:
             created_utc=str(doc["created_utc"]),
             config_sha256=str(doc["config_sha256"]),
             datasets={str(k): str(v) for k, v in dict(doc["datasets"]).items()},
+            header_sha256=str(doc.get("header_sha256", "")),
         )
 
 
@@ -133,7 +140,17 @@ class Store:
             self.root.mkdir(parents=True, exist_ok=True)  # another process may race us
         if create:
             (self.root / self.PRODUCTS).mkdir(exist_ok=True)
+            if not self.catalog_path.exists():
+                self._init_catalog()
         self.clean_stale_tmp()
+
+    def _init_catalog(self) -> None:
+        """Write an empty catalog into a new store (one holding no product file), so that
+        a store whose catalog is lost is told apart from an empty one."""
+        with self._locked():
+            if self.catalog_path.exists() or any((self.root / self.PRODUCTS).glob("*/*.h5")):
+                return
+            self._save_catalog({})
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -162,17 +179,35 @@ class Store:
         try:
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
-            return {}
+            files = list((self.root / self.PRODUCTS).glob("*/*.h5"))
+            if files:
+                raise ProductIntegrityError(
+                    f"{path}: the catalog is missing but {len(files)} product file"
+                    f"{'s' * (len(files) != 1)} are in {self.root / self.PRODUCTS}"
+                ) from None
+            raise ProductIntegrityError(
+                f"{self.root}: not a product store (no {self.CATALOG}); run build"
+            ) from None
+        except IsADirectoryError:
+            raise ProductIntegrityError(f"{path}: the catalog is a directory") from None
+        except UnicodeDecodeError as exc:
+            raise ProductIntegrityError(f"{path}: unreadable catalog (not UTF-8: {exc})") from None
         try:
             doc = json.loads(text)
+            if not isinstance(doc, dict):
+                raise ValueError(f"not a JSON object but {type(doc).__name__}")
             if doc.get("format") != CATALOG_FORMAT:
                 raise ValueError(f"format is {doc.get('format')!r}, not {CATALOG_FORMAT!r}")
             if int(doc.get("version", 0)) > CATALOG_VERSION:
                 raise ValueError(
                     f"catalog version {doc['version']} is newer than {CATALOG_VERSION}"
                 )
-            return {k: CatalogEntry.from_json(v) for k, v in doc["entries"].items()}
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            entries = {k: CatalogEntry.from_json(v) for k, v in doc["entries"].items()}
+            bad = [k for k, e in entries.items() if e.key != k]
+            if bad:
+                raise ValueError(f"entry {bad[0]!r} records key {entries[bad[0]].key!r}")
+            return entries
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             raise ProductIntegrityError(f"{path}: unreadable catalog ({exc})") from None
 
     def _save_catalog(self, entries: Mapping[str, CatalogEntry]) -> None:
@@ -234,6 +269,7 @@ class Store:
                     created_utc=a["created_utc"],
                     config_sha256=product.config_sha256,
                     datasets=dict(written.checksums),
+                    header_sha256=a[HEADER_ATTR],
                 )
                 self._save_catalog(entries)
         finally:
@@ -291,16 +327,31 @@ class Store:
             raise ProductIntegrityError(f"{path}: " + "; ".join(problems))
         return read_product(path, verify=verify)
 
-    @staticmethod
-    def _catalog_mismatches(e: CatalogEntry, info: dict) -> list[str]:
+    #: Fields a catalog entry shares with its file's root attributes (provenance).
+    _SHARED = ("product", "key", "schema_version", "created_utc", "config_sha256")
+
+    @classmethod
+    def _catalog_mismatches(cls, e: CatalogEntry, info: dict) -> list[str]:
+        """How the file (``inspect_file``'s ``info``) differs from its catalog entry."""
         attrs = info["attributes"]
         out = []
-        for field_name in ("product", "key"):
+        for field_name in cls._SHARED:
             if attrs.get(field_name) != getattr(e, field_name):
                 out.append(
                     f"file {field_name} {attrs.get(field_name)!r} differs from the catalog's "
                     f"{getattr(e, field_name)!r}"
                 )
+        for field_name in ("conditions", "inputs"):
+            have, want = attrs.get(field_name), getattr(e, field_name)
+            if canonical_json(have) != canonical_json(want):
+                out.append(
+                    f"file {field_name} {canonical_json(have)} differ from the catalog's "
+                    f"{canonical_json(want)}"
+                )
+        if attrs.get(HEADER_ATTR) != e.header_sha256:
+            out.append("header checksum differs from the catalog's")
+        if e.path != f"{cls.PRODUCTS}/{e.product}/{e.key}.h5":
+            out.append(f"catalogued path {e.path!r} is not the product's own path")
         recorded = {d["name"]: d["sha256"] for d in info["datasets"]}
         for name in sorted(set(recorded) | set(e.datasets)):
             if name not in recorded:
@@ -310,6 +361,29 @@ class Store:
             elif recorded[name] != e.datasets[name]:
                 out.append(f"dataset {name!r}: sha256 differs from the catalog's")
         return out
+
+    def check(self, key: str, full: bool = False) -> list[VerifyProblem]:
+        """Whether the cached product ``key`` can be trusted (empty list when it can).
+
+        Cheap by default: the file opens, its header checksum (root attributes, dataset
+        names, shapes and attributes) matches the file and the catalog, and the catalog
+        entry matches the file — no payload is read. ``full`` also re-hashes every
+        payload (:meth:`verify`).
+        """
+        if full:
+            return self.verify([key])
+        e = self._load_catalog().get(key)
+        if e is None:
+            return [VerifyProblem(str(self.root), None, f"key {key} is not in the catalog", key)]
+        path = self.root / e.path
+        if not path.is_file():
+            return [VerifyProblem(str(path), None, "listed in the catalog but missing", key)]
+        try:
+            info = inspect_file(path)
+        except (ProductIntegrityError, ProductNotFoundError) as exc:
+            return [VerifyProblem(str(path), None, str(exc).removeprefix(f"{path}: "), key)]
+        msgs = info["notes"] + self._catalog_mismatches(e, info)
+        return [VerifyProblem(str(path), None, m, key) for m in msgs]
 
     # ------------------------------------------------------------------ lookup
 
@@ -370,8 +444,10 @@ class Store:
         """Re-check every dataset checksum of the catalogued products (or of ``keys``).
 
         Reports keys not in the catalog, catalogued files that are missing, unreadable or
-        corrupt payloads, checksum mismatches, and files that differ from their catalog
-        entry. An empty list means everything verified.
+        corrupt payloads, checksum mismatches (payloads and header), files that differ
+        from their catalog entry (type, key, schema version, creation time, configuration
+        hash, conditions, inputs, checksums: provenance) and input keys the catalog does
+        not hold. An empty list means everything verified.
         """
         catalog = self._load_catalog()
         wanted = sorted(catalog) if keys is None else list(keys)
@@ -397,6 +473,13 @@ class Store:
                 continue
             for msg in self._catalog_mismatches(e, info):
                 out.append(VerifyProblem(str(path), None, msg, key))
+            for name, k in sorted(e.inputs.items()):
+                if k not in catalog:
+                    out.append(
+                        VerifyProblem(
+                            str(path), None, f"input {name!r} (key {k}) is not in the catalog", key
+                        )
+                    )
         return out
 
     def orphans(self) -> list[Path]:
@@ -494,11 +577,17 @@ def _block_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 def diff(path_a: str | os.PathLike, path_b: str | os.PathLike) -> list[DatasetDiff]:
     """Per-dataset differences between two product files (sorted by dataset name).
 
-    Payloads are compared slab by slab, never loaded whole; a corrupt payload raises
-    ProductIntegrityError naming the file and dataset.
+    Payloads are compared slab by slab, never loaded whole; a file that is not a product
+    or a corrupt payload raises ProductIntegrityError naming the file (and dataset).
     """
     out = []
-    with open_h5(path_a) as fa, open_h5(path_b) as fb:
+    with (
+        corrupt_is_integrity(f"{path_a} / {path_b}"),
+        open_h5(path_a) as fa,
+        open_h5(path_b) as fb,
+    ):
+        read_root_attributes(fa, path_a)  # both must be products (ProductIntegrityError)
+        read_root_attributes(fb, path_b)
         names_a, names_b = set(dataset_names(fa)), set(dataset_names(fb))
         for name in sorted(names_a | names_b):
             ha = fa[name] if name in names_a else None

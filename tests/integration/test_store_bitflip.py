@@ -91,3 +91,100 @@ def test_every_single_bit_flip_in_a_payload_is_detected(stored):
     assert min(hit.values()) >= N_FLIPS // len(names)
     path.write_bytes(pristine)
     assert store.verify() == []
+
+
+def _reader_view(product) -> dict:
+    """Everything a reader of the product gets: attributes, and each dataset's bytes."""
+    return {
+        "fields": [
+            product.product,
+            product.key,
+            product.config_sha256,
+            product.config_slice,
+            product.inputs,
+            product.conditions,
+            product.metadata,
+            product.provenance,
+        ],
+        "datasets": {
+            n: (d.units, d.dims, d.data.dtype.str, d.data.shape, d.data.tobytes())
+            for n, d in sorted(product.datasets.items())
+        },
+    }
+
+
+def test_bit_flips_anywhere_in_the_file_are_detected_or_invisible(stored):
+    """Issue 20: 150 flips at random offsets of the whole file (superblock, object headers,
+    attribute heaps, B-trees, payloads, free space). Each flip that changes what a reader
+    gets is reported by verify, and nothing but ProductIntegrityError ever escapes."""
+    store, path = stored
+    key = "flipme"
+    pristine_bytes = path.read_bytes()
+    pristine = _reader_view(store.read(key))
+    rng = random.Random(20)
+    detected = invisible = 0
+    for flip in range(N_FLIPS):
+        byte, bit = rng.randrange(len(pristine_bytes)), rng.randrange(8)
+        data = bytearray(pristine_bytes)
+        data[byte] ^= 1 << bit
+        path.write_bytes(bytes(data))
+        problems = store.verify()  # must not raise
+        try:
+            view = _reader_view(store.read(key))
+        except ProductIntegrityError:
+            view = None
+        if problems:
+            detected += 1
+            continue
+        assert view == pristine, f"flip {flip} (bit {bit} of byte {byte}): silent change"
+        invisible += 1
+    path.write_bytes(pristine_bytes)
+    assert store.verify() == []
+    assert detected + invisible == N_FLIPS and detected > N_FLIPS // 2, (detected, invisible)
+
+
+@pytest.mark.parametrize(
+    ("obj", "attr", "value"),
+    [
+        ("/", "metadata", '{"n_slopes":150}'),
+        ("/", "config_slice", '{"n_subap":8}'),
+        ("/", "conditions", '{"elevation_deg":46.0}'),
+        ("/", "inputs", '{"pupil":"x"}'),
+        ("/", "software_version", "0.0.0"),
+        ("D", "units", "rad"),
+        ("D", "dims", '["mode","slope"]'),
+        ("D", "sha256", "0" * 64),
+    ],
+)
+def test_every_consumed_attribute_is_under_a_checksum(stored, obj, attr, value):
+    """Issue 20: a one-bit flip of a root attribute (``n_slopes`` 152 → 150 in
+    ``metadata``) or of a dataset's ``units``/``dims`` passed verify and was consumed."""
+    store, path = stored
+    with h5py.File(path, "r+") as f:  # HDF5 rewrites the attribute consistently
+        f[obj].attrs[attr] = value
+    problems = store.verify()
+    assert any("header checksum mismatch" in p.message for p in problems), problems
+    with pytest.raises(ProductIntegrityError, match="checksum|catalog"):
+        store.read("flipme", verify=False)
+    assert store.check("flipme"), "the cheap check of a cached product misses it"
+
+
+def test_extra_root_attribute_is_detected(stored):
+    store, path = stored
+    with h5py.File(path, "r+") as f:
+        f.attrs["git_sha"] = "f" * 40  # consumed as provenance
+    assert any("header checksum" in p.message for p in store.verify())
+
+
+def test_reshaped_dataset_with_the_same_bytes_is_detected(stored):
+    """A dataspace change keeping the bytes (120×100 → 100×120) leaves the payload sha256
+    intact: the header checksum covers the shapes."""
+    store, path = stored
+    with h5py.File(path, "r+") as f:
+        d = f["D"][()]
+        attrs = dict(f["D"].attrs)
+        del f["D"]
+        f["D"] = d.reshape(100, 120)
+        for k, v in attrs.items():
+            f["D"].attrs[k] = v
+    assert any("header checksum" in p.message for p in store.verify())

@@ -31,7 +31,7 @@ def _product(key: str, seed: int, big: bool = False):
         },
         config_sha256="1" * 64,
         config_slice={"seed": seed},
-        inputs={"interaction": "im0"},
+        inputs={},
         conditions={"elevation_deg": float(seed % 90)},
     )
 

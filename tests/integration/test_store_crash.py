@@ -37,7 +37,7 @@ def _product(key: str, i: int, base: np.ndarray, aux: np.ndarray):
         },
         config_sha256="0" * 64,
         config_slice={"iteration": i},
-        inputs={"pupil": "p0"},
+        inputs={},
         conditions={"elevation_deg": 30.0 + 10 * (i % N_KEYS)},
     )
 

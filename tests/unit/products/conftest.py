@@ -44,7 +44,7 @@ def make_product():
             datasets=datasets,
             config_sha256="c" * 64,
             config_slice={"wfs": [{"name": "LGSWFS1", "n_subap": 68}]},
-            inputs={"pupil": "p" * 16},
+            inputs={},
             conditions={"elevation_deg": 60.0} if conditions is None else conditions,
         )
         fields.update(extra)

@@ -96,10 +96,14 @@ def test_file_differing_from_its_catalog_entry_is_reported(tmp_path, make_produc
     path = store.write(make_product(key="k", seed=1))
     write_product(make_product(key="k", seed=2), path)  # intact file, but not the listed one
     problems = store.verify()
-    assert {p.message for p in problems} == {
+    messages = {p.message for p in problems}
+    assert {m for m in messages if m.startswith("dataset")} == {
         f"dataset {n!r}: sha256 differs from the catalog's"
         for n in ("D", "blocks/LGSWFS1/M4/D", "valid")
     }
+    # a rewritten file also has its own creation time and header checksum
+    assert "header checksum differs from the catalog's" in messages
+    assert any(m.startswith("file created_utc") for m in messages)
     with pytest.raises(ProductIntegrityError, match="differs from the catalog"):
         store.read("k")
 
