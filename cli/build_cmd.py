@@ -16,6 +16,7 @@ from morfeo_calib.pipeline.build import (
     elevation_nodes,
     plan,
     recheck_cached,
+    record_manifest,
     run_plan,
 )
 from morfeo_calib.pipeline.executors import make_executor
@@ -125,6 +126,7 @@ def execute(
             report = run_plan(cfg, items, store, executor, listener)
     finally:
         executor.close()
+    record_manifest(cfg, graph, store, stages or None, nodes)
     console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
     return report
 

@@ -119,6 +119,40 @@ def plan(
     return items
 
 
+class _NoStore:
+    """Plans keys without asking a store what it holds."""
+
+    def has(self, key: str) -> bool:
+        return False
+
+
+def node_keys(
+    cfg: SystemConfig,
+    graph: StageGraph,
+    targets: Iterable[str] | None,
+    node: Mapping[str, Any],
+) -> list[tuple[str, dict, str]]:
+    """Every ``(product type, conditions, key)`` the plan of ``targets`` holds at ``node``
+    (the products independent of the node included)."""
+    items = plan(cfg, graph, _NoStore(), targets, [node])  # type: ignore[arg-type]
+    return [(it.stage.product, it.conditions, it.key) for it in items]
+
+
+def record_manifest(
+    cfg: SystemConfig,
+    graph: StageGraph,
+    store: Store,
+    targets: Iterable[str] | None,
+    nodes: list[Mapping[str, Any]],
+) -> None:
+    """Record in ``store``'s manifest of ``cfg`` the keys built at each node, so that the
+    runner reads them instead of re-planning (:meth:`Store.manifest`)."""
+    targets = list(targets) if targets is not None else None
+    sha = config_sha256(cfg)
+    for node in nodes:
+        store.record_manifest(sha, node, node_keys(cfg, graph, targets, node))
+
+
 def recheck_cached(
     items: list[PlanItem], store: Store, full: bool = False
 ) -> list[tuple[PlanItem, list[str]]]:

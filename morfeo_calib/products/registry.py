@@ -31,7 +31,7 @@ from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.product import TYPE_NAME_RE
 
 #: Version of the on-disk layout (root and dataset attributes), independent of the types.
-FILE_FORMAT_VERSION = 1
+FILE_FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -148,6 +148,10 @@ def products_schema() -> dict:
             "inputs": "input name -> input product key (JSON object)",
             "conditions": "elevation_deg, derotation_deg, validity ... (JSON object)",
             "metadata": "free-form extras (JSON object)",
+            "header_sha256": (
+                "SHA-256 of the canonical JSON of every other root attribute (decoded) and, "
+                "per dataset, its name, shape, units, dims, dtype and sha256 (hex string)"
+            ),
         },
         "dataset_attributes": {
             "units": "SI unit of the values ('1' when dimensionless) (string)",

@@ -5,6 +5,8 @@ Layout::
     <root>/products/<product>/<key>.h5   one file per product instance (hdf5io)
     <root>/catalog.json                  key → CatalogEntry, rewritten atomically
     <root>/catalog.lock                  fcntl.flock'ed around every catalog update
+    <root>/manifests/<config_sha256>.json  per configuration: node → (product, conditions)
+                                         → key, recorded by build (:meth:`Store.manifest`)
 
 Consistency. A product file is first written and fsynced under a temporary name, outside
 the lock (the heavy part). Then, holding the lock, it is renamed onto its final name and the
@@ -27,6 +29,7 @@ import fcntl
 import json
 import math
 import os
+import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -55,6 +58,8 @@ from morfeo_calib.products.product import Product, normalise_json
 
 CATALOG_FORMAT = "morfeo_calib.catalog"
 CATALOG_VERSION = 1
+MANIFEST_FORMAT = "morfeo_calib.manifest"
+MANIFEST_VERSION = 1
 _MAX_NODES_LISTED = 50
 
 __all__ = [
@@ -131,6 +136,7 @@ class Store:
     CATALOG = "catalog.json"
     LOCK = "catalog.lock"
     PRODUCTS = "products"
+    MANIFESTS = "manifests"
 
     def __init__(self, root: str | os.PathLike, *, create: bool = True):
         self.root = Path(root)
@@ -438,6 +444,81 @@ class Store:
             f"available nodes ({len(nodes)}):\n  {listed}{more}"
         )
 
+    # ------------------------------------------------------------------ manifests
+
+    def manifest_path(self, config_sha256: str) -> Path:
+        """``<root>/manifests/<config_sha256>.json``: what builds of that configuration made."""
+        if not re.fullmatch(r"[0-9a-f]{64}", config_sha256):
+            raise ValueError(f"not a configuration SHA-256: {config_sha256!r}")
+        return self.root / self.MANIFESTS / f"{config_sha256}.json"
+
+    def _load_manifest(self, config_sha256: str) -> dict[str, dict[str, str]]:
+        """node (canonical JSON) → {canonical JSON ``[product, conditions]`` → key}."""
+        path = self.manifest_path(config_sha256)
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return {}
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+            raise ProductIntegrityError(f"{path}: unreadable manifest ({exc})") from None
+        try:
+            if doc.get("format") != MANIFEST_FORMAT or doc.get("config_sha256") != config_sha256:
+                raise ValueError("not the manifest of this configuration")
+            return {
+                str(node): {str(k): str(v) for k, v in dict(products).items()}
+                for node, products in dict(doc["nodes"]).items()
+            }
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise ProductIntegrityError(f"{path}: malformed manifest ({exc})") from None
+
+    def record_manifest(
+        self, config_sha256: str, node: Mapping, products: Iterable[tuple[str, Mapping, str]]
+    ) -> None:
+        """Record that a build of the configuration ``config_sha256`` at condition ``node``
+        (``{"elevation_deg": 60.0}``) made each ``(product type, conditions, key)``.
+
+        Merged with what earlier builds recorded (a later build of the same product and
+        conditions replaces the key); written atomically under the catalog lock.
+        """
+        tag = canonical_json(normalise_json(dict(node), "node"))
+        new = {
+            canonical_json([prod, normalise_json(dict(conds), "conditions")]): key
+            for prod, conds, key in products
+        }
+        path = self.manifest_path(config_sha256)
+        with self._locked():
+            nodes = self._load_manifest(config_sha256)
+            nodes[tag] = {**nodes.get(tag, {}), **new}
+            doc = {
+                "format": MANIFEST_FORMAT,
+                "version": MANIFEST_VERSION,
+                "config_sha256": config_sha256,
+                "nodes": {k: dict(sorted(v.items())) for k, v in sorted(nodes.items())},
+            }
+            path.parent.mkdir(exist_ok=True)
+            tmp = tmp_path_for(path)
+            try:
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    json.dump(doc, fh, indent=1, allow_nan=False)
+                    fh.write("\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, path)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            fsync_path(path.parent)
+
+    def manifest(self, config_sha256: str, node: Mapping) -> dict[tuple[str, str], str]:
+        """What builds of ``config_sha256`` recorded at ``node``:
+        ``{(product type, canonical JSON conditions): key}`` (empty when none)."""
+        tag = canonical_json(normalise_json(dict(node), "node"))
+        out = {}
+        for pair, key in self._load_manifest(config_sha256).get(tag, {}).items():
+            prod, conds = json.loads(pair)
+            out[(prod, canonical_json(conds))] = key
+        return out
+
     # ------------------------------------------------------------------ maintenance
 
     def verify(self, keys: Iterable[str] | None = None) -> list[VerifyProblem]:
@@ -480,6 +561,23 @@ class Store:
                             str(path), None, f"input {name!r} (key {k}) is not in the catalog", key
                         )
                     )
+        if keys is None:
+            out.extend(self._manifest_problems(catalog))
+        return out
+
+    def _manifest_problems(self, catalog: Mapping[str, CatalogEntry]) -> list[VerifyProblem]:
+        out = []
+        for path in sorted((self.root / self.MANIFESTS).glob("*.json")):
+            try:
+                nodes = self._load_manifest(path.stem)
+            except (ProductIntegrityError, ValueError) as exc:
+                out.append(VerifyProblem(str(path), None, str(exc).removeprefix(f"{path}: ")))
+                continue
+            for node, products in nodes.items():
+                for pair, key in products.items():
+                    if key not in catalog:
+                        msg = f"{pair} at {node}: key {key} is not in the catalog"
+                        out.append(VerifyProblem(str(path), None, msg))
         return out
 
     def orphans(self) -> list[Path]:

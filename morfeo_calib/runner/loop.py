@@ -204,9 +204,10 @@ GATE_STAGES = (
 def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg``.
 
-    ``{(product, canonical conditions): key}`` — what :func:`load_products` prefers over a
-    conditions-only lookup, so that a store holding builds of several geometries (e.g.
-    before and after a mis-registration update) yields the products of *this* one.
+    ``{(product, canonical conditions): key}`` — what :func:`load_products` loads when
+    the build's manifest does not list a product, so that a store holding builds of
+    several geometries (e.g. before and after a mis-registration update) yields the
+    products of *this* one.
     """
     from morfeo_calib.config.loader import canonical_json
     from morfeo_calib.pipeline.build import plan
@@ -217,17 +218,59 @@ def planned_keys(cfg: SystemConfig, store: Store, elevation_deg: float) -> dict:
     return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
 
 
-def _entry(store: Store, planned: dict, product: str, conditions: dict):
-    """The planned product of ``cfg`` when the store holds it, else a conditions lookup."""
+class ProductKeys:
+    """The keys of the products built for ``cfg`` at one elevation.
+
+    The build's manifest (:meth:`Store.manifest`, recorded for this configuration's
+    SHA-256) first; what it does not list, or lists under a key the store lacks, from the
+    pipeline's plan (:func:`planned_keys`, computed only then). Never a lookup by
+    conditions: products built for another configuration are not loaded.
+    """
+
+    def __init__(self, cfg: SystemConfig, store: Store, elevation_deg: float):
+        from morfeo_calib.config.loader import config_sha256
+
+        self.cfg, self.store, self.elevation_deg = cfg, store, float(elevation_deg)
+        self.recorded = store.manifest(config_sha256(cfg), {"elevation_deg": self.elevation_deg})
+        self._planned: dict | None = None
+
+    def planned(self) -> dict:
+        if self._planned is None:
+            self._planned = planned_keys(self.cfg, self.store, self.elevation_deg)
+        return self._planned
+
+    def get(self, pair: tuple[str, str]) -> str | None:
+        key = self.recorded.get(pair)
+        if key is not None and self.store.has(key):
+            return key
+        return self.planned().get(pair)
+
+    def missing(self) -> int:
+        """How many of the planned products the store lacks."""
+        return sum(not self.store.has(k) for k in set(self.planned().values()))
+
+
+def _entry(store: Store, planned: ProductKeys, product: str, conditions: dict):
+    """The catalog entry of ``cfg``'s ``product`` at ``conditions``, or
+    ProductNotFoundError (exit 2) saying how many of the configuration's products are
+    missing."""
     from morfeo_calib.config.loader import canonical_json
 
-    key = planned.get((product, canonical_json(conditions)))
+    conds = canonical_json(conditions)
+    key = planned.get((product, conds))
     if key is not None and store.has(key):
         return store.entry(key)
-    return store.lookup(product, conditions)
+    if key is None:
+        raise ProductNotFoundError(
+            f"the pipeline plans no {product!r} product at {conds} for this configuration"
+        )
+    raise ProductNotFoundError(
+        f"the store has no products for this configuration ({planned.missing()} missing, "
+        f"e.g. {product!r} at {conds}): run build"
+    )
 
 
-def _ngs_lut(store: Store, planned: dict, loop: str, n: int, keys: dict):
+def _ngs_lut(store: Store, planned: ProductKeys, loop: str, n: int, keys: dict):
     """Every pattern of ``loop``'s ``multirate_lut``: (matrices, observed, products)."""
     mats, observed, prods = {}, {}, {}
     for p in all_patterns(n):
@@ -240,7 +283,7 @@ def _ngs_lut(store: Store, planned: dict, loop: str, n: int, keys: dict):
     return mats, observed, prods
 
 
-def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> LOProducts:
+def load_lo_products(cfg: SystemConfig, store: Store, planned: ProductKeys, filters) -> LOProducts:
     """The LO loop's products (:mod:`~morfeo_calib.runner.lo_loop`); raises
     :class:`ProductNotFoundError` when the store lacks one."""
     sensors = tuple(w.name for w in cfg.wfs if w.kind == "lo")
@@ -271,7 +314,9 @@ def load_lo_products(cfg: SystemConfig, store: Store, planned: dict, filters) ->
     )
 
 
-def load_truth_products(cfg: SystemConfig, store: Store, planned: dict, filters) -> TruthProducts:
+def load_truth_products(
+    cfg: SystemConfig, store: Store, planned: ProductKeys, filters
+) -> TruthProducts:
     """The Ref loop's products (:mod:`~morfeo_calib.runner.truth_loop`); raises
     :class:`ProductNotFoundError` when the store lacks one."""
     from morfeo_calib.tomography.stage import pi_block
@@ -321,8 +366,10 @@ def load_products(
 ) -> LoopProducts:
     """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
 
-    The products the pipeline plans for ``cfg`` are preferred (:func:`planned_keys`);
-    failing those, the catalog's match on conditions (e.g. products built elsewhere).
+    Exactly the products built for ``cfg`` are loaded (:class:`ProductKeys`: the build's
+    manifest, else the pipeline's plan); a store that lacks them is refused
+    (ProductNotFoundError: "the store has no products for this configuration (N
+    missing): run build").
 
     ``lgs_validity`` selects a degraded command matrix (one or two LGS missing), whose
     product carries its own POLC matrix ``H``.
@@ -335,7 +382,7 @@ def load_products(
     conds: dict = {"elevation_deg": float(elevation_deg)}
     if lgs_validity is not None:
         conds["lgs_validity"] = [bool(v) for v in lgs_validity]
-    planned = planned_keys(cfg, store, float(elevation_deg))
+    planned = ProductKeys(cfg, store, float(elevation_deg))
     cm = _entry(store, planned, "command_matrix", conds)
     mb = _entry(store, planned, "modal_basis", {})
     tf = _entry(store, planned, "temporal_filters", {})
