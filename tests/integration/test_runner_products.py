@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from morfeo_calib.cli.app import app
 from morfeo_calib.config import load_config
-from morfeo_calib.config.loader import config_sha256
+from morfeo_calib.config.loader import canonical_json, config_sha256
 from morfeo_calib.errors import ProductNotFoundError
 from morfeo_calib.pipeline.build import record_manifest
 from morfeo_calib.pipeline.registry import default_graph
@@ -74,7 +74,7 @@ def test_the_runner_reads_the_manifest_instead_of_planning(
     products = load_products(mini_cfg, store, elev)
     assert (
         products.keys["command_matrix"]
-        == recorded[("command_matrix", '{"elevation_deg":%r}' % elev)]
+        == recorded[("command_matrix", canonical_json({"elevation_deg": elev}))]
     )
     assert products.lo is not None and products.truth is not None
 
