@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +20,28 @@ from pydantic import ValidationError
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import ConfigError, ConfigProblem
 
+#: Largest configuration file read [bytes] (the full MORFEO configuration is ~10 KB).
+MAX_CONFIG_BYTES = 1 << 20
+#: Most YAML nodes a document may expand to, aliases followed (``*a`` counts the whole
+#: anchored subtree each time it is used): a "billion laughs" document is refused before
+#: anything walks it.
+MAX_YAML_NODES = 100_000
+
 
 class _Loader(yaml.SafeLoader):
-    """Safe loader that refuses duplicate keys."""
+    """Safe loader that refuses duplicate keys and reads ``5.0e6`` as a number.
+
+    PyYAML follows YAML 1.1, where a float needs a dot and a signed exponent
+    (``5.0e+6``); YAML 1.2 and every other tool read ``5.0e6`` and ``1e-3`` as numbers,
+    so they are numbers here too (strict validation refuses strings for numbers).
+    """
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False) -> dict:
@@ -40,6 +60,33 @@ def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = Fal
 
 
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _expanded_size(node: yaml.Node | None, memo: dict[int, int] | None = None) -> int:
+    """Number of nodes of the document with every alias expanded (computed on the
+    shared node graph, so in time linear in the file, however large the expansion)."""
+    if node is None:
+        return 0
+    memo = {} if memo is None else memo
+    if id(node) in memo:
+        return memo[id(node)]
+    memo[id(node)] = 1  # a cycle (not possible from the safe composer) counts once
+    n = 1
+    if isinstance(node, yaml.MappingNode):
+        n += sum(_expanded_size(k, memo) + _expanded_size(v, memo) for k, v in node.value)
+    elif isinstance(node, yaml.SequenceNode):
+        n += sum(_expanded_size(v, memo) for v in node.value)
+    memo[id(node)] = n
+    return n
+
+
+def _as_tuples(data: Any) -> Any:
+    """YAML lists as tuples (the models' sequence type; strict validation takes no list)."""
+    if isinstance(data, list):
+        return tuple(_as_tuples(v) for v in data)
+    if isinstance(data, dict):
+        return {k: _as_tuples(v) for k, v in data.items()}
+    return data
 
 
 def _line_index(node: yaml.Node | None, loc: tuple = (), out: dict | None = None) -> dict:
@@ -102,9 +149,37 @@ _TAGS = {"integrator", "iir"}
 
 def parse_config(text: str, source: str = "<string>") -> SystemConfig:
     """Parse YAML text into a validated configuration; raises :class:`ConfigError`."""
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(
+            [
+                ConfigProblem(
+                    (),
+                    f"the configuration is larger than {MAX_CONFIG_BYTES} bytes",
+                    has_value=False,
+                )
+            ],
+            source,
+        )
     try:
         node = yaml.compose(text, Loader=_Loader)
+        size = _expanded_size(node)
+        if size > MAX_YAML_NODES:
+            raise ConfigError(
+                [
+                    ConfigProblem(
+                        (),
+                        f"the document expands to {size:.3g} YAML nodes (aliases followed), "
+                        f"more than the bound {MAX_YAML_NODES}",
+                        has_value=False,
+                    )
+                ],
+                source,
+            )
         data = yaml.load(text, Loader=_Loader)
+    except RecursionError:
+        raise ConfigError(
+            [ConfigProblem((), "the document is nested too deeply", has_value=False)], source
+        ) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
@@ -120,7 +195,9 @@ def parse_config(text: str, source: str = "<string>") -> SystemConfig:
         )
     lines = _line_index(node)
     try:
-        return SystemConfig.model_validate(data)
+        # strict: a number must be written as a number, a boolean as a boolean
+        # (``n_subap: true`` and ``n_subap: "10"`` are refused, not read as 1 and 10)
+        return SystemConfig.model_validate(_as_tuples(data), strict=True)
     except ValidationError as exc:
         raise ConfigError(_pydantic_problems(exc, data, lines), source) from None
     except ConfigError as exc:
@@ -135,7 +212,20 @@ def load_config(path: str | Path) -> SystemConfig:
     """Read and validate a YAML configuration file; raises :class:`ConfigError`."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as fh:  # bounded: /dev/zero or a huge file is not read whole
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(
+                [
+                    ConfigProblem(
+                        (),
+                        f"not a configuration: larger than {MAX_CONFIG_BYTES} bytes",
+                        has_value=False,
+                    )
+                ],
+                str(p),
+            )
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError([ConfigProblem((), "file not found", has_value=False)], str(p)) from None
     except (OSError, UnicodeDecodeError) as exc:

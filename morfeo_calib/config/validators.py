@@ -19,6 +19,11 @@ from morfeo_calib.errors import ConfigProblem
 CN2_SUM_TOL = 1e-6
 PROJECTION_WEIGHT_TOL = 1e-3
 RATE_RATIO_TOL = 1e-6
+#: Largest side [elements] of a zonal grid (DM actuators, reconstruction layer): full
+#: MORFEO needs ~90, 1024 is a DM pitch of ~4 cm over the 41 m meta-pupil of M4. Checked
+#: from the sizes alone, before any grid is built, so that validating a pitch of 1e-4 m
+#: takes no memory.
+MAX_GRID_SIDE = 1024
 
 
 def is_multiple_or_submultiple(t: float, cycle: float, tol: float = RATE_RATIO_TOL) -> bool:
@@ -170,12 +175,38 @@ def _wfs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
             )
 
 
+def grid_side(cfg: SystemConfig, distance_m: float, pitch_m: float) -> int:
+    """Side [elements] of the square grid :func:`derived.plane_grid` would build."""
+    outer = 0.5 * derived.plane_metapupil_m(cfg, distance_m)
+    ratio = outer / pitch_m + 0.5
+    if not math.isfinite(ratio) or ratio > 1e9:
+        return 2**31
+    return 2 * (math.ceil(ratio) + 1) + 1
+
+
+def _grid_too_large(cfg: SystemConfig, loc: tuple, distance_m: float, pitch_m: float):
+    side = grid_side(cfg, distance_m, pitch_m)
+    if side <= MAX_GRID_SIDE:
+        return None
+    meta = derived.plane_metapupil_m(cfg, distance_m)
+    return ConfigProblem(
+        loc,
+        f"a grid of {side}×{side} elements (meta-pupil {meta:.4g} m / pitch {pitch_m:g} m) "
+        f"exceeds the bound of {MAX_GRID_SIDE} per side",
+        pitch_m,
+    )
+
+
 def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     names: set[str] = set()
     for i, dm in enumerate(cfg.dms):
         if dm.name in names:
             yield ConfigProblem(("dms", i, "name"), "duplicate DM name", dm.name)
         names.add(dm.name)
+        too_large = _grid_too_large(cfg, ("dms", i, "pitch_m"), dm.conjugation_m, dm.pitch_m)
+        if too_large is not None:
+            yield too_large
+            continue
         n_act = len(derived.dm_actuator_positions(cfg, dm))
         last = dm.first_mode + dm.n_modes - 1
         # n actuators carry n modes: piston (mode 1) and n − 1 piston-free modes.
@@ -187,6 +218,11 @@ def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 dm.n_modes,
             )
     for i, layer in enumerate(cfg.reconstruction):
+        loc = ("reconstruction", i, "pitch_m")
+        too_large = _grid_too_large(cfg, loc, layer.distance_m, layer.pitch_m)
+        if too_large is not None:
+            yield too_large
+            continue
         n_el = len(derived.layer_grid_positions(cfg, layer))
         last = layer.first_mode + layer.n_modes - 1
         if last > n_el:
