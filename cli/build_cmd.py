@@ -13,6 +13,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.pipeline.build import (
     BuildReport,
     PlanItem,
+    check_memory,
     elevation_nodes,
     plan,
     recheck_cached,
@@ -93,6 +94,8 @@ def execute(
                 err_console.print("  " + msg, markup=False, soft_wrap=True)
     if dry_run:
         print_plan(items)
+    check_memory(cfg, items)
+    if dry_run:
         return None
     executor = make_executor(scheduler, cfg.compute.n_workers)
     try:
@@ -108,7 +111,7 @@ def execute(
             tasks: dict[str, int] = {}
 
             def listener(event: str, item: PlanItem, info: dict) -> None:
-                label = f"{item.stage.name} [{_cond(item)}]"
+                label = escape(f"{item.stage.name} [{_cond(item)}]")
                 if event == "cached":
                     progress.add_task(label, total=1, completed=1, status="up to date")
                 elif event == "start":

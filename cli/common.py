@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import math
+import os
 import sys
+import tempfile
 from collections.abc import Callable
 from functools import wraps
+from pathlib import Path
 from typing import TypeVar
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 
-from morfeo_calib.errors import ConfigError, MorfeoError
+from morfeo_calib.errors import EXIT_OS, ConfigError, MorfeoError, StoreIOError
 
 console = Console(highlight=False)
 err_console = Console(stderr=True, highlight=False)
@@ -41,9 +45,62 @@ def handles_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except MorfeoError as exc:
             report_error(exc)
+            if getattr(exc, "hdf5_poisoned", False):
+                # HDF5 met the I/O error itself and may segfault closing its files at
+                # exit; the product was not written (its temporary is removed), so leave.
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(exc.exit_code)
             raise typer.Exit(exc.exit_code) from None
+        except OSError as exc:  # the operating system refused: not a validation failure
+            err_console.print(f"[bold red]error:[/] {escape(str(exc))}", soft_wrap=True)
+            raise typer.Exit(EXIT_OS) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+#: Largest seed accepted (numpy's generators take any non-negative integer; 2⁶³ − 1
+#: keeps it a signed 64-bit number in reports).
+MAX_SEED = 2**63 - 1
+
+
+def check_number(
+    option: str,
+    value: float | None,
+    low: float,
+    high: float,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    unit: str = "",
+) -> None:
+    """Refuse (MorfeoError, exit 2) a numeric option that is NaN, infinite or outside
+    ``[low, high]`` (``(`` / ``)`` when open); ``None`` (not given) passes."""
+    if value is None:
+        return
+    inside = math.isfinite(value) and (
+        (low < value if low_open else low <= value)
+        and (value < high if high_open else value <= high)
+    )
+    if not inside:
+        lo, hi = "(" if low_open else "[", ")" if high_open else "]"
+        raise MorfeoError(
+            f"{option} {value:g}{unit} is outside {lo}{low:g}{unit}, {high:g}{unit}{hi}"
+        )
+
+
+def check_writable_file(option: str, path: Path) -> None:
+    """Refuse, before any work, an output file that cannot be written: a directory
+    (exit 2), or a directory the operating system will not write into (exit 5)."""
+    if path.is_dir():
+        raise MorfeoError(f"{option} {path} is a directory; give a file name")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise StoreIOError(f"{option} {path}: cannot write there ({exc})") from None
 
 
 def fail(message: str, code: int) -> None:

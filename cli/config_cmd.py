@@ -11,7 +11,7 @@ from rich.table import Table
 from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.schema import write_schemas
 
-from .common import console, handles_errors
+from .common import check_number, console, handles_errors
 
 app = typer.Typer(help="Validate and inspect system configurations.", no_args_is_help=True)
 
@@ -34,6 +34,7 @@ def show(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
 ) -> None:
     """Print the resolved configuration (defaults included) and its derived geometry."""
+    check_number("--zenith", zenith_angle_deg, 0.0, 80.0, high_open=True, unit="°")
     cfg = load_config(file)
     geo = derived.summary(cfg, zenith_angle_deg)
     if as_json:

@@ -11,7 +11,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.errors import MorfeoError, ValidationFailed
 from morfeo_calib.products.store import Store
 
-from .common import console, handles_errors
+from .common import MAX_SEED, check_number, console, handles_errors
 
 app = typer.Typer(help="Mis-registration (SPRINT) estimation.", no_args_is_help=True)
 
@@ -144,8 +144,8 @@ def execute(
     cfg = load_config(config)
     if from_runner:
         elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
-        if not 10.0 < elev <= 90.0:
-            raise MorfeoError(f"--elevation {elev:g}° is outside (10°, 90°]")
+        check_number("--elevation", elev, 10.0, 90.0, low_open=True, unit="°")
+        check_number("--seed", seed, 0, MAX_SEED)
         meas = measure_from_runner(
             cfg,
             90.0 - elev,

@@ -12,7 +12,7 @@ from morfeo_calib.errors import ValidationFailed
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import GateReport, validate
 
-from .common import console, handles_errors
+from .common import MAX_SEED, check_number, check_writable_file, console, handles_errors
 
 
 def print_report(report: GateReport) -> None:
@@ -48,8 +48,17 @@ def execute(
     Thresholds, run length and the runner's true DM placement come from the
     configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
     """
+    from morfeo_calib.config.models import Validation
     from morfeo_calib.misregistration.apply import effective_config
 
+    check_number("--elevation", elevation, 10.0, 90.0, low_open=True, unit="°")
+    check_number("--seed", seed, 0, MAX_SEED)
+    bounds = {m.__class__.__name__: m for m in Validation.model_fields["steps"].metadata}
+    lo = getattr(bounds.get("Ge"), "ge", 1)
+    hi = getattr(bounds.get("Le"), "le", 10**6)
+    check_number("--steps", steps, lo, hi)
+    if report_path is not None:
+        check_writable_file("--report", report_path)
     products = Store(store, create=False)
     # the products build made: the latest valid mis-registration estimate applied
     cfg, notes = effective_config(load_config(config), products)

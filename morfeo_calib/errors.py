@@ -5,7 +5,9 @@ Exit codes (documented in README.md and docs/cli.md):
 * ``0`` — success;
 * ``1`` — a validation ran and failed (closed-loop gate, invalid estimate);
 * ``2`` — usage or configuration error (bad YAML, unknown key, unphysical value);
-* ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema).
+* ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema);
+* ``5`` — the operating system refused an operation (disk full, read-only or unwritable
+  store, permission denied).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ EXIT_OK = 0
 EXIT_VALIDATION_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTEGRITY = 3
+EXIT_OS = 5
 
 
 class MorfeoError(Exception):
@@ -83,6 +86,20 @@ class ProductNotFoundError(MorfeoError):
     """No product in the catalog matches the requested type and conditions."""
 
     exit_code = EXIT_USAGE
+
+
+class StoreIOError(MorfeoError):
+    """The operating system refused a write (disk full, read-only store, permission).
+
+    ``hdf5_poisoned``: HDF5 itself met the error while writing and may hold the file
+    in a state it cannot close; the CLI then exits without running HDF5's shutdown.
+    """
+
+    exit_code = EXIT_OS
+
+    def __init__(self, message: str, hdf5_poisoned: bool = False):
+        super().__init__(message)
+        self.hdf5_poisoned = hdf5_poisoned
 
 
 class ValidationFailed(MorfeoError):

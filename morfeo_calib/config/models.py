@@ -312,6 +312,8 @@ class Compute(Frozen):
     scheduler_address: str | None = None
     n_workers: Annotated[int, Field(ge=1, le=1024)] = 2
     threads_per_worker: Annotated[int, Field(ge=1, le=256)] = 1
+    #: Memory budget of a build [GiB]: a plan whose largest stage needs more is refused
+    #: before anything runs (default ``None``: the machine's available memory).
     memory_limit_gib: PositiveFloat | None = None
 
 

@@ -9,6 +9,8 @@ an interrupted build resumes where it stopped.
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -23,6 +25,9 @@ from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
 from morfeo_calib.products.product import Product
 from morfeo_calib.products.store import Store
+
+#: Most condition nodes one build plans (an elevation grid of 0.1° steps over 10–90°).
+MAX_NODES = 1000
 
 
 class StageFailed(MorfeoError):
@@ -68,14 +73,20 @@ def elevation_nodes(
             raise MorfeoError(
                 f"--elevations must be START:STOP:STEP in degrees (got {grid!r})"
             ) from None
+        if not all(math.isfinite(x) for x in (start, stop, step)):
+            raise MorfeoError(f"--elevations needs finite numbers (got {grid!r})")
         if step <= 0 or stop < start:
             raise MorfeoError(f"--elevations needs STEP > 0 and STOP ≥ START (got {grid!r})")
         n = int((stop - start) / step + 1e-9) + 1
+        if n > MAX_NODES:
+            raise MorfeoError(
+                f"--elevations {grid} makes {n} nodes, more than the bound of {MAX_NODES}"
+            )
         values = [round(start + i * step, 9) for i in range(n)]
     else:
         values = [90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation]
     for v in values:
-        if not 10.0 < v <= 90.0:
+        if not (math.isfinite(v) and 10.0 < v <= 90.0):
             raise MorfeoError(f"elevation {v:g}° is outside (10°, 90°] (zenith angle < 80°)")
     return [{"elevation_deg": float(v)} for v in values]
 
@@ -117,6 +128,51 @@ def plan(
                     PlanItem(st, node, conds, key, inputs, store.has(key), st.estimate(cfg))
                 )
     return items
+
+
+def available_memory_bytes() -> int | None:
+    """The machine's available memory [bytes] (``MemAvailable`` of /proc/meminfo, else
+    the physical memory), ``None`` when unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def memory_limit_bytes(cfg: SystemConfig) -> tuple[float | None, str]:
+    """The build's memory budget [bytes] and where it comes from."""
+    if cfg.compute.memory_limit_gib is not None:
+        return cfg.compute.memory_limit_gib * 2**30, "compute.memory_limit_gib"
+    avail = available_memory_bytes()
+    return (None if avail is None else float(avail)), "the machine's available memory"
+
+
+def check_memory(cfg: SystemConfig, items: Iterable[PlanItem]) -> None:
+    """Refuse (MorfeoError, exit 2) a plan whose largest stage to build needs more memory
+    than the budget (:func:`memory_limit_bytes`), before anything runs; the message names
+    the stage, its conditions and both figures."""
+    limit, source = memory_limit_bytes(cfg)
+    if limit is None:
+        return
+    todo = [it for it in items if not it.cached]
+    if not todo:
+        return
+    worst = max(todo, key=lambda it: it.estimate.memory_bytes)
+    need = worst.estimate.memory_bytes
+    if need > limit:
+        where = canonical_json(worst.conditions) if worst.conditions else "default conditions"
+        raise MorfeoError(
+            f"stage {worst.stage.name!r} at {where} needs ≈ {need / 2**30:.3g} GiB, more than "
+            f"the memory budget of {limit / 2**30:.3g} GiB ({source}); coarsen the "
+            "configuration or raise compute.memory_limit_gib"
+        )
 
 
 class _NoStore:

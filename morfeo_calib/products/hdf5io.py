@@ -62,7 +62,9 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -74,7 +76,7 @@ import numpy as np
 
 import morfeo_calib
 from morfeo_calib.config.loader import canonical_json
-from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
+from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError, StoreIOError
 from morfeo_calib.products import registry
 from morfeo_calib.products.product import Dataset, Product, canonical_dtype
 
@@ -338,9 +340,14 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
             f"product {product.product!r} (key {product.key}) is incomplete: " + "; ".join(problems)
         )
     final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreIOError(f"{final.parent}: cannot create the product directory ({exc})") from None
+    check_free_space(final.parent, sum(ds.data.nbytes for ds in product.datasets.values()))
     tmp = tmp_path_for(final)
     attrs = root_attributes(product, pt.schema_version)
+    _quiet_h5py_dealloc()
     checksums: dict[str, str] = {}
     metas: dict[str, dict] = {}
     _claim(tmp)
@@ -373,11 +380,60 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
                 f.attrs[name] = canonical_json(value) if name in _ROOT_JSON else value
             f.flush()
         fsync_path(tmp)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         _release(tmp)
+        if isinstance(exc, (OSError, RuntimeError)):  # disk full, read-only, I/O error
+            first = str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__
+            raise StoreIOError(
+                f"{final}: cannot write the product ({first})",
+                hdf5_poisoned=isinstance(exc, RuntimeError),
+            ) from None
         raise
     return StagedWrite(tmp, final, attrs, checksums)
+
+
+_hook_lock = threading.Lock()
+
+
+def _quiet_h5py_dealloc() -> None:
+    """Drop the "Exception ignored in ObjectID.__dealloc__" tracebacks h5py prints when a
+    write fails (disk full): the failure itself is reported once, as StoreIOError.
+    Other unraisable exceptions go to the previous hook."""
+    with _hook_lock:
+        previous = sys.unraisablehook
+        if getattr(previous, "_morfeo_h5py_filter", False):
+            return
+
+        def hook(unraisable) -> None:
+            obj = repr(getattr(unraisable, "object", ""))
+            if isinstance(unraisable.exc_value, RuntimeError) and "h5py" in obj:
+                return
+            previous(unraisable)
+
+        hook._morfeo_h5py_filter = True  # type: ignore[attr-defined]
+        sys.unraisablehook = hook
+
+
+#: Free space kept beyond a product's payload [bytes] (HDF5 metadata, catalog rewrite).
+FREE_SPACE_MARGIN = 4 * 2**20
+
+
+def check_free_space(directory: str | os.PathLike, payload_bytes: int) -> None:
+    """Refuse (StoreIOError) to start writing ``payload_bytes`` into ``directory`` when
+    its file system has less free space than that plus :data:`FREE_SPACE_MARGIN`, so
+    that HDF5 does not meet a full disk half-way through a file."""
+    try:
+        free = shutil.disk_usage(directory).free
+    except OSError:
+        return
+    need = int(payload_bytes * 1.02) + FREE_SPACE_MARGIN
+    if free < need:
+        raise StoreIOError(
+            f"{directory}: not enough free space to write a product: needs ≈ "
+            f"{need / 2**20:.1f} MiB, {free / 2**20:.1f} MiB free"
+        )
 
 
 def write_product(product: Product, path: str | os.PathLike) -> ProductFile:

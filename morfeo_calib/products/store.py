@@ -140,6 +140,8 @@ class Store:
 
     def __init__(self, root: str | os.PathLike, *, create: bool = True):
         self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise ProductNotFoundError(f"{self.root}: not a directory, cannot be a product store")
         if not self.root.is_dir():
             if not create:
                 raise ProductNotFoundError(f"{self.root}: no product store here")

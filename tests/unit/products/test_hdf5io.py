@@ -13,7 +13,7 @@ import pytest
 
 import morfeo_calib
 from morfeo_calib.config.loader import canonical_json
-from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
+from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError, StoreIOError
 from morfeo_calib.products import hdf5io, registry
 from morfeo_calib.products.hdf5io import (
     array_sha256,
@@ -262,7 +262,7 @@ def test_failed_write_leaves_no_temporary_and_keeps_the_old_file(
         raise OSError("disk on fire")
 
     monkeypatch.setattr(hdf5io, "fsync_path", boom)
-    with pytest.raises(OSError, match="disk on fire"):
+    with pytest.raises(StoreIOError, match="disk on fire"):
         write_product(make_product(seed=2), path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.h5"]
     assert dataset_checksums(path, recompute=True) == old

@@ -1,0 +1,155 @@
+"""Issue 20: every failure class with its documented exit code and one line, never a
+traceback; numeric arguments checked; OS errors are not "validation failed" (1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import pytest
+
+from tests.conftest import MINI
+from tests.integration.test_cli_config import run
+
+
+def _one_error_line(r: subprocess.CompletedProcess) -> str:
+    assert "Traceback" not in r.stderr + r.stdout
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1, r.stderr
+    return errors[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("build", "--elevation", "nan"), "elevation nan"),
+        (("build", "--elevation", "inf"), "elevation inf"),
+        (("build", "--elevations", "30:80:nan"), "finite"),
+        (("build", "--elevations", "nan:80:1"), "finite"),
+        (("build", "--elevations", "30:80:0.001"), "bound of 1000"),
+        (("validate", "--steps", "0"), "--steps 0"),
+        (("validate", "--steps", "-1"), "--steps -1"),
+        (("validate", "--seed", "-1"), "--seed -1"),
+        (("validate", "--elevation", "nan"), "--elevation nan"),
+    ],
+)
+def test_numeric_arguments_are_checked(tmp_path, args, needle):
+    extra = ("--dry-run",) if args[0] == "build" else ()
+    r = run(*args, "--config", str(MINI), "--store", str(tmp_path / "s"), *extra)
+    assert r.returncode == 2, r.stderr
+    assert needle in _one_error_line(r)
+
+
+def test_steps_too_large_for_an_int_is_a_usage_error(tmp_path):
+    r = run("validate", "--config", str(MINI), "--store", str(tmp_path), "--steps", "1e12")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("zenith", ["95", "nan", "-1"])
+def test_config_show_zenith_is_checked(zenith):
+    r = run("config", "show", str(MINI), "--zenith", zenith)
+    assert r.returncode == 2 and "--zenith" in _one_error_line(r)
+
+
+def test_store_pointing_at_a_file_is_a_usage_error(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    for args in (
+        ("build", "--config", str(MINI), "--store", str(f)),
+        ("build", "--config", str(MINI), "--store", str(f), "--dry-run"),
+        ("validate", "--config", str(MINI), "--store", str(f)),
+        ("store", "verify", "--store", str(f)),
+    ):
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "not a directory" in _one_error_line(r)
+
+
+def test_report_that_is_a_directory_is_refused_before_the_gate(tmp_path):
+    store = tmp_path / "s"
+    store.mkdir()
+    (store / "catalog.json").write_text(
+        json.dumps({"format": "morfeo_calib.catalog", "version": 1, "entries": {}})
+    )
+    r = run("validate", "--config", str(MINI), "--store", str(store), "--report", str(tmp_path))
+    assert r.returncode == 2 and "is a directory" in _one_error_line(r)
+
+
+def test_memory_budget_is_enforced_before_anything_runs(tmp_path):
+    text = MINI.read_text().replace(
+        "  n_workers: 2\n", "  n_workers: 2\n  memory_limit_gib: 1.0e-4\n"
+    )
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text(text)
+    store = tmp_path / "s"
+    r = run("build", "--config", str(cfg), "--store", str(store))
+    assert r.returncode == 2
+    line = _one_error_line(r)
+    assert "stage '" in line and "GiB" in line and "compute.memory_limit_gib" in line
+    assert not list(store.glob("products/*/*.h5"))
+
+
+def test_fine_dm_pitch_plan_is_refused_by_the_memory_budget(tmp_path):
+    """Issue 20: a DM pitch of 0.01 m planned 6494 GiB and build started allocating."""
+    old = "{name: M4,  conjugation_m: 600,   pitch_m: 0.8"
+    text = MINI.read_text().replace(old, "{name: M4,  conjugation_m: 600,   pitch_m: 0.01")
+    cfg = tmp_path / "fine.yaml"
+    cfg.write_text(text)
+    r = run("build", "--config", str(cfg), "--store", str(tmp_path / "s"), "--dry-run")
+    assert r.returncode == 2 and "memory budget" in _one_error_line(r)
+
+
+def _read_only_dir(tmp_path):
+    """A directory nothing can be written into (read-only tmpfs as root, else chmod)."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    if os.geteuid() == 0:
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(d)], capture_output=True
+        )
+        if r.returncode != 0:
+            pytest.skip("cannot mount a read-only tmpfs")
+    else:
+        d.chmod(0o555)
+    return d
+
+
+def test_read_only_store_is_an_os_error_not_a_validation_failure(tmp_path):
+    d = _read_only_dir(tmp_path)
+    try:
+        r = run("build", "temporal_filters", "--config", str(MINI), "--store", str(d / "s"))
+        assert r.returncode == 5, r.stderr
+        _one_error_line(r)
+        r = run(
+            "validate",
+            "--config",
+            str(MINI),
+            "--store",
+            str(tmp_path / "nostore"),
+            "--report",
+            str(d / "r.json"),
+        )
+        assert r.returncode == 5, r.stderr
+        assert "cannot write there" in _one_error_line(r)
+    finally:
+        if os.geteuid() == 0:
+            subprocess.run(["umount", str(d)], check=False)
+
+
+def test_disk_full_is_one_line_and_exit_5(tmp_path):
+    """Issue 20: disk full killed build with SIGSEGV after an h5py RuntimeError. A small
+    tmpfs as root; the free-space check refuses before HDF5 meets the full disk."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to mount a small tmpfs")
+    d = tmp_path / "full"
+    d.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)]).returncode:
+        pytest.skip("cannot mount a tmpfs")
+    try:
+        r = run("build", "--config", str(MINI), "--store", str(d / "s"))
+        assert r.returncode == 5, (r.returncode, r.stderr[-2000:])
+        assert "free space" in _one_error_line(r)
+        assert not [p for p in (d / "s").rglob("*.tmp")]
+    finally:
+        subprocess.run(["umount", str(d)], check=False)
