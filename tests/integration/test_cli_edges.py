@@ -8,9 +8,19 @@ import os
 import subprocess
 
 import pytest
+from typer.testing import CliRunner
 
+from morfeo_calib.cli.app import app
 from tests.conftest import MINI
 from tests.integration.test_cli_config import run
+
+
+def invoke(*args: str) -> subprocess.CompletedProcess:
+    """In process (fast): the CLI's exit code and output, as ``run`` gives them."""
+    r = CliRunner().invoke(app, list(args))
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        raise r.exception
+    return subprocess.CompletedProcess(args, r.exit_code, r.stdout, r.stderr)
 
 
 def _one_error_line(r: subprocess.CompletedProcess) -> str:
@@ -36,19 +46,19 @@ def _one_error_line(r: subprocess.CompletedProcess) -> str:
 )
 def test_numeric_arguments_are_checked(tmp_path, args, needle):
     extra = ("--dry-run",) if args[0] == "build" else ()
-    r = run(*args, "--config", str(MINI), "--store", str(tmp_path / "s"), *extra)
+    r = invoke(*args, "--config", str(MINI), "--store", str(tmp_path / "s"), *extra)
     assert r.returncode == 2, r.stderr
     assert needle in _one_error_line(r)
 
 
 def test_steps_too_large_for_an_int_is_a_usage_error(tmp_path):
-    r = run("validate", "--config", str(MINI), "--store", str(tmp_path), "--steps", "1e12")
+    r = invoke("validate", "--config", str(MINI), "--store", str(tmp_path), "--steps", "1e12")
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("zenith", ["95", "nan", "-1"])
 def test_config_show_zenith_is_checked(zenith):
-    r = run("config", "show", str(MINI), "--zenith", zenith)
+    r = invoke("config", "show", str(MINI), "--zenith", zenith)
     assert r.returncode == 2 and "--zenith" in _one_error_line(r)
 
 
@@ -61,7 +71,7 @@ def test_store_pointing_at_a_file_is_a_usage_error(tmp_path):
         ("validate", "--config", str(MINI), "--store", str(f)),
         ("store", "verify", "--store", str(f)),
     ):
-        r = run(*args)
+        r = invoke(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert "not a directory" in _one_error_line(r)
 
@@ -72,7 +82,7 @@ def test_report_that_is_a_directory_is_refused_before_the_gate(tmp_path):
     (store / "catalog.json").write_text(
         json.dumps({"format": "morfeo_calib.catalog", "version": 1, "entries": {}})
     )
-    r = run("validate", "--config", str(MINI), "--store", str(store), "--report", str(tmp_path))
+    r = invoke("validate", "--config", str(MINI), "--store", str(store), "--report", str(tmp_path))
     assert r.returncode == 2 and "is a directory" in _one_error_line(r)
 
 
@@ -83,7 +93,7 @@ def test_memory_budget_is_enforced_before_anything_runs(tmp_path):
     cfg = tmp_path / "small.yaml"
     cfg.write_text(text)
     store = tmp_path / "s"
-    r = run("build", "--config", str(cfg), "--store", str(store))
+    r = invoke("build", "--config", str(cfg), "--store", str(store))
     assert r.returncode == 2
     line = _one_error_line(r)
     assert "stage '" in line and "GiB" in line and "compute.memory_limit_gib" in line
@@ -96,7 +106,7 @@ def test_fine_dm_pitch_plan_is_refused_by_the_memory_budget(tmp_path):
     text = MINI.read_text().replace(old, "{name: M4,  conjugation_m: 600,   pitch_m: 0.01")
     cfg = tmp_path / "fine.yaml"
     cfg.write_text(text)
-    r = run("build", "--config", str(cfg), "--store", str(tmp_path / "s"), "--dry-run")
+    r = invoke("build", "--config", str(cfg), "--store", str(tmp_path / "s"), "--dry-run")
     assert r.returncode == 2 and "memory budget" in _one_error_line(r)
 
 
