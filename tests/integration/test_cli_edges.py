@@ -163,3 +163,44 @@ def test_disk_full_is_one_line_and_exit_5(tmp_path):
         assert not [p for p in (d / "s").rglob("*.tmp")]
     finally:
         subprocess.run(["umount", str(d)], check=False)
+
+
+def test_build_rechecks_cached_products_and_records_a_manifest(tmp_path):
+    """Issue 20: a truncated cached product stayed "up to date" while verify failed."""
+    import h5py
+
+    from morfeo_calib.config import load_config
+    from morfeo_calib.config.loader import config_sha256
+    from morfeo_calib.products.store import Store
+
+    store = tmp_path / "s"
+    args = ("build", "temporal_filters", "--config", str(MINI), "--store", str(store))
+    r = invoke(*args)
+    assert r.returncode == 0, r.stderr
+    st = Store(store)
+    [e] = st.entries()
+    assert st.manifest_path(config_sha256(load_config(MINI))).is_file()
+    path = store / e.path
+    pristine = path.read_bytes()
+    path.write_bytes(pristine[: len(pristine) // 2])  # truncated
+    r = invoke(*args)
+    assert r.returncode == 0 and "1 built" in r.stdout
+    assert "corrupt" in r.stderr and str(path) in r.stderr
+    assert st.verify() == []
+    # a payload change under an intact header: the cheap check trusts it, --verify-cache not
+    with h5py.File(path, "r+") as f:
+        name = next(n for n in _datasets(f) if f[n].dtype.kind == "f" and f[n].size)
+        f[name][...] = f[name][()] * 2 + 1
+    r = invoke(*args)
+    assert r.returncode == 0 and "0 built" in r.stdout
+    r = invoke(*args, "--verify-cache")
+    assert r.returncode == 0 and "1 built" in r.stdout and "sha256 mismatch" in r.stderr
+    assert st.verify() == []
+
+
+def _datasets(f):
+    import h5py
+
+    out = []
+    f.visititems(lambda n, o: out.append(n) if isinstance(o, h5py.Dataset) else None)
+    return out
