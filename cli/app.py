@@ -14,9 +14,17 @@ from morfeo_calib.products.store import Store
 from . import build_cmd, config_cmd, control_cmd, misreg_cmd, store_cmd, validate_cmd
 from .common import console, handles_errors
 
+EXIT_CODES = (
+    "Exit codes: 0 ok; 1 a validation ran and failed; 2 usage or configuration error; "
+    "3 product integrity error; 4 a stage failed; 5 the operating system refused "
+    "(disk full, read-only or unwritable store)."
+)
+
 app = typer.Typer(
     name="morfeo-calib",
     help="Regenerate, version and validate the MORFEO control matrices.",
+    epilog=EXIT_CODES,
+    rich_markup_mode=None,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -41,8 +49,7 @@ def _root(
         False, "--version", callback=_version, is_eager=True, help="Print the version."
     ),
 ) -> None:
-    """Exit codes: 0 ok, 1 validation failed, 2 usage or configuration error,
-    3 product integrity error."""
+    """Regenerate, version and validate the MORFEO control matrices."""
 
 
 @app.command("run")

@@ -8,6 +8,7 @@ import typer
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from typer.core import TyperCommand
 
 from morfeo_calib.config import load_config
 from morfeo_calib.pipeline.build import (
@@ -152,8 +153,18 @@ class _EmptyStore:
         return False
 
 
+class _BuildCommand(TyperCommand):
+    """``build --help`` ends with the stage list (computed only when help is shown)."""
+
+    def format_epilog(self, ctx, formatter) -> None:
+        names = [st.name for st in default_graph().order(None)]
+        formatter.write_paragraph()
+        formatter.write_text("Stages (dependency order): " + ", ".join(names) + ".")
+        super().format_epilog(ctx, formatter)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("build")
+    @app.command("build", cls=_BuildCommand)
     @handles_errors
     def build(
         stages: list[str] = typer.Argument(None, help="Stages to build (default: all)."),

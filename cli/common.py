@@ -17,8 +17,22 @@ from rich.markup import escape
 
 from morfeo_calib.errors import EXIT_OS, ConfigError, MorfeoError, StoreIOError
 
-console = Console(highlight=False)
-err_console = Console(stderr=True, highlight=False)
+#: Width of the output when it is not a terminal (CI logs, pipes): wide enough that no
+#: table cell is cut or folded (rich would otherwise assume 80 columns).
+LOG_WIDTH = 1000
+
+
+def _width(stream) -> int | None:
+    if "COLUMNS" in os.environ:
+        return None  # rich honours it
+    try:
+        return None if stream.isatty() else LOG_WIDTH
+    except (AttributeError, ValueError):
+        return LOG_WIDTH
+
+
+console = Console(highlight=False, width=_width(sys.stdout))
+err_console = Console(stderr=True, highlight=False, width=_width(sys.stderr))
 
 F = TypeVar("F", bound=Callable)
 

@@ -13,7 +13,11 @@ from morfeo_calib.config.schema import write_schemas
 
 from .common import check_number, console, handles_errors
 
-app = typer.Typer(help="Validate and inspect system configurations.", no_args_is_help=True)
+app = typer.Typer(
+    help="Validate and inspect system configurations.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 
 
 @app.command("validate")

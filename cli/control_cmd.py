@@ -20,7 +20,11 @@ from morfeo_calib.errors import EXIT_USAGE
 
 from .common import console, fail, handles_errors
 
-app = typer.Typer(help="Analyse the temporal control loops.", no_args_is_help=True)
+app = typer.Typer(
+    help="Analyse the temporal control loops.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 
 
 @app.callback()

@@ -13,7 +13,11 @@ from morfeo_calib.products.store import Store
 
 from .common import MAX_SEED, check_number, console, handles_errors
 
-app = typer.Typer(help="Mis-registration (SPRINT) estimation.", no_args_is_help=True)
+app = typer.Typer(
+    help="Mis-registration (SPRINT) estimation.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 
 
 class EstimateInvalid(ValidationFailed):

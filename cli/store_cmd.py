@@ -21,7 +21,11 @@ from morfeo_calib.products.store import Store, diff
 
 from .common import console, err_console, handles_errors
 
-app = typer.Typer(help="List, inspect, verify and compare stored products.", no_args_is_help=True)
+app = typer.Typer(
+    help="List, inspect, verify and compare stored products.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 
 _DEFAULT_STORE = Path("store")
 StoreOpt = Annotated[Path, typer.Option("--store", help="Product store directory.")]
@@ -70,9 +74,13 @@ def _print_problems(problems) -> None:
 def list_products(
     store: StoreOpt = _DEFAULT_STORE,
     product: Annotated[str | None, typer.Option("--product", help="Only this type.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Table of the catalogued products: type, key, conditions, creation time."""
     entries = Store(store, create=False).entries(product)
+    if as_json:
+        typer.echo(json.dumps([e.to_json() for e in entries], indent=1, sort_keys=True))
+        return
     if not entries:
         console.print(
             escape(f"no products in {store}" + (f" of type {product!r}" if product else ""))

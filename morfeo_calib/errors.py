@@ -6,6 +6,7 @@ Exit codes (documented in README.md and docs/cli.md):
 * ``1`` — a validation ran and failed (closed-loop gate, invalid estimate);
 * ``2`` — usage or configuration error (bad YAML, unknown key, unphysical value);
 * ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema);
+* ``4`` — a stage failed while computing (a numerical failure or a bug: nothing written);
 * ``5`` — the operating system refused an operation (disk full, read-only or unwritable
   store, permission denied).
 """
@@ -18,6 +19,7 @@ EXIT_OK = 0
 EXIT_VALIDATION_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTEGRITY = 3
+EXIT_STAGE_FAILED = 4
 EXIT_OS = 5
 
 

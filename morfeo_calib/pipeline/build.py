@@ -18,7 +18,7 @@ from typing import Any
 
 from morfeo_calib.config.loader import canonical_json, config_sha256
 from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.errors import MorfeoError
+from morfeo_calib.errors import EXIT_STAGE_FAILED, MorfeoError
 from morfeo_calib.pipeline.executors import Executor
 from morfeo_calib.pipeline.graph import StageGraph
 from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
@@ -31,7 +31,9 @@ MAX_NODES = 1000
 
 
 class StageFailed(MorfeoError):
-    """A stage raised while computing; nothing was written for it."""
+    """A stage raised while computing; nothing was written for it (exit code 4)."""
+
+    exit_code = EXIT_STAGE_FAILED
 
 
 @dataclass

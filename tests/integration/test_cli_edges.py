@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from morfeo_calib.cli.app import app
 from tests.conftest import MINI
-from tests.integration.test_cli_config import run
+from tests.integration.test_cli_config import EXE, run
 
 
 def invoke(*args: str) -> subprocess.CompletedProcess:
@@ -204,3 +204,64 @@ def _datasets(f):
     out = []
     f.visititems(lambda n, o: out.append(n) if isinstance(o, h5py.Dataset) else None)
     return out
+
+
+def test_help_keeps_units_lists_stages_and_exit_codes():
+    r = invoke("build", "--help")
+    assert "Elevation [deg]" in r.stdout and "START:STOP:STEP [deg]" in r.stdout
+    assert "Stages (dependency order): temporal_filters" in r.stdout
+    assert "command_matrix" in r.stdout
+    r = invoke("--help")
+    text = " ".join(r.stdout.split())  # help is wrapped to the terminal
+    assert "Exit codes:" in text and "3 product integrity error" in text
+    assert "5 the operating system refused" in text
+
+
+def test_version_imports_nothing_heavy():
+    """``--version`` answers before numpy, h5py, pydantic are imported (counted, not
+    timed)."""
+    import sys
+
+    code = (
+        "import sys; from morfeo_calib.cli import main; sys.argv = ['morfeo-calib', "
+        "'--version']; main(); print(sorted(m for m in ('numpy', 'h5py', 'pydantic', "
+        "'typer', 'rich') if m in sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["morfeo-calib 0.1.0", "[]"]
+
+
+def test_tables_are_not_cut_in_logs(tmp_path):
+    """Not a terminal: ``store list`` showed 22 command matrices as
+    ``{"elevation_deg":6…`` (rich assumed 80 columns)."""
+    import numpy as np
+
+    from morfeo_calib.products.product import Dataset, Product
+    from morfeo_calib.products.store import Store
+
+    st = Store(tmp_path / "s")
+    conds = {"elevation_deg": 61.25, "lgs_validity": [True, False, True, True, True, True]}
+    st.write(
+        Product(
+            "command_matrix",
+            "k" * 64,
+            {"Mc": Dataset(np.ones((2, 3)), "m/rad", ("actuator", "slope"))},
+            "0" * 64,
+            {},
+            {},
+            conds,
+        )
+    )
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    r = subprocess.run(
+        [EXE, "store", "list", "--store", str(st.root)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr
+    assert '{"elevation_deg":61.25,"lgs_validity":[true,false,true,true,true,true]}' in r.stdout
+    r = invoke("store", "list", "--store", str(st.root), "--json")
+    assert json.loads(r.stdout)[0]["conditions"] == conds

@@ -200,9 +200,29 @@ def test_failing_stage_writes_nothing(mini_cfg, tmp_path):
     g = StageGraph([Stage("boom", "test_pupil", boom, reads=("name",))])
     store = Store(tmp_path)
     items = plan(mini_cfg, g, store)
-    with pytest.raises(MorfeoError, match="stage 'boom' failed.*singular"):
+    with pytest.raises(MorfeoError, match="stage 'boom' failed.*singular") as ei:
         run_plan(mini_cfg, items, store, make_executor(serial=True))
+    assert ei.value.exit_code == 4  # README: "a stage failed"
     assert store.entries() == []
+
+
+def test_memory_budget_names_the_stage_and_the_figures(mini_cfg, tmp_path):
+    from morfeo_calib.pipeline.build import check_memory
+
+    items = plan(mini_cfg, _stages(), Store(tmp_path), None, [{"elevation_deg": 60.0}])
+    from morfeo_calib.pipeline.stage import Estimate
+
+    items[-1].estimate = Estimate(memory_bytes=2**20, flops=0)
+    check_memory(mini_cfg, items)  # 1 MiB fits the machine
+    cfg = mini_cfg.model_copy(
+        update={"compute": mini_cfg.compute.model_copy(update={"memory_limit_gib": 1e-12})}
+    )
+    with pytest.raises(MorfeoError, match=r"stage '\w+' .* GiB, more than the memory budget") as ei:
+        check_memory(cfg, items)
+    assert ei.value.exit_code == 2 and "compute.memory_limit_gib" in str(ei.value)
+    for it in items:
+        it.cached = True
+    check_memory(cfg, items)  # nothing to build: nothing to refuse
 
 
 def test_fan_out_writes_one_product_per_variant(mini_cfg, tmp_path):
