@@ -339,9 +339,7 @@ class FrozenFlowScreen:
         ny, nx = window.shape
         self._vx = layer.wind_x_m_s / d  # pixels per second
         self._vy = layer.wind_y_m_s / d
-        tx = math.ceil(abs(self._vx) * duration_s - 1e-9)
-        ty = math.ceil(abs(self._vy) * duration_s - 1e-9)
-        self.n = sfft.next_fast_len(max(nx + tx, ny + ty) + 2)
+        self.n = self.side(layer, window, duration_s)
         # Window pixel [0, 0] at time t reads screen index k − v t (in pixels).
         self._kx = math.ceil(max(self._vx, 0.0) * duration_s - 1e-9)
         self._ky = math.ceil(max(self._vy, 0.0) * duration_s - 1e-9)
@@ -354,6 +352,16 @@ class FrozenFlowScreen:
             subharmonic_levels=subharmonic_levels,
         )
         self.opd = phase * (wavelength_m / (2.0 * math.pi))
+
+    @staticmethod
+    def side(layer: TurbulentLayer, window: Grid2D, duration_s: float) -> int:
+        """Side [px] of the square screen a layer needs for ``duration_s`` of frozen flow
+        over ``window`` (it grows with the wind travel: memory ∝ side²)."""
+        d = window.pixel
+        ny, nx = window.shape
+        tx = math.ceil(abs(layer.wind_x_m_s / d) * duration_s - 1e-9)
+        ty = math.ceil(abs(layer.wind_y_m_s / d) * duration_s - 1e-9)
+        return sfft.next_fast_len(max(nx + tx, ny + ty) + 2)
 
     def offsets(self, t: float) -> tuple[float, float]:
         """Screen coordinates (column, row) [pixels] read by window pixel [0, 0] at ``t``."""

@@ -96,6 +96,39 @@ class StepOutput:
     science: ScienceResult | None
 
 
+#: Bytes per screen pixel: the kept OPD (float64) …
+_SCREEN_BYTES_KEPT = 8
+#: … and the transient of generating one (complex spectrum, its transform, the phase).
+_SCREEN_BYTES_TRANSIENT = 40
+
+
+def check_screen_memory(cfg: SystemConfig, layers, windows, duration_s: float) -> None:
+    """Refuse (MorfeoError, exit 2) a run whose frozen-flow screens would exceed the
+    memory budget (``compute.memory_limit_gib``, default the machine's available
+    memory), before any is generated. The screens grow with the wind travel over the
+    run, so the message names the run length and the largest layer."""
+    from morfeo_calib.errors import MorfeoError
+    from morfeo_calib.pipeline.build import memory_limit_bytes
+
+    limit, source = memory_limit_bytes(cfg)
+    if limit is None or not layers:
+        return
+    sides = [
+        FrozenFlowScreen.side(ly, w, duration_s) for ly, w in zip(layers, windows, strict=True)
+    ]
+    need = _SCREEN_BYTES_KEPT * sum(n * n for n in sides) + _SCREEN_BYTES_TRANSIENT * max(
+        n * n for n in sides
+    )
+    if need > limit:
+        k = int(np.argmax(sides))
+        raise MorfeoError(
+            f"the runner's phase screens for {duration_s:g} s of frozen flow need ≈ "
+            f"{need / 2**30:.3g} GiB (largest: layer at {layers[k].distance_m:g} m, "
+            f"{sides[k]}×{sides[k]} px), more than the memory budget of "
+            f"{limit / 2**30:.3g} GiB ({source}); run fewer steps"
+        )
+
+
 class PhysicalModel:
     """Independent closed-loop truth model of a configuration (module docstring)."""
 
@@ -162,12 +195,16 @@ class PhysicalModel:
         self._layer_to_slopes: list[sp.csr_matrix] = []
         self._layer_to_science: list[sp.csr_matrix] = []
         lam_ref = reference_wavelength_m(cfg)
-        for k, layer in enumerate(self.layers):
+        planes = []
+        for layer in self.layers:
             wfs_pts = [self._wfs_plane_points(i, layer.distance_m) for i in range(len(self.wfs))]
             sci_pts = self._science_plane_points(layer.distance_m)
             all_x = np.concatenate([p[0] for p in wfs_pts] + [sci_pts[0]])
             all_y = np.concatenate([p[1] for p in wfs_pts] + [sci_pts[1]])
-            window = bounding_grid(all_x, all_y, self.pixel_m, margin=1)
+            planes.append((wfs_pts, sci_pts, bounding_grid(all_x, all_y, self.pixel_m, margin=1)))
+        check_screen_memory(cfg, self.layers, [w for _, _, w in planes], opt.duration_s)
+        for k, layer in enumerate(self.layers):
+            wfs_pts, sci_pts, window = planes[k]
             self.screens.append(
                 FrozenFlowScreen(
                     layer,
