@@ -152,7 +152,7 @@ def verify(
     st = Store(store, create=False)
     selected = list(keys) if keys else None
     n = len(selected) if selected is not None else len(st.entries())
-    problems = st.verify(selected)
+    problems = st.verify_isolated(selected)  # a damaged file cannot hang or crash verify
     orphans = st.orphans() if selected is None else []
     for p in orphans:
         err_console.print(

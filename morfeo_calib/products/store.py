@@ -28,6 +28,7 @@ import contextlib
 import fcntl
 import json
 import math
+import multiprocessing
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
@@ -582,6 +583,46 @@ class Store:
                         out.append(VerifyProblem(str(path), None, msg))
         return out
 
+    def verify_isolated(
+        self, keys: Iterable[str] | None = None, timeout_s: float | None = None
+    ) -> list[VerifyProblem]:
+        """:meth:`verify` in a child process, so that a damaged file cannot hang or crash
+        the caller: HDF5 can loop forever on some corrupt heaps (a single flipped bit in
+        a root attribute's global-heap entry) or die on others.
+
+        ``timeout_s`` (default: 120 s plus 20 s per GB of product files) bounds the
+        whole run; when the child does not answer, each key is verified in a child of
+        its own (same bound per file) and a file whose child hangs or dies is reported.
+        """
+        catalog = self._load_catalog()  # corrupt catalog: ProductIntegrityError, here
+        wanted = sorted(catalog) if keys is None else list(keys)
+
+        def budget(ks) -> float:
+            if timeout_s is not None:
+                return timeout_s
+            size = 0
+            for k in ks:
+                e = catalog.get(k)
+                with contextlib.suppress(OSError):
+                    size += (self.root / e.path).stat().st_size if e is not None else 0
+            return 120.0 + 20.0 * size / 1e9
+
+        result = _run_child(self.root, None if keys is None else wanted, budget(wanted))
+        if isinstance(result, list):
+            return result
+        out: list[VerifyProblem] = []
+        for key in wanted:
+            one = _run_child(self.root, [key], budget([key]))
+            if isinstance(one, list):
+                out.extend(one)
+            else:
+                e = catalog.get(key)
+                where = str(self.root / e.path) if e is not None else str(self.root)
+                out.append(VerifyProblem(where, None, f"{one}: the file is corrupt", key))
+        if keys is None:
+            out.extend(self._manifest_problems(catalog))
+        return out
+
     def orphans(self) -> list[Path]:
         """Product files under their final name that the catalog does not list."""
         listed = {self.root / e.path for e in self._load_catalog().values()}
@@ -606,6 +647,41 @@ class Store:
                     p.unlink()
                     removed.append(p)
         return removed
+
+
+def _verify_child(root: str, keys, conn) -> None:
+    try:
+        conn.send(Store(root, create=False).verify(keys))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        conn.send(f"verification failed ({type(exc).__name__}: {exc})")
+    finally:
+        conn.close()
+
+
+def _run_child(root: Path, keys, timeout_s: float) -> list[VerifyProblem] | str:
+    """Problems found by a child verifying ``keys`` (all when ``None``), or why it gave
+    none (timed out, killed by a signal, failed)."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_verify_child, args=(str(root), keys, send), daemon=True)
+    child.start()
+    send.close()
+    try:
+        if recv.poll(timeout_s):
+            try:
+                result = recv.recv()
+            except EOFError:
+                result = None
+        else:
+            result = f"verification did not finish within {timeout_s:g} s"
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+        recv.close()
+    if result is None:
+        return f"verification died (exit code {child.exitcode})"
+    return result
 
 
 def _match_score(have: Mapping, want: Mapping, tol: Mapping[str, float]) -> float | None:

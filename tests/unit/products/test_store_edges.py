@@ -154,3 +154,31 @@ def test_cheap_check_catches_truncation_and_header_changes(store):
     assert p.path == str(path)
     path.write_bytes(data)
     assert store.check("a1") == [] and store.check("a1", full=True) == []
+
+
+def test_verify_survives_a_file_that_hangs_or_crashes_hdf5(store, monkeypatch):
+    """A flipped bit in a root attribute's global-heap entry makes HDF5 loop forever
+    (found by the whole-file bit-flip campaign): the CLI verifies in a child process and
+    names the file whose verification hangs or dies."""
+    import os
+    import time
+
+    from morfeo_calib.products import store as store_mod
+
+    real = store_mod.verify_file
+
+    def flaky(path, key=None):
+        if key == "a1":
+            time.sleep(3600)  # stands for HDF5 stuck in a damaged heap
+        if key == "b2":
+            os._exit(139)  # stands for a crash inside HDF5
+        return real(path, key)
+
+    monkeypatch.setattr(store_mod, "verify_file", flaky)
+    problems = store.verify_isolated(timeout_s=5)
+    by_key = {p.key: p.message for p in problems}
+    assert set(by_key) == {"a1", "b2"}
+    assert "did not finish within 5 s" in by_key["a1"]
+    assert "died" in by_key["b2"]
+    monkeypatch.setattr(store_mod, "verify_file", real)
+    assert store.verify_isolated() == []
