@@ -221,11 +221,12 @@ def recheck_cached(
     ``cached`` becomes false); returns those items with what was wrong, so that the caller
     can name the files.
     """
+    cached = [it for it in items if it.cached]
+    # in a child process: HDF5 may hang or crash on a damaged file
+    found = store.check_isolated([it.key for it in cached], full=full)
     bad = []
-    for item in items:
-        if not item.cached:
-            continue
-        problems = store.check(item.key, full=full)
+    for item in cached:
+        problems = found.get(item.key, [])
         if problems:
             item.cached = False
             bad.append((item, [p.format() for p in problems]))

@@ -623,6 +623,28 @@ class Store:
             out.extend(self._manifest_problems(catalog))
         return out
 
+    def check_isolated(
+        self, keys: Iterable[str], full: bool = False, timeout_s: float = 120.0
+    ) -> dict[str, list[VerifyProblem]]:
+        """:meth:`check` of each key in a child process (see :meth:`verify_isolated`):
+        key → problems; a key whose check hangs or dies is reported as corrupt."""
+        keys = list(keys)
+        if not keys:
+            return {}
+        result = _run_child(self.root, keys, timeout_s, full=full)
+        if isinstance(result, dict):
+            return result
+        out = {}
+        for key in keys:
+            one = _run_child(self.root, [key], timeout_s, full=full)
+            if isinstance(one, dict):
+                out.update(one)
+            else:
+                e = self._load_catalog().get(key)
+                where = str(self.root / e.path) if e is not None else str(self.root)
+                out[key] = [VerifyProblem(where, None, f"{one}: the file is corrupt", key)]
+        return out
+
     def orphans(self) -> list[Path]:
         """Product files under their final name that the catalog does not list."""
         listed = {self.root / e.path for e in self._load_catalog().values()}
@@ -649,21 +671,26 @@ class Store:
         return removed
 
 
-def _verify_child(root: str, keys, conn) -> None:
+def _verify_child(root: str, keys, conn, full=None) -> None:
     try:
-        conn.send(Store(root, create=False).verify(keys))
+        st = Store(root, create=False)
+        if full is None:
+            conn.send(st.verify(keys))
+        else:
+            conn.send({k: st.check(k, full=full) for k in keys})
     except BaseException as exc:  # noqa: BLE001 - reported to the parent
         conn.send(f"verification failed ({type(exc).__name__}: {exc})")
     finally:
         conn.close()
 
 
-def _run_child(root: Path, keys, timeout_s: float) -> list[VerifyProblem] | str:
-    """Problems found by a child verifying ``keys`` (all when ``None``), or why it gave
-    none (timed out, killed by a signal, failed)."""
+def _run_child(root: Path, keys, timeout_s: float, full=None):
+    """Problems found by a child verifying ``keys`` (all when ``None``; with ``full``
+    not ``None``, :meth:`Store.check` of each key), or why it gave none (timed out,
+    killed by a signal, failed)."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_verify_child, args=(str(root), keys, send), daemon=True)
+    child = ctx.Process(target=_verify_child, args=(str(root), keys, send, full), daemon=True)
     child.start()
     send.close()
     try:
