@@ -66,7 +66,7 @@ def run(
     cfg = load_config(config)
     console.print(f"[green]ok[/] configuration '{cfg.name}' is valid")
     build_cmd.execute(config, store, None, None, None, scheduler)
-    problems = Store(store).verify()
+    problems = Store(store).verify_isolated()
     if problems:
         raise ProductIntegrityError("\n".join(p.format() for p in problems))
     console.print(f"[green]ok[/] every product in {store} verified")
