@@ -22,9 +22,17 @@ from . import (
 )
 from .common import console, handles_errors
 
+EXIT_CODES = (
+    "Exit codes: 0 ok; 1 a validation ran and failed; 2 usage or configuration error; "
+    "3 product integrity error; 4 a stage failed; 5 the operating system refused "
+    "(disk full, read-only or unwritable store)."
+)
+
 app = typer.Typer(
     name="morfeo-calib",
     help="Regenerate, version and validate the MORFEO control matrices.",
+    epilog=EXIT_CODES,
+    rich_markup_mode=None,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -50,8 +58,7 @@ def _root(
         False, "--version", callback=_version, is_eager=True, help="Print the version."
     ),
 ) -> None:
-    """Exit codes: 0 ok, 1 validation failed, 2 usage or configuration error,
-    3 product integrity error."""
+    """Regenerate, version and validate the MORFEO control matrices."""
 
 
 @app.command("run")
@@ -68,7 +75,7 @@ def run(
     cfg = load_config(config)
     console.print(f"[green]ok[/] configuration '{cfg.name}' is valid")
     build_cmd.execute(config, store, None, None, None, scheduler)
-    problems = Store(store).verify()
+    problems = Store(store).verify_isolated()
     if problems:
         raise ProductIntegrityError("\n".join(p.format() for p in problems))
     console.print(f"[green]ok[/] every product in {store} verified")

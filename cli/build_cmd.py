@@ -5,16 +5,27 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from typer.core import TyperCommand
 
 from morfeo_calib.config import load_config
-from morfeo_calib.pipeline.build import BuildReport, PlanItem, elevation_nodes, plan, run_plan
+from morfeo_calib.pipeline.build import (
+    BuildReport,
+    PlanItem,
+    check_memory,
+    elevation_nodes,
+    plan,
+    recheck_cached,
+    record_manifest,
+    run_plan,
+)
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
 
-from .common import console, handles_errors
+from .common import console, err_console, handles_errors
 
 
 def _cond(item: PlanItem) -> str:
@@ -62,6 +73,7 @@ def execute(
     dry_run: bool = False,
     quiet: bool = False,
     use_estimates: bool = True,
+    verify_cache: bool = False,
 ) -> BuildReport | None:
     cfg = load_config(config)
     graph = default_graph()
@@ -71,8 +83,20 @@ def execute(
     if use_estimates and isinstance(store, Store):
         cfg = apply_estimates(cfg, store)
     items = plan(cfg, graph, store, stages or None, nodes)
+    if isinstance(store, Store):
+        for item, problems in recheck_cached(items, store, full=verify_cache):
+            err_console.print(
+                f"[bold yellow]warning:[/] cached {escape(item.stage.name)} product is corrupt, "
+                + ("it will be rebuilt" if dry_run else "rebuilding it")
+                + ":",
+                soft_wrap=True,
+            )
+            for msg in problems:
+                err_console.print("  " + msg, markup=False, soft_wrap=True)
     if dry_run:
         print_plan(items)
+    check_memory(cfg, items)
+    if dry_run:
         return None
     executor = make_executor(scheduler, cfg.compute.n_workers)
     try:
@@ -88,7 +112,7 @@ def execute(
             tasks: dict[str, int] = {}
 
             def listener(event: str, item: PlanItem, info: dict) -> None:
-                label = f"{item.stage.name} [{_cond(item)}]"
+                label = escape(f"{item.stage.name} [{_cond(item)}]")
                 if event == "cached":
                     progress.add_task(label, total=1, completed=1, status="up to date")
                 elif event == "start":
@@ -106,6 +130,7 @@ def execute(
             report = run_plan(cfg, items, store, executor, listener)
     finally:
         executor.close()
+    record_manifest(cfg, graph, store, stages or None, nodes)
     console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
     return report
 
@@ -128,8 +153,18 @@ class _EmptyStore:
         return False
 
 
+class _BuildCommand(TyperCommand):
+    """``build --help`` ends with the stage list (computed only when help is shown)."""
+
+    def format_epilog(self, ctx, formatter) -> None:
+        names = [st.name for st in default_graph().order(None)]
+        formatter.write_paragraph()
+        formatter.write_text("Stages (dependency order): " + ", ".join(names) + ".")
+        super().format_epilog(ctx, formatter)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("build")
+    @app.command("build", cls=_BuildCommand)
     @handles_errors
     def build(
         stages: list[str] = typer.Argument(None, help="Stages to build (default: all)."),
@@ -144,6 +179,12 @@ def register(app: typer.Typer) -> None:
         ),
         dry_run: bool = typer.Option(
             False, "--dry-run", help="Print the plan (cache hits, memory, FLOPs); write nothing."
+        ),
+        verify_cache: bool = typer.Option(
+            False,
+            "--verify-cache",
+            help="Re-hash every payload of the cached products before trusting them (by "
+            "default only their header checksums and catalog entries are checked).",
         ),
         ignore_estimates: bool = typer.Option(
             False,
@@ -167,4 +208,5 @@ def register(app: typer.Typer) -> None:
             scheduler,
             dry_run,
             use_estimates=not ignore_estimates,
+            verify_cache=verify_cache,
         )

@@ -13,9 +13,13 @@ from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.schema import write_schemas
 from morfeo_calib.errors import EXIT_USAGE
 
-from .common import console, fail, handles_errors
+from .common import check_number, console, fail, handles_errors
 
-app = typer.Typer(help="Validate and inspect system configurations.", no_args_is_help=True)
+app = typer.Typer(
+    help="Validate and inspect system configurations.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
 
 
 @app.command("validate")
@@ -36,6 +40,7 @@ def show(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
 ) -> None:
     """Print the resolved configuration (defaults included) and its derived geometry."""
+    check_number("--zenith", zenith_angle_deg, 0.0, 80.0, high_open=True, unit="°")
     cfg = load_config(file)
     geo = derived.summary(cfg, zenith_angle_deg)
     if as_json:

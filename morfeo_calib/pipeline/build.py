@@ -9,6 +9,8 @@ an interrupted build resumes where it stopped.
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -26,6 +28,9 @@ from morfeo_calib.pipeline.view import restricted
 from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.product import Product
 from morfeo_calib.products.store import Store
+
+#: Most condition nodes one build plans (an elevation grid of 0.1° steps over 10–90°).
+MAX_NODES = 1000
 
 
 class StageFailed(MorfeoError):
@@ -77,9 +82,15 @@ def elevation_nodes(
             raise MorfeoError(
                 f"--elevations must be START:STOP:STEP in degrees (got {grid!r})"
             ) from None
+        if not all(math.isfinite(x) for x in (start, stop, step)):
+            raise MorfeoError(f"--elevations needs finite numbers (got {grid!r})")
         if step <= 0 or stop < start:
             raise MorfeoError(f"--elevations needs STEP > 0 and STOP ≥ START (got {grid!r})")
         n = int((stop - start) / step + 1e-9) + 1
+        if n > MAX_NODES:
+            raise MorfeoError(
+                f"--elevations {grid} makes {n} nodes, more than the bound of {MAX_NODES}"
+            )
         values = [round(start + i * step, 9) for i in range(n)]
     else:
         values = [Conditions.of_config(cfg).elevation_deg if elevation is None else elevation]
@@ -164,6 +175,107 @@ def plan(
                     )
                 )
     return items
+
+
+def available_memory_bytes() -> int | None:
+    """The machine's available memory [bytes] (``MemAvailable`` of /proc/meminfo, else
+    the physical memory), ``None`` when unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def memory_limit_bytes(cfg: SystemConfig) -> tuple[float | None, str]:
+    """The build's memory budget [bytes] and where it comes from."""
+    if cfg.compute.memory_limit_gib is not None:
+        return cfg.compute.memory_limit_gib * 2**30, "compute.memory_limit_gib"
+    avail = available_memory_bytes()
+    return (None if avail is None else float(avail)), "the machine's available memory"
+
+
+def check_memory(cfg: SystemConfig, items: Iterable[PlanItem]) -> None:
+    """Refuse (MorfeoError, exit 2) a plan whose largest stage to build needs more memory
+    than the budget (:func:`memory_limit_bytes`), before anything runs; the message names
+    the stage, its conditions and both figures."""
+    limit, source = memory_limit_bytes(cfg)
+    if limit is None:
+        return
+    todo = [it for it in items if not it.cached]
+    if not todo:
+        return
+    worst = max(todo, key=lambda it: it.estimate.memory_bytes)
+    need = worst.estimate.memory_bytes
+    if need > limit:
+        where = canonical_json(worst.conditions) if worst.conditions else "default conditions"
+        raise MorfeoError(
+            f"stage {worst.stage.name!r} at {where} needs ≈ {need / 2**30:.3g} GiB, more than "
+            f"the memory budget of {limit / 2**30:.3g} GiB ({source}); coarsen the "
+            "configuration or raise compute.memory_limit_gib"
+        )
+
+
+class _NoStore:
+    """Plans keys without asking a store what it holds."""
+
+    def has(self, key: str) -> bool:
+        return False
+
+
+def node_keys(
+    cfg: SystemConfig,
+    graph: StageGraph,
+    targets: Iterable[str] | None,
+    node: Mapping[str, Any],
+) -> list[tuple[str, dict, str]]:
+    """Every ``(product type, conditions, key)`` the plan of ``targets`` holds at ``node``
+    (the products independent of the node included)."""
+    items = plan(cfg, graph, _NoStore(), targets, [node])  # type: ignore[arg-type]
+    return [(it.stage.product, it.conditions, it.key) for it in items]
+
+
+def record_manifest(
+    cfg: SystemConfig,
+    graph: StageGraph,
+    store: Store,
+    targets: Iterable[str] | None,
+    nodes: list[Mapping[str, Any]],
+) -> None:
+    """Record in ``store``'s manifest of ``cfg`` the keys built at each node, so that the
+    runner reads them instead of re-planning (:meth:`Store.manifest`)."""
+    targets = list(targets) if targets is not None else None
+    sha = config_sha256(cfg)
+    for node in nodes:
+        store.record_manifest(sha, node, node_keys(cfg, graph, targets, node))
+
+
+def recheck_cached(
+    items: list[PlanItem], store: Store, full: bool = False
+) -> list[tuple[PlanItem, list[str]]]:
+    """Check every cached product of the plan before trusting it (:meth:`Store.check`).
+
+    Cheap by default (header checksum and catalog entry, no payload read); ``full``
+    re-hashes the payloads too. A product that fails is marked to be rebuilt (its
+    ``cached`` becomes false); returns those items with what was wrong, so that the caller
+    can name the files.
+    """
+    cached = [it for it in items if it.cached]
+    # in a child process: HDF5 may hang or crash on a damaged file
+    found = store.check_isolated([it.key for it in cached], full=full)
+    bad = []
+    for item in cached:
+        problems = found.get(item.key, [])
+        if problems:
+            item.cached = False
+            bad.append((item, [p.format() for p in problems]))
+    return bad
 
 
 Listener = Callable[[str, PlanItem, dict[str, Any]], None]

@@ -5,6 +5,8 @@ Layout::
     <root>/products/<product>/<key>.h5   one file per product instance (hdf5io)
     <root>/catalog.json                  key → CatalogEntry, rewritten atomically
     <root>/catalog.lock                  fcntl.flock'ed around every catalog update
+    <root>/manifests/<config_sha256>.json  per configuration: node → (product, conditions)
+                                         → key, recorded by build (:meth:`Store.manifest`)
 
 Consistency. A product file is first written and fsynced under a temporary name, outside
 the lock (the heavy part). Then, holding the lock, it is renamed onto its final name and the
@@ -26,7 +28,9 @@ import contextlib
 import fcntl
 import json
 import math
+import multiprocessing
 import os
+import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,13 +41,16 @@ from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.hdf5io import (
     BLOCK_BYTES,
+    HEADER_ATTR,
     TMP_RE,
     VerifyProblem,
+    corrupt_is_integrity,
     dataset_names,
     fsync_path,
     inspect_file,
     open_h5,
     read_product,
+    read_root_attributes,
     stage_product,
     tmp_path_for,
     verify_file,
@@ -52,6 +59,8 @@ from morfeo_calib.products.product import Product, normalise_json
 
 CATALOG_FORMAT = "morfeo_calib.catalog"
 CATALOG_VERSION = 1
+MANIFEST_FORMAT = "morfeo_calib.manifest"
+MANIFEST_VERSION = 1
 _MAX_NODES_LISTED = 50
 
 __all__ = [
@@ -68,7 +77,9 @@ class CatalogEntry:
     """What the catalog records about one product file.
 
     ``path`` is relative to the store root (POSIX separators); ``datasets`` maps each
-    dataset name to its sha256 at the time of writing.
+    dataset name to its sha256 at the time of writing, ``header_sha256`` is the file's
+    header checksum (:func:`~morfeo_calib.products.hdf5io.header_digest`; empty in
+    entries written before it existed, which then fail verification).
     """
 
     key: str
@@ -80,6 +91,7 @@ class CatalogEntry:
     created_utc: str
     config_sha256: str
     datasets: dict
+    header_sha256: str = ""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -96,6 +108,7 @@ class CatalogEntry:
             created_utc=str(doc["created_utc"]),
             config_sha256=str(doc["config_sha256"]),
             datasets={str(k): str(v) for k, v in dict(doc["datasets"]).items()},
+            header_sha256=str(doc.get("header_sha256", "")),
         )
 
 
@@ -124,16 +137,29 @@ class Store:
     CATALOG = "catalog.json"
     LOCK = "catalog.lock"
     PRODUCTS = "products"
+    MANIFESTS = "manifests"
 
     def __init__(self, root: str | os.PathLike, *, create: bool = True):
         self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise ProductNotFoundError(f"{self.root}: not a directory, cannot be a product store")
         if not self.root.is_dir():
             if not create:
                 raise ProductNotFoundError(f"{self.root}: no product store here")
             self.root.mkdir(parents=True, exist_ok=True)  # another process may race us
         if create:
             (self.root / self.PRODUCTS).mkdir(exist_ok=True)
+            if not self.catalog_path.exists():
+                self._init_catalog()
         self.clean_stale_tmp()
+
+    def _init_catalog(self) -> None:
+        """Write an empty catalog into a new store (one holding no product file), so that
+        a store whose catalog is lost is told apart from an empty one."""
+        with self._locked():
+            if self.catalog_path.exists() or any((self.root / self.PRODUCTS).glob("*/*.h5")):
+                return
+            self._save_catalog({})
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -162,17 +188,35 @@ class Store:
         try:
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
-            return {}
+            files = list((self.root / self.PRODUCTS).glob("*/*.h5"))
+            if files:
+                raise ProductIntegrityError(
+                    f"{path}: the catalog is missing but {len(files)} product file"
+                    f"{'s' * (len(files) != 1)} are in {self.root / self.PRODUCTS}"
+                ) from None
+            raise ProductIntegrityError(
+                f"{self.root}: not a product store (no {self.CATALOG}); run build"
+            ) from None
+        except IsADirectoryError:
+            raise ProductIntegrityError(f"{path}: the catalog is a directory") from None
+        except UnicodeDecodeError as exc:
+            raise ProductIntegrityError(f"{path}: unreadable catalog (not UTF-8: {exc})") from None
         try:
             doc = json.loads(text)
+            if not isinstance(doc, dict):
+                raise ValueError(f"not a JSON object but {type(doc).__name__}")
             if doc.get("format") != CATALOG_FORMAT:
                 raise ValueError(f"format is {doc.get('format')!r}, not {CATALOG_FORMAT!r}")
             if int(doc.get("version", 0)) > CATALOG_VERSION:
                 raise ValueError(
                     f"catalog version {doc['version']} is newer than {CATALOG_VERSION}"
                 )
-            return {k: CatalogEntry.from_json(v) for k, v in doc["entries"].items()}
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            entries = {k: CatalogEntry.from_json(v) for k, v in doc["entries"].items()}
+            bad = [k for k, e in entries.items() if e.key != k]
+            if bad:
+                raise ValueError(f"entry {bad[0]!r} records key {entries[bad[0]].key!r}")
+            return entries
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             raise ProductIntegrityError(f"{path}: unreadable catalog ({exc})") from None
 
     def _save_catalog(self, entries: Mapping[str, CatalogEntry]) -> None:
@@ -234,6 +278,7 @@ class Store:
                     created_utc=a["created_utc"],
                     config_sha256=product.config_sha256,
                     datasets=dict(written.checksums),
+                    header_sha256=a[HEADER_ATTR],
                 )
                 self._save_catalog(entries)
         finally:
@@ -291,16 +336,31 @@ class Store:
             raise ProductIntegrityError(f"{path}: " + "; ".join(problems))
         return read_product(path, verify=verify)
 
-    @staticmethod
-    def _catalog_mismatches(e: CatalogEntry, info: dict) -> list[str]:
+    #: Fields a catalog entry shares with its file's root attributes (provenance).
+    _SHARED = ("product", "key", "schema_version", "created_utc", "config_sha256")
+
+    @classmethod
+    def _catalog_mismatches(cls, e: CatalogEntry, info: dict) -> list[str]:
+        """How the file (``inspect_file``'s ``info``) differs from its catalog entry."""
         attrs = info["attributes"]
         out = []
-        for field_name in ("product", "key"):
+        for field_name in cls._SHARED:
             if attrs.get(field_name) != getattr(e, field_name):
                 out.append(
                     f"file {field_name} {attrs.get(field_name)!r} differs from the catalog's "
                     f"{getattr(e, field_name)!r}"
                 )
+        for field_name in ("conditions", "inputs"):
+            have, want = attrs.get(field_name), getattr(e, field_name)
+            if canonical_json(have) != canonical_json(want):
+                out.append(
+                    f"file {field_name} {canonical_json(have)} differ from the catalog's "
+                    f"{canonical_json(want)}"
+                )
+        if attrs.get(HEADER_ATTR) != e.header_sha256:
+            out.append("header checksum differs from the catalog's")
+        if e.path != f"{cls.PRODUCTS}/{e.product}/{e.key}.h5":
+            out.append(f"catalogued path {e.path!r} is not the product's own path")
         recorded = {d["name"]: d["sha256"] for d in info["datasets"]}
         for name in sorted(set(recorded) | set(e.datasets)):
             if name not in recorded:
@@ -310,6 +370,29 @@ class Store:
             elif recorded[name] != e.datasets[name]:
                 out.append(f"dataset {name!r}: sha256 differs from the catalog's")
         return out
+
+    def check(self, key: str, full: bool = False) -> list[VerifyProblem]:
+        """Whether the cached product ``key`` can be trusted (empty list when it can).
+
+        Cheap by default: the file opens, its header checksum (root attributes, dataset
+        names, shapes and attributes) matches the file and the catalog, and the catalog
+        entry matches the file — no payload is read. ``full`` also re-hashes every
+        payload (:meth:`verify`).
+        """
+        if full:
+            return self.verify([key])
+        e = self._load_catalog().get(key)
+        if e is None:
+            return [VerifyProblem(str(self.root), None, f"key {key} is not in the catalog", key)]
+        path = self.root / e.path
+        if not path.is_file():
+            return [VerifyProblem(str(path), None, "listed in the catalog but missing", key)]
+        try:
+            info = inspect_file(path)
+        except (ProductIntegrityError, ProductNotFoundError) as exc:
+            return [VerifyProblem(str(path), None, str(exc).removeprefix(f"{path}: "), key)]
+        msgs = info["notes"] + self._catalog_mismatches(e, info)
+        return [VerifyProblem(str(path), None, m, key) for m in msgs]
 
     # ------------------------------------------------------------------ lookup
 
@@ -364,14 +447,91 @@ class Store:
             f"available nodes ({len(nodes)}):\n  {listed}{more}"
         )
 
+    # ------------------------------------------------------------------ manifests
+
+    def manifest_path(self, config_sha256: str) -> Path:
+        """``<root>/manifests/<config_sha256>.json``: what builds of that configuration made."""
+        if not re.fullmatch(r"[0-9a-f]{64}", config_sha256):
+            raise ValueError(f"not a configuration SHA-256: {config_sha256!r}")
+        return self.root / self.MANIFESTS / f"{config_sha256}.json"
+
+    def _load_manifest(self, config_sha256: str) -> dict[str, dict[str, str]]:
+        """node (canonical JSON) → {canonical JSON ``[product, conditions]`` → key}."""
+        path = self.manifest_path(config_sha256)
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return {}
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+            raise ProductIntegrityError(f"{path}: unreadable manifest ({exc})") from None
+        try:
+            if doc.get("format") != MANIFEST_FORMAT or doc.get("config_sha256") != config_sha256:
+                raise ValueError("not the manifest of this configuration")
+            return {
+                str(node): {str(k): str(v) for k, v in dict(products).items()}
+                for node, products in dict(doc["nodes"]).items()
+            }
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise ProductIntegrityError(f"{path}: malformed manifest ({exc})") from None
+
+    def record_manifest(
+        self, config_sha256: str, node: Mapping, products: Iterable[tuple[str, Mapping, str]]
+    ) -> None:
+        """Record that a build of the configuration ``config_sha256`` at condition ``node``
+        (``{"elevation_deg": 60.0}``) made each ``(product type, conditions, key)``.
+
+        Merged with what earlier builds recorded (a later build of the same product and
+        conditions replaces the key); written atomically under the catalog lock.
+        """
+        tag = canonical_json(normalise_json(dict(node), "node"))
+        new = {
+            canonical_json([prod, normalise_json(dict(conds), "conditions")]): key
+            for prod, conds, key in products
+        }
+        path = self.manifest_path(config_sha256)
+        with self._locked():
+            nodes = self._load_manifest(config_sha256)
+            nodes[tag] = {**nodes.get(tag, {}), **new}
+            doc = {
+                "format": MANIFEST_FORMAT,
+                "version": MANIFEST_VERSION,
+                "config_sha256": config_sha256,
+                "nodes": {k: dict(sorted(v.items())) for k, v in sorted(nodes.items())},
+            }
+            path.parent.mkdir(exist_ok=True)
+            tmp = tmp_path_for(path)
+            try:
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    json.dump(doc, fh, indent=1, allow_nan=False)
+                    fh.write("\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, path)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            fsync_path(path.parent)
+
+    def manifest(self, config_sha256: str, node: Mapping) -> dict[tuple[str, str], str]:
+        """What builds of ``config_sha256`` recorded at ``node``:
+        ``{(product type, canonical JSON conditions): key}`` (empty when none)."""
+        tag = canonical_json(normalise_json(dict(node), "node"))
+        out = {}
+        for pair, key in self._load_manifest(config_sha256).get(tag, {}).items():
+            prod, conds = json.loads(pair)
+            out[(prod, canonical_json(conds))] = key
+        return out
+
     # ------------------------------------------------------------------ maintenance
 
     def verify(self, keys: Iterable[str] | None = None) -> list[VerifyProblem]:
         """Re-check every dataset checksum of the catalogued products (or of ``keys``).
 
         Reports keys not in the catalog, catalogued files that are missing, unreadable or
-        corrupt payloads, checksum mismatches, and files that differ from their catalog
-        entry. An empty list means everything verified.
+        corrupt payloads, checksum mismatches (payloads and header), files that differ
+        from their catalog entry (type, key, schema version, creation time, configuration
+        hash, conditions, inputs, checksums: provenance) and input keys the catalog does
+        not hold. An empty list means everything verified.
         """
         catalog = self._load_catalog()
         wanted = sorted(catalog) if keys is None else list(keys)
@@ -397,6 +557,92 @@ class Store:
                 continue
             for msg in self._catalog_mismatches(e, info):
                 out.append(VerifyProblem(str(path), None, msg, key))
+            for name, k in sorted(e.inputs.items()):
+                if k not in catalog:
+                    out.append(
+                        VerifyProblem(
+                            str(path), None, f"input {name!r} (key {k}) is not in the catalog", key
+                        )
+                    )
+        if keys is None:
+            out.extend(self._manifest_problems(catalog))
+        return out
+
+    def _manifest_problems(self, catalog: Mapping[str, CatalogEntry]) -> list[VerifyProblem]:
+        out = []
+        for path in sorted((self.root / self.MANIFESTS).glob("*.json")):
+            try:
+                nodes = self._load_manifest(path.stem)
+            except (ProductIntegrityError, ValueError) as exc:
+                out.append(VerifyProblem(str(path), None, str(exc).removeprefix(f"{path}: ")))
+                continue
+            for node, products in nodes.items():
+                for pair, key in products.items():
+                    if key not in catalog:
+                        msg = f"{pair} at {node}: key {key} is not in the catalog"
+                        out.append(VerifyProblem(str(path), None, msg))
+        return out
+
+    def verify_isolated(
+        self, keys: Iterable[str] | None = None, timeout_s: float | None = None
+    ) -> list[VerifyProblem]:
+        """:meth:`verify` in a child process, so that a damaged file cannot hang or crash
+        the caller: HDF5 can loop forever on some corrupt heaps (a single flipped bit in
+        a root attribute's global-heap entry) or die on others.
+
+        ``timeout_s`` (default: 120 s plus 20 s per GB of product files) bounds the
+        whole run; when the child does not answer, each key is verified in a child of
+        its own (same bound per file) and a file whose child hangs or dies is reported.
+        """
+        catalog = self._load_catalog()  # corrupt catalog: ProductIntegrityError, here
+        wanted = sorted(catalog) if keys is None else list(keys)
+
+        def budget(ks) -> float:
+            if timeout_s is not None:
+                return timeout_s
+            size = 0
+            for k in ks:
+                e = catalog.get(k)
+                with contextlib.suppress(OSError):
+                    size += (self.root / e.path).stat().st_size if e is not None else 0
+            return 120.0 + 20.0 * size / 1e9
+
+        result = _run_child(self.root, None if keys is None else wanted, budget(wanted))
+        if isinstance(result, list):
+            return result
+        out: list[VerifyProblem] = []
+        for key in wanted:
+            one = _run_child(self.root, [key], budget([key]))
+            if isinstance(one, list):
+                out.extend(one)
+            else:
+                e = catalog.get(key)
+                where = str(self.root / e.path) if e is not None else str(self.root)
+                out.append(VerifyProblem(where, None, f"{one}: the file is corrupt", key))
+        if keys is None:
+            out.extend(self._manifest_problems(catalog))
+        return out
+
+    def check_isolated(
+        self, keys: Iterable[str], full: bool = False, timeout_s: float = 120.0
+    ) -> dict[str, list[VerifyProblem]]:
+        """:meth:`check` of each key in a child process (see :meth:`verify_isolated`):
+        key → problems; a key whose check hangs or dies is reported as corrupt."""
+        keys = list(keys)
+        if not keys:
+            return {}
+        result = _run_child(self.root, keys, timeout_s, full=full)
+        if isinstance(result, dict):
+            return result
+        out = {}
+        for key in keys:
+            one = _run_child(self.root, [key], timeout_s, full=full)
+            if isinstance(one, dict):
+                out.update(one)
+            else:
+                e = self._load_catalog().get(key)
+                where = str(self.root / e.path) if e is not None else str(self.root)
+                out[key] = [VerifyProblem(where, None, f"{one}: the file is corrupt", key)]
         return out
 
     def orphans(self) -> list[Path]:
@@ -423,6 +669,46 @@ class Store:
                     p.unlink()
                     removed.append(p)
         return removed
+
+
+def _verify_child(root: str, keys, conn, full=None) -> None:
+    try:
+        st = Store(root, create=False)
+        if full is None:
+            conn.send(st.verify(keys))
+        else:
+            conn.send({k: st.check(k, full=full) for k in keys})
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        conn.send(f"verification failed ({type(exc).__name__}: {exc})")
+    finally:
+        conn.close()
+
+
+def _run_child(root: Path, keys, timeout_s: float, full=None):
+    """Problems found by a child verifying ``keys`` (all when ``None``; with ``full``
+    not ``None``, :meth:`Store.check` of each key), or why it gave none (timed out,
+    killed by a signal, failed)."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_verify_child, args=(str(root), keys, send, full), daemon=True)
+    child.start()
+    send.close()
+    try:
+        if recv.poll(timeout_s):
+            try:
+                result = recv.recv()
+            except EOFError:
+                result = None
+        else:
+            result = f"verification did not finish within {timeout_s:g} s"
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+        recv.close()
+    if result is None:
+        return f"verification died (exit code {child.exitcode})"
+    return result
 
 
 def _match_score(have: Mapping, want: Mapping, tol: Mapping[str, float]) -> float | None:
@@ -494,11 +780,17 @@ def _block_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 def diff(path_a: str | os.PathLike, path_b: str | os.PathLike) -> list[DatasetDiff]:
     """Per-dataset differences between two product files (sorted by dataset name).
 
-    Payloads are compared slab by slab, never loaded whole; a corrupt payload raises
-    ProductIntegrityError naming the file and dataset.
+    Payloads are compared slab by slab, never loaded whole; a file that is not a product
+    or a corrupt payload raises ProductIntegrityError naming the file (and dataset).
     """
     out = []
-    with open_h5(path_a) as fa, open_h5(path_b) as fb:
+    with (
+        corrupt_is_integrity(f"{path_a} / {path_b}"),
+        open_h5(path_a) as fa,
+        open_h5(path_b) as fb,
+    ):
+        read_root_attributes(fa, path_a)  # both must be products (ProductIntegrityError)
+        read_root_attributes(fb, path_b)
         names_a, names_b = set(dataset_names(fa)), set(dataset_names(fb))
         for name in sorted(names_a | names_b):
             ha = fa[name] if name in names_a else None
