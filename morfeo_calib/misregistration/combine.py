@@ -56,7 +56,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import qr
 
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import SystemConfig
@@ -71,6 +70,9 @@ from morfeo_calib.optics.misregistration import (
 
 #: The WFS pupil parameters (configuration-style names; SI units m, m, rad, 1).
 WFS_PARAMETERS = ("shift_x", "shift_y", "rotation", "magnification")
+
+#: Smallest residual row norm (relative to the largest) of a null-space pivot parameter.
+PIVOT_RTOL = 1e-3
 
 #: Central-difference steps of the numerical Jacobians (SI, per parameter kind).
 _STEP = {"shift": 1e-5, "angle": 1e-7}
@@ -511,26 +513,36 @@ def combine_pairs(
 def _simple_basis(v0: np.ndarray, n_dm: int) -> list[np.ndarray]:
     """Unit vectors spanning the null space ``v0``, each with one dominant component.
 
-    The basis of an SVD null space is arbitrary within it; for a readable description it
-    is changed so that each vector has a unit component on one pivot parameter (chosen
-    by QR with column pivoting, WFS parameters first) and none on the other pivots, then
-    normalised and signed so that the pivot is positive.
+    The basis of an SVD null space is arbitrary within it; for a readable and
+    reproducible description it is changed so that each vector has a unit component on
+    one pivot parameter and none on the other pivots, then normalised and signed so that
+    its largest WFS (else DM) component is positive. The pivots are chosen greedily in a
+    **fixed order** (WFS parameters first, then the DMs', each in ``names`` order): a
+    parameter becomes a pivot when its row of ``v0`` keeps at least
+    :data:`PIVOT_RTOL` of the largest row norm once the rows of the pivots already chosen
+    are projected out. The result depends only on the null space, not on the basis the
+    SVD returned (no pivoting order decided by rounding between equal candidates).
     """
-    if v0.shape[1] == 0:
+    k = v0.shape[1]
+    if k == 0:
         return []
     rows = np.arange(v0.shape[0])
     order = np.concatenate([rows[n_dm:], rows[:n_dm]])  # WFS parameters first
-    cand = v0[order, :]
-    _, _, piv = qr(cand.T, pivoting=True)
-    pivots = order[piv[: v0.shape[1]]]
-    t = v0[pivots, :]
-    if abs(np.linalg.det(t)) < 1e-10:
-        basis = v0
-    else:
-        basis = v0 @ np.linalg.inv(t)
+    scale = float(np.max(np.linalg.norm(v0, axis=1)))
+    pivots: list[int] = []
+    q = np.zeros((k, 0))  # orthonormal basis of the chosen rows
+    for i in order:
+        r = v0[i] - q @ (q.T @ v0[i])
+        nr = float(np.linalg.norm(r))
+        if nr >= PIVOT_RTOL * scale:
+            pivots.append(int(i))
+            q = np.column_stack([q, r / nr])
+            if len(pivots) == k:
+                break
+    basis = v0 @ np.linalg.inv(v0[pivots, :]) if len(pivots) == k else v0
     out = []
-    for k in range(basis.shape[1]):
-        v = basis[:, k]
+    for j in range(basis.shape[1]):
+        v = basis[:, j]
         v = np.where(np.abs(v) < 1e-9 * np.max(np.abs(v)), 0.0, v)
         v = v / np.linalg.norm(v)
         lead = v[n_dm:] if np.any(v[n_dm:]) else v

@@ -29,6 +29,10 @@ last ones, near the DM's cut-off frequency (measured for c = 0.3).
    ``B WF`` is a convolution on the sample grid, done by FFT in batches of actuators
    (``B`` is never formed). Diagonalising ``C`` on the complement gives the KL modes and
    their variances [m² of OPD].
+4. Canonical form (:mod:`morfeo_calib.modes.canonical`): each KL mode signed, and each
+   degenerate cluster of modes (equal variances within 1e-8, e.g. the pairs of odd
+   azimuthal order on a square grid) rotated to a fixed alignment with reference
+   vectors, so the basis does not depend on LAPACK's rounding (BLAS thread count).
 
 Cost: the FFT convolutions (n_act · N log N) and three dense ``n_act³`` steps (Cholesky,
 triangular solves, one symmetric eigen-decomposition): M4 (4600 actuators) or the ground
@@ -45,6 +49,7 @@ import scipy.linalg as sla
 from scipy import sparse
 
 from morfeo_calib.atmosphere.vonkarman import opd_factor, phase_covariance
+from morfeo_calib.modes.canonical import canonical_eigenvectors, reference_vectors
 from morfeo_calib.modes.influence import Influence, influence_matrix
 from morfeo_calib.modes.low_order import default_spacing, plane_grid_samples
 from morfeo_calib.modes.zernike import zernike_basis
@@ -163,6 +168,14 @@ def kl_basis(
     w = np.concatenate([fixed, q_perp @ vec], axis=1)
     var_fixed = np.einsum("ij,ij->j", fixed, c @ fixed)
     m2c = sla.solve_triangular(chol.T, w, lower=False)
+    # Canonical signs and degenerate subspaces (modes.canonical): the same basis whatever
+    # LAPACK's rounding (thread count, machine); the fixed Zernikes are signed by the QR.
+    m2c[:, n_fixed:] = canonical_eigenvectors(
+        lam,
+        m2c[:, n_fixed:],
+        atol=1e-13,
+        reference=reference_vectors(n_act, range(n_fixed, total)),
+    )
     return KLBasis(
         m2c=m2c,
         variances=np.concatenate([var_fixed, np.maximum(lam, 0.0)]),

@@ -204,3 +204,39 @@ def test_nothing_valid_raises(mini_cfg):
     e = _pair("LGSWFS1", "M4", Misregistration(), np.zeros((4, 4)))
     with pytest.raises(CombinationError, match="no valid pair"):
         combine_pairs(mini_cfg, [e], ZENITH)
+
+
+def test_null_space_description_does_not_depend_on_the_svd_basis(mini_cfg):
+    """Any orthonormal basis of the null space (rotation, signs) gives the same vectors."""
+    from morfeo_calib.misregistration.combine import _simple_basis
+
+    rng = np.random.default_rng(7)
+    n_dm, n = 12, 20
+    v0, _ = np.linalg.qr(rng.normal(size=(n, 3)))
+    v0[:, 0] = 0.0
+    v0[n_dm:, 0] = 1.0  # a common direction with equal WFS components (tied pivots)
+    v0[:n_dm, 0] = rng.normal(size=n_dm)
+    v0, _ = np.linalg.qr(v0)
+    ref = _simple_basis(v0, n_dm)
+    for _ in range(5):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        other = _simple_basis(v0 @ (q * rng.choice([-1.0, 1.0], 3)), n_dm)
+        for a, b in zip(ref, other, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_degeneracies_do_not_depend_on_the_blas_thread_count(mini_cfg):
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(1)
+    dms, wfs = _truth(mini_cfg, rng)
+    est = _synth(mini_cfg, dms, wfs, rng)
+    out = []
+    for n in (1, 2):
+        with threadpool_limits(limits=n):
+            out.append(combine_pairs(mini_cfg, est, ZENITH).degeneracies)
+    assert [d.description for d in out[0]] == [d.description for d in out[1]]
+    for a, b in zip(*out, strict=True):
+        assert a.vector.keys() == b.vector.keys()
+        for k, v in a.vector.items():
+            assert b.vector[k] == pytest.approx(v, rel=1e-8, abs=1e-12)
