@@ -333,17 +333,38 @@ class MisregistrationEstimation(Frozen):
     (:func:`morfeo_calib.misregistration.metric.displacement_pitch`). ``build`` applies the
     latest valid ``misregistration`` product of the store when it differs from the
     geometry in use by more than ``update_threshold_pitch`` (default 1/10 of a pitch).
+
+    Verdict (:mod:`morfeo_calib.misregistration.verdict`): the fit's χ²/dof against the
+    stated noise, each element's variance floored by ``model_error_floor`` × the RMS of
+    its probe's model column (the runner's model error), must stay within
+    ``max_chi2_sigma`` standard deviations of 1 (``1 + k·√(2/dof)``); every probe's
+    signal (its gain × model norm over its noise) must reach ``min_probe_snr``; elements
+    beyond ``huber_sigma`` are down-weighted (Huber IRLS) and any beyond
+    ``max_outlier_sigma`` makes the estimate invalid; pairs are combined with a
+    systematic floor of ``pair_floor_pitch`` of DM displacement per parameter and must
+    agree within ``max_chi2_sigma``. ``build`` applies an estimate only when it is valid
+    and every DM's 1σ displacement is below ``max_std_fraction × update_threshold_pitch``.
+    ``estimate_wfs_pupils`` fits the WFS pupil terms in the MCAO combination (default
+    off: the pupils are held by pupil-image control).
     """
 
     parameters: tuple[MisregParameter, ...] = ("shift_x", "shift_y", "rotation", "magnification")
     probe_modes: dict[str, tuple[Annotated[int, Field(ge=1)], ...]] = Field(default_factory=dict)
-    max_iterations: Annotated[int, Field(ge=1, le=200)] = 10
+    max_iterations: Annotated[int, Field(ge=1, le=200)] = 20
     max_recentrings: Annotated[int, Field(ge=0, le=20)] = 1
     recentre_beyond_pitch: PositiveFloat = 0.1
     convergence_pitch: PositiveFloat = 1e-4
     capture_range_pitch: PositiveFloat = 1.5
     min_signal_correlation: Annotated[float, Field(gt=0, lt=1)] = 0.5
     update_threshold_pitch: PositiveFloat = 0.1
+    model_error_floor: Annotated[float, Field(ge=0, lt=1)] = 0.03
+    max_chi2_sigma: PositiveFloat = 5.0
+    min_probe_snr: PositiveFloat = 5.0
+    huber_sigma: PositiveFloat = 3.0
+    max_outlier_sigma: PositiveFloat = 8.0
+    pair_floor_pitch: Annotated[float, Field(ge=0)] = 0.01
+    max_std_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
+    estimate_wfs_pupils: bool = False
 
 
 # ------------------------------------------------------------------ validation gate

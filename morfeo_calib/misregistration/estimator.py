@@ -52,6 +52,7 @@ residual with ``n_slopes·n_probes − n_params − n_probes`` degrees of freedo
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -66,6 +67,7 @@ from morfeo_calib.misregistration.metric import dm_frame
 from morfeo_calib.misregistration.parameters import PairEstimate, check_names, vector, with_vector
 from morfeo_calib.misregistration.probes import probe_m2c
 from morfeo_calib.misregistration.sensitivity import meta_sensitivity, model_matrix, vec
+from morfeo_calib.misregistration.verdict import chi2_limit, huber_weights, outliers, robust_scale
 from morfeo_calib.modes.planes import ModalBasis, modal_basis, plane_models
 from morfeo_calib.optics.misregistration import Misregistration
 
@@ -73,6 +75,10 @@ from morfeo_calib.optics.misregistration import Misregistration
 DIVERGENCE_GROWTH = 0.2
 #: Largest DM displacement [pitch] of one iteration's step (trust region, step 3).
 MAX_STEP_PITCH = 0.5
+#: After convergence, Σ is recomputed at the estimate (and the iterations resumed) when the
+#: sensitivity's working point is farther than this [pitch]: the covariance is then that
+#: of Gauss–Newton at the estimate, not of a chord method with a stale Σ.
+POLISH_PITCH = 0.02
 
 
 def optical_gains(measured: np.ndarray, model: np.ndarray) -> np.ndarray:
@@ -92,11 +98,55 @@ def column_correlations(measured: np.ndarray, model: np.ndarray) -> np.ndarray:
         return num / den
 
 
-def _fit(m: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Gains, gain-normalised residual vec(m/g − d) and its norm relative to |d|."""
-    g = optical_gains(m, d)
-    r = vec(m / g - d)
-    return g, r, float(np.linalg.norm(r) / np.linalg.norm(d))
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """One robust fit of the gains at a model ``d`` (module docstring, "Weights")."""
+
+    g: np.ndarray  # per-probe gains (n_probes,)
+    r: np.ndarray  # gain-normalised residual m/g − d (n_slopes, n_probes)
+    noise: np.ndarray  # per-probe noise σ_j / |g_j| in gain-normalised units
+    s: np.ndarray  # per-probe σ with the model-error floor, gain-normalised
+    w: np.ndarray  # Huber weights (n_slopes, n_probes)
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.r / self.s[None, :]
+
+    def sqrt_weights(self) -> np.ndarray:
+        """``√w / s`` per element in vec order (probe by probe)."""
+        return vec(np.sqrt(self.w) / self.s[None, :])
+
+    def norm(self) -> float:
+        """Robust weighted residual norm ``√Σ w z²``."""
+        return float(np.sqrt(np.sum(self.w * self.z**2)))
+
+
+def _fit(
+    m: np.ndarray,
+    d: np.ndarray,
+    sigma: np.ndarray | None,
+    floor: float,
+    huber: float,
+    n_irls: int = 3,
+) -> _Fit:
+    """Gains and residual at the model ``d``, by Huber IRLS (``n_irls`` passes).
+
+    ``sigma``: the stated per-probe noise [rad/m] (``None``: the robust scale of each
+    column's residual); ``floor``: model-error floor relative to the RMS of each model
+    column."""
+    w = np.ones_like(m)
+    rms_d = np.sqrt(np.mean(d**2, axis=0))
+    for _ in range(n_irls):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.einsum("ij,ij,ij->j", w, m, d) / np.einsum("ij,ij,ij->j", w, d, d)
+            r = m / g[None, :] - d
+            noise = robust_scale(r) if sigma is None else sigma / np.abs(g)
+        s = np.sqrt(noise**2 + (floor * rms_d) ** 2)
+        s = np.maximum(s, 1e-12 * rms_d)
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(s))):
+            break
+        w = huber_weights(r / s[None, :], huber)
+    return _Fit(g, r, noise, s, w)
 
 
 def estimate_pair(
@@ -129,7 +179,12 @@ def estimate_pair(
     frame = dm_frame(cfg, plane)
     p0 = Misregistration() if initial is None else initial
     m = np.asarray(measured.matrix, dtype=float)
-    n_el, n_probes, n_par = m.size, m.shape[1], len(names)
+
+    sigma = measured.noise_per_probe()
+    if sigma is not None and not np.any(sigma > 0):
+        sigma = None  # a stated zero noise: the residual's own scale
+    floor, huber = float(s.model_error_floor), float(s.huber_sigma)
+    where = f"measured interaction {measured.wfs}/{measured.dm}"
 
     ms = meta_sensitivity(cfg, geom, plane, p2c, p0, names)
     d = ms.model
@@ -137,28 +192,39 @@ def estimate_pair(
         m = m * np.where(np.sum(m * d, axis=0) < 0, -1.0, 1.0)
     corr = column_correlations(m, d)
     signal = float(np.mean(corr))
-    where = f"measured interaction {measured.wfs}/{measured.dm}"
     if not signal >= s.min_signal_correlation:
         raise BadMeasurement(
             f"{where}: correlation with the model {signal:.3f} < "
             f"{s.min_signal_correlation} (noise, not this DM/WFS, or a mis-registration far "
             "beyond the capture range of the working point)"
         )
-    g, r, res = _fit(m, d)
-    if not np.all(g > 0):
+    fit = _fit(m, d, sigma, 0.0, huber)
+    snr = probe_snr(fit, d)
+    weak = np.flatnonzero(~(np.abs(snr) >= s.min_probe_snr))
+    if weak.size and sigma is not None:  # without a stated noise: tested at the estimate
         raise BadMeasurement(
-            f"{where}: probe(s) {[measured.probe_modes[j] for j in np.flatnonzero(~(g > 0))]}"
+            f"{where}: probe(s) {[measured.probe_modes[j] for j in weak]} carry no signal "
+            f"above their noise (signal/noise {np.round(snr[weak], 2).tolist()} < "
+            f"{s.min_probe_snr:g})"
+        )
+    if not np.all(fit.g > 0):
+        raise BadMeasurement(
+            f"{where}: probe(s) "
+            f"{[measured.probe_modes[j] for j in np.flatnonzero(~(fit.g > 0))]}"
             " respond with the opposite sign of the model"
         )
+    fit = _fit(m, d, sigma, floor, huber)
+    res = float(np.linalg.norm(fit.r) / np.linalg.norm(d))
 
     sig = ms.gain_free(d)
     mis, p = p0, vector(p0, names)
     history: list[dict] = []
-    recentrings, iterations, converged = 0, 0, False
+    recentrings, iterations, converged, polished = 0, 0, False, False
     valid, reason = True, ""
     for it in range(1, s.max_iterations + 1):
         iterations = it
-        step, *_ = np.linalg.lstsq(sig, r, rcond=None)
+        a = fit.sqrt_weights()
+        step, *_ = np.linalg.lstsq(sig * a[:, None], vec(fit.r) * a, rcond=None)
         if not np.all(np.isfinite(step)):
             valid, reason = False, f"non-finite step at iteration {it}"
             break
@@ -188,23 +254,32 @@ def estimate_pair(
             break
         mis, p = new, new_p
         d = model_matrix(cfg, geom, plane, p2c, mis)
-        g, r, new_res = _fit(m, d)
+        fit = _fit(m, d, sigma, floor, huber)
+        new_res = float(np.linalg.norm(fit.r) / np.linalg.norm(d))
         entry["residual"] = new_res
         history.append(entry)
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(r))):
+        if not (np.all(np.isfinite(fit.g)) and np.all(np.isfinite(fit.r))):
             valid, reason = False, f"non-finite model or gains at iteration {it}"
             break
+        far = frame.displacement_pitch(mis, ms.working_point)
         if step_pitch < s.convergence_pitch:
+            if far > POLISH_PITCH and not polished:
+                # converged with a stale Σ: recompute it at the estimate and go on
+                ms = meta_sensitivity(cfg, geom, plane, p2c, mis, names)
+                polished = True
+                entry["recentred"] = True
+                sig = ms.gain_free(d)
+                res = new_res
+                continue
             converged = True
             res = new_res
             break
         if new_res > res * (1.0 + DIVERGENCE_GROWTH):
             valid = False
-            reason = f"divergence at iteration {it}: relative residual {res:.3g} → {new_res:.3g}"
+            reason = f"divergence at iteration {it}: residual {res:.3g} → {new_res:.3g}"
             res = new_res
             break
         res = new_res
-        far = frame.displacement_pitch(mis, ms.working_point)
         if far > s.recentre_beyond_pitch and recentrings < s.max_recentrings:
             ms = meta_sensitivity(cfg, geom, plane, p2c, mis, names)
             recentrings += 1
@@ -218,9 +293,37 @@ def estimate_pair(
             f"(last step {last:.3g} pitch > {s.convergence_pitch})"
         )
 
-    cov, sigma_norm = _covariance(ms.gain_free(d), r, g, measured.noise_rms, n_el, n_probes, n_par)
+    n_el, n_probes, n_par = m.size, m.shape[1], len(names)
+    dof = n_el - n_par - n_probes
+    cov = _covariance(ms.gain_free(d), fit, n_par)
+    chi2 = _chi2_per_dof(fit, dof) if sigma is not None else None
+    limit = chi2_limit(dof, s.max_chi2_sigma)
+    n_out, z_max, at = outliers(fit.z, s.max_outlier_sigma)
+    problems = []
+    snr = probe_snr(_fit(m, d, sigma, 0.0, huber), d)
+    weak = np.flatnonzero(~(snr >= s.min_probe_snr))
+    if weak.size:
+        problems.append(
+            f"probe(s) {[measured.probe_modes[j] for j in weak]} carry no signal above "
+            f"their noise at the estimate (signal/noise {np.round(snr[weak], 2).tolist()} "
+            f"< {s.min_probe_snr:g})"
+        )
+    if n_out:
+        problems.append(
+            f"{n_out} measured element(s) beyond {s.max_outlier_sigma:g} σ of the fit "
+            f"(largest {z_max:.3g} σ at slope {at[0]} of probe mode "
+            f"{measured.probe_modes[at[1]]}): corrupted data"
+        )
+    if chi2 is not None and not chi2 <= limit:
+        problems.append(
+            f"χ²/dof {chi2:.4g} > {limit:.4g} against the stated noise with a model-error "
+            f"floor of {floor:g}: the model does not explain the measurement (a parameter "
+            "not estimated, e.g. an anamorphosis, a wrong WFS or elevation label)"
+        )
     if valid and not np.all(np.isfinite(cov)):
         valid, reason = False, "parameters not separable by these probes (singular ΣᵀΣ)"
+    if problems:
+        valid, reason = False, "; ".join(([reason] if reason else []) + problems)
     return PairEstimate(
         wfs=measured.wfs,
         dm=measured.dm,
@@ -232,44 +335,47 @@ def estimate_pair(
         converged=converged,
         iterations=iterations,
         recentrings=recentrings,
-        optical_gains=np.asarray(g, dtype=float),
+        optical_gains=np.asarray(fit.g, dtype=float),
         history=tuple(history),
         signal_correlation=signal,
-        residual_rms=float(np.sqrt(np.mean(r**2))) if np.all(np.isfinite(r)) else math.nan,
-        chi2_per_dof=_chi2_per_dof(r, g, measured.noise_rms, n_el, n_probes, n_par),
+        residual_rms=float(np.sqrt(np.mean(fit.r**2))) if np.all(np.isfinite(fit.r)) else math.nan,
+        chi2_per_dof=chi2,
+        chi2_limit=limit if sigma is not None else None,
+        probe_snr=np.asarray(snr, dtype=float),
+        outliers=n_out,
+        max_abs_z=z_max,
     )
 
 
-def _chi2_per_dof(r, g, noise_rms, n_el: int, n_probes: int, n_par: int) -> float | None:
-    """Σ ((m − g d) / σ)² / dof over the final fit (``None`` without a stated noise)."""
-    dof = n_el - n_par - n_probes
-    if noise_rms is None or not noise_rms > 0 or dof <= 0 or not np.all(np.isfinite(r)):
+def probe_snr(fit: _Fit, d: np.ndarray) -> np.ndarray:
+    """Signal over noise of each probe column: ``g_j |d_j| / σ_j`` — the projection of the
+    measured column on its model over the noise of that projection (≈ N(0, 1) for a
+    column of noise only)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sign(fit.g) * np.linalg.norm(d, axis=0) / fit.noise
+
+
+def _chi2_per_dof(fit: _Fit, dof: int) -> float | None:
+    """Σ z² / dof of the final fit (z: residual over noise ⊕ model-error floor)."""
+    if dof <= 0 or not np.all(np.isfinite(fit.r)):
         return None
-    resid = r * np.repeat(g, n_el // n_probes)  # back to measurement units, probe by probe
-    return float(resid @ resid) / (noise_rms**2 * dof)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(np.sum(fit.z**2)) / dof
 
 
-def _covariance(
-    sig: np.ndarray,
-    r: np.ndarray,
-    g: np.ndarray,
-    noise_rms: float | None,
-    n_el: int,
-    n_probes: int,
-    n_par: int,
-) -> tuple[np.ndarray, float]:
-    """Parameter covariance (SI) and the per-element noise σ in gain-normalised units."""
+def _covariance(sig: np.ndarray, fit: _Fit, n_par: int) -> np.ndarray:
+    """Parameter covariance (SI) of the weighted least squares at the final fit:
+    ``A⁻¹ (Σᵀ diag(a⁴ σ²) Σ) A⁻¹`` with ``A = Σᵀ diag(a²) Σ``, ``a = √w / s`` and ``σ``
+    the noise alone (gain-normalised) — the sandwich form, exact for any weights."""
     nan = np.full((n_par, n_par), np.nan)
-    a = sig.T @ sig
-    if not (np.all(np.isfinite(a)) and np.linalg.cond(a) < 1e12):
-        return nan, math.nan
-    ainv = np.linalg.inv(a)
-    if noise_rms is not None:
-        w = np.repeat((noise_rms / g) ** 2, n_el // n_probes)  # vec order: probe by probe
-        cov = ainv @ (sig.T * w) @ sig @ ainv
-        return 0.5 * (cov + cov.T), float(noise_rms)
-    dof = n_el - n_par - n_probes
-    if dof <= 0 or not np.all(np.isfinite(r)):
-        return nan, math.nan
-    s2 = float(r @ r) / dof
-    return s2 * ainv, math.sqrt(s2)
+    a2 = fit.sqrt_weights() ** 2
+    if not (np.all(np.isfinite(sig)) and np.all(np.isfinite(a2))):
+        return nan
+    amat = (sig.T * a2) @ sig
+    if not (np.all(np.isfinite(amat)) and np.linalg.cond(amat) < 1e12):
+        return nan
+    ainv = np.linalg.inv(amat)
+    noise2 = vec(np.broadcast_to(fit.noise[None, :] ** 2, fit.r.shape))
+    b = (sig.T * (a2**2 * noise2)) @ sig
+    cov = ainv @ b @ ainv
+    return 0.5 * (cov + cov.T)

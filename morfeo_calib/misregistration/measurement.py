@@ -7,7 +7,9 @@ WFS's valid subapertures in row-major order, lenslet frame). ``probe_modes`` are
 Noll-like 1-based indices of the probes in the DM's controlled modal basis (the
 ``modal_basis`` product; column ``j − first_mode`` of its M2C). ``noise_rms`` is the
 per-element standard deviation of the measurement noise [rad/m] when known (e.g. from the
-push-pull repeatability), else ``None``. ``sign_from_model``: the columns' signs are
+push-pull repeatability), else ``None``: one number for every element, or one per probe
+column (n_probes,) when the noise differs between probes (:meth:`MeasuredInteraction.
+noise_per_probe`). ``sign_from_model``: the columns' signs are
 not measured (demodulated closed-loop telemetry: the loop's phase at a probe frequency
 may exceed 90°), so the estimator takes each column's sign from the synthetic model at
 the working point; a push-pull measurement keeps its signs and a column of the opposite
@@ -41,13 +43,23 @@ class MeasuredInteraction:
     probe_modes: tuple[int, ...]
     matrix: np.ndarray
     zenith_angle_deg: float
-    noise_rms: float | None = None
+    noise_rms: float | np.ndarray | None = None
     source: str = ""
     sign_from_model: bool = False
 
     @property
     def pair(self) -> tuple[str, str]:
         return (self.wfs, self.dm)
+
+    def noise_per_probe(self) -> np.ndarray | None:
+        """The noise standard deviation of each probe column [rad/m] (n_probes,), or
+        ``None`` when not stated; a scalar ``noise_rms`` applies to every column."""
+        if self.noise_rms is None:
+            return None
+        a = np.asarray(self.noise_rms, dtype=float)
+        if a.ndim == 0:
+            return np.full(len(self.probe_modes), float(a))
+        return a.reshape(-1)
 
 
 def check_measurement(m: MeasuredInteraction, n_slopes: int) -> None:
@@ -79,5 +91,12 @@ def check_measurement(m: MeasuredInteraction, n_slopes: int) -> None:
         raise BadMeasurement(
             f"{where}: probe column(s) {np.flatnonzero(zero).tolist()} are all zeros"
         )
-    if m.noise_rms is not None and not (np.isfinite(m.noise_rms) and m.noise_rms >= 0):
-        raise BadMeasurement(f"{where}: noise_rms must be finite and ≥ 0, got {m.noise_rms}")
+    if m.noise_rms is not None:
+        noise = np.asarray(m.noise_rms, dtype=float)
+        if noise.ndim > 1 or (noise.ndim == 1 and noise.size != n_probes):
+            raise BadMeasurement(
+                f"{where}: noise_rms must be one number or one per probe ({n_probes}), "
+                f"got shape {noise.shape}"
+            )
+        if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
+            raise BadMeasurement(f"{where}: noise_rms must be finite and ≥ 0, got {m.noise_rms}")

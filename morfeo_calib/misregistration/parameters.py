@@ -83,9 +83,11 @@ class PairEstimate:
     within the iteration budget. ``history`` holds one record per iteration:
     ``{"parameters": {name: SI value}, "step": {name: SI value}, "residual": relative fit
     residual, "recentred": bool}``. ``chi2_per_dof``: the final fit residual over the
-    measurement's stated noise (``noise_rms``), per degree of freedom — ≈ 1 when the model
-    explains the measurement, ≫ 1 for a parameter left out or a model error above the
-    noise; ``None`` without ``noise_rms``. A diagnostic: no verdict is drawn from it.
+    measurement's stated noise (``noise_rms``) with the model-error floor, per degree of
+    freedom — ≈ 1 when the model explains the measurement, ≫ 1 for a parameter left out
+    or a wrong label; ``None`` without ``noise_rms``; the estimate is invalid beyond
+    ``chi2_limit``. ``probe_snr``: each probe's signal over its noise; ``outliers``: how
+    many elements lie beyond ``max_outlier_sigma`` (``max_abs_z``: the largest |z|).
     """
 
     wfs: str
@@ -103,6 +105,10 @@ class PairEstimate:
     signal_correlation: float
     residual_rms: float
     chi2_per_dof: float | None = None
+    chi2_limit: float | None = None
+    probe_snr: np.ndarray | None = None
+    outliers: int = 0
+    max_abs_z: float = math.nan
 
     @property
     def values(self) -> np.ndarray:

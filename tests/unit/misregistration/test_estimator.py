@@ -125,9 +125,19 @@ def test_unestimated_parameters_keep_the_initial_value(mini_cfg, setup):
 
 
 def test_covariance_scales_with_the_given_noise(mini_cfg, setup, good):
-    a = estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=0.01), basis=setup[1])
-    b = estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=0.03), basis=setup[1])
-    np.testing.assert_allclose(b.covariance, 9 * a.covariance, rtol=1e-9)
+    """Without a model-error floor the covariance is the noise's, ∝ σ²; with the floor the
+    weights change a little, the propagated noise stays that of the stated σ."""
+    flat = _settings(mini_cfg, model_error_floor=0.0)
+    est = [
+        estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=n), basis=setup[1], settings=flat)
+        for n in (0.01, 0.03)
+    ]
+    a, b = est
+    # (the Huber weights of the first iterations depend on σ: paths, and the converged
+    # points, differ by ≲ the convergence tolerance of 1e-4 pitch)
+    np.testing.assert_allclose(b.covariance, 9 * a.covariance, rtol=1e-3, atol=1e-3 * 9 * 3e-7)
+    floored = estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=0.01), basis=setup[1])
+    np.testing.assert_allclose(floored.std, a.std, rtol=0.5)
     assert np.all(np.linalg.eigvalsh(a.covariance) > 0)
     # noise-free and no noise_rms given: residual-based σ ≈ 0
     c = estimate_pair(mini_cfg, good, basis=setup[1])
@@ -190,15 +200,21 @@ def test_no_convergence_within_the_budget_is_invalid(mini_cfg, setup, good):
 
 
 def test_chi2_says_whether_the_model_explains_the_measurement(mini_cfg, setup, good):
-    """Noise of the stated RMS: χ²/dof ≈ 1. An 8 % anamorphosis the estimate leaves out:
-    the fit converges, biased, and χ²/dof shows it (a diagnostic, not a verdict)."""
+    """Noise of the stated RMS: χ²/dof ≈ 1 without a model-error floor, σ²/(σ² + f²)
+    with it. An 8 % anamorphosis the estimate leaves out: the fit stalls, biased, and
+    χ²/dof beyond its limit makes the estimate invalid (with the reason)."""
     rng = np.random.default_rng(4)
-    sigma = 0.05 * float(np.sqrt(np.mean(good.matrix**2)))
+    rms = float(np.sqrt(np.mean(good.matrix**2)))
+    sigma = 0.05 * rms
     noisy = _with(good, good.matrix + rng.normal(0.0, sigma, good.matrix.shape), noise_rms=sigma)
+    flat = _settings(mini_cfg, model_error_floor=0.0)
+    est = estimate_pair(mini_cfg, noisy, basis=setup[1], settings=flat)
+    assert est.valid and 0.9 < est.chi2_per_dof < 1.1 and est.chi2_per_dof < est.chi2_limit
     est = estimate_pair(mini_cfg, noisy, basis=setup[1])
-    assert est.valid and 0.85 < est.chi2_per_dof < 1.15
+    assert est.valid and est.chi2_per_dof < 1.0
     bent = _measure(mini_cfg, setup, TRUE.with_(anamorphosis_0=0.08))
     bent = _with(bent, bent.matrix + rng.normal(0.0, sigma, bent.matrix.shape), noise_rms=sigma)
     est = estimate_pair(mini_cfg, bent, basis=setup[1])
     assert est.chi2_per_dof > 10
+    assert not est.valid and "χ²/dof" in est.reason and "anamorphosis" in est.reason
     assert estimate_pair(mini_cfg, good, basis=setup[1]).chi2_per_dof is None  # no noise given
