@@ -129,7 +129,9 @@ def test_covariance_scales_with_the_given_noise(mini_cfg, setup, good):
     weights change a little, the propagated noise stays that of the stated σ."""
     flat = _settings(mini_cfg, model_error_floor=0.0)
     est = [
-        estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=n), basis=setup[1], settings=flat)
+        estimate_pair(
+            mini_cfg, _with(good, good.matrix, noise_rms=n), basis=setup[1], settings=flat
+        )
         for n in (0.01, 0.03)
     ]
     a, b = est
