@@ -9,6 +9,11 @@ from rich.table import Table
 
 from morfeo_calib.config import load_config
 from morfeo_calib.errors import MorfeoError, ValidationFailed
+from morfeo_calib.misregistration.campaign import (  # noqa: F401 (re-exported)
+    estimate_into_store,
+    measure_from_runner,
+    store_bases,
+)
 from morfeo_calib.products.store import Store
 
 from .common import console, handles_errors
@@ -18,66 +23,6 @@ app = typer.Typer(help="Mis-registration (SPRINT) estimation.", no_args_is_help=
 
 class EstimateInvalid(ValidationFailed):
     """The estimation ran but did not give a valid estimate (divergence, capture range)."""
-
-
-def measure_from_runner(
-    cfg,
-    zenith_angle_deg: float,
-    *,
-    seed: int,
-    noise: bool,
-    repeats: int,
-    amplitude_m: float,
-    wfs_names: list[str] | None = None,
-    dm_names: list[str] | None = None,
-    bases=None,
-):
-    """Push-pull of each DM's probe modes on the runner's independent model, with the
-    configuration's true DM placement (``validation.true_dm_misregistration``)."""
-    from morfeo_calib.misregistration.measurement import MeasuredInteraction
-    from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
-    from morfeo_calib.modes.planes import modal_basis, plane_models
-    from morfeo_calib.runner.calibration import push_pull
-    from morfeo_calib.runner.gate import true_dm_misregistration
-    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
-
-    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
-    wfs_names = wfs_names or lgs
-    dms = {d.name: d for d in cfg.dms}
-    dm_names = dm_names or list(dms)
-    for n in wfs_names:
-        if n not in lgs:
-            raise MorfeoError(f"--wfs {n!r}: not an LGS WFS of the configuration; LGS WFS: {lgs}")
-    for n in dm_names:
-        if n not in dms:
-            raise MorfeoError(f"--dm {n!r}: no such DM; DMs: {sorted(dms)}")
-    opt = RunnerOptions(
-        noise=noise, duration_s=0.01, dm_misregistration=true_dm_misregistration(cfg)
-    )
-    pm = PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=seed, options=opt)
-    planes = plane_models(cfg)
-    bases = dict(bases or {})
-    out = []
-    for d in dm_names:
-        basis = bases.get(d) or modal_basis(cfg, planes[d])
-        modes = probe_modes(cfg, d)
-        shapes = probe_m2c(cfg, d, basis, modes)
-        for w in wfs_names:
-            matrix, rms = push_pull(
-                pm, w, d, shapes, amplitude_m=amplitude_m, repeats=repeats, noise=noise
-            )
-            out.append(
-                MeasuredInteraction(
-                    w,
-                    d,
-                    tuple(modes),
-                    matrix,
-                    zenith_angle_deg,
-                    rms if noise else None,
-                    source=f"runner push-pull (seed {seed}, noise {'on' if noise else 'off'})",
-                )
-            )
-    return out
 
 
 def print_outcome(cfg, outcome) -> None:
@@ -137,11 +82,11 @@ def execute(
     save_measured: Path | None = None,
 ):
     """Estimate, write the ``misregistration`` product, exit 1 when it is invalid."""
-    from morfeo_calib.misregistration.product import estimate_all, to_product
-
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
     cfg = load_config(config)
+    store = Store(store_dir)
+    bases, bases_key = store_bases(cfg, store)
     if from_runner:
         elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
         if not 10.0 < elev <= 90.0:
@@ -155,6 +100,7 @@ def execute(
             amplitude_m=amplitude_nm * 1e-9,
             wfs_names=wfs,
             dm_names=dm,
+            bases=bases,
         )
         source = "runner"
         if save_measured is not None:
@@ -169,9 +115,9 @@ def execute(
             raise MorfeoError(f"--measured {measured}: no such file")
         meas = read_measured(measured)
         source = f"file {measured.name}"
-    outcome = estimate_all(cfg, meas)
-    product = to_product(cfg, outcome, meas, source=source)
-    Store(store_dir).write(product)  # only now: a refused measurement leaves nothing
+    outcome, product = estimate_into_store(
+        cfg, store, meas, source=source, bases=bases, bases_key=bases_key
+    )
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
     if not outcome.valid:

@@ -48,14 +48,36 @@ def execute(
     Thresholds, run length and the runner's true DM placement come from the
     configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
     """
-    from morfeo_calib.misregistration.apply import effective_config
+    from morfeo_calib.misregistration.apply import (
+        EstimateRefused,
+        effective_config,
+        missing_products,
+    )
 
     products = Store(store, create=False)
-    # the products build made: the latest valid mis-registration estimate applied
+    # the products build made: the newest mis-registration estimate, when applicable
     cfg, notes = effective_config(load_config(config), products)
+    applied = [n for n in notes if n.applied]
+    if applied:
+        el = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+        missing = missing_products(cfg, products, el)
+        if missing:
+            for n in applied:
+                console.print(
+                    f"misregistration {n.describe().replace('(applied)', '(applied by build)')}"
+                    ", its products not built yet"
+                )
+            console.print(
+                f"[yellow]warning[/]: the store lacks the products built with this estimate "
+                f"({', '.join(missing)}): validate tests products older than the applied "
+                "estimate; run build first"
+            )
+        else:
+            for n in applied:
+                console.print(f"misregistration {n.describe()}")
     for n in notes:
-        if n.applied:
-            console.print(f"misregistration {n.describe()}")
+        if isinstance(n, EstimateRefused):
+            console.print(f"[yellow]misregistration[/] {n.describe()}")
     report = validate(cfg, products, elevation, seed, steps)
     print_report(report)
     if report_path is not None:

@@ -1,9 +1,15 @@
 """Using a SPRINT estimate: the configuration the geometry-dependent products are built for.
 
-:func:`effective_config` looks for the latest *valid* ``misregistration`` product of the
+:func:`effective_config` looks for the **newest** ``misregistration`` product of the
 store made for this configuration's geometry (same telescope, LGS, WFS and DM fields
 apart from the DM mis-registrations: :func:`~morfeo_calib.misregistration.product.
-geometry_sha256`). For every DM whose estimated placement differs from the one the
+geometry_sha256`). It is applied only when it is valid (every verdict of
+:mod:`~morfeo_calib.misregistration.verdict` and the cross-pair consistency passed) and
+every DM's 1σ displacement (``dms.<dm>.std_pitch``) is at most
+``misregistration.max_std_fraction × update_threshold_pitch``; otherwise **no**
+estimate is applied and an :class:`EstimateRefused` says why — an older valid estimate
+is never used in place of a newer invalid one (the newer measurement says the older one
+may be stale). For every DM whose estimated placement differs from the one the
 configuration assumes (``dms[i].misregistration``) by more than
 ``misregistration.update_threshold_pitch`` (largest actuator displacement inside the
 meta-pupil, in pitches; default 1/10), the estimate replaces it. Product keys hash the
@@ -49,6 +55,18 @@ class AppliedEstimate:
         )
 
 
+@dataclass(frozen=True)
+class EstimateRefused:
+    """The newest estimate exists but is not applied (``reason``); none is applied."""
+
+    key: str
+    reason: str
+    applied: bool = False
+
+    def describe(self) -> str:
+        return f"estimate {self.key[:24]} not applied: {self.reason}; no estimate applied"
+
+
 def as_config(m: Misregistration) -> DMMisregistration:
     """A geometry Misregistration (radians) as the configuration's model (degrees)."""
     return DMMisregistration(
@@ -61,19 +79,50 @@ def as_config(m: Misregistration) -> DMMisregistration:
     )
 
 
-def latest_valid_estimate(cfg: SystemConfig, store: Store) -> CatalogEntry | None:
-    """The most recent valid ``misregistration`` product for ``cfg``'s geometry, if any."""
+def _estimates(cfg: SystemConfig, store: Store) -> list[tuple[CatalogEntry, dict]]:
+    """``misregistration`` products for ``cfg``'s geometry, newest first, with metadata."""
     geo = geometry_sha256(cfg)
-    best = None
+    out = []
     for e in store.entries(PRODUCT):
         if not (store.root / e.path).is_file():
             continue
         meta = store.read(e.key, verify=False).metadata
-        if not meta.get("valid") or meta.get("geometry_sha256") != geo:
-            continue
-        if best is None or (e.created_utc, e.key) > (best.created_utc, best.key):
-            best = e
-    return best
+        if meta.get("geometry_sha256") == geo:
+            out.append((e, meta))
+    out.sort(key=lambda x: (x[0].created_utc, x[0].key), reverse=True)
+    return out
+
+
+def latest_estimate(cfg: SystemConfig, store: Store) -> tuple[CatalogEntry, dict] | None:
+    """The newest ``misregistration`` product for ``cfg``'s geometry (valid or not)."""
+    found = _estimates(cfg, store)
+    return found[0] if found else None
+
+
+def latest_valid_estimate(cfg: SystemConfig, store: Store) -> CatalogEntry | None:
+    """The most recent valid ``misregistration`` product for ``cfg``'s geometry, if any
+    (for the record: :func:`effective_config` applies only the newest, when valid)."""
+    for e, meta in _estimates(cfg, store):
+        if meta.get("valid"):
+            return e
+    return None
+
+
+def refusal(cfg: SystemConfig, meta: dict) -> str | None:
+    """Why an estimate (its product metadata) may not be applied, or ``None``."""
+    if not meta.get("valid"):
+        return "invalid: " + ("; ".join(meta.get("reasons") or []) or "no reason recorded")
+    limit = cfg.misregistration.max_std_fraction * cfg.misregistration.update_threshold_pitch
+    for dm, m in (meta.get("dms") or {}).items():
+        std = m.get("std_pitch")
+        if std is None:
+            return f"{dm}: no 1σ recorded (an estimate made before the verdict checks)"
+        if not std <= limit:
+            return (
+                f"{dm}: 1σ {std:.3g} pitch > {cfg.misregistration.max_std_fraction:g} × the "
+                f"update threshold {cfg.misregistration.update_threshold_pitch:g} pitch"
+            )
+    return None
 
 
 def estimate_placements(store: Store, key: str) -> dict[str, Misregistration]:
@@ -88,18 +137,23 @@ def estimate_placements(store: Store, key: str) -> dict[str, Misregistration]:
 
 def effective_config(
     cfg: SystemConfig, store: Store | None
-) -> tuple[SystemConfig, list[AppliedEstimate]]:
-    """``cfg`` with the latest valid estimate applied where it exceeds the threshold."""
+) -> tuple[SystemConfig, list[AppliedEstimate | EstimateRefused]]:
+    """``cfg`` with the newest estimate applied where it exceeds the threshold, when it
+    may be applied (module docstring); the notes say what was done and why."""
     from morfeo_calib.misregistration.metric import displacement_pitch
 
     if store is None:
         return cfg, []
-    entry = latest_valid_estimate(cfg, store)
-    if entry is None:
+    found = latest_estimate(cfg, store)
+    if found is None:
         return cfg, []
+    entry, meta = found
+    why = refusal(cfg, meta)
+    if why is not None:
+        return cfg, [EstimateRefused(entry.key, why)]
     placements = estimate_placements(store, entry.key)
     threshold = cfg.misregistration.update_threshold_pitch
-    notes = []
+    notes: list[AppliedEstimate | EstimateRefused] = []
     new_dms = []
     truth = dict(cfg.validation.true_dm_misregistration)
     for dm in cfg.dms:
@@ -119,3 +173,13 @@ def effective_config(
         return cfg, notes
     validation = cfg.validation.model_copy(update={"true_dm_misregistration": truth})
     return cfg.model_copy(update={"dms": tuple(new_dms), "validation": validation}), notes
+
+
+def missing_products(cfg: SystemConfig, store: Store, elevation_deg: float) -> list[str]:
+    """Products the validation gate would run for ``cfg`` (e.g. with an estimate applied)
+    that ``store`` does not hold: ``build`` has not been run since the estimate, and the
+    gate would test older products found by their conditions alone."""
+    from morfeo_calib.runner.loop import planned_keys
+
+    keys = planned_keys(cfg, store, float(elevation_deg))
+    return sorted({product for (product, _), key in keys.items() if not store.has(key)})

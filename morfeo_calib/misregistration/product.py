@@ -77,6 +77,7 @@ class EstimationOutcome:
     reasons: tuple[str, ...]
     zenith_angle_deg: float
     initial: dict[str, Misregistration] = field(default_factory=dict)
+    dm_std_pitch: dict[str, float] = field(default_factory=dict)
 
 
 def estimate_all(
@@ -121,15 +122,72 @@ def estimate_all(
             bases[m.dm] = modal_basis(cfg, planes[m.dm])
         pairs.append(estimate_pair(cfg, m, basis=bases[m.dm], initial=start[m.dm]))
     z = float(measurements[0].zenith_angle_deg)
+    st = cfg.misregistration
     reasons = [f"{p.wfs}/{p.dm}: {p.reason}" for p in pairs if not p.valid]
     combined = None
     dm_est: dict[str, Misregistration] = {}
+    std_pitch: dict[str, float] = {}
     if not reasons:
-        combined = combine_pairs(cfg, pairs, z)
+        from morfeo_calib.misregistration import consistency
+
+        used = consistency.floored(cfg, pairs, st.pair_floor_pitch)
+        combined = combine_pairs(cfg, used, z, estimate_wfs=st.estimate_wfs_pupils)
         dm_est = dict(combined.dms)
+        std_pitch = {
+            d: dm_std_pitch(cfg, d, dm_est[d], combined.dm_parameters[d], combined.dm_covariance[d])
+            for d in dm_est
+        }
+        reasons += consistency.check(
+            cfg,
+            used,
+            combined,
+            z,
+            k_sigma=st.max_chi2_sigma,
+            estimate_wfs=st.estimate_wfs_pupils,
+        )
     return EstimationOutcome(
-        tuple(pairs), combined, dm_est, not reasons, tuple(reasons), z, dict(start)
+        tuple(pairs),
+        combined,
+        dm_est,
+        not reasons,
+        tuple(reasons),
+        z,
+        dict(start),
+        std_pitch,
     )
+
+
+def dm_std_pitch(
+    cfg: SystemConfig,
+    dm: str,
+    estimate: Misregistration,
+    names: Sequence[str],
+    covariance: np.ndarray,
+) -> float:
+    """1σ of a DM placement as a displacement [pitch]: the largest, over the actuators
+    inside the meta-pupil, of the standard deviation of the actuator's position along its
+    worst direction, ``max_a √λ_max(J_a C J_aᵀ)`` (``J_a``: the actuator's beam-frame
+    position per SI unit of each parameter, by central differences)."""
+    from morfeo_calib.misregistration.metric import dm_frame
+    from morfeo_calib.misregistration.parameters import vector, with_vector
+
+    frame = dm_frame(cfg, dm)
+    c = np.asarray(covariance, dtype=float)
+    if not np.all(np.isfinite(c)):
+        return float("inf")
+    v0 = vector(estimate, names)
+    jac = []
+    for i, n in enumerate(names):
+        h = 1e-6 if n.startswith("shift") else 1e-8
+        e = np.zeros(len(names))
+        e[i] = h
+        plus = with_vector(estimate, names, v0 + e).dm_to_beam()(frame.actuators)
+        minus = with_vector(estimate, names, v0 - e).dm_to_beam()(frame.actuators)
+        jac.append((plus - minus) / (2 * h))
+    j = np.stack(jac, axis=-1)  # (n_act, 2, n_par)
+    m = np.einsum("aik,kl,ajl->aij", j, c, j)
+    lam = np.linalg.eigvalsh(m)[:, -1]
+    return float(np.sqrt(max(float(lam.max()), 0.0))) / frame.pitch_m
 
 
 def _finite_or_none(x: float | None) -> float | None:
@@ -146,8 +204,10 @@ def to_product(
     measurements: Sequence[MeasuredInteraction],
     *,
     source: str,
+    bases_key: str | None = None,
 ) -> Product:
-    """The ``misregistration`` product of an estimation (module docstring)."""
+    """The ``misregistration`` product of an estimation (module docstring); ``bases_key``:
+    the ``modal_bases`` product the probe modes came from (listed as an input)."""
     out: dict[str, Dataset] = {}
     pair_meta = {}
     for p in outcome.pairs:
@@ -171,6 +231,11 @@ def to_product(
             "signal_correlation": p.signal_correlation,
             "residual_rms": p.residual_rms,
             "chi2_per_dof": _finite_or_none(p.chi2_per_dof),
+            "chi2_limit": _finite_or_none(p.chi2_limit),
+            "min_probe_snr": (
+                None if p.probe_snr is None else _finite_or_none(float(np.min(p.probe_snr)))
+            ),
+            "outliers": int(p.outliers),
             "parameters": list(p.parameters),
         }
     comb = outcome.combined
@@ -183,6 +248,8 @@ def to_product(
                 np.asarray(cov, float), "SI", ("parameter", "parameter")
             )
         dm_meta[name] = {k: getattr(m, k) for k in Misregistration.parameter_names()}
+        if name in outcome.dm_std_pitch:
+            dm_meta[name]["std_pitch"] = _finite_or_none(outcome.dm_std_pitch[name])
     wfs_meta = {}
     for name in getattr(comb, "wfs_estimated", ()) or ():
         vals = comb.wfs[name].values()
@@ -229,7 +296,7 @@ def to_product(
         datasets=out,
         config_sha256=config_sha256(cfg),
         config_slice=slice_,
-        inputs={},
+        inputs={} if bases_key is None else {"modal_bases": bases_key},
         conditions={},
         metadata=metadata,
     )

@@ -25,7 +25,7 @@ TRUE = DMMisregistration(shift_x_m=0.3 * PITCH, shift_y_m=-0.11 * PITCH, rotatio
 
 
 def _measure(true: DMMisregistration, wfs=("LGSWFS1", "LGSWFS4")):
-    from morfeo_calib.cli.misreg_cmd import measure_from_runner
+    from morfeo_calib.misregistration.campaign import measure_from_runner
 
     cfg = load_config(MINI)
     val = cfg.validation.model_copy(update={"true_dm_misregistration": {"M4": true}})

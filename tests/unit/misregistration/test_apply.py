@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 
 from morfeo_calib.config.models import DMMisregistration
-from morfeo_calib.misregistration.apply import as_config, effective_config, latest_valid_estimate
+from morfeo_calib.misregistration.apply import (
+    EstimateRefused,
+    as_config,
+    effective_config,
+    latest_valid_estimate,
+)
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.misregistration.product import (
     EstimationOutcome,
@@ -19,7 +25,7 @@ from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.products.store import Store
 
 
-def _product(cfg, dms: dict, valid=True, salt=0.0):
+def _product(cfg, dms: dict, valid=True, salt=0.0, std_pitch=0.01):
     outcome = EstimationOutcome(
         pairs=(),
         combined=None,
@@ -27,6 +33,7 @@ def _product(cfg, dms: dict, valid=True, salt=0.0):
         valid=valid,
         reasons=() if valid else ("LGSWFS1/M4: diverged",),
         zenith_angle_deg=30.0,
+        dm_std_pitch={} if std_pitch is None else {d: std_pitch for d in dms},
     )
     meas = [MeasuredInteraction("LGSWFS1", "M4", (5, 6), np.full((4, 2), 1.0 + salt), 30.0)]
     return to_product(cfg, outcome, meas, source="test")
@@ -58,7 +65,7 @@ def test_estimate_beyond_threshold_replaces_the_placement_and_freezes_the_truth(
     assert geometry_sha256(cfg) == geometry_sha256(mini_cfg)
 
 
-def test_invalid_and_foreign_estimates_are_ignored(mini_cfg, tmp_path):
+def test_invalid_and_foreign_estimates_are_not_applied(mini_cfg, tmp_path):
     store = Store(tmp_path / "s")
     store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, valid=False))
     other = mini_cfg.model_copy(
@@ -67,7 +74,32 @@ def test_invalid_and_foreign_estimates_are_ignored(mini_cfg, tmp_path):
     store.write(_product(other, {"M4": Misregistration(shift_x_m=0.4)}, salt=1.0))
     assert latest_valid_estimate(mini_cfg, store) is None
     cfg, notes = effective_config(mini_cfg, store)
-    assert cfg is mini_cfg and notes == []
+    assert cfg is mini_cfg
+    (note,) = notes
+    assert isinstance(note, EstimateRefused) and not note.applied
+    assert "invalid: LGSWFS1/M4: diverged" in note.describe()
+    assert "no estimate applied" in note.describe()
+
+
+def test_an_invalid_newest_estimate_blocks_an_older_valid_one(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, salt=1.0))
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.3)}, valid=False))
+    assert latest_valid_estimate(mini_cfg, store) is not None
+    cfg, notes = effective_config(mini_cfg, store)
+    assert cfg is mini_cfg and [n.applied for n in notes] == [False]
+    assert "invalid" in notes[0].reason
+
+
+@pytest.mark.parametrize(
+    "std, match", [(0.06, r"1σ 0.06 pitch > 0.5 × the update"), (None, "no 1σ")]
+)
+def test_an_estimate_with_a_large_or_unknown_sigma_is_not_applied(mini_cfg, tmp_path, std, match):
+    store = Store(tmp_path / "s")
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, std_pitch=std))
+    cfg, notes = effective_config(mini_cfg, store)
+    assert cfg is mini_cfg and len(notes) == 1 and not notes[0].applied
+    assert re.search(match, notes[0].reason)
 
 
 def test_the_latest_valid_estimate_wins(mini_cfg, tmp_path):

@@ -1,0 +1,130 @@
+"""A SPRINT campaign: measurements in, a ``misregistration`` product in the store out.
+
+The orchestration behind ``morfeo-calib misreg estimate`` (the CLI only parses and
+prints):
+
+* :func:`store_bases`: the probe modes are columns of the **store's** ``modal_bases``
+  product (the one ``build`` plans for this configuration; built into the store first
+  when missing), so the probes pushed, the model they are compared with and the
+  products the estimate rebuilds share one basis (canonical: :mod:`morfeo_calib.modes.
+  canonical`);
+* :func:`measure_from_runner`: push-pull of each DM's probe modes on the runner's
+  independent model with the configuration's true DM placement
+  (``validation.true_dm_misregistration``);
+* :func:`estimate_into_store`: the estimate (:func:`~morfeo_calib.misregistration.
+  product.estimate_all`) written as a product; a refused measurement
+  (:class:`~morfeo_calib.misregistration.measurement.BadMeasurement`) leaves nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.errors import MorfeoError
+from morfeo_calib.misregistration.measurement import MeasuredInteraction
+from morfeo_calib.modes.planes import ModalBasis
+from morfeo_calib.products.product import Product
+from morfeo_calib.products.store import Store
+
+
+def store_bases(cfg: SystemConfig, store: Store) -> tuple[dict[str, ModalBasis], str]:
+    """The ``modal_bases`` product ``build`` plans for ``cfg`` (built into ``store`` when
+    missing): the bases of every plane and the product's key."""
+    from morfeo_calib.modes.stage import bases_from_product
+    from morfeo_calib.pipeline.build import plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+
+    items = plan(cfg, default_graph(), store, ["modal_bases"])
+    (item,) = [i for i in items if i.stage.name == "modal_bases"]
+    if not store.has(item.key):
+        executor = make_executor(serial=True)
+        try:
+            run_plan(cfg, [item], store, executor)
+        finally:
+            executor.close()
+    return bases_from_product(store.read(item.key)), item.key
+
+
+def measure_from_runner(
+    cfg: SystemConfig,
+    zenith_angle_deg: float,
+    *,
+    seed: int,
+    noise: bool,
+    repeats: int,
+    amplitude_m: float,
+    wfs_names: Sequence[str] | None = None,
+    dm_names: Sequence[str] | None = None,
+    bases: Mapping[str, ModalBasis] | None = None,
+) -> list[MeasuredInteraction]:
+    """Push-pull of each DM's probe modes on the runner's independent model, with the
+    configuration's true DM placement (``validation.true_dm_misregistration``).
+    ``bases`` (per DM; default computed from the configuration) give the probe shapes."""
+    from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
+    from morfeo_calib.modes.planes import modal_basis, plane_models
+    from morfeo_calib.runner.calibration import push_pull
+    from morfeo_calib.runner.gate import true_dm_misregistration
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    wfs_names = list(wfs_names or lgs)
+    dms = {d.name: d for d in cfg.dms}
+    dm_names = list(dm_names or dms)
+    for n in wfs_names:
+        if n not in lgs:
+            raise MorfeoError(f"--wfs {n!r}: not an LGS WFS of the configuration; LGS WFS: {lgs}")
+    for n in dm_names:
+        if n not in dms:
+            raise MorfeoError(f"--dm {n!r}: no such DM; DMs: {sorted(dms)}")
+    opt = RunnerOptions(
+        noise=noise, duration_s=0.01, dm_misregistration=true_dm_misregistration(cfg)
+    )
+    pm = PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=seed, options=opt)
+    planes = plane_models(cfg)
+    bases = dict(bases or {})
+    out = []
+    for d in dm_names:
+        basis = bases.get(d) or modal_basis(cfg, planes[d])
+        modes = probe_modes(cfg, d)
+        shapes = probe_m2c(cfg, d, basis, modes)
+        for w in wfs_names:
+            matrix, rms = push_pull(
+                pm, w, d, shapes, amplitude_m=amplitude_m, repeats=repeats, noise=noise
+            )
+            out.append(
+                MeasuredInteraction(
+                    w,
+                    d,
+                    tuple(modes),
+                    matrix,
+                    zenith_angle_deg,
+                    rms if noise else None,
+                    source=f"runner push-pull (seed {seed}, noise {'on' if noise else 'off'})",
+                )
+            )
+    return out
+
+
+def estimate_into_store(
+    cfg: SystemConfig,
+    store: Store,
+    measurements: Sequence[MeasuredInteraction],
+    *,
+    source: str,
+    bases: Mapping[str, ModalBasis] | None = None,
+    bases_key: str | None = None,
+):
+    """Estimate from ``measurements`` and write the ``misregistration`` product (valid or
+    not) into ``store``; returns ``(outcome, product)``. ``bases`` default to the store's
+    (:func:`store_bases`). Raises ``BadMeasurement`` (nothing written) for a refused
+    measurement."""
+    from morfeo_calib.misregistration.product import estimate_all, to_product
+
+    if bases is None:
+        bases, bases_key = store_bases(cfg, store)
+    outcome = estimate_all(cfg, measurements, bases=bases)
+    product: Product = to_product(cfg, outcome, measurements, source=source, bases_key=bases_key)
+    store.write(product)
+    return outcome, product
