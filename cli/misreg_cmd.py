@@ -14,7 +14,6 @@ from morfeo_calib.misregistration.campaign import (  # noqa: F401 (re-exported)
     measure_from_runner,
     store_bases,
 )
-from morfeo_calib.products.store import Store
 
 from .common import console, handles_errors
 
@@ -85,8 +84,7 @@ def execute(
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
     cfg = load_config(config)
-    store = Store(store_dir)
-    bases, bases_key = store_bases(cfg, store)
+    bases = store_bases(cfg, store_dir)
     if from_runner:
         elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
         if not 10.0 < elev <= 90.0:
@@ -100,7 +98,7 @@ def execute(
             amplitude_m=amplitude_nm * 1e-9,
             wfs_names=wfs,
             dm_names=dm,
-            bases=bases,
+            bases=bases.bases,
         )
         source = "runner"
         if save_measured is not None:
@@ -115,9 +113,7 @@ def execute(
             raise MorfeoError(f"--measured {measured}: no such file")
         meas = read_measured(measured)
         source = f"file {measured.name}"
-    outcome, product = estimate_into_store(
-        cfg, store, meas, source=source, bases=bases, bases_key=bases_key
-    )
+    outcome, product = estimate_into_store(cfg, store_dir, meas, source=source, bases=bases)
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
     if not outcome.valid:

@@ -351,7 +351,7 @@ class MisregistrationEstimation(Frozen):
     parameters: tuple[MisregParameter, ...] = ("shift_x", "shift_y", "rotation", "magnification")
     probe_modes: dict[str, tuple[Annotated[int, Field(ge=1)], ...]] = Field(default_factory=dict)
     max_iterations: Annotated[int, Field(ge=1, le=200)] = 20
-    max_recentrings: Annotated[int, Field(ge=0, le=20)] = 1
+    max_recentrings: Annotated[int, Field(ge=0, le=20)] = 4
     recentre_beyond_pitch: PositiveFloat = 0.1
     convergence_pitch: PositiveFloat = 1e-4
     capture_range_pitch: PositiveFloat = 1.5

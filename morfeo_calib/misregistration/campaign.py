@@ -4,8 +4,8 @@ The orchestration behind ``morfeo-calib misreg estimate`` (the CLI only parses a
 prints):
 
 * :func:`store_bases`: the probe modes are columns of the **store's** ``modal_bases``
-  product (the one ``build`` plans for this configuration; built into the store first
-  when missing), so the probes pushed, the model they are compared with and the
+  product (the one ``build`` plans for this configuration; built aside when missing and
+  written with the estimate), so the probes pushed, the model they are compared with and the
   products the estimate rebuilds share one basis (canonical: :mod:`morfeo_calib.modes.
   canonical`);
 * :func:`measure_from_runner`: push-pull of each DM's probe modes on the runner's
@@ -18,7 +18,10 @@ prints):
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import MorfeoError
@@ -28,23 +31,45 @@ from morfeo_calib.products.product import Product
 from morfeo_calib.products.store import Store
 
 
-def store_bases(cfg: SystemConfig, store: Store) -> tuple[dict[str, ModalBasis], str]:
-    """The ``modal_bases`` product ``build`` plans for ``cfg`` (built into ``store`` when
-    missing): the bases of every plane and the product's key."""
+@dataclass(frozen=True, eq=False)
+class StoreBases:
+    """The modal bases of the store's ``modal_bases`` product (``key``); ``pending``: that
+    product, built in memory, when the store did not hold it (written with the estimate,
+    so that a refused measurement leaves nothing)."""
+
+    bases: dict[str, ModalBasis]
+    key: str
+    pending: Product | None = None
+
+
+def store_bases(cfg: SystemConfig, store_dir: str | Path) -> StoreBases:
+    """The ``modal_bases`` product ``build`` plans for ``cfg``: read from the store at
+    ``store_dir`` when it holds it, else built aside (:class:`StoreBases`)."""
     from morfeo_calib.modes.stage import bases_from_product
     from morfeo_calib.pipeline.build import plan, run_plan
     from morfeo_calib.pipeline.executors import make_executor
     from morfeo_calib.pipeline.registry import default_graph
 
-    items = plan(cfg, default_graph(), store, ["modal_bases"])
-    (item,) = [i for i in items if i.stage.name == "modal_bases"]
-    if not store.has(item.key):
+    root = Path(store_dir)
+    store = Store(root) if root.is_dir() else None
+    probe = store if store is not None else _NoStore()
+    (item,) = [i for i in plan(cfg, default_graph(), probe, ["modal_bases"])]
+    if store is not None and store.has(item.key):
+        return StoreBases(bases_from_product(store.read(item.key)), item.key)
+    with tempfile.TemporaryDirectory(prefix="modal_bases.") as tmp:
+        aside = Store(Path(tmp) / "store")
         executor = make_executor(serial=True)
         try:
-            run_plan(cfg, [item], store, executor)
+            run_plan(cfg, [item], aside, executor)
         finally:
             executor.close()
-    return bases_from_product(store.read(item.key)), item.key
+        product = aside.read(item.key)
+    return StoreBases(bases_from_product(product), item.key, product)
+
+
+class _NoStore:
+    def has(self, key: str) -> bool:
+        return False
 
 
 def measure_from_runner(
@@ -109,22 +134,24 @@ def measure_from_runner(
 
 def estimate_into_store(
     cfg: SystemConfig,
-    store: Store,
+    store_dir: str | Path,
     measurements: Sequence[MeasuredInteraction],
     *,
     source: str,
-    bases: Mapping[str, ModalBasis] | None = None,
-    bases_key: str | None = None,
+    bases: StoreBases | None = None,
 ):
     """Estimate from ``measurements`` and write the ``misregistration`` product (valid or
-    not) into ``store``; returns ``(outcome, product)``. ``bases`` default to the store's
-    (:func:`store_bases`). Raises ``BadMeasurement`` (nothing written) for a refused
-    measurement."""
+    not) — with the ``modal_bases`` product it used, when the store lacked it — into the
+    store at ``store_dir``; returns ``(outcome, product)``. ``bases`` default to
+    :func:`store_bases`. Raises ``BadMeasurement`` (nothing written, no store created)
+    for a refused measurement."""
     from morfeo_calib.misregistration.product import estimate_all, to_product
 
-    if bases is None:
-        bases, bases_key = store_bases(cfg, store)
-    outcome = estimate_all(cfg, measurements, bases=bases)
-    product: Product = to_product(cfg, outcome, measurements, source=source, bases_key=bases_key)
+    sb = store_bases(cfg, store_dir) if bases is None else bases
+    outcome = estimate_all(cfg, measurements, bases=sb.bases)
+    product: Product = to_product(cfg, outcome, measurements, source=source, bases_key=sb.key)
+    store = Store(store_dir)  # only now: a refused measurement leaves nothing
+    if sb.pending is not None and not store.has(sb.key):
+        store.write(sb.pending)
     store.write(product)
     return outcome, product

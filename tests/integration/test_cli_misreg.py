@@ -121,7 +121,9 @@ def test_estimate_outside_the_capture_range_is_invalid(tmp_path):
     p = _only_estimate(store)  # kept for the record, marked invalid
     assert p.metadata["valid"] is False
     r = run("build", "modal_bases", "--config", str(MINI), "--store", str(store), "--dry-run")
-    assert r.returncode == 0 and "applied" not in r.stdout  # build ignores it
+    # build applies none, and says why
+    assert r.returncode == 0 and "(applied)" not in r.stdout, r.stdout
+    assert "no estimate applied" in r.stdout and "capture range" in r.stdout
 
 
 def test_missing_file_and_both_sources_are_usage_errors(tmp_path):

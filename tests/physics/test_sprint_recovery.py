@@ -6,7 +6,8 @@ Units: shifts in subapertures (mini: 0.8 m = M4's pitch; DM2's pitch is 1.6 m, D
 * Noise-free: the measured matrix is the closed-form model at the true point
   (``interaction_block(..., misregistration=true).zonal @ probe_m2c``), cold start
   (initial = none), automatic probes. Required: ≤ 0.01 subaperture, ≤ 0.01°, ≤ 0.05 %,
-  valid and converged within 10 iterations with at most one re-centring.
+  valid and converged within 10 iterations and the configured re-centrings (default 4:
+  the sensitivity follows the estimate, so the final covariance is that at the estimate).
 * Noise 0.3 × the matrix's signal RMS per element, 20 seeds: |mean − true| ≤ 3 std/√N and
   the empirical spread / propagated uncertainty within [0.6, 1.6], per parameter.
 * Independent model: the runner's ``PhysicalModel`` (DM surface sampled on the pupil grid,
@@ -94,7 +95,8 @@ def test_noise_free_recovery_from_a_cold_start(mini_cfg, pairs, wfs, dm, case):
     pair = pairs[(wfs, dm)]
     est = estimate_pair(mini_cfg, _measured(mini_cfg, pair, wfs, dm, true), basis=pair[2])
     assert est.valid and est.converged, est.reason
-    assert est.iterations <= 10 and est.recentrings <= 1
+    assert est.iterations <= 10
+    assert est.recentrings <= mini_cfg.misregistration.max_recentrings
     err = _errors(est, true)  # subaperture, subaperture, degree, percent
     assert err[0] <= 0.01 and err[1] <= 0.01, err
     assert err[2] <= 0.01, err
