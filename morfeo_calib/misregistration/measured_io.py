@@ -6,7 +6,8 @@ HDF5 layout (h5py; root attributes ``format = "morfeo_calib.measured_interaction
 * a measured matrix: dataset ``matrix`` (n_slopes × n_probes, float, attribute
   ``units = "rad/m"``: rad of slope per m RMS of mode), group attributes ``probe_modes``
   (int array, Noll-like 1-based indices into the DM's modal basis), ``zenith_angle_deg``
-  and, optionally, ``noise_rms`` [rad/m]; or
+  and, optionally, ``noise_rms`` [rad/m]: one number, or one per probe (1-D, n_probes)
+  when the noise differs between probes; or
 * probe telemetry: datasets ``slopes`` (n_frames × n_slopes) [rad] and ``commands``
   (n_frames × n_probes) [m RMS of mode], group attributes ``frame_rate_hz``,
   ``frequencies_hz`` (one per probe), ``probe_modes`` and ``zenith_angle_deg``;
@@ -14,12 +15,20 @@ HDF5 layout (h5py; root attributes ``format = "morfeo_calib.measured_interaction
   :func:`~morfeo_calib.misregistration.demodulation.demodulate` (the matrix's noise
   becomes ``noise_rms``).
 
+Checksums: the writers store the SHA-256 of each array (little-endian float64, C order)
+as the attribute ``sha256`` of the dataset (``matrix``, ``slopes``, ``commands``); the
+reader recomputes it and refuses an array that no longer matches (bit flips or edits
+after writing), naming the pair. A file without checksums (another writer) is read
+unchecked.
+
 FITS layout (astropy, optional: the ``fits`` extra): one image HDU per pair (the primary
 HDU and/or image extensions; an empty primary is skipped) with header keywords ``WFS``,
-``DM``, ``PROBES`` (comma-separated mode indices), ``ZENITH`` [deg] and optional
-``NOISERMS`` [rad/m]. The image has NAXIS1 = n_slopes and NAXIS2 = n_probes, i.e. numpy
-shape ``(n_probes, n_slopes)`` as astropy reads it: the **transpose** of
-``MeasuredInteraction.matrix`` (the writer transposes, the reader transposes back).
+``DM``, ``PROBES`` (comma-separated mode indices), ``ZENITH`` [deg], optional
+``NOISERMS`` [rad/m] (one number) or ``NOISEPRB`` (comma-separated, one per probe), and
+``SHA256`` (the checksum of ``MeasuredInteraction.matrix`` as above). The image has
+NAXIS1 = n_slopes and NAXIS2 = n_probes, i.e. numpy shape ``(n_probes, n_slopes)`` as
+astropy reads it: the **transpose** of ``MeasuredInteraction.matrix`` (the writer
+transposes, the reader transposes back).
 
 :func:`write_telemetry` writes one pair's record in that layout.
 :func:`read_measured` recognises the format by its magic bytes (the HDF5 signature
@@ -86,6 +95,40 @@ def read_measured(path: str | Path) -> list[MeasuredInteraction]:
 
 
 # ----------------------------------------------------------------------------- HDF5
+
+
+def array_sha256(a: np.ndarray) -> str:
+    """SHA-256 (hex) of an array as little-endian float64 in C order."""
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(a, dtype="<f8").tobytes()).hexdigest()
+
+
+def _verify(a: np.ndarray, stored, where: str, name: str) -> None:
+    if stored is None:
+        return
+    if isinstance(stored, bytes):
+        stored = stored.decode()
+    if array_sha256(a) != str(stored):
+        raise BadMeasurement(
+            f"{where}: checksum mismatch: {name!r} was altered after it was written "
+            "(corrupted file?)"
+        )
+
+
+def _noise(value, where: str, n_probes: int, key: str = "noise_rms"):
+    """A noise attribute: one number or one per probe (1-D)."""
+    a = np.asarray(value)
+    if a.ndim == 0 or a.size == 1 and a.ndim == 1 and n_probes != 1:
+        return _as_float(value, where, key)
+    if a.ndim != 1 or a.size != n_probes or not np.issubdtype(a.dtype, np.number):
+        raise BadMeasurement(
+            f"{where}: {key!r} must be one number or one per probe ({n_probes}), got {value!r}"
+        )
+    v = a.astype(float)
+    if not np.all(np.isfinite(v)):
+        raise BadMeasurement(f"{where}: {key!r} must be finite, got {v.tolist()}")
+    return v
 
 
 def _attr(obj, key: str, where: str, required: bool = True):
@@ -172,11 +215,14 @@ def _read_group(grp, wfs: str, dm: str, where: str, source: str) -> MeasuredInte
             units = units.decode()
         if units is not None and units != UNITS:
             raise BadMeasurement(f"{where}: 'matrix' units {units!r}, expected {UNITS!r}")
+        _verify(matrix, grp["matrix"].attrs.get("sha256"), where, "matrix")
         noise = _attr(grp, "noise_rms", where, required=False)
-        noise = None if noise is None else _as_float(noise, where, "noise_rms")
+        noise = None if noise is None else _noise(noise, where, len(modes))
     elif "slopes" in grp or "commands" in grp:
         slopes = _float_dataset(grp, "slopes", where)
         commands = _float_dataset(grp, "commands", where)
+        _verify(slopes, grp["slopes"].attrs.get("sha256"), where, "slopes")
+        _verify(commands, grp["commands"].attrs.get("sha256"), where, "commands")
         rate = _as_float(_attr(grp, "frame_rate_hz", where), where, "frame_rate_hz")
         freqs = np.atleast_1d(np.asarray(_attr(grp, "frequencies_hz", where)))
         if freqs.ndim != 1 or not np.issubdtype(freqs.dtype, np.number):
@@ -214,12 +260,15 @@ def write_measured(path: str | Path, measurements: Sequence[MeasuredInteraction]
             fh.attrs["version"] = VERSION
             for m in measurements:
                 grp = fh.require_group(m.wfs).create_group(m.dm)
-                ds = grp.create_dataset("matrix", data=np.asarray(m.matrix, dtype=float))
+                a = np.asarray(m.matrix, dtype=float)
+                ds = grp.create_dataset("matrix", data=a)
                 ds.attrs["units"] = UNITS
+                ds.attrs["sha256"] = array_sha256(a)
                 grp.attrs["probe_modes"] = np.asarray(m.probe_modes, dtype=np.int64)
                 grp.attrs["zenith_angle_deg"] = float(m.zenith_angle_deg)
                 if m.noise_rms is not None:
-                    grp.attrs["noise_rms"] = float(m.noise_rms)
+                    noise = np.asarray(m.noise_rms, dtype=float)
+                    grp.attrs["noise_rms"] = float(noise) if noise.ndim == 0 else noise
 
     return _atomic(p, write)
 
@@ -262,6 +311,8 @@ def write_telemetry(
             grp = fh.create_group(f"{wfs}/{dm}")
             grp["slopes"] = s
             grp["commands"] = c
+            grp["slopes"].attrs["sha256"] = array_sha256(s)
+            grp["commands"].attrs["sha256"] = array_sha256(c)
             grp.attrs.update(
                 frame_rate_hz=float(frame_rate_hz),
                 frequencies_hz=f,
@@ -342,6 +393,14 @@ def _read_fits(p: Path) -> list[MeasuredInteraction]:
             modes = _as_modes(np.asarray(modes, dtype=np.int64), where, "PROBES")
             zenith = _as_float(h["ZENITH"], where, "ZENITH")
             noise = _as_float(h["NOISERMS"], where, "NOISERMS") if "NOISERMS" in h else None
+            if "NOISEPRB" in h:
+                try:
+                    per = np.array([float(x) for x in str(h["NOISEPRB"]).split(",")])
+                except ValueError:
+                    raise BadMeasurement(
+                        f"{where}: keyword 'NOISEPRB' must be comma-separated numbers"
+                    ) from None
+                noise = _noise(per, where, len(modes), "NOISEPRB")
             data = hdu.data
             if data is None or data.ndim != 2:
                 shape = None if data is None else data.shape
@@ -353,6 +412,7 @@ def _read_fits(p: Path) -> list[MeasuredInteraction]:
                     f"{where}: image has {data.shape[0]} rows (NAXIS2) for {len(modes)} PROBES"
                 )
             matrix = np.array(data, dtype=float).T  # (n_probes, n_slopes) → (n_slopes, n_probes)
+            _verify(matrix, h.get("SHA256"), where, "image")
             out.append(MeasuredInteraction(wfs, dm, modes, matrix, zenith, noise, str(p)))
     if not out:
         raise BadMeasurement(f"{p}: no image HDU with a measured interaction")
@@ -377,7 +437,12 @@ def write_measured_fits(path: str | Path, measurements: Sequence[MeasuredInterac
         hdu.header["PROBES"] = ",".join(str(int(j)) for j in m.probe_modes)
         hdu.header["ZENITH"] = (float(m.zenith_angle_deg), "zenith angle [deg]")
         hdu.header["BUNIT"] = (UNITS, "rad of slope per m RMS of mode")
+        hdu.header["SHA256"] = array_sha256(np.asarray(m.matrix, dtype=float))
         if m.noise_rms is not None:
-            hdu.header["NOISERMS"] = (float(m.noise_rms), "noise per element [rad/m]")
+            noise = np.asarray(m.noise_rms, dtype=float)
+            if noise.ndim == 0:
+                hdu.header["NOISERMS"] = (float(noise), "noise per element [rad/m]")
+            else:
+                hdu.header["NOISEPRB"] = ",".join(repr(float(x)) for x in noise)
         hdus.append(hdu)
     return _atomic(p, lambda tmp: fits.HDUList(hdus).writeto(tmp, overwrite=True))

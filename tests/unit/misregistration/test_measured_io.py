@@ -322,3 +322,72 @@ def test_telemetry_writer_refuses_an_unusable_record(tmp_path):
             zenith_angle_deg=30.0,
         )  # fmt: skip
     assert not (tmp_path / "x.h5").exists()
+
+
+def corrupt_doubles(path, dataset: str, n: int, seed: int = 0) -> None:
+    """Overwrite ``n`` float64 values of ``dataset`` in the file's bytes (values up to
+    1e289), as a bit-rotten disk or a faulty transfer would; attributes untouched."""
+    with h5py.File(path, "r") as fh:
+        ds = fh[dataset]
+        offset, size = ds.id.get_offset(), ds.size
+    rng = np.random.default_rng(seed)
+    where = rng.choice(size, n, replace=False)
+    values = 10.0 ** rng.uniform(-3, 289, n) * rng.choice([-1.0, 1.0], n)
+    with open(path, "r+b") as fh:
+        for k, v in zip(where, values, strict=True):
+            fh.seek(offset + 8 * int(k))
+            fh.write(np.float64(v).astype("<f8").tobytes())
+
+
+def test_per_probe_noise_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    noise = np.array([0.01, 0.02, 0.05])
+    m = MeasuredInteraction("LGSWFS1", "M4", (2, 3, 7), rng.normal(size=(20, 3)), 30.0, noise)
+    back = read_measured(write_measured(tmp_path / "m.h5", [m]))[0]
+    np.testing.assert_array_equal(back.noise_per_probe(), noise)
+    back = read_measured(write_measured_fits(tmp_path / "m.fits", [m]))[0]
+    np.testing.assert_array_equal(back.noise_per_probe(), noise)
+    scalar = MeasuredInteraction("LGSWFS1", "M4", (2, 3, 7), m.matrix, 30.0, 0.02)
+    back = read_measured(write_measured(tmp_path / "s.h5", [scalar]))[0]
+    assert back.noise_rms == 0.02
+    np.testing.assert_array_equal(back.noise_per_probe(), [0.02] * 3)
+    with h5py.File(tmp_path / "s.h5", "r+") as fh:
+        fh["LGSWFS1/M4"].attrs["noise_rms"] = np.array([0.1, 0.2])
+    with pytest.raises(BadMeasurement, match=r"noise_rms.*one per probe \(3\)"):
+        read_measured(tmp_path / "s.h5")
+
+
+def test_corrupted_doubles_are_refused_by_the_checksum(tmp_path):
+    rng = np.random.default_rng(4)
+    m = MeasuredInteraction("LGSWFS1", "M4", tuple(range(2, 22)), rng.normal(size=(152, 20)), 30)
+    p = write_measured(tmp_path / "m.h5", [m])
+    corrupt_doubles(p, "LGSWFS1/M4/matrix", 40)
+    with pytest.raises(BadMeasurement, match=r"pair LGSWFS1/M4: checksum mismatch: 'matrix'"):
+        read_measured(p)
+    # a file written without checksums (another writer) is read as it is
+    with h5py.File(p, "r+") as fh:
+        del fh["LGSWFS1/M4/matrix"].attrs["sha256"]
+    assert np.max(np.abs(read_measured(p)[0].matrix)) > 1e100
+
+
+def test_fits_checksum_and_telemetry_checksums(tmp_path):
+    from astropy.io import fits
+
+    rng = np.random.default_rng(5)
+    m = MeasuredInteraction("LGSWFS1", "M4", (2, 3), rng.normal(size=(10, 2)), 30.0)
+    p = write_measured_fits(tmp_path / "m.fits", [m])
+    with fits.open(p, mode="update") as hdul:
+        hdul[1].data[0, 3] = 1e200
+    with pytest.raises(BadMeasurement, match="checksum mismatch: 'image'"):
+        read_measured(p)
+    t = np.arange(400) / 100.0
+    cmd = np.sin(2 * np.pi * 11.0 * t)[:, None]
+    slopes = cmd @ rng.normal(size=(1, 6))
+    p = write_telemetry(
+        tmp_path / "t.h5", "LGSWFS1", "M4", slopes=slopes, commands=cmd, frame_rate_hz=100.0,
+        frequencies_hz=[11.0], probe_modes=[2], zenith_angle_deg=30.0,
+    )  # fmt: skip
+    read_measured(p)
+    corrupt_doubles(p, "LGSWFS1/M4/slopes", 3)
+    with pytest.raises(BadMeasurement, match="checksum mismatch: 'slopes'"):
+        read_measured(p)
