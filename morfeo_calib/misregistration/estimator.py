@@ -312,7 +312,7 @@ def estimate_pair(
         problems.append(
             f"{n_out} measured element(s) beyond {s.max_outlier_sigma:g} σ of the fit "
             f"(largest {z_max:.3g} σ at slope {at[0]} of probe mode "
-            f"{measured.probe_modes[at[1]]}): corrupted data"
+            f"{measured.probe_modes[at[1]]}): corrupted data, or a model error far above the noise"
         )
     if chi2 is not None and not chi2 <= limit:
         problems.append(
