@@ -41,13 +41,15 @@ def print_outcome(cfg, outcome) -> None:
             p.dm,
             vals,
             str(p.iterations),
-            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g}",
+            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})",
             "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
         )
     console.print(t)
     for name, m in outcome.dm_estimates.items():
+        std = outcome.dm_std_pitch.get(name)
+        head = f"{name} (1σ {std:.2g} pitch)" if std is not None else name
         console.print(
-            f"{name}: shift ({m.shift_x_m:.4g}, {m.shift_y_m:.4g}) m = "
+            f"{head}: shift ({m.shift_x_m:.4g}, {m.shift_y_m:.4g}) m = "
             f"({m.shift_x_m / pitch[name]:.3g}, {m.shift_y_m / pitch[name]:.3g}) pitch, "
             f"rotation {human('rotation', m.rotation_rad)}, "
             f"magnification {human('magnification', m.magnification)}"
