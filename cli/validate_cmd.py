@@ -51,16 +51,17 @@ def execute(
     from morfeo_calib.misregistration.apply import (
         EstimateRefused,
         effective_config,
-        missing_products,
+        stale_products,
     )
 
     products = Store(store, create=False)
     # the products build made: the newest mis-registration estimate, when applicable
-    cfg, notes = effective_config(load_config(config), products)
+    configured = load_config(config)
+    cfg, notes = effective_config(configured, products)
     applied = [n for n in notes if n.applied]
     if applied:
         el = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
-        missing = missing_products(cfg, products, el)
+        missing = stale_products(configured, cfg, products, el)
         if missing:
             for n in applied:
                 console.print(

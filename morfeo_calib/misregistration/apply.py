@@ -175,11 +175,21 @@ def effective_config(
     return cfg.model_copy(update={"dms": tuple(new_dms), "validation": validation}), notes
 
 
-def missing_products(cfg: SystemConfig, store: Store, elevation_deg: float) -> list[str]:
-    """Products the validation gate would run for ``cfg`` (e.g. with an estimate applied)
-    that ``store`` does not hold: ``build`` has not been run since the estimate, and the
-    gate would test older products found by their conditions alone."""
+def stale_products(
+    configured: SystemConfig, effective: SystemConfig, store: Store, elevation_deg: float
+) -> list[str]:
+    """Products the validation gate would run for ``effective`` (the configuration with
+    an estimate applied) that ``store`` lacks while it holds those of ``configured``:
+    ``build`` has not been run since the estimate, and the gate would test the older
+    products (found by their conditions alone)."""
     from morfeo_calib.runner.loop import planned_keys
 
-    keys = planned_keys(cfg, store, float(elevation_deg))
-    return sorted({product for (product, _), key in keys.items() if not store.has(key)})
+    eff = planned_keys(effective, store, float(elevation_deg))
+    old = planned_keys(configured, store, float(elevation_deg))
+    return sorted(
+        {
+            product
+            for (product, cond), key in eff.items()
+            if not store.has(key) and store.has(old.get((product, cond), ""))
+        }
+    )

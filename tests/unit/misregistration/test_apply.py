@@ -119,3 +119,25 @@ def test_as_config_round_trip():
     assert c.rotation_deg == pytest.approx(1.5)
     assert (c.shift_x_m, c.shift_y_m, c.magnification) == (0.1, -0.2, 0.02)
     assert (c.anamorphosis_0, c.anamorphosis_45) == (0.001, -0.002)
+
+
+def test_stale_products_tell_validate_it_would_test_older_products(mini_cfg, gate_store):
+    """The gate's products for the configured placement are in the store; with an
+    estimate applied (M4 moved) the geometry-dependent ones are not, until build runs."""
+    from morfeo_calib.misregistration.apply import stale_products
+
+    el = 90.0 - mini_cfg.atmosphere.zenith_angle_deg
+    assert stale_products(mini_cfg, mini_cfg, gate_store, el) == []
+    moved = mini_cfg.model_copy(
+        update={
+            "dms": (
+                mini_cfg.dms[0].model_copy(
+                    update={"misregistration": as_config(Misregistration(shift_x_m=0.4))}
+                ),
+                *mini_cfg.dms[1:],
+            )
+        }
+    )
+    stale = stale_products(mini_cfg, moved, gate_store, el)
+    assert "command_matrix" in stale and "polc" in stale
+    assert "modal_basis" not in stale and "reconstructor" not in stale
