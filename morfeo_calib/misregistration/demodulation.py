@@ -35,7 +35,7 @@ the main lobes of every probe and of DC), whose mean power is the variance of
 ``X_s(f_j)`` that is not probe signal (measurement noise plus leaked disturbance). The
 per-element standard deviation of ``D̂`` is ``sqrt(P_j / 2) / |X_{c_j}(f_j)|`` (the
 in-phase half of a circular complex noise; through the joint solve in general);
-``noise_rms`` is its RMS over the probes [rad/m].
+``noise_rms`` is its RMS over the probes [rad/m], or (``per_probe``) one value per probe.
 
 Refusals (:class:`~morfeo_calib.misregistration.measurement.BadMeasurement`): mismatched
 shapes, non-finite data, a record too short to resolve the probes (frequencies closer
@@ -182,7 +182,8 @@ def demodulate(
     reference: np.ndarray | None = None,
     min_separation_bins: float = MIN_SEPARATION_BINS,
     noise_bins: int = NOISE_BINS,
-) -> tuple[np.ndarray, float]:
+    per_probe: bool = False,
+) -> tuple[np.ndarray, float | np.ndarray]:
     """Lock-in demodulation of sinusoidal probes (module docstring).
 
     ``slopes`` (n_frames, n_slopes) [rad], ``commands`` (n_frames, n_probes) [m RMS of
@@ -190,7 +191,8 @@ def demodulate(
     — at ``frame_rate_hz``. Returns ``(matrix (n_slopes, n_probes) [rad/m], noise_rms
     [rad/m])``; each column is ``|h_j| D_j`` (a positive scale, see the module docstring),
     signed by the in-phase command response or, with ``reference`` (n_slopes, n_probes),
-    by positive correlation with it.
+    by positive correlation with it. ``per_probe``: the noise as one value per probe
+    column (n_probes,) [rad/m] instead of their RMS.
     """
     s = np.asarray(slopes)
     c = np.asarray(commands)
@@ -273,4 +275,6 @@ def demodulate(
         if reference is not None and float(col @ reference[:, j]) < 0:
             col = -col
         matrix[:, j] = col
+    if per_probe:
+        return matrix, np.sqrt(noise_var)
     return matrix, float(math.sqrt(np.mean(noise_var)))

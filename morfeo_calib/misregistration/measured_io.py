@@ -12,8 +12,8 @@ HDF5 layout (h5py; root attributes ``format = "morfeo_calib.measured_interaction
   (n_frames × n_probes) [m RMS of mode], group attributes ``frame_rate_hz``,
   ``frequencies_hz`` (one per probe), ``probe_modes`` and ``zenith_angle_deg``;
   :func:`read_measured` demodulates it with
-  :func:`~morfeo_calib.misregistration.demodulation.demodulate` (the matrix's noise
-  becomes ``noise_rms``).
+  :func:`~morfeo_calib.misregistration.demodulation.demodulate` (the noise of each
+  demodulated column becomes the per-probe ``noise_rms``).
 
 Checksums: the writers store the SHA-256 of each array (little-endian float64, C order)
 as the attribute ``sha256`` of the dataset (``matrix``, ``slopes``, ``commands``); the
@@ -233,7 +233,7 @@ def _read_group(grp, wfs: str, dm: str, where: str, source: str) -> MeasuredInte
                 f"{freqs.size} frequencies_hz"
             )
         try:
-            matrix, noise = demodulate(slopes, commands, rate, freqs.astype(float))
+            matrix, noise = demodulate(slopes, commands, rate, freqs.astype(float), per_probe=True)
         except BadMeasurement as exc:
             raise BadMeasurement(f"{where}: telemetry: {exc}") from exc
     else:

@@ -131,3 +131,14 @@ def test_chosen_probe_frequencies_pass_the_check_or_say_why():
     check_probe_frequencies(2000, 500.0, f)  # does not raise
     with pytest.raises(BadMeasurement, match="only .* of 20 probe frequencies"):
         choose_probe_frequencies(20, 500, 500.0, 170.0, 200.0)
+
+
+def test_per_probe_noise_is_the_columns_noise():
+    """Noise of one slope record, per probe: its RMS is the scalar noise."""
+    rng = np.random.default_rng(6)
+    slopes, cmd, _ = _record(rng, sigma=1e-6, walk=0.0)
+    _, scalar = demodulate(slopes, cmd, FS, FREQS)
+    _, per = demodulate(slopes, cmd, FS, FREQS, per_probe=True)
+    assert per.shape == (len(FREQS),)
+    assert float(np.sqrt(np.mean(per**2))) == pytest.approx(scalar, rel=1e-12)
+    np.testing.assert_allclose(per, _theory(1e-6), rtol=0.1)

@@ -111,8 +111,9 @@ def test_telemetry_is_demodulated(tmp_path):
     )  # fmt: skip
     (m,) = read_measured(p)
     assert m.pair == ("LGSWFS4", "DM2") and m.probe_modes == (5, 6, 7)
-    assert m.noise_rms is not None and m.noise_rms > 0
-    assert np.max(np.abs(m.matrix - d)) < 5 * m.noise_rms
+    noise = m.noise_per_probe()  # one value per demodulated column
+    assert noise.shape == (3,) and np.all(noise > 0)
+    assert np.all(np.max(np.abs(m.matrix - d), axis=0) < 5 * noise)
     # telemetry errors name the pair
     with h5py.File(p, "a") as fh:
         fh["LGSWFS4/DM2"].attrs["frequencies_hz"] = [11.0, 11.2, 23.9]
