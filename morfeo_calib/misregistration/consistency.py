@@ -32,7 +32,11 @@ import numpy as np
 
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.misregistration.combine import CombinedEstimate, combine_pairs
+from morfeo_calib.misregistration.combine import (
+    CombinationError,
+    CombinedEstimate,
+    combine_pairs,
+)
 from morfeo_calib.misregistration.metric import dm_frame
 from morfeo_calib.misregistration.parameters import PairEstimate
 from morfeo_calib.misregistration.verdict import chi2_limit
@@ -95,7 +99,7 @@ def check(
             rest = [p for p in used if p.wfs != w]
             try:
                 c = combine_pairs(cfg, rest, zenith_angle_deg, estimate_wfs=estimate_wfs)
-            except Exception:  # noqa: BLE001 - nothing left to combine: not this WFS
+            except CombinationError:  # nothing left to combine: not this WFS
                 continue
             if _fits(c, k_sigma) and (best is None or c.chi2_per_dof < best[1]):
                 best = (w, c.chi2_per_dof)

@@ -20,33 +20,48 @@ Procedure (:func:`estimate_pair`):
 1. :func:`~morfeo_calib.misregistration.measurement.check_measurement` (shape, finite,
    non-zero); the probes must be controlled modes of the DM's basis;
 2. signal test at ``p0 = initial``: the mean over probes of the column correlation
-   ``⟨m_j, d_j⟩ / (|m_j| |d_j|)`` must reach ``settings.min_signal_correlation`` and
-   every gain must be positive, else :class:`BadMeasurement` (pure noise, the wrong DM or
-   WFS, a sign error) — never an estimate;
-3. chord (fixed-sensitivity Gauss-Newton) iterations ``Δp = Σ⁺ vec(m/g(p) − d(p))``, the
-   model and the gains re-evaluated at every estimate, ``Σ`` kept; a step that would
-   displace the DM by more than :data:`MAX_STEP_PITCH` is shortened to about that (a
-   trust region: far from the working point the linear step is a direction, not a
-   distance — a 1.16-pitch truth whose first full step overshoots to 1.55 pitch is
-   walked to in 8 iterations; practical capture range ~1.25 pitch on mini's M4);
+   ``⟨m_j, d_j⟩ / (|m_j| |d_j|)`` must reach ``settings.min_signal_correlation``, every
+   probe's signal over its stated noise ``g_j |d_j| / σ_j`` (:func:`probe_snr`) must
+   reach ``settings.min_probe_snr`` and every gain must be positive, else
+   :class:`BadMeasurement` (pure noise, a noise-only column, the wrong DM or WFS, a sign
+   error) — never an estimate;
+3. weighted chord iterations ``Δp = (Σᵀ A Σ)⁻¹ Σᵀ A vec(m/g(p) − d(p))``: ``A`` the
+   Huber IRLS weights over the element variances (**Weights** below), the model and the
+   gains re-evaluated at every estimate, ``Σ`` kept; a step that would displace the DM
+   by more than :data:`MAX_STEP_PITCH` is shortened to about that (a trust region: far
+   from the working point the linear step is a direction, not a distance — a 1.16-pitch
+   truth whose first full step overshoots to 1.55 pitch is walked to in 5 iterations;
+   practical capture range ~1.25 pitch on mini's M4);
 4. re-centring: ``Σ`` is recomputed at the current estimate (at most
-   ``settings.max_recentrings`` times) when the estimate lies more than
+   ``settings.max_recentrings`` times, default 4) when the estimate lies more than
    ``settings.recentre_beyond_pitch`` from the working point
    (:func:`~morfeo_calib.misregistration.metric.displacement_pitch`);
-5. convergence when a step displaces the DM by less than ``settings.convergence_pitch``.
+5. convergence when a step displaces the DM by less than ``settings.convergence_pitch``;
+   if ``Σ`` was then computed more than :data:`POLISH_PITCH` away, it is recomputed at
+   the estimate and the iterations resume once (the fixed point and the covariance are
+   then Gauss–Newton's at the estimate, not a stale chord's).
 
-An estimate is returned invalid (``valid=False`` with the reason; nothing raised) for a
-step, or a total displacement from ``initial``, beyond ``settings.capture_range_pitch``;
+**Weights.** Element ``(i, j)`` has the variance ``s_j² = σ_j²/g_j² + (f·rms(d_j))²``
+(gain-normalised units): ``σ_j`` the stated noise of probe ``j``
+(:meth:`~morfeo_calib.misregistration.measurement.MeasuredInteraction.noise_per_probe`;
+without one the robust scale of the column's residual), ``f`` =
+``settings.model_error_floor``; Huber weights ``min(1, c/|z|)`` (``c`` =
+``settings.huber_sigma``) on ``z = r/s``, gains included (:func:`_fit`).
+
+An estimate is returned invalid (``valid=False`` with every reason; nothing raised) for
+a step, or a total displacement from ``initial``, beyond ``settings.capture_range_pitch``;
 non-finite values; a divergence (the relative residual grows by more than
 :data:`DIVERGENCE_GROWTH` from one iteration to the next); parameters the probes cannot
-separate (singular ``ΣᵀΣ``); or no convergence within ``settings.max_iterations``.
+separate (singular ``ΣᵀΣ``); no convergence within ``settings.max_iterations``; an
+element beyond ``settings.max_outlier_sigma``; χ²/dof (``Σ z² / dof``, with the stated
+noise) beyond :func:`~morfeo_calib.misregistration.verdict.chi2_limit`; a probe below
+``settings.min_probe_snr`` at the estimate.
 
 Uncertainty: to first order the gain normalisation leaves the noise of each column
-orthogonal to its model (``r_j ≈ (I − P_{d_j}) n_j / g_j``), so
-``cov = (ΣᵀΣ)⁻¹ Σᵀ W Σ (ΣᵀΣ)⁻¹`` with ``W = σ² / g_j²`` on probe ``j``'s rows and
-``σ = measured.noise_rms``; without it, ``σ`` is the RMS of the gain-normalised fit
-residual with ``n_slopes·n_probes − n_params − n_probes`` degrees of freedom and
-``cov = σ² (ΣᵀΣ)⁻¹``.
+orthogonal to its model (``r_j ≈ (I − P_{d_j}) n_j / g_j``), so with ``a² = w/s²`` the
+covariance is the sandwich ``(ΣᵀA Σ)⁻¹ Σᵀ A N A Σ (ΣᵀAΣ)⁻¹``, ``N = σ_j²/g_j²`` the noise
+alone (:func:`_covariance`; spread / reported σ 0.96–1.0 in
+tests/unit/misregistration/test_estimator_calibration.py).
 """
 
 from __future__ import annotations
