@@ -9,7 +9,11 @@ from rich.table import Table
 
 from morfeo_calib.config import load_config
 from morfeo_calib.errors import MorfeoError, ValidationFailed
-from morfeo_calib.products.store import Store
+from morfeo_calib.misregistration.campaign import (  # noqa: F401 (re-exported)
+    estimate_into_store,
+    measure_from_runner,
+    store_bases,
+)
 
 from .common import MAX_SEED, check_number, console, handles_errors
 
@@ -22,66 +26,6 @@ app = typer.Typer(
 
 class EstimateInvalid(ValidationFailed):
     """The estimation ran but did not give a valid estimate (divergence, capture range)."""
-
-
-def measure_from_runner(
-    cfg,
-    zenith_angle_deg: float,
-    *,
-    seed: int,
-    noise: bool,
-    repeats: int,
-    amplitude_m: float,
-    wfs_names: list[str] | None = None,
-    dm_names: list[str] | None = None,
-    bases=None,
-):
-    """Push-pull of each DM's probe modes on the runner's independent model, with the
-    configuration's true DM placement (``validation.true_dm_misregistration``)."""
-    from morfeo_calib.misregistration.measurement import MeasuredInteraction
-    from morfeo_calib.misregistration.probes import probe_m2c, probe_modes
-    from morfeo_calib.modes.planes import modal_basis, plane_models
-    from morfeo_calib.runner.calibration import push_pull
-    from morfeo_calib.runner.gate import true_dm_misregistration
-    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
-
-    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
-    wfs_names = wfs_names or lgs
-    dms = {d.name: d for d in cfg.dms}
-    dm_names = dm_names or list(dms)
-    for n in wfs_names:
-        if n not in lgs:
-            raise MorfeoError(f"--wfs {n!r}: not an LGS WFS of the configuration; LGS WFS: {lgs}")
-    for n in dm_names:
-        if n not in dms:
-            raise MorfeoError(f"--dm {n!r}: no such DM; DMs: {sorted(dms)}")
-    opt = RunnerOptions(
-        noise=noise, duration_s=0.01, dm_misregistration=true_dm_misregistration(cfg)
-    )
-    pm = PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=seed, options=opt)
-    planes = plane_models(cfg)
-    bases = dict(bases or {})
-    out = []
-    for d in dm_names:
-        basis = bases.get(d) or modal_basis(cfg, planes[d])
-        modes = probe_modes(cfg, d)
-        shapes = probe_m2c(cfg, d, basis, modes)
-        for w in wfs_names:
-            matrix, rms = push_pull(
-                pm, w, d, shapes, amplitude_m=amplitude_m, repeats=repeats, noise=noise
-            )
-            out.append(
-                MeasuredInteraction(
-                    w,
-                    d,
-                    tuple(modes),
-                    matrix,
-                    zenith_angle_deg,
-                    rms if noise else None,
-                    source=f"runner push-pull (seed {seed}, noise {'on' if noise else 'off'})",
-                )
-            )
-    return out
 
 
 def print_outcome(cfg, outcome) -> None:
@@ -101,13 +45,15 @@ def print_outcome(cfg, outcome) -> None:
             p.dm,
             vals,
             str(p.iterations),
-            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g}",
+            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})",
             "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
         )
     console.print(t)
     for name, m in outcome.dm_estimates.items():
+        std = outcome.dm_std_pitch.get(name)
+        head = f"{name} (1σ {std:.2g} pitch)" if std is not None else name
         console.print(
-            f"{name}: shift ({m.shift_x_m:.4g}, {m.shift_y_m:.4g}) m = "
+            f"{head}: shift ({m.shift_x_m:.4g}, {m.shift_y_m:.4g}) m = "
             f"({m.shift_x_m / pitch[name]:.3g}, {m.shift_y_m / pitch[name]:.3g}) pitch, "
             f"rotation {human('rotation', m.rotation_rad)}, "
             f"magnification {human('magnification', m.magnification)}"
@@ -141,11 +87,10 @@ def execute(
     save_measured: Path | None = None,
 ):
     """Estimate, write the ``misregistration`` product, exit 1 when it is invalid."""
-    from morfeo_calib.misregistration.product import estimate_all, to_product
-
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
     cfg = load_config(config)
+    bases = store_bases(cfg, store_dir)
     if from_runner:
         elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
         check_number("--elevation", elev, 10.0, 90.0, low_open=True, unit="°")
@@ -159,6 +104,7 @@ def execute(
             amplitude_m=amplitude_nm * 1e-9,
             wfs_names=wfs,
             dm_names=dm,
+            bases=bases.bases,
         )
         source = "runner"
         if save_measured is not None:
@@ -173,9 +119,7 @@ def execute(
             raise MorfeoError(f"--measured {measured}: no such file")
         meas = read_measured(measured)
         source = f"file {measured.name}"
-    outcome = estimate_all(cfg, meas)
-    product = to_product(cfg, outcome, meas, source=source)
-    Store(store_dir).write(product)  # only now: a refused measurement leaves nothing
+    outcome, product = estimate_into_store(cfg, store_dir, meas, source=source, bases=bases)
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
     if not outcome.valid:

@@ -53,7 +53,11 @@ def execute(
     configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
     """
     from morfeo_calib.config.models import Validation
-    from morfeo_calib.misregistration.apply import effective_config
+    from morfeo_calib.misregistration.apply import (
+        EstimateRefused,
+        effective_config,
+        stale_products,
+    )
 
     check_number("--elevation", elevation, 10.0, 90.0, low_open=True, unit="°")
     check_number("--seed", seed, 0, MAX_SEED)
@@ -64,11 +68,30 @@ def execute(
     if report_path is not None:
         check_writable_file("--report", report_path)
     products = Store(store, create=False)
-    # the products build made: the latest valid mis-registration estimate applied
-    cfg, notes = effective_config(load_config(config), products)
+    # the products build made: the newest mis-registration estimate, when applicable
+    configured = load_config(config)
+    cfg, notes = effective_config(configured, products)
+    applied = [n for n in notes if n.applied]
+    if applied:
+        el = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+        missing = stale_products(configured, cfg, products, el)
+        if missing:
+            for n in applied:
+                console.print(
+                    f"misregistration {n.describe().replace('(applied)', '(applied by build)')}"
+                    ", its products not built yet"
+                )
+            console.print(
+                f"[yellow]warning[/]: the store lacks the products built with this estimate "
+                f"({', '.join(missing)}): validate tests products older than the applied "
+                "estimate; run build first"
+            )
+        else:
+            for n in applied:
+                console.print(f"misregistration {n.describe()}")
     for n in notes:
-        if n.applied:
-            console.print(f"misregistration {n.describe()}")
+        if isinstance(n, EstimateRefused):
+            console.print(f"[yellow]misregistration[/] {n.describe()}")
     report = validate(cfg, products, elevation, seed, steps)
     print_report(report)
     if report_path is not None:
