@@ -17,6 +17,7 @@ import yaml
 from pydantic import ValidationError
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.config.validators import physical_problems
 from morfeo_calib.errors import ConfigError, ConfigProblem
 from morfeo_calib.products.canonical import canonical_json
 
@@ -197,15 +198,19 @@ def parse_config(text: str, source: str = "<string>") -> SystemConfig:
     try:
         # strict: a number must be written as a number, a boolean as a boolean
         # (``n_subap: true`` and ``n_subap: "10"`` are refused, not read as 1 and 10)
-        return SystemConfig.model_validate(_as_tuples(data), strict=True)
+        cfg = SystemConfig.model_validate(_as_tuples(data), strict=True)
     except ValidationError as exc:
         raise ConfigError(_pydantic_problems(exc, data, lines), source) from None
-    except ConfigError as exc:
+    # The physical and cross-field checks (config/validators.py) need derived geometry:
+    # they run here, on the typed model, so that the models stay pure data.
+    problems = physical_problems(cfg)
+    if problems:
         probs = [
             ConfigProblem(p.loc, p.message, p.value, p.has_value, _line_for(lines, p.loc))
-            for p in exc.problems
+            for p in problems
         ]
         raise ConfigError(probs, source) from None
+    return cfg
 
 
 def load_config(path: str | Path) -> SystemConfig:

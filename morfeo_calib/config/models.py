@@ -485,15 +485,3 @@ class SystemConfig(Frozen):
     misregistration: MisregistrationEstimation = MisregistrationEstimation()
     validation: Validation = Validation()
     schedule: Schedule = Schedule()
-
-    @model_validator(mode="after")
-    def _physical(self) -> SystemConfig:
-        # Imported here: the checks use derived geometry, which imports these models.
-        from morfeo_calib.config.validators import physical_problems
-        from morfeo_calib.errors import ConfigError
-
-        problems = physical_problems(self)
-        if problems:
-            # Not a ValueError: pydantic lets it through unchanged, with its paths.
-            raise ConfigError(problems)
-        return self
