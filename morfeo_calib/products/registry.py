@@ -195,8 +195,14 @@ def unregister(name: str) -> None:
 
 
 def get(name: str) -> ProductType:
-    """The registered type ``name``; unknown → :class:`ProductIntegrityError` (exit 3)."""
-    _load_builtin()
+    """The registered type ``name``; unknown → :class:`ProductIntegrityError` (exit 3).
+
+    The built-in declarations are loaded (importing the stage modules) only when ``name``
+    is not registered yet, so a process that registered its types does not pay for it."""
+    with _lock:
+        known = name in _types
+    if not known:
+        _load_builtin()
     with _lock:
         pt = _types.get(name)
         if pt is None:
@@ -326,7 +332,10 @@ def _load_builtin() -> None:
         _builtin_loaded = True  # set first: a stage module's import may look a type up
         try:
             for pt in builtin_types():
-                register(pt)
+                with _lock:
+                    taken = pt.name in _types
+                if not taken:  # an explicit earlier registration (plugin, test) wins
+                    register(pt)
         except BaseException:
             _builtin_loaded = False
             raise

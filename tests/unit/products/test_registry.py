@@ -33,7 +33,7 @@ def test_pipeline_types_are_registered_at_version_1():
         assert pt.schema_version == 1
         assert pt.description
     assert "dm/*/*/modal" in registry.get("interaction").required_datasets
-    assert registry.get("interaction").required_conditions == ()
+    assert registry.get("interaction").required_conditions == ("elevation_deg",)
 
 
 def test_every_builtin_type_describes_its_datasets():
