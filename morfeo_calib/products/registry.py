@@ -260,9 +260,10 @@ def products_schema() -> dict:
 
 
 #: Types that no stage writes (yet): ``misregistration`` is written by the SPRINT
-#: estimation (:mod:`morfeo_calib.misregistration.product`, open: its layout is still
-#: evolving); ``ncpa_lut`` and ``validation_report`` are reserved names, with no writer
-#: and no dataset declared until their stage lands.
+#: estimation (:mod:`morfeo_calib.misregistration.product`; open, and nothing required:
+#: an estimate may hold no pair, and its layout is still evolving); ``ncpa_lut`` and
+#: ``validation_report`` are reserved names, with no writer and no dataset declared
+#: until their stage lands.
 _NO_STAGE = (
     ProductType(
         "misregistration",
@@ -271,7 +272,7 @@ _NO_STAGE = (
         "magnification, anamorphosis), their noise covariance and iteration history; the "
         "combined per-DM placement and per-WFS pupil terms, validity and degeneracies.",
         datasets=(
-            DatasetSpec("pairs/*/*/values", "SI", ("parameter",), "estimated parameters"),
+            DatasetSpec("pairs/*/*/values", "SI", ("parameter",), "estimated parameters", False),
             DatasetSpec("pairs/*/*/std", "SI", ("parameter",), "1-sigma noise", False),
             DatasetSpec(
                 "pairs/*/*/covariance", "SI", ("parameter", "parameter"), "noise covariance", False

@@ -46,7 +46,8 @@ def test_every_builtin_type_describes_its_datasets():
             assert pt.datasets == (), name
             continue
         assert pt.datasets, f"{name} declares no dataset"
-        assert pt.required_datasets, f"{name} requires no dataset"
+        # an open type (misregistration: an estimate may hold no pair) may require none
+        assert pt.required_datasets or not pt.closed, f"{name} requires no dataset"
         for spec in pt.datasets:
             assert spec.allowed_units and all(spec.allowed_units), (name, spec.pattern)
             assert spec.dims is None or all(spec.dims) or spec.dims == (), (name, spec.pattern)
