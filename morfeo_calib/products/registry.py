@@ -195,8 +195,14 @@ def unregister(name: str) -> None:
 
 
 def get(name: str) -> ProductType:
-    """The registered type ``name``; unknown → :class:`ProductIntegrityError` (exit 3)."""
-    _load_builtin()
+    """The registered type ``name``; unknown → :class:`ProductIntegrityError` (exit 3).
+
+    The built-in declarations are loaded (importing the stage modules) only when ``name``
+    is not registered yet, so a process that registered its types does not pay for it."""
+    with _lock:
+        known = name in _types
+    if not known:
+        _load_builtin()
     with _lock:
         pt = _types.get(name)
         if pt is None:
@@ -258,9 +264,10 @@ def products_schema() -> dict:
 
 
 #: Types that no stage writes (yet): ``misregistration`` is written by the SPRINT
-#: estimation (:mod:`morfeo_calib.misregistration.product`, open: its layout is still
-#: evolving); ``ncpa_lut`` and ``validation_report`` are reserved names, with no writer
-#: and no dataset declared until their stage lands.
+#: estimation (:mod:`morfeo_calib.misregistration.product`; open, and nothing required:
+#: an estimate may hold no pair, and its layout is still evolving); ``ncpa_lut`` and
+#: ``validation_report`` are reserved names, with no writer and no dataset declared
+#: until their stage lands.
 _NO_STAGE = (
     ProductType(
         "misregistration",
@@ -269,7 +276,7 @@ _NO_STAGE = (
         "magnification, anamorphosis), their noise covariance and iteration history; the "
         "combined per-DM placement and per-WFS pupil terms, validity and degeneracies.",
         datasets=(
-            DatasetSpec("pairs/*/*/values", "SI", ("parameter",), "estimated parameters"),
+            DatasetSpec("pairs/*/*/values", "SI", ("parameter",), "estimated parameters", False),
             DatasetSpec("pairs/*/*/std", "SI", ("parameter",), "1-sigma noise", False),
             DatasetSpec(
                 "pairs/*/*/covariance", "SI", ("parameter", "parameter"), "noise covariance", False
@@ -330,7 +337,10 @@ def _load_builtin() -> None:
         _builtin_loaded = True  # set first: a stage module's import may look a type up
         try:
             for pt in builtin_types():
-                register(pt)
+                with _lock:
+                    taken = pt.name in _types
+                if not taken:  # an explicit earlier registration (plugin, test) wins
+                    register(pt)
         except BaseException:
             _builtin_loaded = False
             raise

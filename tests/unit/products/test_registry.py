@@ -33,7 +33,7 @@ def test_pipeline_types_are_registered_at_version_1():
         assert pt.schema_version == 1
         assert pt.description
     assert "dm/*/*/modal" in registry.get("interaction").required_datasets
-    assert registry.get("interaction").required_conditions == ()
+    assert registry.get("interaction").required_conditions == ("elevation_deg",)
 
 
 def test_every_builtin_type_describes_its_datasets():
@@ -46,7 +46,8 @@ def test_every_builtin_type_describes_its_datasets():
             assert pt.datasets == (), name
             continue
         assert pt.datasets, f"{name} declares no dataset"
-        assert pt.required_datasets, f"{name} requires no dataset"
+        # an open type (misregistration: an estimate may hold no pair) may require none
+        assert pt.required_datasets or not pt.closed, f"{name} requires no dataset"
         for spec in pt.datasets:
             assert spec.allowed_units and all(spec.allowed_units), (name, spec.pattern)
             assert spec.dims is None or all(spec.dims) or spec.dims == (), (name, spec.pattern)
