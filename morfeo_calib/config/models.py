@@ -368,7 +368,7 @@ class Validation(Frozen):
     #: Paired reference (runner/reference.py): the products' field residual over that of
     #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
     paired_reference: bool = True
-    max_reference_residual_ratio: PositiveFloat = 1.2
+    max_reference_residual_ratio: PositiveFloat = 1.4
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.

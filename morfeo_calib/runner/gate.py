@@ -71,12 +71,16 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    (:func:`strehl_threshold_at`).
 3. **Paired reference** (:mod:`~morfeo_calib.runner.reference`, :func:`paired_reference_run`):
    ``reference_residual_ratio``, the products' field residual over that of the runner's
-   own reconstructor on the same screens and noise. Correct mini products: 1.06 (30°),
-   1.12 – 1.13 (60°, seeds 0 – 1), 1.06 (85°) → threshold 1.2. An HO gain ten times too
-   low: 1.46. A Cn² profile of 85 % ground layer (instead of 55 %) gives 1.03: on mini it
-   performs *better* than the configured profile's MMSE at 60° (301 against 326 nm), so
-   no closed-loop figure can reject it. The reference's elevation dependence (1.06 – 1.13)
-   leaves a 10 % degradation detectable at 60° (1.23 > 1.2) but not at 30° or 85° (1.17).
+   own reconstructor on the same screens and noise. Correct mini products, the gate's
+   runs (seeds 0 – 1 at 30°, 45°, 60°, 85°, disturbances on): 1.06 – 1.26 (30° seed 0:
+   1.22, 45° seed 1: 1.26) → threshold 1.4. An HO gain ten times too low (60°, seed 0):
+   1.46, rejected (and by ``temporal_filters_ho_response``). Not rejected by this ratio:
+   a projection for the small science field (1.15 at 60°, +2.8 % of residual) and a Cn²
+   profile of 85 % ground layer instead of 55 % (1.03: on mini it performs *better* than
+   the configured profile's MMSE, 301 against 326 nm). The reference's own realisation
+   spread (±10 % across seeds and elevations) is what limits it: a 10 % degradation is
+   not detectable with it as it stands (a reference closer to the products, e.g. an
+   MMSE of the runner's own turbulence model, is the next step).
 
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
@@ -146,7 +150,7 @@ class GateThresholds:
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
-    max_reference_residual_ratio: float = 1.2
+    max_reference_residual_ratio: float = 1.4
     steps: int = 400
     settle_frames: int | None = None
 
