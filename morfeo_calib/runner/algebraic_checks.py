@@ -45,18 +45,20 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
   *configuration's* plant ``z^−d`` (``d`` the configured delay rounded to whole frames,
   ≥ 1, as the runner applies it), unit plant gain — < 1 (≤ 1 − 1e-9).
 * ``lo_lut_<pattern>`` (one per LO validity pattern, the all-valid one is the
-  ``lo_reconstructor``): ``‖(R_p D_lo)[o, o] − I‖₂`` over the modes ``o`` the pattern
-  observes, ``D_lo`` the runner's own noise-free LO WFS response to the products'
-  combiner columns (LO slopes of the pattern's sensors, zero elsewhere) — ≤ 0.2.
-  A swapped pattern, a tip/tilt swap, a sign or a gain error moves it to ≥ 0.5.
-* ``ref_lut_<pattern>``: the same for the Ref loop: ``G_p = R_p D_ref Π P E`` (the
-  Ref offset's DM modes seen by the runner's Ref WFS, back through the pattern's
-  reconstructor) against the identity on the observed modes — ≤ 0.2. Since the Ref
-  integrator is ``x ← x − g G_p x`` per Ref frame, ``G_p ≈ I`` is the loop's sign and
-  unit gain (its time constant ``1/(g f)``): what a 17 s loop cannot show in a 0.8 s run.
-
-Thresholds of the LUT checks are set from the correct mini products (module tests:
-values in ``tests/unit/runner/test_algebraic_checks.py``).
+  ``lo_reconstructor``): with ``G = R_p D_lo``, ``D_lo`` the runner's own noise-free LO
+  WFS response to the products' combiner columns (slopes of the pattern's sensors, zero
+  elsewhere), the largest of ``|G_ii − 1|`` over the observed, controlled modes and of
+  the tip/tilt cross-talk ``|G_01|, |G_10|`` (the LO modes have different units: only
+  the diagonal and the tip/tilt block are unit-free) — ≤ 0.25. Correct mini products:
+  0.015 – 0.11 (the plate-scale modes, 10 % apart between the products' LO model and the
+  runner's); a tip/tilt swap: 1.0; a sign: 2; ×3: 2; two patterns swapped: ≥ 0.5.
+* ``ref_lut_<pattern>_gain`` / ``_sign``: ``G_p = (R_p D_ref Π P E)[o, o]`` (the Ref
+  offset's DM modes seen by the runner's Ref WFS, back through the pattern's
+  reconstructor, on the observed modes ``o``): ``|mean diag G − 1|`` ≤ 0.25 and the
+  smallest real part of its eigenvalues ≥ 0.1. The Ref integrator is
+  ``x ← x − g G_p x`` per Ref frame, so these are the loop's gain and sign (its time
+  constant is ``1/(g f λ)``), what a 17 s loop cannot show in a 0.8 s run. Correct mini
+  products: gains 0.0002 – 0.045, eigenvalues ≥ 0.27; a sign flip: −1.2; ×3: 2.
 """
 
 from __future__ import annotations
