@@ -19,7 +19,7 @@ from morfeo_calib.pipeline.build import plan, run_plan
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
-from morfeo_calib.projection.stage import dm_misregistration
+from morfeo_calib.schedule.conditions import dm_misregistration
 
 
 def test_pi_compensates_a_known_misregistration(mini_cfg, tmp_path):
