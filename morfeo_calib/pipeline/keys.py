@@ -42,7 +42,11 @@ def _walk(cur: Any, parts: list[str], path: str) -> Any:
 
 
 def config_slice(cfg: SystemConfig, reads: Iterable[str]) -> dict[str, Any]:
-    """The values of the dotted ``reads`` paths in the resolved configuration."""
+    """The values of the dotted ``reads`` paths in the resolved configuration (a stage's
+    restricted :class:`~morfeo_calib.pipeline.view.ConfigView` answers for its declared
+    fields only)."""
+    if hasattr(type(cfg), "declared_slice"):
+        return cfg.declared_slice(reads)
     dump = cfg.model_dump(mode="json")
     return {path: _get(dump, path) for path in sorted(set(reads))}
 

@@ -75,6 +75,21 @@ class ConfigView:
     def __setattr__(self, name: str, value: Any) -> None:
         raise TypeError(f"the configuration seen by {self._owner} is read-only")
 
+    def declared_slice(self, reads: Iterable[str]) -> dict[str, Any]:
+        """:func:`~morfeo_calib.pipeline.keys.config_slice` of declared fields only (e.g.
+        a memo keyed by the fields a stage's result depends on)."""
+        from morfeo_calib.pipeline.keys import config_slice
+
+        reads = tuple(reads)
+        for path in reads:
+            full = (*self._prefix, *path.split("."))
+            if not any(full[: len(p)] == p for p in self._paths):
+                raise UndeclaredRead(
+                    f"{self._owner} read configuration field {'.'.join(full)!r}, which its "
+                    "reads do not declare"
+                )
+        return config_slice(self._obj, reads)
+
     def model_copy(self, *, update: dict[str, Any]) -> ConfigView:
         """A view of a copy with ``update`` applied, as pydantic's ``model_copy``: every
         updated field must be declared (a stage may derive a configuration, e.g. the NGS

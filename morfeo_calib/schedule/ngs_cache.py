@@ -18,11 +18,13 @@ from collections import OrderedDict
 import numpy as np
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.modes.stage import DM_GEOMETRY_READS
 from morfeo_calib.pipeline.keys import config_slice
 from morfeo_calib.products.canonical import canonical_json
 
-#: What the combiner reads (:func:`~morfeo_calib.tomography.low_order.lo_to_dm_commands`).
-COMBINER_READS = ("telescope", "dms")
+#: What the combiner reads (:func:`~morfeo_calib.tomography.low_order.lo_to_dm_commands`):
+#: the telescope and the DM geometry (not the mis-registration).
+COMBINER_READS = ("telescope", *DM_GEOMETRY_READS)
 _MAX = 4
 _cache: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
 
