@@ -10,7 +10,7 @@ CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
 
-.PHONY: run test bench schemas lint typecheck clean venv venv-specula test-specula bench-specula
+.PHONY: run test test-heavy bench schemas lint typecheck clean venv venv-specula test-specula bench-specula
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -27,7 +27,11 @@ run: $(STAMP)
 
 ## The test suite (default markers: everything but full-scale runs).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not fullscale" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -m "not fullscale and not heavy" $(PYTEST_ARGS)
+
+## The heavy sweeps on mini (gate over seeds and elevations, node tolerance): ~30 min.
+test-heavy: $(STAMP)
+	$(BIN)/python -m pytest -q -m heavy $(PYTEST_ARGS)
 
 ## Benchmarks: JSON figures under bench/results/.
 bench: $(STAMP)

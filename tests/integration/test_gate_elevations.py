@@ -2,9 +2,10 @@
 
 Products built by the pipeline at 30°, 45°, 60° and 85° elevation, validated at their
 own elevation with every check (algebraic, closed loop with the LGS-only disturbances,
-paired reference): two seeds each in the default run (``slow``), eight behind
-``fullscale`` (the sweep of the issue's acceptance; ``make bench`` records the margins
-of the mini gate in bench/results/runner.json).
+paired reference). The default run checks the hardest elevation (30°, where a 0.0186
+Strehl once failed the correct products) on one seed; the sweep of the issue's
+acceptance — eight seeds at each elevation — is ``heavy`` (``make test-heavy``), and
+``make bench`` records the margins of the mini gate in bench/results/runner.json.
 """
 
 from __future__ import annotations
@@ -41,14 +42,27 @@ def _passes(cfg, store, elevation, seed):
     return worst
 
 
-@pytest.mark.slow
+@pytest.fixture(scope="module")
+def store_30(mini_cfg, gate_store, tmp_path_factory):
+    """The session's gate store (60°) with the 30° node added."""
+    st = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("elev30") / "s"))
+    run_plan(mini_cfg, plan(mini_cfg, default_graph(), st, GATE_STAGES, [{"elevation_deg": 30.0}]),
+             st, make_executor(workers=2))  # fmt: skip
+    return st
+
+
+def test_correct_products_pass_at_30_degrees(mini_cfg, store_30):
+    _passes(mini_cfg, store_30, 30.0, 0)
+
+
+@pytest.mark.heavy
 @pytest.mark.parametrize("elevation", ELEVATIONS)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_correct_products_pass_at_every_elevation(mini_cfg, store, elevation, seed):
     _passes(mini_cfg, store, elevation, seed)
 
 
-@pytest.mark.fullscale
+@pytest.mark.heavy
 @pytest.mark.parametrize("elevation", ELEVATIONS)
 @pytest.mark.parametrize("seed", range(2, 8))
 def test_correct_products_pass_on_eight_seeds(mini_cfg, store, elevation, seed):

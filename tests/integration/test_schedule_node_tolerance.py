@@ -37,7 +37,7 @@ def _node(cfg, el: float) -> dict:
     return {"elevation_deg": round(el, 6), "pfdm_rotation_deg": round(pf, 6)}
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_half_way_passes_and_a_3x_grid_fails(mini_cfg, tmp_path):
     cfg = mini_cfg
     step = node_grids(cfg).ho_step_deg
