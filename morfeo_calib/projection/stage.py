@@ -42,7 +42,7 @@ from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
-from morfeo_calib.projection.command import command_and_polc, command_matrix
+from morfeo_calib.projection.command import command_matrix, polc_from_command
 from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
 from morfeo_calib.schedule.conditions import dm_placement
@@ -54,6 +54,7 @@ from morfeo_calib.tomography.stage import (
     lgs_sizes,
     stacked,
     ttf_from_product,
+    update_from_product,
     valid_lgs,
 )
 
@@ -146,9 +147,13 @@ def _command(ctx: StageContext) -> StageResult:
     p = ctx.input_array("projection", "P")
     ttf = ttf_from_product(cfg, ctx.inputs["layer_interaction"])
     pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
-    mc = command_matrix(r, p=p, pi=pi, ttf=ttf)
+    q = command_matrix(r, p=p, pi=pi)  # Π P R, before F_TTF: the degraded updates' factor
+    mc = ttf.apply_right(q)
     return StageResult(
-        {"Mc": Dataset(np.ascontiguousarray(mc), "m/rad", ("dm_mode", "slope"))},
+        {
+            "Mc": Dataset(np.ascontiguousarray(mc), "m/rad", ("dm_mode", "slope")),
+            "PiPR": Dataset(np.ascontiguousarray(q), "m/rad", ("dm_mode", "slope")),
+        },
         {
             "factors": ["Pi_misreg" if pi is not None else "Pi_misreg = I", "P", "R", "F_TTF"],
             "wfs": lgs_names(cfg),
@@ -165,26 +170,25 @@ def _polc(ctx: StageContext) -> StageResult:
 
 
 def _degraded(ctx: StageContext) -> StageResult:
-    """Mc (full slope width, zero columns for the missing LGS) and H of one pattern."""
+    """Mc (full slope width, zero columns for the missing LGS) and H of one pattern.
+
+    ``Π P R_K = (Π P R)[:, K] + (Π P R)[:, M] T`` from the nominal command matrix's
+    ``PiPR`` and the pattern's Woodbury update ``T`` (``degraded_reconstructor``): exact,
+    at ``2 r |M| |K|`` flops instead of a new MMSE solve. Then ``Mc_K = Π P R_K F_TTF,K``
+    (the TTF filter of the valid LGS) and ``H = I − Mc_K D_DM,K``.
+    """
     cfg = ctx.cfg
     keep = valid_lgs(cfg, ctx)
     lgs = lgs_names(cfg)
     layers = ctx.inputs["layer_interaction"]
-    r = ctx.input_array("degraded_reconstructor", "R")
-    ttf = degraded_ttf(cfg, layers, keep)
-    p = ctx.input_array("projection", "P")
-    pi = pi_block(cfg, ctx.inputs["virtual_to_physical"])
-    pp = p if pi is None else pi @ p
+    update = update_from_product(ctx.inputs["degraded_reconstructor"])
+    q_k = update.apply(ctx.input_array("command_matrix", "PiPR"))
+    mc_valid = degraded_ttf(cfg, layers, keep).apply_right(q_k, overwrite=True)
     d_keep = stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg))
-    mc_valid, h = command_and_polc(r, d_keep, p=pp, ttf=ttf)
+    h = polc_from_command(mc_valid, d_keep)
     sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
     mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
-    col = src = 0
-    for w, n in zip(lgs, sizes, strict=True):
-        if w in keep:
-            mc[:, col : col + n] = mc_valid[:, src : src + n]
-            src += n
-        col += n
+    mc[:, update.kept] = mc_valid
     rec = ctx.inputs["degraded_reconstructor"].metadata
     return StageResult(
         {
@@ -193,9 +197,20 @@ def _degraded(ctx: StageContext) -> StageResult:
         },
         {
             "missing": [w for w in lgs if w not in keep],
-            "diagnostics": rec["diagnostics"],
+            "method": rec["method"],
+            "lambda_min": rec["lambda_min"],
             "condition_estimate": rec["condition_estimate"],
         },
+    )
+
+
+def _est_degraded(cfg) -> Estimate:
+    m, _, r, b = lgs_sizes(cfg)
+    mm = sum(
+        sorted((derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"), reverse=True)[:2]
+    )
+    return Estimate(
+        float(b * (3 * r * m + mm * (m - mm))), 2.0 * r * mm * (m - mm) + 2.0 * r * r * m
     )
 
 
@@ -224,6 +239,13 @@ COMMAND_MATRIX = ProductType(
     required_conditions=("elevation_deg",),
     datasets=(
         DatasetSpec("Mc", "m/rad", ("dm_mode", "slope"), "Mc = Π P R F_TTF"),
+        DatasetSpec(
+            "PiPR",
+            "m/rad",
+            ("dm_mode", "slope"),
+            "Π P R before F_TTF (nominal only: the degraded updates' factor)",
+            False,
+        ),
         DatasetSpec(
             "H", "1", ("dm_mode", "dm_mode"), "POLC matrix (degraded patterns only)", False
         ),
@@ -281,16 +303,10 @@ DEGRADED_STAGE = Stage(
     COMMAND_MATRIX,
     _degraded,
     reads=("wfs",),
-    inputs=(
-        "degraded_reconstructor",
-        "layer_interaction",
-        "interaction",
-        "projection",
-        "virtual_to_physical",
-    ),
+    inputs=("degraded_reconstructor", "command_matrix", "layer_interaction", "interaction"),
     conditions=("elevation_deg", "pfdm_rotation_deg", "lgs_validity"),
     variants=lgs_patterns,
     description="Command matrices (and POLC H) with one or two LGS missing.",
-    estimate=_est_mc,
+    estimate=_est_degraded,
 )
 STAGES = (STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE, DEGRADED_STAGE)

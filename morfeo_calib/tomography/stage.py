@@ -13,11 +13,16 @@ from :mod:`~morfeo_calib.tomography.ngs_stage`, the NGS-loop reconstructors
   focus-filtered LGS slopes). ``Cφ`` is diagonal in the KL bases: each layer's KL
   variances (whole profile at zenith) × its compressed Cn² fraction at this elevation ×
   airmass. ``Cn`` is the elongation-aware LGS noise covariance.
+* ``slope_space_matrix``: ``B = D̃ R`` [rad/rad] over the stacked LGS slopes, once per
+  node (``2 m² n`` flops).
 * ``degraded_reconstructor``: a fan-out over the LGS validity patterns with one or two
-  LGS missing (seed: the HO loop keeps running, at lower performance); product type
-  ``reconstructor`` with the extra condition ``lgs_validity``. Its command matrices are
-  the ``degraded_command_matrix`` stage of :mod:`morfeo_calib.projection.stage`, which
-  reads it variant by variant (same :func:`lgs_patterns`).
+  LGS missing (seed: the HO loop keeps running, at lower performance), with the extra
+  condition ``lgs_validity``: the exact Woodbury update ``T = (I − B_MM)⁻¹ B_MK`` of the
+  nominal reconstructor (:mod:`~morfeo_calib.tomography.degraded`), not a new MMSE solve
+  — ``R_K = R[:, K] + R[:, M] T`` equals the direct solve for the valid LGS to rounding.
+  Its command matrices are the ``degraded_command_matrix`` stage of
+  :mod:`morfeo_calib.projection.stage`, which applies ``T`` to the nominal ``Π P R``
+  variant by variant (same :func:`lgs_patterns`).
 
 The projection, command matrix and POLC stages are in :mod:`morfeo_calib.projection.stage`,
 the multirate look-up tables in :mod:`morfeo_calib.multirate.stage`.
@@ -36,6 +41,15 @@ from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResu
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.sensors.noise import noise_covariance
+from morfeo_calib.tomography.degraded import (
+    PatternUpdate,
+    pattern_update,
+    slope_index,
+    slope_space_flops,
+    slope_space_matrix,
+    update_condition_bound,
+    update_flops,
+)
 from morfeo_calib.tomography.mmse import mmse_reconstructor
 from morfeo_calib.tomography.ngs_stage import LO_STAGE, REF_STAGE
 from morfeo_calib.tomography.ttf import TTFFilter, lgs_ttf_filter
@@ -138,32 +152,69 @@ def degraded_ttf(cfg, inter: Product, keep: list[str]) -> TTFFilter:
     return lgs_ttf_filter(cfg, [inter.datasets[f"wfs/{w}/centroids"].data for w in keep])
 
 
-def _degraded_reconstructor(ctx: StageContext) -> StageResult:
-    """R of the valid LGS only (their slopes stacked, TTF-filtered), per validity pattern."""
-    from morfeo_calib.sensors.noise import StackedNoise, wfs_slope_noise
+def lgs_slope_sizes(cfg, inter: Product) -> list[int]:
+    """Slopes of each LGS WFS in the stacked vector, config order."""
+    return [int(inter.metadata["wfs"][w]["n_slopes"]) for w in _lgs(cfg)]
 
+
+def _slope_space(ctx: StageContext) -> StageResult:
+    """``B = D̃ R`` over the stacked LGS slopes (:mod:`~morfeo_calib.tomography.degraded`)."""
     cfg = ctx.cfg
-    z = ctx.zenith_angle_deg
-    keep = valid_lgs(cfg, ctx)
     inter = ctx.inputs["layer_interaction"]
-    bases = bases_from_product(ctx.inputs["modal_bases"])
-    d = stacked(inter, "layer", keep, _layers(cfg)).astype(np.float64)
-    ttf = degraded_ttf(cfg, inter, keep)
-    sensors = {w.name: w for w in cfg.wfs}
-    cn = StackedNoise([wfs_slope_noise(cfg, sensors[w], z) for w in keep])
-    cphi = layer_prior_variances(cfg, bases, z)
-    r, diag = mmse_reconstructor(ttf.apply(d), cn, 1.0 / cphi, dtype=cfg.compute.dtype)
+    rec = ctx.inputs["reconstructor"]
+    d = stacked(inter, "layer", _lgs(cfg), _layers(cfg)).astype(np.float64)
+    d_f = ttf_from_product(cfg, inter).apply(d, overwrite=True)
+    b = slope_space_matrix(d_f, rec.datasets["R"].data)
+    return StageResult(
+        {"B": Dataset(b, "rad/rad", ("slope", "slope"))},
+        {
+            "wfs": _lgs(cfg),
+            "n_slopes": lgs_slope_sizes(cfg, inter),
+            "nominal_condition_estimate": rec.metadata["condition_estimate"],
+        },
+    )
+
+
+def _degraded_reconstructor(ctx: StageContext) -> StageResult:
+    """The Woodbury update ``T`` of one validity pattern: ``R_K = R[:, K] + R[:, M] T``.
+
+    Exact for the MMSE reconstructor of the valid LGS only (their slopes stacked and
+    TTF-filtered, their own noise): losing a WFS removes whole rows of the measurement
+    model (:mod:`~morfeo_calib.tomography.degraded`). The degraded ``R_K`` itself is
+    never formed; ``degraded_command_matrix`` applies ``T`` to the nominal ``Π P R``.
+    """
+    cfg = ctx.cfg
+    keep = valid_lgs(cfg, ctx)
+    space = ctx.inputs["slope_space_matrix"]
+    b = space.datasets["B"].data
+    kept, missing = slope_index(space.metadata["n_slopes"], ctx.conditions["lgs_validity"])
+    up = pattern_update(b, kept, missing)
+    bound = update_condition_bound(space.metadata["nominal_condition_estimate"], up)
     return StageResult(
         {
-            "R": Dataset(np.ascontiguousarray(r), "m/rad", ("layer_mode", "slope")),
-            "prior_variance": Dataset(cphi, "m^2", ("layer_mode",)),
+            "T": Dataset(up.t.astype(b.dtype), "1", ("missing_slope", "kept_slope")),
+            "kept": Dataset(kept.astype(np.int64), "1", ("kept_slope",)),
+            "missing": Dataset(missing.astype(np.int64), "1", ("missing_slope",)),
         },
         {
             "wfs": keep,
             "missing": [w for w in _lgs(cfg) if w not in keep],
-            "diagnostics": asdict(diag),
-            "condition_estimate": diag.condition_estimate,
+            "lambda_min": up.lambda_min,
+            # an upper bound on κ(N_K): κ(N) / λ_min(I − B_MM)
+            "condition_estimate": bound,
+            "method": "woodbury update of the nominal reconstructor",
         },
+    )
+
+
+def update_from_product(product: Product):
+    """The :class:`~morfeo_calib.tomography.degraded.PatternUpdate` of a
+    ``degraded_reconstructor`` product."""
+    return PatternUpdate(
+        product.datasets["kept"].data,
+        product.datasets["missing"].data,
+        np.asarray(product.datasets["T"].data),
+        float(product.metadata["lambda_min"]),
     )
 
 
@@ -179,6 +230,25 @@ def lgs_sizes(cfg):
 def _est_r(cfg) -> Estimate:
     m, n, _, b = lgs_sizes(cfg)
     return Estimate(float(b * (2 * m * n + n * n)), float(m * n * n + n**3 / 3 + 2 * n * n * m))
+
+
+def _est_b(cfg) -> Estimate:
+    m, n, _, b = lgs_sizes(cfg)
+    return Estimate(float(b * (2 * m * n + m * m)), slope_space_flops(m, n))
+
+
+def _largest_missing(cfg) -> tuple[int, int]:
+    """(slopes, LGS WFS) of the worst pattern: the two largest LGS missing."""
+    sizes = sorted((derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"), reverse=True)
+    return sum(sizes[:2]), len(sizes)
+
+
+def _est_update(cfg) -> Estimate:
+    m, n, r, b = lgs_sizes(cfg)
+    mm, _ = _largest_missing(cfg)
+    f = update_flops(m, n, r, mm)
+    # B (read), the float64 |M|² LU and |M|×|K| right-hand side
+    return Estimate(float(b * m * m + 8 * (mm * mm + 2 * mm * (m - mm))), f["lu"] + f["solve"])
 
 
 NOISE_READS = (
@@ -223,6 +293,27 @@ RECONSTRUCTOR = ProductType(
     ),
 )
 
+SLOPE_SPACE_MATRIX = ProductType(
+    "slope_space_matrix",
+    1,
+    "B = D̃ R [rad/rad]: the nominal reconstruction's slope-space matrix over the stacked "
+    "LGS slopes, from which each degraded reconstructor is an exact Woodbury update.",
+    required_conditions=("elevation_deg",),
+    datasets=(DatasetSpec("B", "rad/rad", ("slope", "slope"), "B = F_TTF D R"),),
+)
+DEGRADED_RECONSTRUCTOR = ProductType(
+    "degraded_reconstructor",
+    1,
+    "Woodbury update of the MMSE reconstructor for one LGS validity pattern: "
+    "R_K = R[:, kept] + R[:, missing] T, T = (I - B_MM)^-1 B_MK.",
+    required_conditions=("elevation_deg", "lgs_validity"),
+    datasets=(
+        DatasetSpec("T", "1", ("missing_slope", "kept_slope"), "(I - B_MM)^-1 B_MK"),
+        DatasetSpec("kept", "1", ("kept_slope",), "stacked-slope indices of the valid LGS"),
+        DatasetSpec("missing", "1", ("missing_slope",), "stacked-slope indices of the lost LGS"),
+    ),
+)
+
 TTF_STAGE = Stage(
     "ttf_filter",
     TTF_FILTER,
@@ -242,16 +333,33 @@ RECONSTRUCTOR_STAGE = Stage(
     description="MMSE tomographic reconstructor on TTF-filtered LGS slopes.",
     estimate=_est_r,
 )
+SLOPE_SPACE_STAGE = Stage(
+    "slope_space_matrix",
+    SLOPE_SPACE_MATRIX,
+    _slope_space,
+    reads=("wfs",),
+    inputs=("layer_interaction", "reconstructor"),
+    conditions=("elevation_deg",),
+    description="B = D̃ R, from which every degraded reconstructor is an exact update.",
+    estimate=_est_b,
+)
 DEGRADED_RECONSTRUCTOR_STAGE = Stage(
     "degraded_reconstructor",
-    RECONSTRUCTOR,
+    DEGRADED_RECONSTRUCTOR,
     _degraded_reconstructor,
-    reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
-    inputs=("layer_interaction", "modal_bases"),
+    reads=("wfs",),
+    inputs=("slope_space_matrix",),
     conditions=("elevation_deg", "lgs_validity"),
     variants=lgs_patterns,
-    description="MMSE reconstructors with one or two LGS missing.",
-    estimate=_est_r,
+    description="Woodbury updates of the MMSE reconstructor with one or two LGS missing.",
+    estimate=_est_update,
 )
 
-STAGES = (TTF_STAGE, RECONSTRUCTOR_STAGE, DEGRADED_RECONSTRUCTOR_STAGE, LO_STAGE, REF_STAGE)
+STAGES = (
+    TTF_STAGE,
+    RECONSTRUCTOR_STAGE,
+    SLOPE_SPACE_STAGE,
+    DEGRADED_RECONSTRUCTOR_STAGE,
+    LO_STAGE,
+    REF_STAGE,
+)

@@ -109,12 +109,29 @@ def test_polc_matrix(mini_cfg, built):
     assert np.linalg.norm(h - seed_form) > 0.05 * np.linalg.norm(h)  # 0.124 on mini
 
 
+def _normal_of(cfg, prod, present):
+    """N of the MMSE problem over the LGS ``present`` (direct, from the products)."""
+    from morfeo_calib.modes.stage import bases_from_product
+    from morfeo_calib.sensors.noise import StackedNoise, wfs_slope_noise
+    from morfeo_calib.tomography.mmse import normal_matrix
+    from morfeo_calib.tomography.stage import degraded_ttf, layer_names, layer_prior_variances
+
+    lgs = [w for w in cfg.wfs if w.kind == "lgs"]
+    keep = [w.name for w, ok in zip(lgs, present, strict=True) if ok]
+    z = cfg.atmosphere.zenith_angle_deg
+    inter = prod["layer_interaction"]
+    d_k = degraded_ttf(cfg, inter, keep).apply(stacked(inter, "layer", keep, layer_names(cfg)))
+    cn = StackedNoise([wfs_slope_noise(cfg, w, z) for w in lgs if w.name in keep])
+    cphi = layer_prior_variances(cfg, bases_from_product(prod["modal_bases"]), z)
+    return normal_matrix(d_k, cn, 1.0 / cphi)
+
+
 def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, built):
     import itertools
 
     store, _, prod = built
     n = 6
-    full_cond = prod["reconstructor"].metadata["condition_estimate"]
+    full_cond = np.linalg.cond(_normal_of(mini_cfg, prod, [True] * n))
     wfs = prod["layer_interaction"].metadata["wfs"]
     sizes = [wfs[f"LGSWFS{k}"]["n_slopes"] for k in range(1, 7)]
     edges = np.cumsum([0, *sizes])
@@ -127,8 +144,11 @@ def test_degraded_command_matrices_exist_and_are_well_conditioned(mini_cfg, buil
             mc = p.datasets["Mc"].data
             for i in missing:
                 assert not mc[:, edges[i] : edges[i + 1]].any()
-            # Losing one or two of six LGS must not make the problem ill-posed.
-            assert p.metadata["condition_estimate"] < 100 * full_cond
+            # Losing one or two of six LGS must not make the problem ill-posed (κ₂ of the
+            # direct normal matrix), and the update's λ_min(I − B_MM) bound holds.
+            cond = np.linalg.cond(_normal_of(mini_cfg, prod, v))
+            assert cond < 100 * full_cond
+            assert cond <= full_cond / p.metadata["lambda_min"] * (1 + 1e-9)
             count += 1
     assert count == 21
     # The nominal command matrix is still found without the extra condition.
@@ -144,3 +164,45 @@ def test_ttf_signals_recover_each_lgs_tip_tilt_focus(mini_cfg, built):
     np.testing.assert_allclose(out[:, 2], 2e-7, rtol=1e-9)
     tt = np.hypot(out[:, 0], out[:, 1])  # lenslet axes are rotated: the norm is invariant
     np.testing.assert_allclose(tt, 1e-6, rtol=1e-9)
+
+
+@pytest.mark.parametrize("missing", [(0,), (2,), (1, 4), (0, 5)])
+def test_degraded_products_equal_the_direct_mmse_solve(mini_cfg, built, missing):
+    """The Woodbury-updated degraded Mc and H equal a direct MMSE solve over the valid
+    LGS only (the oracle: their own slopes, TTF filter and noise) to ≤ 1e-8 relative."""
+    from morfeo_calib.modes.stage import bases_from_product
+    from morfeo_calib.projection.command import command_matrix, polc_from_command
+    from morfeo_calib.projection.stage import dm_names, pi_block
+    from morfeo_calib.sensors.noise import StackedNoise, wfs_slope_noise
+    from morfeo_calib.tomography.mmse import mmse_reconstructor
+    from morfeo_calib.tomography.stage import degraded_ttf, layer_names, layer_prior_variances
+
+    store, _, prod = built
+    lgs = [w for w in mini_cfg.wfs if w.kind == "lgs"]
+    present = [i not in missing for i in range(len(lgs))]
+    keep = [w.name for w, ok in zip(lgs, present, strict=True) if ok]
+    z = mini_cfg.atmosphere.zenith_angle_deg
+    inter = prod["layer_interaction"]
+    d_k = stacked(inter, "layer", keep, layer_names(mini_cfg))
+    ttf_k = degraded_ttf(mini_cfg, inter, keep)
+    cn = StackedNoise([wfs_slope_noise(mini_cfg, w, z) for w in lgs if w.name in keep])
+    cphi = layer_prior_variances(mini_cfg, bases_from_product(prod["modal_bases"]), z)
+    r_direct, _ = mmse_reconstructor(ttf_k.apply(d_k), cn, 1.0 / cphi)
+    pi = pi_block(mini_cfg, prod["virtual_to_physical"])
+    mc_direct = command_matrix(r_direct, p=prod["projection"].datasets["P"].data, pi=pi, ttf=ttf_k)
+    d_dm = stacked(prod["interaction"], "dm", keep, dm_names(mini_cfg))
+    h_direct = polc_from_command(mc_direct, d_dm)
+
+    el = 90.0 - z
+    e = store.lookup("command_matrix", {"elevation_deg": el, "lgs_validity": present})
+    got = store.read(e.key)
+    sizes = [inter.metadata["wfs"][w.name]["n_slopes"] for w in lgs]
+    cols = np.concatenate(
+        [np.arange(a, a + n) for a, n, ok in zip(np.cumsum([0, *sizes]), sizes, present) if ok]
+    )
+    mc = got.datasets["Mc"].data
+    rel = np.linalg.norm(mc[:, cols] - mc_direct) / np.linalg.norm(mc_direct)
+    assert rel <= 1e-8, rel
+    h = got.datasets["H"].data
+    assert np.linalg.norm(h - h_direct) / np.linalg.norm(h_direct) <= 1e-8
+    assert got.metadata["method"].startswith("woodbury")
