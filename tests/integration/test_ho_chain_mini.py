@@ -198,7 +198,11 @@ def test_degraded_products_equal_the_direct_mmse_solve(mini_cfg, built, missing)
     got = store.read(e.key)
     sizes = [inter.metadata["wfs"][w.name]["n_slopes"] for w in lgs]
     cols = np.concatenate(
-        [np.arange(a, a + n) for a, n, ok in zip(np.cumsum([0, *sizes]), sizes, present) if ok]
+        [
+            np.arange(a, a + n)
+            for a, n, ok in zip(np.cumsum([0, *sizes])[:-1], sizes, present, strict=True)
+            if ok
+        ]
     )
     mc = got.datasets["Mc"].data
     rel = np.linalg.norm(mc[:, cols] - mc_direct) / np.linalg.norm(mc_direct)
