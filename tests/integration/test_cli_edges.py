@@ -246,7 +246,7 @@ def test_tables_are_not_cut_in_logs(tmp_path):
         Product(
             "command_matrix",
             "k" * 64,
-            {"Mc": Dataset(np.ones((2, 3)), "m/rad", ("actuator", "slope"))},
+            {"Mc": Dataset(np.ones((2, 3)), "m/rad", ("dm_mode", "slope"))},
             "0" * 64,
             {},
             {},

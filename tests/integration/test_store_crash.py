@@ -79,10 +79,10 @@ def _writer(root: str, seed: int, park_at: int) -> None:
     registry.register(registry.ProductType("test_store", 1, "store test (child process)"))
     from morfeo_calib.products.store import Store
 
+
+    store = Store(root)  # opening (or creating) the store is not part of the count
     if park_at > 0:
         _park_after_fsync(park_at)
-
-    store = Store(root)
     rng = np.random.default_rng(seed)
     base = rng.standard_normal((512, 1024))  # 4 MiB float64
     aux = (rng.standard_normal((256, 512)) + 1j * rng.standard_normal((256, 512))).astype(
@@ -128,11 +128,8 @@ def test_sigkill_at_random_points_never_breaks_the_store(tmp_path):
         )
         try:
             ready = proc.stdout.readline().strip()
-            assert ready == "ready", proc.stderr.read()
-            if park_at:
-                parked = proc.stdout.readline().strip()
-                assert parked == "parked", proc.stderr.read()
-            else:
+            parked = proc.stdout.readline().strip() if park_at and ready == "ready" else ""
+            if not park_at:
                 time.sleep(rng.uniform(0.0, 0.3))
         finally:
             proc.send_signal(signal.SIGKILL)
@@ -140,6 +137,7 @@ def test_sigkill_at_random_points_never_breaks_the_store(tmp_path):
             proc.stdout.close()
             stderr = proc.stderr.read()
             proc.stderr.close()
+        assert ready == "ready" and parked == ("parked" if park_at else ""), (ready, stderr)
         assert proc.returncode == -signal.SIGKILL, stderr
         for tmp in root.rglob(".*.tmp"):
             seen_tmp["catalog" if tmp.parent == root else "product"] += 1

@@ -112,11 +112,27 @@ def test_iir_transfer_function_is_unchanged(num, den):
 # ----------------------------------------------------------------------- a tiny store
 
 
+def _complete(product: str, datasets: dict) -> dict:
+    """``datasets`` plus a one-element placeholder, with the declared units and dims, for
+    every required dataset of the product type that the export does not read (the
+    store refuses an incomplete product)."""
+    import fnmatch
+
+    from morfeo_calib.products import registry
+
+    out = {n: Dataset(*v) for n, v in datasets.items()}
+    for spec in registry.get(product).datasets:
+        if spec.required and not any(fnmatch.fnmatchcase(n, spec.pattern) for n in out):
+            name = spec.pattern.replace("*", "W1", 1).replace("*", "DM")
+            out[name] = Dataset(np.zeros((1,) * len(spec.dims)), spec.units, spec.dims)
+    return out
+
+
 def _prod(product, key, datasets, config_slice, inputs=None, metadata=None):
     return Product(
         product=product,
         key=key,
-        datasets={n: Dataset(*v) for n, v in datasets.items()},
+        datasets=_complete(product, datasets),
         config_sha256="c" * 64,
         config_slice=config_slice,
         inputs=inputs or {},
@@ -247,7 +263,7 @@ def test_failed_export_leaves_nothing(tiny_store, tmp_path):
     bad = _prod(
         "reconstructor",
         "bad00001",
-        {"R": (np.zeros((3, 7)), "m/rad", ("m", "s"))},
+        {"R": (np.zeros((3, 7)), "m/rad", ("layer_mode", "slope"))},
         {"wfs": [{"name": "W1", "kind": "lgs", "fov_arcsec": 2.0}]},
         {"layer_interaction": "inter0001"},
     )
@@ -260,7 +276,7 @@ def test_failed_export_leaves_nothing(tiny_store, tmp_path):
 
 def test_unexportable_type_is_refused(tiny_store, tmp_path):
     st, _ = tiny_store
-    st.write(_prod("ttf_filter", "ttf00001", {"basis": (np.zeros((2, 2)), "1", ("a", "b"))}, {}))
+    st.write(_prod("ttf_filter", "ttf00001", {"basis": (np.zeros((2, 2)), "1", ("slope", "component"))}, {}))
     with pytest.raises(ExportError, match="cannot be exported"):
         export_specula(st, ["ttf0"], tmp_path / "out")
 
