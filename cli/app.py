@@ -11,7 +11,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.store import Store
 
-from . import build_cmd, config_cmd, control_cmd, misreg_cmd, store_cmd, validate_cmd
+from . import build_cmd, config_cmd, control_cmd, misreg_cmd, ncpa_cmd, store_cmd, validate_cmd
 from .common import console, handles_errors
 
 app = typer.Typer(
@@ -25,6 +25,7 @@ app.add_typer(config_cmd.app, name="config")
 app.add_typer(control_cmd.app, name="control")
 app.add_typer(store_cmd.app, name="store")
 app.add_typer(misreg_cmd.app, name="misreg")
+app.add_typer(ncpa_cmd.app, name="ncpa")
 build_cmd.register(app)
 validate_cmd.register(app)
 

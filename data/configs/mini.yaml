@@ -86,3 +86,16 @@ projection:
 compute:
   dtype: float64
   n_workers: 2
+
+# LGS-path NCPA/flexure model (Zernike, nm RMS) and the Ref differential NCPA over the
+# technical field: illustrative amplitudes of a few tens of nm (docs/ncpa.md).
+ncpa:
+  lgs_terms:
+    - {noll: 5, constant_nm: 30.0, elevation_cos_nm: 20.0}
+    - {noll: 6, elevation_sin_nm: -10.0, derotation_order: 2, derotation_cos_nm: 15.0}
+    - {noll: 7, elevation_cos_nm: 12.0, derotation_order: 1, derotation_sin_nm: 8.0}
+    - {noll: 11, constant_nm: 5.0, sodium_per_km_nm: 0.8}
+  ref_terms:
+    - {noll: 5, x_nm: 20.0}
+    - {noll: 6, yy_nm: 15.0}
+    - {noll: 8, xy_nm: 10.0}

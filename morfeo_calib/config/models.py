@@ -367,6 +367,132 @@ class Validation(Frozen):
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
 
 
+# ------------------------------------------------------------------------------ NCPA
+
+
+class LGSNCPATerm(Frozen):
+    """One Zernike mode (Noll ``noll``, pupil plane, unit-disc normalisation over the
+    telescope diameter) of the LGS-path NCPA/flexure as a smooth function of the axes
+    (:mod:`morfeo_calib.ncpa.model`), in nm RMS:
+
+    ``a = constant + elevation_cos·cos(el) + elevation_sin·sin(el)
+    + derotation_cos·cos(k·ρ) + derotation_sin·sin(k·ρ)
+    + sodium_per_km·(h − h₀)·h₀/(h·1 km)``
+
+    with ``el`` the elevation, ``ρ`` the derotation angle, ``k`` = ``derotation_order``,
+    ``h`` the sodium mean altitude and ``h₀`` = ``lgs.sodium_altitude_m`` (the 1/h form
+    of a refocus, linear near ``h₀``). Tip, tilt and focus (Noll < 5) are the LO loop's
+    (the LGS slopes are TTF-filtered), hence ``noll ≥ 5``.
+    """
+
+    noll: Annotated[int, Field(ge=5, le=231)]
+    constant_nm: Finite = 0.0
+    elevation_cos_nm: Finite = 0.0
+    elevation_sin_nm: Finite = 0.0
+    derotation_order: Annotated[int, Field(ge=0, le=12)] = 1
+    derotation_cos_nm: Finite = 0.0
+    derotation_sin_nm: Finite = 0.0
+    sodium_per_km_nm: Finite = 0.0
+
+
+class RefNCPATerm(Frozen):
+    """One Zernike mode (Noll ``noll``, pupil plane) of the differential NCPA seen by an
+    NGS at field position (x, y) of the relay optics, relative to the science field
+    centre, as a polynomial of ``u = x / r_tech``, ``v = y / r_tech`` (``r_tech`` half the
+    technical field), in nm RMS: ``c_x·u + c_y·v + c_xx·u² + c_xy·u·v + c_yy·v²``
+    (no constant: zero at the field centre by definition)."""
+
+    noll: Annotated[int, Field(ge=5, le=231)]
+    x_nm: Finite = 0.0
+    y_nm: Finite = 0.0
+    xx_nm: Finite = 0.0
+    xy_nm: Finite = 0.0
+    yy_nm: Finite = 0.0
+
+
+class NCPAUpdate(Frozen):
+    """Robust per-cell fit of LUT entries from Ref telemetry (:mod:`morfeo_calib.ncpa.update`).
+
+    A sample counts once ``converged_after_s`` have passed since its observation's first
+    sample (the Ref loop's plateau, seed: 20–30 s) and when flagged converged. A cell is
+    updated from at least ``min_observations`` observations; an observation deviating
+    from the cell median by more than ``outlier_sigma`` robust standard deviations
+    (1.4826·MAD) in any basis coefficient is rejected. An update whose largest change
+    over the updated cells is below ``min_change_nm`` (RMS over the basis) is not issued.
+    """
+
+    converged_after_s: NonNegFloat = 30.0
+    min_observations: Annotated[int, Field(ge=2, le=100000)] = 5
+    outlier_sigma: PositiveFloat = 4.0
+    min_change_nm: NonNegFloat = 2.0
+
+
+class RefGainTable(Frozen):
+    """Nodes and disturbance model of the Ref gain look-up table (:mod:`morfeo_calib.ncpa.gain`).
+
+    Per Ref mode: ``tiqsa_rms_nm`` and ``tiqsa_corner_hz`` describe the turbulence
+    residual the Ref WFS sees at low frequency (first-order low-pass PSD);
+    ``ncpa_drift_nm_per_s`` the drift rate of the NCPA the loop must track.
+    ``max_tiqsa_leak_nm`` is the threshold on the turbulence printed into the offsets.
+    """
+
+    r_magnitudes: tuple[Finite, ...] = (12.0, 14.0, 16.0, 17.0, 18.0, 19.0, 20.0, 21.0)
+    frame_rates_hz: tuple[PositiveFloat, ...] = (100.0, 83.33333333333333, 41.666666666666664,
+                                                 20.0, 13.88888888888889)  # fmt: skip
+    tiqsa_rms_nm: NonNegFloat = 20.0
+    tiqsa_corner_hz: PositiveFloat = 0.1
+    ncpa_drift_nm_per_s: NonNegFloat = 0.05
+    max_tiqsa_leak_nm: PositiveFloat = 5.0
+
+
+class NCPA(Frozen):
+    """NCPA look-up tables, truth-sensing presets and the Ref gain table (seed Sec.
+    "Truth Sensing" and "Gain Scheduling"; docs/ncpa.md).
+
+    The LGS-path LUT is tabulated over ``elevation_nodes_deg`` × derotation angles
+    ``0, step, …, 360 − step`` (periodic) × ``sodium_altitude_nodes_m``, in the Zernike
+    basis Noll 5…``basis_max_noll``. A preset outside the elevation or sodium nodes by
+    more than the margin is refused; within the margin the edge value is used.
+    A preset whose LGS modal offset or any Ref offset exceeds ``max_preset_rms_nm`` RMS
+    is refused.
+    """
+
+    elevation_nodes_deg: tuple[Annotated[float, Field(gt=10, le=90)], ...] = (
+        30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0)  # fmt: skip
+    derotation_step_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
+    sodium_altitude_nodes_m: tuple[PositiveFloat, ...] = (80e3, 85e3, 90e3, 95e3, 100e3)
+    elevation_margin_deg: NonNegFloat = 2.0
+    sodium_margin_m: NonNegFloat = 2000.0
+    basis_max_noll: Annotated[int, Field(ge=5, le=231)] = 21
+    lgs_terms: tuple[LGSNCPATerm, ...] = ()
+    ref_terms: tuple[RefNCPATerm, ...] = ()
+    max_preset_rms_nm: PositiveFloat = 300.0
+    update: NCPAUpdate = NCPAUpdate()
+    ref_gain: RefGainTable = RefGainTable()
+
+    @model_validator(mode="after")
+    def _axes(self) -> NCPA:
+        for name in ("elevation_nodes_deg", "sodium_altitude_nodes_m"):
+            v = getattr(self, name)
+            if len(v) < 2 or any(b <= a for a, b in zip(v[:-1], v[1:], strict=False)):
+                raise ValueError(f"{name} must hold at least two strictly increasing values")
+        n = 360.0 / self.derotation_step_deg
+        if abs(n - round(n)) > 1e-9 or round(n) < 3:
+            raise ValueError("derotation_step_deg must divide 360° into at least 3 steps")
+        for what, terms in (("lgs_terms", self.lgs_terms), ("ref_terms", self.ref_terms)):
+            js = [t.noll for t in terms]
+            if len(set(js)) != len(js):
+                raise ValueError(f"{what}: each Noll index at most once (got {js})")
+            if any(j > self.basis_max_noll for j in js):
+                raise ValueError(f"{what}: Noll indices must be ≤ basis_max_noll")
+        g = self.ref_gain
+        if len(g.r_magnitudes) < 1 or any(
+            b <= a for a, b in zip(g.r_magnitudes[:-1], g.r_magnitudes[1:], strict=False)
+        ):
+            raise ValueError("ref_gain.r_magnitudes must be strictly increasing")
+        return self
+
+
 # ------------------------------------------------------------------------ the system
 
 
@@ -388,6 +514,7 @@ class SystemConfig(Frozen):
     compute: Compute = Compute()
     misregistration: MisregistrationEstimation = MisregistrationEstimation()
     validation: Validation = Validation()
+    ncpa: NCPA = NCPA()
 
     @model_validator(mode="after")
     def _physical(self) -> SystemConfig:

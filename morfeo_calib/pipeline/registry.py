@@ -18,6 +18,7 @@ STAGE_MODULES: tuple[str, ...] = (
     "morfeo_calib.tomography.stage",
     "morfeo_calib.tomography.ngs_stage",
     "morfeo_calib.projection.stage",
+    "morfeo_calib.ncpa.stage",
 )
 
 

@@ -244,7 +244,27 @@ _BUILTIN = (
     ProductType(
         "ncpa_lut",
         1,
-        "Non-common-path aberration look-up tables and truth-sensing offsets [m].",
+        "LGS-path NCPA look-up table over elevation x derotation x sodium altitude: Zernike "
+        "coefficients [m], HO modal offsets [m] and modal/slope images, interpolation-error "
+        "bound [m], observation counts; versioned (inputs.parent) by telemetry updates.",
+        required_datasets=("coefficients", "modal_offsets", "modal_images", "basis_noll",
+                           "axes/*", "interpolation_error", "counts"),  # fmt: skip
+    ),
+    ProductType(
+        "ncpa_preset",
+        1,
+        "Truth-sensing preset for one observing condition: LGS modal offsets [m] and slope "
+        "offsets per LGS WFS [rad], Ref slope offsets per Ref WFS [rad], with the LUT key "
+        "and version used.",
+        required_datasets=("lgs/modal_offsets", "lgs/slope_offsets/*", "lgs/coefficients"),
+        required_conditions=("elevation_deg", "derotation_deg", "sodium_altitude_m"),
+    ),
+    ProductType(
+        "ref_gain_lut",
+        1,
+        "Ref integrator gain per (NGS R magnitude, frame rate) minimising noise + TIQSA "
+        "leakage + NCPA tracking, with the cost terms [nm].",
+        required_datasets=("gain", "r_magnitude", "frame_rate_hz"),
     ),
     ProductType(
         "validation_report",

@@ -1,0 +1,124 @@
+"""The truth-sensing preset of one observing condition (seed Sec. "Truth Sensing", step 1).
+
+For an elevation, derotation angle and sodium mean altitude the preset holds
+
+* the LGS-path NCPA from the LUT (:class:`~morfeo_calib.ncpa.lut.NCPALut`, interpolated):
+  its Zernike coefficients, the HO **modal offsets** ``r = M·c`` [m, DM modes stacked in
+  configuration order] and the **slope offsets** ``s_w = G_w·c`` [rad] of every LGS WFS;
+* the **Ref offsets**: the differential NCPA of each Ref NGS at its position in the relay
+  frame (sky position rotated by the asterism rotation) as Zernike coefficients and as
+  slope offsets [rad] of its Ref WFS (:mod:`morfeo_calib.ncpa.model`);
+
+with the LUT's key and version, the interpolation-error bound and the axes clamped
+within their margins. Safety: a preset whose LGS part or any Ref part exceeds
+``ncpa.max_preset_rms_nm`` (RMS of the Zernike expansion) is refused
+(:class:`PresetRefused`, exit 2), as is a condition outside the table beyond its margins.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from morfeo_calib.config.loader import canonical_json, config_sha256
+from morfeo_calib.errors import MorfeoError
+from morfeo_calib.ncpa.lut import NCPALut, rms
+from morfeo_calib.ncpa.model import ngs_field_positions, ref_coefficients, zernike_slopes
+from morfeo_calib.products.product import Dataset, Product
+from morfeo_calib.units import NM
+
+PRESET_VERSION = 1
+
+
+class PresetRefused(MorfeoError):
+    """The preset would exceed the configured amplitude limit (exit 2, nothing written)."""
+
+
+def ref_offsets(cfg, basis, asterism_rotation_deg: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per Ref WFS: (differential-NCPA Zernike coefficients [m], slope offsets [rad])."""
+    refs = [w for w in cfg.wfs if w.kind == "ref"]
+    pos = ngs_field_positions(cfg, [w.source for w in refs], asterism_rotation_deg)
+    coeffs = ref_coefficients(cfg.ncpa, basis, pos, cfg.telescope.technical_fov_arcsec)
+    return {
+        w.name: (coeffs[i], zernike_slopes(cfg, w.name, basis) @ coeffs[i])
+        for i, w in enumerate(refs)
+    }
+
+
+def make_preset(
+    cfg,
+    lut: NCPALut,
+    elevation_deg: float,
+    derotation_deg: float,
+    sodium_altitude_m: float,
+    asterism_rotation_deg: float = 0.0,
+) -> Product:
+    """The ``ncpa_preset`` product (module docstring); raises on refusal."""
+    c, err, clamped = lut.coefficients_at(elevation_deg, derotation_deg, sodium_altitude_m)
+    limit = cfg.ncpa.max_preset_rms_nm * NM
+    lgs_rms = rms(c)
+    if lgs_rms > limit:
+        raise PresetRefused(
+            f"LGS preset of {lgs_rms / NM:.1f} nm RMS exceeds ncpa.max_preset_rms_nm "
+            f"{cfg.ncpa.max_preset_rms_nm:g} nm at elevation {elevation_deg:g}°, derotation "
+            f"{derotation_deg:g}°, sodium altitude {sodium_altitude_m:g} m: refused"
+        )
+    refs = ref_offsets(cfg, lut.basis_noll, asterism_rotation_deg)
+    ref_rms = {}
+    for name, (rc, _) in refs.items():
+        ref_rms[name] = rms(rc) / NM
+        if rms(rc) > limit:
+            raise PresetRefused(
+                f"Ref offset of {name} ({ref_rms[name]:.1f} nm RMS) exceeds "
+                f"ncpa.max_preset_rms_nm {cfg.ncpa.max_preset_rms_nm:g} nm: refused"
+            )
+    ds = {
+        "basis_noll": Dataset(np.asarray(lut.basis_noll, dtype=np.int64), "1", ("mode",)),
+        "lgs/coefficients": Dataset(c, "m", ("mode",)),
+        "lgs/modal_offsets": Dataset(lut.modal_images @ c, "m", ("dm_mode",)),
+    }
+    for name, g in lut.slope_images.items():
+        ds[f"lgs/slope_offsets/{name}"] = Dataset(g @ c, "rad", ("slope",))
+    for name, (rc, s) in refs.items():
+        ds[f"ref/coefficients/{name}"] = Dataset(rc, "m", ("mode",))
+        ds[f"ref/slope_offsets/{name}"] = Dataset(s, "rad", ("slope",))
+    conditions = {
+        "elevation_deg": float(elevation_deg),
+        "derotation_deg": float(derotation_deg),
+        "sodium_altitude_m": float(sodium_altitude_m),
+        "asterism_rotation_deg": float(asterism_rotation_deg),
+    }
+    ref_slice = {
+        "ncpa.ref_terms": [t.model_dump(mode="json") for t in cfg.ncpa.ref_terms],
+        "ncpa.max_preset_rms_nm": cfg.ncpa.max_preset_rms_nm,
+        "ngs": [s.model_dump(mode="json") for s in cfg.ngs],
+        "telescope": cfg.telescope.model_dump(mode="json"),
+        "wfs": [w.model_dump(mode="json") for w in cfg.wfs if w.kind == "ref"],
+    }
+    doc = {"product": "ncpa_preset", "version": PRESET_VERSION, "lut": lut.key,
+           "conditions": conditions, "config": ref_slice}  # fmt: skip
+    key = hashlib.sha256(canonical_json(doc).encode()).hexdigest()
+    return Product(
+        product="ncpa_preset",
+        key=key,
+        datasets=ds,
+        config_sha256=config_sha256(cfg),
+        config_slice=ref_slice,
+        inputs={"ncpa_lut": lut.key} if lut.key else {},
+        conditions=conditions,
+        metadata={
+            "lut_key": lut.key,
+            "lut_version": int(lut.version),
+            "lut_root_key": lut.root_key,
+            "interpolation_error_nm": err / NM,
+            "clamped_axes": list(clamped),
+            "lgs_rms_nm": lgs_rms / NM,
+            "ref_rms_nm": ref_rms,
+            "max_preset_rms_nm": float(cfg.ncpa.max_preset_rms_nm),
+            "dm_modes": dict(lut.dm_modes),
+            "convention": "LGS: e = -Mc s + r with r = lgs/modal_offsets (or subtract "
+            "lgs/slope_offsets from the LGS slopes); Ref: subtract ref/slope_offsets from "
+            "the Ref WFS slopes",
+        },
+    )

@@ -1,0 +1,131 @@
+"""Stages of the NCPA chain: ``ncpa_lut`` (the LGS-path LUT from the calibrated model) and
+``ref_gain_lut`` (the Ref integrator gain per R magnitude and frame rate).
+
+``ncpa_lut``: one product for every condition (the table spans them): the model of
+``ncpa.lgs_terms`` (:mod:`morfeo_calib.ncpa.model`) on the nodes of the axes, its modal
+images on the pupil DM's modes (``modal_bases``), its slope images per LGS WFS, the
+interpolation-error estimate; version 1, the root of its lineage
+(:mod:`morfeo_calib.ncpa.lut`).
+
+``ref_gain_lut``: :func:`morfeo_calib.ncpa.gain.gain_table` on the nodes of
+``ncpa.ref_gain`` with the Ref loop's delay and the modal noise of the
+``ref_reconstructor``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
+from morfeo_calib.ncpa.axes import LUTAxes
+from morfeo_calib.ncpa.lut import NCPALut
+from morfeo_calib.ncpa.model import basis_noll, lgs_table, modal_images, zernike_slopes
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
+from morfeo_calib.products.product import Dataset
+
+LUT_READS = (
+    "telescope",
+    "wfs",
+    "lgs.sodium_altitude_m",
+    *DM_GEOMETRY_READS,
+    "ncpa.elevation_nodes_deg",
+    "ncpa.derotation_step_deg",
+    "ncpa.sodium_altitude_nodes_m",
+    "ncpa.elevation_margin_deg",
+    "ncpa.sodium_margin_m",
+    "ncpa.basis_max_noll",
+    "ncpa.lgs_terms",
+)
+
+
+def build_lut(cfg, m2c: dict[str, np.ndarray]) -> NCPALut:
+    """The model LUT of ``cfg`` (module docstring); ``m2c``: every DM's M2C by name."""
+    ncpa = cfg.ncpa
+    basis = basis_noll(ncpa)
+    axes = LUTAxes.from_config(ncpa)
+    table = lgs_table(ncpa, basis, axes, cfg.lgs.sodium_altitude_m)
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    return NCPALut(
+        axes=axes,
+        basis_noll=basis,
+        coefficients=table,
+        modal_images=modal_images(cfg, basis, m2c),
+        slope_images={n: zernike_slopes(cfg, n, basis) for n in lgs},
+        dm_modes={d.name: int(m2c[d.name].shape[1]) for d in cfg.dms},
+    )
+
+
+def _lut(ctx: StageContext) -> StageResult:
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    lut = build_lut(ctx.cfg, {d.name: bases[d.name].m2c for d in ctx.cfg.dms})
+    err = lut.interpolation_error
+    return StageResult(
+        lut.to_datasets(),
+        {
+            **lut.metadata(),
+            "source": "model",
+            "parent_key": None,
+            "max_interpolation_error_nm": float(np.max(err) / 1e-9),
+            "max_rms_nm": float(np.max(np.linalg.norm(lut.coefficients, axis=-1)) / 1e-9),
+        },
+    )
+
+
+def _lut_estimate(cfg) -> Estimate:
+    n_nodes = len(cfg.ncpa.elevation_nodes_deg) * len(cfg.ncpa.sodium_altitude_nodes_m)
+    n_nodes *= round(360.0 / cfg.ncpa.derotation_step_deg)
+    n_modes = sum(d.n_modes for d in cfg.dms)
+    return Estimate(memory_bytes=8.0 * n_nodes * n_modes * 2, flops=2.0 * n_nodes * n_modes * 64)
+
+
+STAGE_LUT = Stage(
+    name="ncpa_lut",
+    product="ncpa_lut",
+    compute=_lut,
+    reads=LUT_READS,
+    inputs=("modal_bases",),
+    version=1,
+    description="LGS-path NCPA LUT over elevation × derotation × sodium altitude.",
+    estimate=_lut_estimate,
+)
+
+
+def _gain(ctx: StageContext) -> StageResult:
+    from morfeo_calib.ncpa.gain import gain_table, reconstructor_noise_gain
+
+    cfg = ctx.cfg
+    r = ctx.inputs["ref_reconstructor"]
+    observed = np.asarray(r.datasets["observed"].data, dtype=int)
+    propagation = reconstructor_noise_gain(np.asarray(r.datasets["R"].data, dtype=float), observed)
+    t = gain_table(cfg, propagation)
+    cell = ("r_magnitude", "frame_rate")
+    return StageResult(
+        {
+            "r_magnitude": Dataset(t.r_magnitudes, "mag", ("r_magnitude",)),
+            "frame_rate_hz": Dataset(t.frame_rates_hz, "Hz", ("frame_rate",)),
+            "gain": Dataset(t.gain, "1", cell),
+            "noise_nm": Dataset(t.noise_m / 1e-9, "nm", cell),
+            "tiqsa_leak_nm": Dataset(t.tiqsa_m / 1e-9, "nm", cell),
+            "tracking_nm": Dataset(t.tracking_m / 1e-9, "nm", cell),
+            "modal_noise_nm": Dataset(t.modal_noise_m / 1e-9, "nm", cell),
+        },
+        {
+            "delay_frames": float(cfg.loops.ref.delay_frames),
+            "cost": "noise² + TIQSA leak² + NCPA tracking² per Ref mode (docs/ncpa.md)",
+            "max_tiqsa_leak_nm": float(cfg.ncpa.ref_gain.max_tiqsa_leak_nm),
+        },
+    )
+
+
+STAGE_GAIN = Stage(
+    name="ref_gain_lut",
+    product="ref_gain_lut",
+    compute=_gain,
+    reads=("telescope", "ngs", "wfs", "atmosphere", "loops.ref", "ncpa.ref_gain"),
+    inputs=("ref_reconstructor",),
+    version=1,
+    description="Ref integrator gain per (NGS R magnitude, frame rate).",
+    estimate=lambda cfg: Estimate(memory_bytes=1e6, flops=1e8),
+)
+
+STAGES = (STAGE_LUT, STAGE_GAIN)

@@ -1,0 +1,152 @@
+"""New LUT entries from the Ref loop's converged modal offsets over many observations
+(seed Sec. "Truth Sensing": "long-term statistical averaging over multiple observations …
+filters out zero-mean transient sodium fluctuations, isolating the deterministic optical
+flexures"; a persistent sodium bias is kept, "beneficially captured by the LUT").
+
+Per observation (:class:`~morfeo_calib.ncpa.telemetry.Observation`):
+
+1. samples count once ``converged_after_s`` have passed since its first sample and where
+   flagged converged; samples outside the table plus its margins are dropped;
+2. each modal offset ``r`` [m, HO modes] is expressed on the LUT basis by least squares on
+   the modal images, ``c = M⁺ r`` (the part of ``r`` outside their span is reported);
+3. each sample goes to the cell of its nearest node and is carried to that node with
+   the parent LUT's shape, ``c_node = c − L(condition) + L(node)`` (exact when the parent's
+   variation inside the cell is right; no bias from where in the cell the samples lie);
+4. the observation's value in a cell is the mean of its samples there.
+
+Per cell, over the observations that visited it: the coefficient-wise median ``m``, the
+distances ``d_i = ‖x_i − m‖``; observation ``i`` is an outlier when
+``d_i > outlier_sigma·1.4826·median(d)`` (a lost loop, a bad night); with at least
+``min_observations`` inliers the cell's new entry is their mean, otherwise it keeps the
+parent's. The update is issued only when its largest change over the cells, RMS over the
+basis, reaches ``min_change_nm``; it is a new LUT (version + 1, pointing at its parent).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from morfeo_calib.ncpa.axes import interpolate
+from morfeo_calib.ncpa.lut import NCPALut
+from morfeo_calib.ncpa.telemetry import Observation, TelemetryError
+from morfeo_calib.units import NM
+
+_DISTANCE_FLOOR_M = 0.01 * NM
+
+
+@dataclass
+class UpdateOutcome:
+    """What :func:`fit_update` found; ``lut`` is None when no update is issued."""
+
+    lut: NCPALut | None
+    max_change_m: float
+    updated_cells: int
+    counts: np.ndarray
+    rejected: list[dict] = field(default_factory=list)
+    out_of_span: dict[str, float] = field(default_factory=dict)  # observation -> fraction
+    reason: str = ""
+
+    @property
+    def issued(self) -> bool:
+        return self.lut is not None
+
+
+def _cell_values(parent: NCPALut, obs: Observation, settings, pinv: np.ndarray):
+    """{node: (mean basis coefficients, n samples)} of one observation, and the fraction
+    of its modal-offset energy outside the modal images' span."""
+    t = np.asarray(obs.time_s, dtype=float)
+    keep = np.asarray(obs.converged, dtype=bool) & (t - t[0] >= settings.converged_after_s)
+    inside = np.array([parent.axes.inside(e, h) for e, h in
+                       zip(obs.elevation_deg, obs.sodium_altitude_m, strict=True)])  # fmt: skip
+    keep &= inside
+    r = np.asarray(obs.modal_offsets, dtype=float)[keep]
+    if r.shape[0] == 0:
+        return {}, 0.0
+    c = r @ pinv.T
+    resid = r - c @ parent.modal_images.T
+    total = float(np.sum(r**2))
+    frac = float(np.sum(resid**2) / total) if total > 0 else 0.0
+    acc: dict[tuple[int, int, int], list[np.ndarray]] = {}
+    conds = np.column_stack([obs.elevation_deg, obs.derotation_deg, obs.sodium_altitude_m])[keep]
+    for ci, (e, rot, h) in zip(c, conds, strict=True):
+        node = parent.axes.nearest(e, rot, h)
+        here = interpolate(parent.coefficients, parent.weights(e, rot, h))
+        acc.setdefault(node, []).append(ci - here + parent.coefficients[node])
+    return {n: (np.mean(v, axis=0), len(v)) for n, v in acc.items()}, frac
+
+
+def robust_mean(values: np.ndarray, outlier_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(mean of the inliers, inlier mask) of ``values`` (n_obs, k) (module docstring rule)."""
+    x = np.asarray(values, dtype=float)
+    med = np.median(x, axis=0)
+    d = np.linalg.norm(x - med, axis=1)
+    scale = max(1.4826 * float(np.median(d)), _DISTANCE_FLOOR_M)
+    ok = d <= outlier_sigma * scale
+    return x[ok].mean(axis=0), ok
+
+
+def fit_update(parent: NCPALut, observations: list[Observation], settings) -> UpdateOutcome:
+    """Fit new LUT entries (module docstring); ``settings`` is ``cfg.ncpa.update``."""
+    n_modes = parent.modal_images.shape[0]
+    for o in observations:
+        if o.modal_offsets.shape[1] != n_modes:
+            raise TelemetryError(
+                f"telemetry {o.name}: {o.modal_offsets.shape[1]} modal offsets per sample, "
+                f"the LUT's HO basis has {n_modes}"
+            )
+        if o.dm_modes and parent.dm_modes and o.dm_modes != parent.dm_modes:
+            raise TelemetryError(
+                f"telemetry {o.name}: DM modes {o.dm_modes} differ from the LUT's {parent.dm_modes}"
+            )
+    pinv = np.linalg.pinv(parent.modal_images)
+    per_cell: dict[tuple[int, int, int], list[tuple[str, np.ndarray]]] = {}
+    span = {}
+    for o in observations:
+        vals, frac = _cell_values(parent, o, settings, pinv)
+        span[o.name] = frac
+        for node, (v, _) in vals.items():
+            per_cell.setdefault(node, []).append((o.name, v))
+    new = parent.coefficients.copy()
+    counts = np.zeros(parent.axes.shape, dtype=np.int64)
+    rejected = []
+    changes = []
+    for node, items in sorted(per_cell.items()):
+        x = np.array([v for _, v in items])
+        if len(items) < settings.min_observations:
+            continue
+        mean, ok = robust_mean(x, settings.outlier_sigma)
+        rejected += [{"observation": n, "cell": list(node)} for (n, _), k in zip(items, ok, strict=True) if not k]
+        if int(ok.sum()) < settings.min_observations:
+            continue
+        new[node] = mean
+        counts[node] = int(ok.sum())
+        changes.append(float(np.linalg.norm(mean - parent.coefficients[node])))
+    max_change = max(changes, default=0.0)
+    lut = None
+    if not changes:
+        reason = (f"no cell has {settings.min_observations} converged observations "
+                  "(ncpa.update.min_observations)")  # fmt: skip
+    elif max_change < settings.min_change_nm * NM:
+        reason = (f"largest change {max_change / NM:.3g} nm is below "
+                  f"ncpa.update.min_change_nm {settings.min_change_nm:g} nm")  # fmt: skip
+    else:
+        reason = ""
+        lut = replace(parent, coefficients=new, counts=np.maximum(counts, parent.counts),
+                      version=parent.version + 1, key=None,
+                      root_key=parent.root_key or parent.key)  # fmt: skip
+    return UpdateOutcome(lut, max_change, len(changes), counts, rejected, span, reason)
+
+
+def observations_digest(observations: list[Observation]) -> str:
+    """SHA-256 over the observations' arrays (the content the update was fitted from)."""
+    h = hashlib.sha256()
+    for o in observations:
+        for a in (o.time_s, o.modal_offsets, o.elevation_deg, o.derotation_deg,
+                  o.sodium_altitude_m, o.converged):  # fmt: skip
+            arr = np.ascontiguousarray(np.asarray(a, dtype=float))
+            h.update(str(arr.shape).encode())
+            h.update(arr.tobytes())
+    return h.hexdigest()
