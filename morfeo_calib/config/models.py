@@ -417,13 +417,13 @@ class NCPAUpdate(Frozen):
     sample (the Ref loop's plateau, seed: 20–30 s) and when flagged converged. A cell is
     updated from at least ``min_observations`` observations; an observation deviating
     from the cell median by more than ``outlier_sigma`` robust standard deviations
-    (1.4826·MAD) in any basis coefficient is rejected. An update whose largest change
+    (1.4826·MAD, pooled over the basis coefficients) in any coefficient is rejected. An update whose largest change
     over the updated cells is below ``min_change_nm`` (RMS over the basis) is not issued.
     """
 
     converged_after_s: NonNegFloat = 30.0
     min_observations: Annotated[int, Field(ge=2, le=100000)] = 5
-    outlier_sigma: PositiveFloat = 4.0
+    outlier_sigma: PositiveFloat = 5.0
     min_change_nm: NonNegFloat = 2.0
 
 

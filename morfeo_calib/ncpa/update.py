@@ -14,11 +14,14 @@ Per observation (:class:`~morfeo_calib.ncpa.telemetry.Observation`):
    variation inside the cell is right; no bias from where in the cell the samples lie);
 4. the observation's value in a cell is the mean of its samples there.
 
-Per cell, over the observations that visited it: the coefficient-wise median ``m``, the
-distances ``d_i = ‖x_i − m‖``; observation ``i`` is an outlier when
-``d_i > outlier_sigma·1.4826·median(d)`` (a lost loop, a bad night); with at least
-``min_observations`` inliers the cell's new entry is their mean, otherwise it keeps the
-parent's. The update is issued only when its largest change over the cells, RMS over the
+Per cell, over the observations that visited it (``n_i`` samples each): the
+coefficient-wise median ``m_k`` and robust standard deviation
+``s_k = 1.4826·median_i |x_ik − m_k|``, floored at the same figure pooled over every
+coefficient (a coefficient that hardly varies, or a handful of observations, does not
+make the scale collapse; absolute floor 0.01 nm); observation ``i`` is an outlier when
+``max_k |x_ik − m_k|/s_k > outlier_sigma`` (a lost loop, a bad night); with at least
+``min_observations`` inliers the cell's new entry is their sample-weighted mean,
+otherwise it keeps the parent's. The update is issued only when its largest change over the cells, RMS over the
 basis, reaches ``min_change_nm``; it is a new LUT (version + 1, pointing at its parent).
 """
 
@@ -34,7 +37,8 @@ from morfeo_calib.ncpa.lut import NCPALut
 from morfeo_calib.ncpa.telemetry import Observation, TelemetryError
 from morfeo_calib.units import NM
 
-_DISTANCE_FLOOR_M = 0.01 * NM
+#: Floor of the robust scale (identical observations).
+_SCALE_FLOOR_M = 0.01 * NM
 
 
 @dataclass
@@ -78,14 +82,19 @@ def _cell_values(parent: NCPALut, obs: Observation, settings, pinv: np.ndarray):
     return {n: (np.mean(v, axis=0), len(v)) for n, v in acc.items()}, frac
 
 
-def robust_mean(values: np.ndarray, outlier_sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """(mean of the inliers, inlier mask) of ``values`` (n_obs, k) (module docstring rule)."""
+def robust_mean(
+    values: np.ndarray, outlier_sigma: float, samples: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(sample-weighted mean of the inliers, inlier mask) of ``values`` (n_obs, k) with
+    ``samples`` per observation (module docstring rule; ``None``: equal weights)."""
     x = np.asarray(values, dtype=float)
+    n = np.ones(x.shape[0]) if samples is None else np.asarray(samples, dtype=float)
     med = np.median(x, axis=0)
-    d = np.linalg.norm(x - med, axis=1)
-    scale = max(1.4826 * float(np.median(d)), _DISTANCE_FLOOR_M)
-    ok = d <= outlier_sigma * scale
-    return x[ok].mean(axis=0), ok
+    dev = np.abs(x - med)
+    pooled = max(1.4826 * float(np.median(dev)), _SCALE_FLOOR_M)
+    s = np.maximum(1.4826 * np.median(dev, axis=0), pooled)
+    ok = np.max(dev / s, axis=1) <= outlier_sigma
+    return np.average(x[ok], axis=0, weights=n[ok]), ok
 
 
 def fit_update(parent: NCPALut, observations: list[Observation], settings) -> UpdateOutcome:
@@ -102,23 +111,24 @@ def fit_update(parent: NCPALut, observations: list[Observation], settings) -> Up
                 f"telemetry {o.name}: DM modes {o.dm_modes} differ from the LUT's {parent.dm_modes}"
             )
     pinv = np.linalg.pinv(parent.modal_images)
-    per_cell: dict[tuple[int, int, int], list[tuple[str, np.ndarray]]] = {}
+    per_cell: dict[tuple[int, int, int], list[tuple[str, np.ndarray, int]]] = {}
     span = {}
     for o in observations:
         vals, frac = _cell_values(parent, o, settings, pinv)
         span[o.name] = frac
-        for node, (v, _) in vals.items():
-            per_cell.setdefault(node, []).append((o.name, v))
+        for node, (v, n) in vals.items():
+            per_cell.setdefault(node, []).append((o.name, v, n))
     new = parent.coefficients.copy()
     counts = np.zeros(parent.axes.shape, dtype=np.int64)
     rejected = []
     changes = []
     for node, items in sorted(per_cell.items()):
-        x = np.array([v for _, v in items])
         if len(items) < settings.min_observations:
             continue
-        mean, ok = robust_mean(x, settings.outlier_sigma)
-        rejected += [{"observation": n, "cell": list(node)} for (n, _), k in zip(items, ok, strict=True) if not k]
+        x = np.array([v for _, v, _ in items])
+        mean, ok = robust_mean(x, settings.outlier_sigma, np.array([n for _, _, n in items]))
+        rejected += [{"observation": name, "cell": [int(i) for i in node]}
+                     for (name, _, _), k in zip(items, ok, strict=True) if not k]  # fmt: skip
         if int(ok.sum()) < settings.min_observations:
             continue
         new[node] = mean
