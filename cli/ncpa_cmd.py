@@ -49,6 +49,25 @@ def head_lut(cfg, store: Store, lut_key: str | None):
     return store.read(lut_head(store, root))
 
 
+def command_matrix_for(cfg, store: Store, elevation_deg: float):
+    """The store's command matrix of ``cfg`` at the elevation node nearest
+    ``elevation_deg`` within ``ncpa.command_matrix_tolerance_deg`` (None when there is none)."""
+    from morfeo_calib.pipeline.build import plan
+    from morfeo_calib.pipeline.registry import default_graph
+
+    tol = cfg.ncpa.command_matrix_tolerance_deg
+    els = {float(e.conditions["elevation_deg"]) for e in store.entries("command_matrix")
+           if "elevation_deg" in e.conditions}  # fmt: skip
+    for el in sorted(els, key=lambda v: (abs(v - elevation_deg), v)):
+        if abs(el - elevation_deg) > tol:
+            break
+        items = plan(cfg, default_graph(), store, ["command_matrix"], [{"elevation_deg": el}])
+        key = next(it.key for it in items if it.stage.name == "command_matrix")
+        if store.has(key):
+            return store.read(key)
+    return None
+
+
 @app.command("preset")
 @handles_errors
 def preset_cmd(
@@ -75,7 +94,9 @@ def preset_cmd(
     cfg = load_config(config)
     st = Store(store)
     table = NCPALut.from_product(head_lut(cfg, st, lut))
-    product = make_preset(cfg, table, elevation, derotation, sodium_altitude, asterism_rotation)
+    mc = command_matrix_for(cfg, st, elevation)
+    product = make_preset(cfg, table, elevation, derotation, sodium_altitude, asterism_rotation,
+                          command_matrix=mc)  # fmt: skip
     st.write(product)
     if out is not None:
         write_product(product, out)
@@ -86,6 +107,9 @@ def preset_cmd(
         f"{md['interpolation_error_nm']:.2f} nm), Ref "
         + ", ".join(f"{k} {v:.2f} nm" for k, v in md["ref_rms_nm"].items())
     )
+    src = md["modal_offsets_from"]
+    console.print("HO modal offsets: " + (f"Mc·s, command matrix {src.split()[1][:12]} at "
+                  f"{md['command_matrix_elevation_deg']:g}°" if " " in src else "pupil-DM fit"))  # fmt: skip
     if md["clamped_axes"]:
         console.print(f"edge value used within the margin on: {', '.join(md['clamped_axes'])}")
     if out is not None:

@@ -454,7 +454,9 @@ class NCPA(Frozen):
     basis Noll 5…``basis_max_noll``. A preset outside the elevation or sodium nodes by
     more than the margin is refused; within the margin the edge value is used.
     A preset whose LGS modal offset or any Ref offset exceeds ``max_preset_rms_nm`` RMS
-    is refused.
+    is refused. The preset's HO modal offsets are ``Mc·s`` with the store's command
+    matrix of this configuration at the elevation node nearest the preset's, when one lies
+    within ``command_matrix_tolerance_deg`` (else the LUT's pupil-DM fit).
     """
 
     elevation_nodes_deg: tuple[Annotated[float, Field(gt=10, le=90)], ...] = (
@@ -467,6 +469,7 @@ class NCPA(Frozen):
     lgs_terms: tuple[LGSNCPATerm, ...] = ()
     ref_terms: tuple[RefNCPATerm, ...] = ()
     max_preset_rms_nm: PositiveFloat = 300.0
+    command_matrix_tolerance_deg: NonNegFloat = 5.0
     update: NCPAUpdate = NCPAUpdate()
     ref_gain: RefGainTable = RefGainTable()
 

@@ -3,8 +3,12 @@
 For an elevation, derotation angle and sodium mean altitude the preset holds
 
 * the LGS-path NCPA from the LUT (:class:`~morfeo_calib.ncpa.lut.NCPALut`, interpolated):
-  its Zernike coefficients, the HO **modal offsets** ``r = M·c`` [m, DM modes stacked in
-  configuration order] and the **slope offsets** ``s_w = G_w·c`` [rad] of every LGS WFS;
+  its Zernike coefficients, the **slope offsets** ``s_w = G_w·c`` [rad] of every LGS WFS
+  and the HO **modal offsets** [m, DM modes stacked in configuration order]: the seed's
+  "modal deformation induced by the modeled/calibrated LGS NCPA", ``r = Mc·s`` with the
+  command matrix ``Mc`` of the preset's elevation when one is given (with the POLC law
+  the HO loop then settles on ``m = r − Mc·s = 0``: the LGS-path NCPA leaves the science
+  path untouched), else the LUT's pupil-DM fit ``r = M·c`` (``modal_offsets_from``);
 * the **Ref offsets**: the differential NCPA of each Ref NGS at its position in the relay
   frame (sky position rotated by the asterism rotation) as Zernike coefficients and as
   slope offsets [rad] of its Ref WFS (:mod:`morfeo_calib.ncpa.model`);
@@ -53,6 +57,7 @@ def make_preset(
     derotation_deg: float,
     sodium_altitude_m: float,
     asterism_rotation_deg: float = 0.0,
+    command_matrix: Product | None = None,
 ) -> Product:
     """The ``ncpa_preset`` product (module docstring); raises on refusal."""
     c, err, clamped = lut.coefficients_at(elevation_deg, derotation_deg, sodium_altitude_m)
@@ -73,13 +78,23 @@ def make_preset(
                 f"Ref offset of {name} ({ref_rms[name]:.1f} nm RMS) exceeds "
                 f"ncpa.max_preset_rms_nm {cfg.ncpa.max_preset_rms_nm:g} nm: refused"
             )
+    slopes = {name: g @ c for name, g in lut.slope_images.items()}
+    if command_matrix is not None:
+        mc = np.asarray(command_matrix.datasets["Mc"].data, dtype=float)
+        s_all = np.concatenate([slopes[w.name] for w in cfg.wfs if w.kind == "lgs"])
+        if mc.shape != (lut.modal_images.shape[0], s_all.size):
+            raise MorfeoError(f"command matrix of shape {mc.shape} does not match the LUT's "
+                              f"{lut.modal_images.shape[0]} modes × {s_all.size} LGS slopes")  # fmt: skip
+        modal, source = mc @ s_all, f"command_matrix {command_matrix.key}"
+    else:
+        modal, source = lut.modal_images @ c, "pupil_dm_fit"
     ds = {
         "basis_noll": Dataset(np.asarray(lut.basis_noll, dtype=np.int64), "1", ("mode",)),
         "lgs/coefficients": Dataset(c, "m", ("mode",)),
-        "lgs/modal_offsets": Dataset(lut.modal_images @ c, "m", ("dm_mode",)),
+        "lgs/modal_offsets": Dataset(modal, "m", ("dm_mode",)),
     }
-    for name, g in lut.slope_images.items():
-        ds[f"lgs/slope_offsets/{name}"] = Dataset(g @ c, "rad", ("slope",))
+    for name, v in slopes.items():
+        ds[f"lgs/slope_offsets/{name}"] = Dataset(v, "rad", ("slope",))
     for name, (rc, s) in refs.items():
         ds[f"ref/coefficients/{name}"] = Dataset(rc, "m", ("mode",))
         ds[f"ref/slope_offsets/{name}"] = Dataset(s, "rad", ("slope",))
@@ -97,6 +112,7 @@ def make_preset(
         "wfs": [w.model_dump(mode="json") for w in cfg.wfs if w.kind == "ref"],
     }
     doc = {"product": "ncpa_preset", "version": PRESET_VERSION, "lut": lut.key,
+           "mc": None if command_matrix is None else command_matrix.key,
            "conditions": conditions, "config": ref_slice}  # fmt: skip
     key = hashlib.sha256(canonical_json(doc).encode()).hexdigest()
     return Product(
@@ -105,12 +121,17 @@ def make_preset(
         datasets=ds,
         config_sha256=config_sha256(cfg),
         config_slice=ref_slice,
-        inputs={"ncpa_lut": lut.key} if lut.key else {},
+        inputs={k: v for k, v in (("ncpa_lut", lut.key),
+                ("command_matrix", command_matrix and command_matrix.key)) if v},  # fmt: skip
         conditions=conditions,
         metadata={
             "lut_key": lut.key,
             "lut_version": int(lut.version),
             "lut_root_key": lut.root_key,
+            "modal_offsets_from": source,
+            "command_matrix_elevation_deg": None
+            if command_matrix is None
+            else command_matrix.conditions.get("elevation_deg"),
             "interpolation_error_nm": err / NM,
             "clamped_axes": list(clamped),
             "lgs_rms_nm": lgs_rms / NM,

@@ -476,6 +476,8 @@ def run_loop(
     lgs_slope_bias: np.ndarray | None = None,
     probe=None,
     on_measurement=None,
+    geometric_bias: np.ndarray | None = None,
+    modal_offset: np.ndarray | None = None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -498,6 +500,11 @@ def run_loop(
     ``k`` without the controllers knowing (a calibration signal injected at the DMs, e.g.
     SPRINT's sinusoidal probes); ``on_measurement(k, s)`` receives each frame's LGS slopes
     (rad, config order) — the telemetry of such a run.
+
+    ``geometric_bias`` (rad, every WFS's slopes, config order) is added to the geometric
+    slopes of every frame (static NCPA seen by the sensors, :mod:`~morfeo_calib.runner.
+    ncpa_truth`); ``modal_offset`` (m, DM modes) is a static modal offset of the HO loop
+    added to the Ref loop's (the NCPA preset from which the Ref integrator starts).
     """
     cfg = pm.cfg
     if steps < 8:
@@ -542,6 +549,14 @@ def run_loop(
         truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
     truth = TruthLoop(pm, products.truth, rate) if truth_on else None
     r_off = np.zeros(n_modes)
+    preset = np.zeros(n_modes) if modal_offset is None else np.ravel(modal_offset).astype(float)
+    if preset.size != n_modes:
+        raise ValueError(f"modal_offset has {preset.size} values, the DM modes {n_modes}")
+    if modal_offset is not None and not polc and products.d_dm is None:
+        raise ValueError("a modal offset with the integrator law needs the products' D_DM")
+    offset_on = truth_on or modal_offset is not None
+    if geometric_bias is not None and np.shape(geometric_bias) != (pm.n_slopes,):
+        raise ValueError(f"geometric_bias must have {pm.n_slopes} values")
     if truth_on and products.truth.to_dm.shape[0] != n_modes:
         raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
     bias = None
@@ -592,6 +607,8 @@ def run_loop(
         opd = opd_frozen if frozen else pm.layer_opd(t)
         on_dm = applied if probe is None else applied + probe(k)
         geo = pm.geometric_slopes(t, on_dm, opd)
+        if geometric_bias is not None:
+            geo = geo + geometric_bias
         s = pm.read(geo, wfs_names=lgs)
         if bias is not None:
             live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in lgs_rows],
@@ -603,14 +620,14 @@ def run_loop(
             m = ho.hold()  # no LGS measurement this frame: the HO command is held
             e = np.zeros(n_modes)
         else:
-            if truth_on and not polc:
-                e = -(products.mc @ (s - products.d_dm @ r_off))
+            if offset_on and not polc:
+                e = -(products.mc @ (s - products.d_dm @ (r_off + preset)))
             else:
                 e = -(products.mc @ s)
             if polc:
                 e -= products.h @ applied_m
-                if truth_on:
-                    e += r_off
+                if offset_on:
+                    e += r_off + preset
             m = ho.step(e)
         # FIFOs of ``delay`` commands: the oldest one is applied from the next frame on,
         # so a command computed at frame k acts from frame k + delay (plant z^-delay).
