@@ -445,6 +445,22 @@ class RefGainTable(Frozen):
     max_tiqsa_leak_nm: PositiveFloat = 5.0
 
 
+class NCPAValidation(Frozen):
+    """The gate's NCPA check (:func:`morfeo_calib.runner.ncpa_truth.gate_ncpa`): the runner's
+    truth carries the configured NCPA at this condition; the gate reports the science-path
+    NCPA residual uncorrected, at preset and after the (sped-up) Ref loop, and checks the
+    preset's against ``max_preset_residual_ratio`` of the uncorrected one."""
+
+    elevation_deg: Annotated[float, Field(gt=10, le=90)] = 57.0
+    derotation_deg: Finite = 100.0
+    sodium_altitude_m: PositiveFloat = 92000.0
+    asterism_rotation_deg: Finite = 0.0
+    max_preset_residual_ratio: PositiveFloat = 0.2
+    steps: Annotated[int, Field(ge=50, le=100000)] = 300
+    ref_steps: Annotated[int, Field(ge=50, le=100000)] = 600
+    ref_speedup: PositiveFloat = 50.0
+
+
 class NCPA(Frozen):
     """NCPA look-up tables, truth-sensing presets and the Ref gain table (seed Sec.
     "Truth Sensing" and "Gain Scheduling"; docs/ncpa.md).
@@ -472,6 +488,7 @@ class NCPA(Frozen):
     command_matrix_tolerance_deg: NonNegFloat = 5.0
     update: NCPAUpdate = NCPAUpdate()
     ref_gain: RefGainTable = RefGainTable()
+    validation: NCPAValidation | None = None
 
     @model_validator(mode="after")
     def _axes(self) -> NCPA:

@@ -467,4 +467,8 @@ def validate(
         thresholds=th,
         options=runner_options(cfg, options),
     )
+    if cfg.ncpa.validation is not None:  # the NCPA check, opt-in (runner/ncpa_truth.py)
+        from morfeo_calib.runner.ncpa_truth import gate_ncpa
+
+        report = gate_ncpa(cfg, store, products, report)
     return report

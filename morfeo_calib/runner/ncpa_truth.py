@@ -157,3 +157,41 @@ def ncpa_residuals(
             pm, final(fast, ref_steps, True, geometric_bias=bias, modal_offset=r0), ref_f
         )
     return {k: v / 1e-9 for k, v in out.items()}
+
+
+def gate_ncpa(cfg, store, products, report):
+    """The gate's NCPA check (``ncpa.validation``; :class:`~morfeo_calib.config.models.
+    NCPAValidation`): ``report`` with ``metrics["ncpa"]`` (:func:`ncpa_residuals` [nm],
+    the condition, the LUT used) and the check ``ncpa_preset_residual_ratio``. The LUT is
+    the store's newest version of the configuration's (else built in memory from the
+    model), the command matrix the loop's."""
+    from morfeo_calib.errors import ProductNotFoundError
+    from morfeo_calib.ncpa.lut import NCPALut, lut_head
+    from morfeo_calib.ncpa.preset import make_preset
+    from morfeo_calib.ncpa.stage import build_lut
+    from morfeo_calib.pipeline.build import plan
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.runner.gate import _check
+
+    v = cfg.ncpa.validation
+    root = next(it.key for it in plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
+                if it.stage.name == "ncpa_lut")  # fmt: skip
+    try:
+        lut = NCPALut.from_product(store.read(lut_head(store, root)))
+    except ProductNotFoundError:
+        lut = build_lut(cfg, products.m2c)
+    mc_key = products.keys.get("command_matrix")
+    mc = store.read(mc_key) if mc_key else None
+    cond = NCPACondition(v.elevation_deg, v.derotation_deg, v.sodium_altitude_m,
+                         v.asterism_rotation_deg)  # fmt: skip
+    preset = make_preset(cfg, lut, cond.elevation_deg, cond.derotation_deg,
+                         cond.sodium_altitude_m, cond.asterism_rotation_deg, command_matrix=mc)  # fmt: skip
+    res = ncpa_residuals(cfg, products, preset, cond, zenith_angle_deg=90.0 - v.elevation_deg,
+                         steps=v.steps, ref_steps=v.ref_steps, ref_speedup=v.ref_speedup)  # fmt: skip
+    ratio = res["at_preset"] / res["uncorrected"] if res["uncorrected"] > 0 else math.inf
+    metrics = dict(report.metrics)
+    metrics["ncpa"] = {"residual_nm": res, "condition": dataclasses.asdict(cond),
+                       "lut_key": lut.key, "lut_version": lut.version,
+                       "modal_offsets_from": preset.metadata["modal_offsets_from"]}  # fmt: skip
+    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=")
+    return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))
