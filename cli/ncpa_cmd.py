@@ -56,8 +56,11 @@ def command_matrix_for(cfg, store: Store, elevation_deg: float):
     from morfeo_calib.pipeline.registry import default_graph
 
     tol = cfg.ncpa.command_matrix_tolerance_deg
-    els = {float(e.conditions["elevation_deg"]) for e in store.entries("command_matrix")
-           if "elevation_deg" in e.conditions}  # fmt: skip
+    els = {
+        float(e.conditions["elevation_deg"])
+        for e in store.entries("command_matrix")
+        if "elevation_deg" in e.conditions
+    }
     for el in sorted(els, key=lambda v: (abs(v - elevation_deg), v)):
         if abs(el - elevation_deg) > tol:
             break
@@ -95,8 +98,9 @@ def preset_cmd(
     st = Store(store)
     table = NCPALut.from_product(head_lut(cfg, st, lut))
     mc = command_matrix_for(cfg, st, elevation)
-    product = make_preset(cfg, table, elevation, derotation, sodium_altitude, asterism_rotation,
-                          command_matrix=mc)  # fmt: skip
+    product = make_preset(
+        cfg, table, elevation, derotation, sodium_altitude, asterism_rotation, command_matrix=mc
+    )
     st.write(product)
     if out is not None:
         write_product(product, out)
@@ -108,8 +112,14 @@ def preset_cmd(
         + ", ".join(f"{k} {v:.2f} nm" for k, v in md["ref_rms_nm"].items())
     )
     src = md["modal_offsets_from"]
-    console.print("HO modal offsets: " + (f"Mc·s, command matrix {src.split()[1][:12]} at "
-                  f"{md['command_matrix_elevation_deg']:g}°" if " " in src else "pupil-DM fit"))  # fmt: skip
+    console.print(
+        "HO modal offsets: "
+        + (
+            f"Mc·s, command matrix {src.split()[1][:12]} at {md['command_matrix_elevation_deg']:g}°"
+            if " " in src
+            else "pupil-DM fit"
+        )
+    )
     if md["clamped_axes"]:
         console.print(f"edge value used within the margin on: {', '.join(md['clamped_axes'])}")
     if out is not None:
@@ -141,8 +151,7 @@ def update_cmd(
     if not outcome.issued:
         console.print(f"no update issued: {outcome.reason}")
         return
-    product = updated_product(cfg, parent, outcome, observations_digest(obs),
-                              [o.name for o in obs])  # fmt: skip
+    product = updated_product(cfg, parent, outcome, observations_digest(obs), [o.name for o in obs])
     st.write(product)
     console.print(
         f"ncpa_lut {product.key[:12]} version {outcome.lut.version} (parent {parent.key[:12]}):"
@@ -163,6 +172,10 @@ def ref_gain_cmd(
     from morfeo_calib.ncpa.gain import lookup_gain
 
     cfg = load_config(config)
-    p = _product(cfg, Store(store), "ref_gain_lut", "build it first (morfeo-calib build "
-                 "ref_gain_lut --config FILE --store DIR)")  # fmt: skip
+    p = _product(
+        cfg,
+        Store(store),
+        "ref_gain_lut",
+        "build it first (morfeo-calib build ref_gain_lut --config FILE --store DIR)",
+    )
     console.print(f"Ref gain {lookup_gain(p, r_mag, rate):.4g} (R = {r_mag:g}, {rate:g} Hz)")

@@ -417,8 +417,9 @@ class NCPAUpdate(Frozen):
     sample (the Ref loop's plateau, seed: 20–30 s) and when flagged converged. A cell is
     updated from at least ``min_observations`` observations; an observation deviating
     from the cell median by more than ``outlier_sigma`` robust standard deviations
-    (1.4826·MAD, pooled over the basis coefficients) in any coefficient is rejected. An update whose largest change
-    over the updated cells is below ``min_change_nm`` (RMS over the basis) is not issued.
+    (1.4826·MAD per basis coefficient, floored by the pooled figure) in any coefficient is
+    rejected. An update whose largest change over the updated cells is below
+    ``min_change_nm`` (RMS over the basis) is not issued.
     """
 
     converged_after_s: NonNegFloat = 30.0

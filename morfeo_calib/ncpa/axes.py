@@ -193,7 +193,5 @@ def interpolation_error(table: np.ndarray) -> np.ndarray:
     """Per node, the estimated bound of the linear-interpolation error in the cells around
     it (module docstring), as the norm over the trailing value axis: (n_el, n_rot, n_na)."""
     t = np.asarray(table, dtype=float)
-    parts = [
-        np.linalg.norm(_second_difference(t, ax, ax == 1), axis=-1) / 8.0 for ax in range(3)
-    ]
+    parts = [np.linalg.norm(_second_difference(t, ax, ax == 1), axis=-1) / 8.0 for ax in range(3)]
     return np.sqrt(sum(p**2 for p in parts))

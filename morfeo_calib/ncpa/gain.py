@@ -53,7 +53,9 @@ class GainModel:
 
 
 def _freqs(rate_hz: float) -> np.ndarray:
-    return np.concatenate([[0.0], np.logspace(math.log10(rate_hz * 1e-8), math.log10(rate_hz / 2), _N_FREQ)])
+    return np.concatenate(
+        [[0.0], np.logspace(math.log10(rate_hz * 1e-8), math.log10(rate_hz / 2), _N_FREQ)]
+    )
 
 
 def _controller(controller, gain: float):
@@ -106,7 +108,9 @@ def optimal_gain(controller, delay_frames: float, m: GainModel, max_leak_m: floa
         if leak(math.log(lo)) >= max_leak_m:
             hi = lo
         elif leak(math.log(hi)) > max_leak_m:
-            hi = math.exp(brentq(lambda lg: leak(lg) - max_leak_m, math.log(lo), math.log(hi), xtol=1e-10))
+            hi = math.exp(
+                brentq(lambda lg: leak(lg) - max_leak_m, math.log(lo), math.log(hi), xtol=1e-10)
+            )
 
     def j(lg: float) -> float:
         n, t, r = cost_terms(controller, delay_frames, math.exp(lg), m)
@@ -174,14 +178,16 @@ def gain_table(cfg, r2: np.ndarray) -> GainTable:
     for i, mag in enumerate(mags):
         for k, rate in enumerate(rates):
             var = float(np.mean(r2 @ ref_slope_variances(cfg, mag, rate)))
-            model = GainModel(var, t.tiqsa_rms_nm * NM, t.tiqsa_corner_hz,
-                              t.ncpa_drift_nm_per_s * NM / rate, rate)  # fmt: skip
+            model = GainModel(
+                var, t.tiqsa_rms_nm * NM, t.tiqsa_corner_hz, t.ncpa_drift_nm_per_s * NM / rate, rate
+            )
             g, (n, lk, tr) = optimal_gain(ctrl, delay, model, t.max_tiqsa_leak_nm * NM)
             for key, v in (("gain", g), ("noise", n), ("tiqsa", lk), ("track", tr)):
                 out[key][i, k] = v
             out["sigma"][i, k] = math.sqrt(var)
-    return GainTable(mags, rates, out["gain"], out["noise"], out["tiqsa"], out["track"],
-                     out["sigma"])  # fmt: skip
+    return GainTable(
+        mags, rates, out["gain"], out["noise"], out["tiqsa"], out["track"], out["sigma"]
+    )
 
 
 def lookup_gain(product, r_magnitude: float, rate_hz: float, rate_rtol: float = 0.02) -> float:

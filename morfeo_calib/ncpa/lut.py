@@ -53,7 +53,9 @@ class NCPALut:
         c = np.asarray(self.coefficients, dtype=float)
         k = len(self.basis_noll)
         if c.shape != self.axes.shape + (k,):
-            raise ValueError(f"coefficients of shape {c.shape}, axes × basis {self.axes.shape + (k,)}")
+            raise ValueError(
+                f"coefficients of shape {c.shape}, axes × basis {self.axes.shape + (k,)}"
+            )
         if self.modal_images.shape[1] != k:
             raise ValueError("modal_images must have one column per basis mode")
         object.__setattr__(self, "coefficients", c)

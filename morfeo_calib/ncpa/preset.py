@@ -39,7 +39,9 @@ class PresetRefused(MorfeoError):
     """The preset would exceed the configured amplitude limit (exit 2, nothing written)."""
 
 
-def ref_offsets(cfg, basis, asterism_rotation_deg: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def ref_offsets(
+    cfg, basis, asterism_rotation_deg: float
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per Ref WFS: (differential-NCPA Zernike coefficients [m], slope offsets [rad])."""
     refs = [w for w in cfg.wfs if w.kind == "ref"]
     pos = ngs_field_positions(cfg, [w.source for w in refs], asterism_rotation_deg)
@@ -83,8 +85,10 @@ def make_preset(
         mc = np.asarray(command_matrix.datasets["Mc"].data, dtype=float)
         s_all = np.concatenate([slopes[w.name] for w in cfg.wfs if w.kind == "lgs"])
         if mc.shape != (lut.modal_images.shape[0], s_all.size):
-            raise MorfeoError(f"command matrix of shape {mc.shape} does not match the LUT's "
-                              f"{lut.modal_images.shape[0]} modes × {s_all.size} LGS slopes")  # fmt: skip
+            raise MorfeoError(
+                f"command matrix of shape {mc.shape} does not match the LUT's "
+                f"{lut.modal_images.shape[0]} modes × {s_all.size} LGS slopes"
+            )
         modal, source = mc @ s_all, f"command_matrix {command_matrix.key}"
     else:
         modal, source = lut.modal_images @ c, "pupil_dm_fit"
@@ -111,9 +115,14 @@ def make_preset(
         "telescope": cfg.telescope.model_dump(mode="json"),
         "wfs": [w.model_dump(mode="json") for w in cfg.wfs if w.kind == "ref"],
     }
-    doc = {"product": "ncpa_preset", "version": PRESET_VERSION, "lut": lut.key,
-           "mc": None if command_matrix is None else command_matrix.key,
-           "conditions": conditions, "config": ref_slice}  # fmt: skip
+    doc = {
+        "product": "ncpa_preset",
+        "version": PRESET_VERSION,
+        "lut": lut.key,
+        "mc": None if command_matrix is None else command_matrix.key,
+        "conditions": conditions,
+        "config": ref_slice,
+    }
     key = hashlib.sha256(canonical_json(doc).encode()).hexdigest()
     return Product(
         product="ncpa_preset",
@@ -121,8 +130,14 @@ def make_preset(
         datasets=ds,
         config_sha256=config_sha256(cfg),
         config_slice=ref_slice,
-        inputs={k: v for k, v in (("ncpa_lut", lut.key),
-                ("command_matrix", command_matrix and command_matrix.key)) if v},  # fmt: skip
+        inputs={
+            k: v
+            for k, v in (
+                ("ncpa_lut", lut.key),
+                ("command_matrix", command_matrix and command_matrix.key),
+            )
+            if v
+        },
         conditions=conditions,
         metadata={
             "lut_key": lut.key,

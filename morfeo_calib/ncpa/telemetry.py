@@ -68,8 +68,10 @@ def _problems(o: Observation) -> list[str]:
     if r.ndim != 2 or r.shape[0] != n:
         out.append(f"modal_offsets must be (n_samples={n}, n_dm_modes), got {r.shape}")
     elif sum(o.dm_modes.values()) != r.shape[1]:
-        out.append(f"modal_offsets has {r.shape[1]} modes, dm_modes {o.dm_modes} sum to "
-                   f"{sum(o.dm_modes.values())}")  # fmt: skip
+        out.append(
+            f"modal_offsets has {r.shape[1]} modes, dm_modes {o.dm_modes} sum to "
+            f"{sum(o.dm_modes.values())}"
+        )
     for name in _SERIES + ("converged",):
         v = np.asarray(getattr(o, name))
         if v.shape != (n,):
@@ -77,7 +79,9 @@ def _problems(o: Observation) -> list[str]:
     for name in ("time_s", "modal_offsets") + _SERIES:
         v = np.asarray(getattr(o, name))
         if v.dtype.kind not in "fiu" or not np.all(np.isfinite(v)):
-            bad = int(np.size(v) - np.count_nonzero(np.isfinite(v))) if v.dtype.kind in "fiu" else "?"
+            bad = (
+                int(np.size(v) - np.count_nonzero(np.isfinite(v))) if v.dtype.kind in "fiu" else "?"
+            )
             out.append(f"{name} holds non-finite or non-numeric values ({bad} bad)")
     if not out and n > 1 and np.any(np.diff(t) <= 0):
         out.append("time_s must increase strictly")
@@ -96,8 +100,13 @@ def write_telemetry(path: str | Path, obs: Observation) -> Path:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["observation"] = obs.name
             f.attrs["dm_modes"] = json.dumps(obs.dm_modes)
-            for name, unit in (("time_s", "s"), ("modal_offsets", "m"), ("elevation_deg", "deg"),
-                               ("derotation_deg", "deg"), ("sodium_altitude_m", "m")):  # fmt: skip
+            for name, unit in (
+                ("time_s", "s"),
+                ("modal_offsets", "m"),
+                ("elevation_deg", "deg"),
+                ("derotation_deg", "deg"),
+                ("sodium_altitude_m", "m"),
+            ):
                 d = f.create_dataset(name, data=np.asarray(getattr(obs, name), dtype=float))
                 d.attrs["units"] = unit
             f.create_dataset("converged", data=np.asarray(obs.converged, dtype=bool))
@@ -123,8 +132,12 @@ def read_telemetry(path: str | Path) -> Observation:
                 raise TelemetryError(f"{p}: missing dataset(s) {missing}")
             data = {n: np.asarray(f[n][()]) for n in ("time_s", "modal_offsets", *_SERIES)}
             n = data["time_s"].shape[0] if data["time_s"].ndim == 1 else 0
-            conv = np.asarray(f["converged"][()], dtype=bool) if "converged" in f else np.ones(n, bool)
-            dm_modes = {str(k): int(v) for k, v in json.loads(f.attrs.get("dm_modes", "{}")).items()}
+            conv = (
+                np.asarray(f["converged"][()], dtype=bool) if "converged" in f else np.ones(n, bool)
+            )
+            dm_modes = {
+                str(k): int(v) for k, v in json.loads(f.attrs.get("dm_modes", "{}")).items()
+            }
             name = str(f.attrs.get("observation", p.stem))
     except (OSError, ValueError, json.JSONDecodeError) as exc:
         raise TelemetryError(f"{p}: unreadable telemetry ({exc})") from None

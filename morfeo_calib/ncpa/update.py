@@ -21,8 +21,9 @@ coefficient (a coefficient that hardly varies, or a handful of observations, doe
 make the scale collapse; absolute floor 0.01 nm); observation ``i`` is an outlier when
 ``max_k |x_ik − m_k|/s_k > outlier_sigma`` (a lost loop, a bad night); with at least
 ``min_observations`` inliers the cell's new entry is their sample-weighted mean,
-otherwise it keeps the parent's. The update is issued only when its largest change over the cells, RMS over the
-basis, reaches ``min_change_nm``; it is a new LUT (version + 1, pointing at its parent).
+otherwise it keeps the parent's. The update is issued only when its largest change over
+the cells, RMS over the basis, reaches ``min_change_nm``; it is a new LUT (version + 1,
+pointing at its parent).
 """
 
 from __future__ import annotations
@@ -63,8 +64,12 @@ def _cell_values(parent: NCPALut, obs: Observation, settings, pinv: np.ndarray):
     of its modal-offset energy outside the modal images' span."""
     t = np.asarray(obs.time_s, dtype=float)
     keep = np.asarray(obs.converged, dtype=bool) & (t - t[0] >= settings.converged_after_s)
-    inside = np.array([parent.axes.inside(e, h) for e, h in
-                       zip(obs.elevation_deg, obs.sodium_altitude_m, strict=True)])  # fmt: skip
+    inside = np.array(
+        [
+            parent.axes.inside(e, h)
+            for e, h in zip(obs.elevation_deg, obs.sodium_altitude_m, strict=True)
+        ]
+    )
     keep &= inside
     r = np.asarray(obs.modal_offsets, dtype=float)[keep]
     if r.shape[0] == 0:
@@ -127,8 +132,11 @@ def fit_update(parent: NCPALut, observations: list[Observation], settings) -> Up
             continue
         x = np.array([v for _, v, _ in items])
         mean, ok = robust_mean(x, settings.outlier_sigma, np.array([n for _, _, n in items]))
-        rejected += [{"observation": name, "cell": [int(i) for i in node]}
-                     for (name, _, _), k in zip(items, ok, strict=True) if not k]  # fmt: skip
+        rejected += [
+            {"observation": name, "cell": [int(i) for i in node]}
+            for (name, _, _), k in zip(items, ok, strict=True)
+            if not k
+        ]
         if int(ok.sum()) < settings.min_observations:
             continue
         new[node] = mean
@@ -137,16 +145,25 @@ def fit_update(parent: NCPALut, observations: list[Observation], settings) -> Up
     max_change = max(changes, default=0.0)
     lut = None
     if not changes:
-        reason = (f"no cell has {settings.min_observations} converged observations "
-                  "(ncpa.update.min_observations)")  # fmt: skip
+        reason = (
+            f"no cell has {settings.min_observations} converged observations "
+            "(ncpa.update.min_observations)"
+        )
     elif max_change < settings.min_change_nm * NM:
-        reason = (f"largest change {max_change / NM:.3g} nm is below "
-                  f"ncpa.update.min_change_nm {settings.min_change_nm:g} nm")  # fmt: skip
+        reason = (
+            f"largest change {max_change / NM:.3g} nm is below "
+            f"ncpa.update.min_change_nm {settings.min_change_nm:g} nm"
+        )
     else:
         reason = ""
-        lut = replace(parent, coefficients=new, counts=np.maximum(counts, parent.counts),
-                      version=parent.version + 1, key=None,
-                      root_key=parent.root_key or parent.key)  # fmt: skip
+        lut = replace(
+            parent,
+            coefficients=new,
+            counts=np.maximum(counts, parent.counts),
+            version=parent.version + 1,
+            key=None,
+            root_key=parent.root_key or parent.key,
+        )
     return UpdateOutcome(lut, max_change, len(changes), counts, rejected, span, reason)
 
 
@@ -154,8 +171,14 @@ def observations_digest(observations: list[Observation]) -> str:
     """SHA-256 over the observations' arrays (the content the update was fitted from)."""
     h = hashlib.sha256()
     for o in observations:
-        for a in (o.time_s, o.modal_offsets, o.elevation_deg, o.derotation_deg,
-                  o.sodium_altitude_m, o.converged):  # fmt: skip
+        for a in (
+            o.time_s,
+            o.modal_offsets,
+            o.elevation_deg,
+            o.derotation_deg,
+            o.sodium_altitude_m,
+            o.converged,
+        ):
             arr = np.ascontiguousarray(np.asarray(a, dtype=float))
             h.update(str(arr.shape).encode())
             h.update(arr.tobytes())

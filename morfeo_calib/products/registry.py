@@ -247,8 +247,15 @@ _BUILTIN = (
         "LGS-path NCPA look-up table over elevation x derotation x sodium altitude: Zernike "
         "coefficients [m], HO modal offsets [m] and modal/slope images, interpolation-error "
         "bound [m], observation counts; versioned (inputs.parent) by telemetry updates.",
-        required_datasets=("coefficients", "modal_offsets", "modal_images", "basis_noll",
-                           "axes/*", "interpolation_error", "counts"),  # fmt: skip
+        required_datasets=(
+            "coefficients",
+            "modal_offsets",
+            "modal_images",
+            "basis_noll",
+            "axes/*",
+            "interpolation_error",
+            "counts",
+        ),  # fmt: skip
     ),
     ProductType(
         "ncpa_preset",

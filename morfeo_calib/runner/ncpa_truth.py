@@ -29,7 +29,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from morfeo_calib.modes.zernike import zernike_basis
-from morfeo_calib.ncpa.model import basis_noll, lgs_coefficients, ngs_field_positions, ref_coefficients
+from morfeo_calib.ncpa.model import (
+    basis_noll,
+    lgs_coefficients,
+    ngs_field_positions,
+    ref_coefficients,
+)
 
 
 @dataclass(frozen=True)
@@ -53,8 +58,14 @@ def ncpa_geometric_bias(pm, cond: NCPACondition) -> np.ndarray:
     the LGS WFS, the differential NCPA of its star on each Ref WFS (module docstring)."""
     cfg = pm.cfg
     basis = basis_noll(cfg.ncpa)
-    lgs = lgs_coefficients(cfg.ncpa, basis, cond.elevation_deg, cond.derotation_deg,
-                           cond.sodium_altitude_m, cfg.lgs.sodium_altitude_m)  # fmt: skip
+    lgs = lgs_coefficients(
+        cfg.ncpa,
+        basis,
+        cond.elevation_deg,
+        cond.derotation_deg,
+        cond.sodium_altitude_m,
+        cfg.lgs.sodium_altitude_m,
+    )
     refs = [s for s in pm.wfs if s.kind == "ref"]
     pos = ngs_field_positions(cfg, [s.config.source for s in refs], cond.asterism_rotation_deg)
     ref = ref_coefficients(cfg.ncpa, basis, pos, cfg.telescope.technical_fov_arcsec)
@@ -78,7 +89,9 @@ def preset_controls(pm, preset) -> tuple[np.ndarray, np.ndarray]:
             sl = pm.slope_slices[s.name]
             v = np.asarray(d[key].data, dtype=float)
             if v.size != sl.stop - sl.start:
-                raise ValueError(f"{key}: {v.size} slopes, the runner's {s.name} {sl.stop - sl.start}")
+                raise ValueError(
+                    f"{key}: {v.size} slopes, the runner's {s.name} {sl.stop - sl.start}"
+                )
             corr[sl] = -v
     return np.asarray(d["lgs/modal_offsets"].data, dtype=float), corr
 
@@ -139,7 +152,9 @@ def ncpa_residuals(
         return run_loop(model(n), prods, n, frozen=True, truth_loop=truth, **kw).final_commands
 
     ref = final(products, steps, False)
-    out["uncorrected"] = science_ncpa_rms(pm, final(products, steps, False, geometric_bias=bias), ref)
+    out["uncorrected"] = science_ncpa_rms(
+        pm, final(products, steps, False, geometric_bias=bias), ref
+    )
     out["at_preset"] = science_ncpa_rms(
         pm, final(products, steps, False, geometric_bias=bias + corr, modal_offset=r0), ref
     )
@@ -147,8 +162,12 @@ def ncpa_residuals(
         spec = products.truth.controller
         fast = with_ref_gain(products, ref_speedup * float(np.sum(spec.num)))
         ramp = np.linspace(0.0, 1.0, 11)
-        fast = dataclasses.replace(fast, truth=dataclasses.replace(
-            fast.truth, controller=dataclasses.replace(fast.truth.controller, gain_ramp=ramp)))  # fmt: skip
+        fast = dataclasses.replace(
+            fast,
+            truth=dataclasses.replace(
+                fast.truth, controller=dataclasses.replace(fast.truth.controller, gain_ramp=ramp)
+            ),
+        )
         ref_f = final(fast, ref_steps, True)
         out["after_ref"] = science_ncpa_rms(
             pm, final(fast, ref_steps, True, geometric_bias=bias + corr, modal_offset=r0), ref_f
@@ -174,24 +193,47 @@ def gate_ncpa(cfg, store, products, report):
     from morfeo_calib.runner.gate import _check
 
     v = cfg.ncpa.validation
-    root = next(it.key for it in plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
-                if it.stage.name == "ncpa_lut")  # fmt: skip
+    root = next(
+        it.key
+        for it in plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
+        if it.stage.name == "ncpa_lut"
+    )
     try:
         lut = NCPALut.from_product(store.read(lut_head(store, root)))
     except ProductNotFoundError:
         lut = build_lut(cfg, products.m2c)
     mc_key = products.keys.get("command_matrix")
     mc = store.read(mc_key) if mc_key else None
-    cond = NCPACondition(v.elevation_deg, v.derotation_deg, v.sodium_altitude_m,
-                         v.asterism_rotation_deg)  # fmt: skip
-    preset = make_preset(cfg, lut, cond.elevation_deg, cond.derotation_deg,
-                         cond.sodium_altitude_m, cond.asterism_rotation_deg, command_matrix=mc)  # fmt: skip
-    res = ncpa_residuals(cfg, products, preset, cond, zenith_angle_deg=90.0 - v.elevation_deg,
-                         steps=v.steps, ref_steps=v.ref_steps, ref_speedup=v.ref_speedup)  # fmt: skip
+    cond = NCPACondition(
+        v.elevation_deg, v.derotation_deg, v.sodium_altitude_m, v.asterism_rotation_deg
+    )
+    preset = make_preset(
+        cfg,
+        lut,
+        cond.elevation_deg,
+        cond.derotation_deg,
+        cond.sodium_altitude_m,
+        cond.asterism_rotation_deg,
+        command_matrix=mc,
+    )
+    res = ncpa_residuals(
+        cfg,
+        products,
+        preset,
+        cond,
+        zenith_angle_deg=90.0 - v.elevation_deg,
+        steps=v.steps,
+        ref_steps=v.ref_steps,
+        ref_speedup=v.ref_speedup,
+    )
     ratio = res["at_preset"] / res["uncorrected"] if res["uncorrected"] > 0 else math.inf
     metrics = dict(report.metrics)
-    metrics["ncpa"] = {"residual_nm": res, "condition": dataclasses.asdict(cond),
-                       "lut_key": lut.key, "lut_version": lut.version,
-                       "modal_offsets_from": preset.metadata["modal_offsets_from"]}  # fmt: skip
+    metrics["ncpa"] = {
+        "residual_nm": res,
+        "condition": dataclasses.asdict(cond),
+        "lut_key": lut.key,
+        "lut_version": lut.version,
+        "modal_offsets_from": preset.metadata["modal_offsets_from"],
+    }
     check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=")
     return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))

@@ -60,8 +60,12 @@ def test_preset_of_an_off_node_condition(store, tmp_path):
     (e,) = Store(store).entries("ncpa_preset")
     p = Store(store).read(e.key)
     assert read_product(out).key == p.key
-    assert p.conditions == {"elevation_deg": 57.0, "derotation_deg": 100.0,
-                            "sodium_altitude_m": 92000.0, "asterism_rotation_deg": 12.0}  # fmt: skip
+    assert p.conditions == {
+        "elevation_deg": 57.0,
+        "derotation_deg": 100.0,
+        "sodium_altitude_m": 92000.0,
+        "asterism_rotation_deg": 12.0,
+    }
     lut = _lut(store)
     assert p.metadata["lut_key"] == lut.key and p.metadata["lut_version"] == 1
     cfg = load_config(MINI)
@@ -89,8 +93,17 @@ def test_preset_outside_the_table_is_refused(store, tmp_path, args, message):
     out = tmp_path / "preset.h5"
     cond = dict(zip(COND[::2], COND[1::2], strict=True))
     cond.update(dict(zip(args[::2], args[1::2], strict=True)))
-    r = run("ncpa", "preset", "--config", str(MINI), "--store", str(store),
-            *[x for kv in cond.items() for x in kv], "--out", str(out))  # fmt: skip
+    r = run(
+        "ncpa",
+        "preset",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        *[x for kv in cond.items() for x in kv],
+        "--out",
+        str(out),
+    )
     assert r.returncode == 2 and message in r.stderr, r.stderr
     assert {e.key for e in Store(store).entries()} == before and not out.exists()
 
@@ -109,9 +122,16 @@ def _telemetry(lut, i, bias):
     n = 50
     node = lut.axes.nodes()[2, 4, 2]  # (50°, 60°, 90 km)
     c = lut.coefficients[2, 4, 2] + bias + 1e-9 * rng.standard_normal((n, len(lut.basis_noll)))
-    return Observation(f"obs{i}", 40.0 + np.arange(n), c @ lut.modal_images.T,
-                       np.full(n, node[0]), np.full(n, node[1]), np.full(n, node[2]),
-                       np.ones(n, bool), lut.dm_modes)  # fmt: skip
+    return Observation(
+        f"obs{i}",
+        40.0 + np.arange(n),
+        c @ lut.modal_images.T,
+        np.full(n, node[0]),
+        np.full(n, node[1]),
+        np.full(n, node[2]),
+        np.ones(n, bool),
+        lut.dm_modes,
+    )
 
 
 def test_update_writes_a_new_version_the_next_preset_uses(store, tmp_path):
@@ -119,8 +139,15 @@ def test_update_writes_a_new_version_the_next_preset_uses(store, tmp_path):
     bias = np.zeros(len(lut.basis_noll))
     bias[0] = 8e-9
     files = [write_telemetry(tmp_path / f"t{i}.h5", _telemetry(lut, i, bias)) for i in range(6)]
-    r = run("ncpa", "update", "--config", str(MINI), "--store", str(store),
-            *[x for f in files for x in ("--telemetry", str(f))])  # fmt: skip
+    r = run(
+        "ncpa",
+        "update",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        *[x for f in files for x in ("--telemetry", str(f))],
+    )
     assert r.returncode == 0, r.stderr
     assert "version 2" in r.stdout and "1 cells updated" in r.stdout
     entries = Store(store).entries("ncpa_lut")
@@ -129,14 +156,22 @@ def test_update_writes_a_new_version_the_next_preset_uses(store, tmp_path):
     assert child.inputs["parent"] == lut.key
     new = NCPALut.from_product(Store(store).read(child.key))
     assert new.version == 2 and new.root_key == lut.key and new.counts[2, 4, 2] == 6
-    np.testing.assert_allclose(new.coefficients[2, 4, 2] - lut.coefficients[2, 4, 2], bias,
-                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(
+        new.coefficients[2, 4, 2] - lut.coefficients[2, 4, 2], bias, atol=1e-9
+    )
     assert np.array_equal(new.coefficients[3], lut.coefficients[3])
     r = _preset(store)
     assert r.returncode == 0 and "(version 2)" in r.stdout.replace("\n", " "), r.stdout
     # the same telemetry again: the change is now below min_change_nm, no update issued
-    r = run("ncpa", "update", "--config", str(MINI), "--store", str(store),
-            *[x for f in files for x in ("--telemetry", str(f))])  # fmt: skip
+    r = run(
+        "ncpa",
+        "update",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        *[x for f in files for x in ("--telemetry", str(f))],
+    )
     assert r.returncode == 0 and "no update issued" in r.stdout
     assert len(Store(store).entries("ncpa_lut")) == 2
 
@@ -155,16 +190,46 @@ def test_bad_telemetry_is_refused_and_nothing_written(store, tmp_path):
         f["elevation_deg"] = np.full(10, 50.0)
     before = {e.key for e in Store(store).entries()}
     for bad, msg in ((nan, "non-finite"), (short, "elevation_deg must have shape")):
-        r = run("ncpa", "update", "--config", str(MINI), "--store", str(store),
-                "--telemetry", str(good), "--telemetry", str(bad))  # fmt: skip
+        r = run(
+            "ncpa",
+            "update",
+            "--config",
+            str(MINI),
+            "--store",
+            str(store),
+            "--telemetry",
+            str(good),
+            "--telemetry",
+            str(bad),
+        )
         assert r.returncode == 2 and msg in r.stderr, r.stderr
     assert {e.key for e in Store(store).entries()} == before
 
 
 def test_ref_gain_lookup(store):
-    r = run("ncpa", "ref-gain", "--config", str(MINI), "--store", str(store),
-            "--r-mag", "16.8", "--rate", "100")  # fmt: skip
+    r = run(
+        "ncpa",
+        "ref-gain",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        "--r-mag",
+        "16.8",
+        "--rate",
+        "100",
+    )
     assert r.returncode == 0 and "Ref gain" in r.stdout, r.stderr
-    r = run("ncpa", "ref-gain", "--config", str(MINI), "--store", str(store),
-            "--r-mag", "23", "--rate", "100")  # fmt: skip
+    r = run(
+        "ncpa",
+        "ref-gain",
+        "--config",
+        str(MINI),
+        "--store",
+        str(store),
+        "--r-mag",
+        "23",
+        "--rate",
+        "100",
+    )
     assert r.returncode == 2 and "fainter" in r.stderr

@@ -64,7 +64,9 @@ def test_pupil_dm_modes_fit_low_order_zernikes(mini_cfg):
     assert m.shape == (sum(d.n_modes for d in mini_cfg.dms), len(basis))
     assert np.all(m[70:] == 0.0)  # only the pupil DM carries a pupil-plane aberration
     pts, _ = _pupil_points(mini_cfg)
-    f = np.asarray(influence_matrix(planes["M4"].positions, planes["M4"].influence, pts) @ m2c["M4"])
+    f = np.asarray(
+        influence_matrix(planes["M4"].positions, planes["M4"].influence, pts) @ m2c["M4"]
+    )
     z = zernike_basis(list(basis), pts[:, 0], pts[:, 1], 0.5 * mini_cfg.telescope.diameter_m)
     rel = np.linalg.norm(f @ m[:70] - z, axis=0) / np.linalg.norm(z, axis=0)
     # measured: 0.027, 0.031, 0.060, 0.060, 0.183 (the 70 M4 KL modes at 0.8 m pitch on the

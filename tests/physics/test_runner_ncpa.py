@@ -19,16 +19,26 @@ from morfeo_calib.runner.loop import run_loop
 from morfeo_calib.runner.ncpa_truth import NCPACondition, ncpa_residuals, with_ref_gain
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
-COND = NCPACondition(elevation_deg=57.0, derotation_deg=100.0, sodium_altitude_m=92000.0,
-                     asterism_rotation_deg=12.0)  # fmt: skip
+COND = NCPACondition(
+    elevation_deg=57.0, derotation_deg=100.0, sodium_altitude_m=92000.0, asterism_rotation_deg=12.0
+)
 
 
-def test_preset_and_ref_loop_remove_the_science_path_ncpa(mini_cfg, ngs_loop_store, ngs_loop_products):
+def test_preset_and_ref_loop_remove_the_science_path_ncpa(
+    mini_cfg, ngs_loop_store, ngs_loop_products
+):
     p = ngs_loop_products
     lut = build_lut(mini_cfg, p.m2c)
     mc = ngs_loop_store.read(p.keys["command_matrix"])  # the 60° node
-    preset = make_preset(mini_cfg, lut, COND.elevation_deg, COND.derotation_deg,
-                         COND.sodium_altitude_m, COND.asterism_rotation_deg, command_matrix=mc)  # fmt: skip
+    preset = make_preset(
+        mini_cfg,
+        lut,
+        COND.elevation_deg,
+        COND.derotation_deg,
+        COND.sodium_altitude_m,
+        COND.asterism_rotation_deg,
+        command_matrix=mc,
+    )
     res = ncpa_residuals(mini_cfg, p, preset, COND, zenith_angle_deg=90.0 - COND.elevation_deg)
     # measured: 55.1 nm uncorrected (49.0 nm RMS of LGS-path NCPA), 0.51 nm at preset
     # (0.9 %: interpolation, the runner's own SH model, the 60° Mc at 57°); 10.4 nm (19 %)
@@ -53,11 +63,14 @@ def test_ref_gain_table_gain_keeps_tiqsa_out_of_the_offsets(mini_cfg, ngs_loop_p
     steps = 600
     offsets = {}
     for k in (1.0, 50.0):
-        pm = PhysicalModel(mini_cfg, seed=0, options=RunnerOptions(duration_s=steps / 500, noise=False))
+        pm = PhysicalModel(
+            mini_cfg, seed=0, options=RunnerOptions(duration_s=steps / 500, noise=False)
+        )
         r = run_loop(pm, with_ref_gain(p, k * g), steps, truth_loop=True)
         assert not r.diverged
         offsets[k] = r.ngs["ref_offset_rms_m"] / 1e-9
-    # measured over 2 s (1000 frames, seed 0): 0.12 nm at the table's 3.5e-5, 4.7 nm at 50×
+    # measured over 1.2 s (600 frames, seed 0): 0.052 nm at the table's 3.5e-5, 2.50 nm at
+    # 50× (over 2 s: 0.12 and 4.7 nm)
     assert offsets[50.0] > 10 * offsets[1.0], offsets
     assert offsets[50.0] > 1.0, offsets  # turbulence printed into the offsets, measurably
     assert offsets[1.0] < mini_cfg.ncpa.ref_gain.max_tiqsa_leak_nm, offsets

@@ -34,6 +34,7 @@ def _table(axes, f):
 
 def test_trilinear_is_exact_on_a_multilinear_function_inside_a_cell():
     ax = _axes()
+
     # linear in elevation and sodium, and linear in derotation inside one cell [60°, 90°]
     def f(e, r, h):
         return (1 + 0.03 * e) * (2 - 1e-5 * h) * (1 + 0.01 * r)

@@ -53,8 +53,10 @@ def test_optimum_of_noise_and_drift_is_the_analytic_one():
     g, (noise, leak, track) = optimal_gain(CTRL, 1.0, m)
     exact = minimize_scalar(
         lambda lg: sigma2 * math.exp(lg) / (2 - math.exp(lg)) + (v / math.exp(lg)) ** 2,
-        bounds=(math.log(1e-6), math.log(0.5)), method="bounded", options={"xatol": 1e-10},
-    )  # fmt: skip
+        bounds=(math.log(1e-6), math.log(0.5)),
+        method="bounded",
+        options={"xatol": 1e-10},
+    )
     assert g == pytest.approx(math.exp(exact.x), rel=2e-3)
     assert g == pytest.approx((4 * v * v / sigma2) ** (1 / 3), rel=0.01)  # small-g limit
     assert leak == 0.0 and track == pytest.approx(v / g, rel=1e-9)

@@ -33,14 +33,16 @@ BIAS[BASIS.index(11)] = 5 * NM
 BIAS[BASIS.index(5)] = -4 * NM
 TRANSIENT_RMS = 12 * NM  # per observation sample, spread over the basis
 TRANSIENT_TAU_S = 120.0
-SETTINGS = NCPAUpdate(converged_after_s=30.0, min_observations=5, outlier_sigma=5.0,
-                      min_change_nm=2.0)  # fmt: skip
+SETTINGS = NCPAUpdate(
+    converged_after_s=30.0, min_observations=5, outlier_sigma=5.0, min_change_nm=2.0
+)
 DM_MODES = {"M4": 24, "DM2": 6}
 
 
 def _axes():
-    return LUTAxes(np.array([30.0, 50.0, 70.0, 90.0]), np.arange(8) * 45.0,
-                   np.array([85e3, 95e3]), 2.0, 2000.0)  # fmt: skip
+    return LUTAxes(
+        np.array([30.0, 50.0, 70.0, 90.0]), np.arange(8) * 45.0, np.array([85e3, 95e3]), 2.0, 2000.0
+    )
 
 
 def _modal_images():
@@ -53,8 +55,16 @@ def _lut(scale: float) -> NCPALut:
     """The parent: the design model, ``scale`` × the true flexure (no bias)."""
     ax = _axes()
     table = scale * lgs_table(TRUTH, BASIS, ax, H0)
-    return NCPALut(ax, BASIS, table, _modal_images(), {"W": np.ones((4, len(BASIS)))},
-                   dm_modes=DM_MODES, key="parent0", root_key="parent0")  # fmt: skip
+    return NCPALut(
+        ax,
+        BASIS,
+        table,
+        _modal_images(),
+        {"W": np.ones((4, len(BASIS)))},
+        dm_modes=DM_MODES,
+        key="parent0",
+        root_key="parent0",
+    )
 
 
 def _truth(e, r, h):
@@ -87,7 +97,7 @@ def observations():
 
 def _errors(lut, counts):
     nodes = lut.axes.nodes()
-    err, ref, base = [], [], []
+    err, ref = [], []
     for idx in zip(*np.nonzero(counts), strict=True):
         truth = _truth(*nodes[idx])
         err.append(np.linalg.norm(lut.coefficients[idx] - truth))
@@ -110,8 +120,10 @@ def test_update_recovers_flexure_and_bias_and_ignores_transients(observations):
     # the persistent bias is kept: the mean residual along BIAS is ≈ BIAS
     nodes = out.lut.axes.nodes()
     cells = list(zip(*np.nonzero(out.counts), strict=True))
-    kept = np.mean([out.lut.coefficients[i] - lgs_coefficients(TRUTH, BASIS, *nodes[i], H0)
-                    for i in cells], axis=0)  # fmt: skip
+    kept = np.mean(
+        [out.lut.coefficients[i] - lgs_coefficients(TRUTH, BASIS, *nodes[i], H0) for i in cells],
+        axis=0,
+    )
     assert np.dot(kept, BIAS) / np.dot(BIAS, BIAS) == pytest.approx(1.0, abs=0.15)
     # clean observations are rarely rejected (the tails of the within-cell spread)
     visits = int(np.sum(out.counts)) + len(out.rejected)
@@ -121,8 +133,16 @@ def test_update_recovers_flexure_and_bias_and_ignores_transients(observations):
 def test_an_outlier_observation_does_not_move_the_lut(observations):
     parent = _lut(0.7)
     o = observations[0]  # the same track, but the Ref loop never closed: offsets at zero
-    lost = Observation("lost", o.time_s, 0 * o.modal_offsets, o.elevation_deg,
-                       o.derotation_deg, o.sodium_altitude_m, o.converged, DM_MODES)  # fmt: skip
+    lost = Observation(
+        "lost",
+        o.time_s,
+        0 * o.modal_offsets,
+        o.elevation_deg,
+        o.derotation_deg,
+        o.sodium_altitude_m,
+        o.converged,
+        DM_MODES,
+    )
     clean = fit_update(parent, observations, SETTINGS)
     dirty = fit_update(parent, observations + [lost], SETTINGS)
     lost_cells = {tuple(r["cell"]) for r in dirty.rejected if r["observation"] == "lost"}
@@ -132,7 +152,9 @@ def test_an_outlier_observation_does_not_move_the_lut(observations):
     moved = np.max(np.abs(dirty.lut.coefficients - clean.lut.coefficients))
     assert moved < 0.5 * NM, moved
     # without the rejection the lost loop would pull its cells by ~1/(n+1) of the flexure
-    loose = fit_update(parent, observations + [lost], SETTINGS.model_copy(update={"outlier_sigma": 1e3}))
+    loose = fit_update(
+        parent, observations + [lost], SETTINGS.model_copy(update={"outlier_sigma": 1e3})
+    )
     assert np.max(np.abs(loose.lut.coefficients - clean.lut.coefficients)) > 3 * NM
 
 
@@ -141,8 +163,16 @@ def test_a_small_update_is_not_issued(observations):
     averaged transients only, below a 10 nm threshold — no update; a 1 nm one issues."""
     ax = _axes()
     right = lgs_table(TRUTH, BASIS, ax, H0) + BIAS
-    parent = NCPALut(ax, BASIS, right, _modal_images(), {"W": np.ones((4, len(BASIS)))},
-                     dm_modes=DM_MODES, key="p", root_key="p")  # fmt: skip
+    parent = NCPALut(
+        ax,
+        BASIS,
+        right,
+        _modal_images(),
+        {"W": np.ones((4, len(BASIS)))},
+        dm_modes=DM_MODES,
+        key="p",
+        root_key="p",
+    )
     out = fit_update(parent, observations, SETTINGS.model_copy(update={"min_change_nm": 10.0}))
     assert not out.issued and "below ncpa.update.min_change_nm 10" in out.reason
     assert 0 < out.max_change_m < 10 * NM
@@ -163,13 +193,37 @@ def test_telemetry_round_trip_and_refusals(tmp_path, observations):
     bad = o.modal_offsets.copy()
     bad[3, 2] = np.nan
     with pytest.raises(TelemetryError, match="non-finite"):
-        Observation("nan", o.time_s, bad, o.elevation_deg, o.derotation_deg,
-                    o.sodium_altitude_m, o.converged, DM_MODES)  # fmt: skip
+        Observation(
+            "nan",
+            o.time_s,
+            bad,
+            o.elevation_deg,
+            o.derotation_deg,
+            o.sodium_altitude_m,
+            o.converged,
+            DM_MODES,
+        )
     with pytest.raises(TelemetryError, match="modal_offsets must be"):
-        Observation("shape", o.time_s, o.modal_offsets[:-1], o.elevation_deg,
-                    o.derotation_deg, o.sodium_altitude_m, o.converged, DM_MODES)  # fmt: skip
-    short = Observation("modes", o.time_s, o.modal_offsets[:, :20], o.elevation_deg,
-                        o.derotation_deg, o.sodium_altitude_m, o.converged, {"M4": 20})  # fmt: skip
+        Observation(
+            "shape",
+            o.time_s,
+            o.modal_offsets[:-1],
+            o.elevation_deg,
+            o.derotation_deg,
+            o.sodium_altitude_m,
+            o.converged,
+            DM_MODES,
+        )
+    short = Observation(
+        "modes",
+        o.time_s,
+        o.modal_offsets[:, :20],
+        o.elevation_deg,
+        o.derotation_deg,
+        o.sodium_altitude_m,
+        o.converged,
+        {"M4": 20},
+    )
     with pytest.raises(TelemetryError, match="20 modal offsets"):
         fit_update(_lut(0.7), [short], SETTINGS)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["o.h5"]
