@@ -137,7 +137,10 @@ def update_cmd(
     """Fit new LUT entries from Ref-loop telemetry (robust per-cell averaging) and write a
     new ``ncpa_lut`` version pointing at its parent; no update below
     ``ncpa.update.min_change_nm``. Exit 2 for unusable telemetry, nothing written."""
+    import numpy as np
+
     from morfeo_calib.ncpa.lut import NCPALut, updated_product
+    from morfeo_calib.ncpa.preset import lgs_modal_images
     from morfeo_calib.ncpa.telemetry import read_telemetry
     from morfeo_calib.ncpa.update import fit_update, observations_digest
 
@@ -145,7 +148,14 @@ def update_cmd(
     st = Store(store)
     obs = [read_telemetry(p) for p in telemetry]  # every file checked before anything
     parent = head_lut(cfg, st, lut)
-    outcome = fit_update(NCPALut.from_product(parent), obs, cfg.ncpa.update)
+    table = NCPALut.from_product(parent)
+    images, used = [], set()
+    for o in obs:  # the HO loop's modal images Mc·G at each observation's elevation
+        mc = command_matrix_for(cfg, st, float(np.median(o.elevation_deg)))
+        images.append(None if mc is None else lgs_modal_images(cfg, table, mc))
+        used.add("pupil-DM fit" if mc is None else f"Mc {mc.key[:12]}")
+    console.print("modal images: " + ", ".join(sorted(used)))
+    outcome = fit_update(table, obs, cfg.ncpa.update, images)
     for r in outcome.rejected:
         console.print(f"outlier rejected: {r['observation']} in cell {tuple(r['cell'])}")
     if not outcome.issued:

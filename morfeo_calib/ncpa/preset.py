@@ -52,6 +52,20 @@ def ref_offsets(
     }
 
 
+def lgs_modal_images(cfg, lut: NCPALut, command_matrix: Product) -> np.ndarray:
+    """``Mc·G`` (n_dm_modes, n_basis): the HO loop's modal deformation of each unit Zernike
+    of the LUT basis seen by the LGS WFS (``G`` the LGS slope images stacked in
+    configuration order, ``Mc`` the command matrix)."""
+    mc = np.asarray(command_matrix.datasets["Mc"].data, dtype=float)
+    g = np.vstack([lut.slope_images[w.name] for w in cfg.wfs if w.kind == "lgs"])
+    if mc.shape != (lut.modal_images.shape[0], g.shape[0]):
+        raise MorfeoError(
+            f"command matrix of shape {mc.shape} does not match the LUT's "
+            f"{lut.modal_images.shape[0]} modes × {g.shape[0]} LGS slopes"
+        )
+    return mc @ g
+
+
 def make_preset(
     cfg,
     lut: NCPALut,
@@ -82,14 +96,8 @@ def make_preset(
             )
     slopes = {name: g @ c for name, g in lut.slope_images.items()}
     if command_matrix is not None:
-        mc = np.asarray(command_matrix.datasets["Mc"].data, dtype=float)
-        s_all = np.concatenate([slopes[w.name] for w in cfg.wfs if w.kind == "lgs"])
-        if mc.shape != (lut.modal_images.shape[0], s_all.size):
-            raise MorfeoError(
-                f"command matrix of shape {mc.shape} does not match the LUT's "
-                f"{lut.modal_images.shape[0]} modes × {s_all.size} LGS slopes"
-            )
-        modal, source = mc @ s_all, f"command_matrix {command_matrix.key}"
+        modal = lgs_modal_images(cfg, lut, command_matrix) @ c
+        source = f"command_matrix {command_matrix.key}"
     else:
         modal, source = lut.modal_images @ c, "pupil_dm_fit"
     ds = {

@@ -8,7 +8,10 @@ Per observation (:class:`~morfeo_calib.ncpa.telemetry.Observation`):
 1. samples count once ``converged_after_s`` have passed since its first sample and where
    flagged converged; samples outside the table plus its margins are dropped;
 2. each modal offset ``r`` [m, HO modes] is expressed on the LUT basis by least squares on
-   the modal images, ``c = M⁺ r`` (the part of ``r`` outside their span is reported);
+   the observation's modal images ``M_o`` — the preset's ``Mc·G`` (the HO loop's modal
+   deformation of a unit Zernike, with the command matrix of the observation's elevation)
+   when given, else the LUT's pupil-DM fit ``M`` — ``c = M_o⁺ r`` (the part of ``r``
+   outside their span is reported);
 3. each sample goes to the cell of its nearest node and is carried to that node with
    the parent LUT's shape, ``c_node = c − L(condition) + L(node)`` (exact when the parent's
    variation inside the cell is right; no bias from where in the cell the samples lie);
@@ -59,7 +62,7 @@ class UpdateOutcome:
         return self.lut is not None
 
 
-def _cell_values(parent: NCPALut, obs: Observation, settings, pinv: np.ndarray):
+def _cell_values(parent: NCPALut, obs: Observation, settings, images: np.ndarray):
     """{node: (mean basis coefficients, n samples)} of one observation, and the fraction
     of its modal-offset energy outside the modal images' span."""
     t = np.asarray(obs.time_s, dtype=float)
@@ -74,8 +77,8 @@ def _cell_values(parent: NCPALut, obs: Observation, settings, pinv: np.ndarray):
     r = np.asarray(obs.modal_offsets, dtype=float)[keep]
     if r.shape[0] == 0:
         return {}, 0.0
-    c = r @ pinv.T
-    resid = r - c @ parent.modal_images.T
+    c = r @ np.linalg.pinv(images).T
+    resid = r - c @ images.T
     total = float(np.sum(r**2))
     frac = float(np.sum(resid**2) / total) if total > 0 else 0.0
     acc: dict[tuple[int, int, int], list[np.ndarray]] = {}
@@ -102,8 +105,11 @@ def robust_mean(
     return np.average(x[ok], axis=0, weights=n[ok]), ok
 
 
-def fit_update(parent: NCPALut, observations: list[Observation], settings) -> UpdateOutcome:
-    """Fit new LUT entries (module docstring); ``settings`` is ``cfg.ncpa.update``."""
+def fit_update(
+    parent: NCPALut, observations: list[Observation], settings, images=None
+) -> UpdateOutcome:
+    """Fit new LUT entries (module docstring); ``settings`` is ``cfg.ncpa.update``;
+    ``images`` one (n_dm_modes, n_basis) matrix (or None) per observation."""
     n_modes = parent.modal_images.shape[0]
     for o in observations:
         if o.modal_offsets.shape[1] != n_modes:
@@ -115,11 +121,18 @@ def fit_update(parent: NCPALut, observations: list[Observation], settings) -> Up
             raise TelemetryError(
                 f"telemetry {o.name}: DM modes {o.dm_modes} differ from the LUT's {parent.dm_modes}"
             )
-    pinv = np.linalg.pinv(parent.modal_images)
+    images = list(images) if images is not None else [None] * len(observations)
+    if len(images) != len(observations):
+        raise ValueError("give one modal-image matrix (or None) per observation")
     per_cell: dict[tuple[int, int, int], list[tuple[str, np.ndarray, int]]] = {}
     span = {}
-    for o in observations:
-        vals, frac = _cell_values(parent, o, settings, pinv)
+    for o, m in zip(observations, images, strict=True):
+        m = parent.modal_images if m is None else np.asarray(m, dtype=float)
+        if m.shape != parent.modal_images.shape:
+            raise ValueError(
+                f"modal images of shape {m.shape}, the LUT's {parent.modal_images.shape}"
+            )
+        vals, frac = _cell_values(parent, o, settings, m)
         span[o.name] = frac
         for node, (v, n) in vals.items():
             per_cell.setdefault(node, []).append((o.name, v, n))

@@ -227,3 +227,32 @@ def test_telemetry_round_trip_and_refusals(tmp_path, observations):
     with pytest.raises(TelemetryError, match="20 modal offsets"):
         fit_update(_lut(0.7), [short], SETTINGS)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["o.h5"]
+
+
+def test_offsets_are_read_with_the_observations_modal_images(observations):
+    """Telemetry of a loop whose modal deformation of a Zernike is ``M2`` (e.g. ``Mc·G``
+    at its elevation), not the pupil-DM fit: read with ``M2`` it gives the same fit as the
+    original; read with the pupil-DM fit it would be biased."""
+    parent = _lut(0.7)
+    m = _modal_images()
+    rng = np.random.default_rng(3)
+    m2 = m @ (np.eye(len(BASIS)) + 0.3 * rng.standard_normal((len(BASIS), len(BASIS))))
+    m2[24:] = 0.05 * rng.standard_normal((6, len(BASIS)))  # the altitude DMs take a part
+    moved = [
+        Observation(
+            o.name,
+            o.time_s,
+            (o.modal_offsets @ np.linalg.pinv(m).T) @ m2.T,
+            o.elevation_deg,
+            o.derotation_deg,
+            o.sodium_altitude_m,
+            o.converged,
+            DM_MODES,
+        )
+        for o in observations[:40]
+    ]
+    ref = fit_update(parent, observations[:40], SETTINGS)
+    good = fit_update(parent, moved, SETTINGS, images=[m2] * len(moved))
+    np.testing.assert_allclose(good.lut.coefficients, ref.lut.coefficients, atol=1e-13)
+    bad = fit_update(parent, moved, SETTINGS)
+    assert np.max(np.abs(bad.lut.coefficients - ref.lut.coefficients)) > 3 * NM
