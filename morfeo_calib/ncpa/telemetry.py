@@ -21,7 +21,6 @@ mismatched lengths or non-finite values (:class:`TelemetryError`, exit 2).
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,7 +141,3 @@ def read_telemetry(path: str | Path) -> Observation:
     except (OSError, ValueError, json.JSONDecodeError) as exc:
         raise TelemetryError(f"{p}: unreadable telemetry ({exc})") from None
     return Observation(name=f"{name} ({p.name})", converged=conv, dm_modes=dm_modes, **data)
-
-
-def is_finite_number(x) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
