@@ -15,7 +15,8 @@ For an elevation, derotation angle and sodium mean altitude the preset holds
 
 with the LUT's key and version, the interpolation-error bound and the axes clamped
 within their margins. Safety: a preset whose LGS part or any Ref part exceeds
-``ncpa.max_preset_rms_nm`` (RMS of the Zernike expansion) is refused
+``ncpa.max_preset_rms_nm`` (RMS of the Zernike expansion; for the HO modal offsets, their
+norm — modes of unit RMS) is refused
 (:class:`PresetRefused`, exit 2), as is a condition outside the table beyond its margins.
 """
 
@@ -100,6 +101,12 @@ def make_preset(
         source = f"command_matrix {command_matrix.key}"
     else:
         modal, source = lut.modal_images @ c, "pupil_dm_fit"
+    modal_rms = rms(modal)  # modes of unit RMS: ≈ the RMS of the DM shape
+    if modal_rms > limit:
+        raise PresetRefused(
+            f"LGS modal offsets of {modal_rms / NM:.1f} nm RMS exceed ncpa.max_preset_rms_nm "
+            f"{cfg.ncpa.max_preset_rms_nm:g} nm: refused"
+        )
     ds = {
         "basis_noll": Dataset(np.asarray(lut.basis_noll, dtype=np.int64), "1", ("mode",)),
         "lgs/coefficients": Dataset(c, "m", ("mode",)),
@@ -158,6 +165,7 @@ def make_preset(
             "interpolation_error_nm": err / NM,
             "clamped_axes": list(clamped),
             "lgs_rms_nm": lgs_rms / NM,
+            "lgs_modal_offsets_rms_nm": modal_rms / NM,
             "ref_rms_nm": ref_rms,
             "max_preset_rms_nm": float(cfg.ncpa.max_preset_rms_nm),
             "dm_modes": dict(lut.dm_modes),
