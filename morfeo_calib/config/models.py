@@ -471,7 +471,9 @@ class NCPA(Frozen):
     basis Noll 5…``basis_max_noll``. A preset outside the elevation or sodium nodes by
     more than the margin is refused; within the margin the edge value is used.
     A preset whose LGS modal offset or any Ref offset exceeds ``max_preset_rms_nm`` RMS
-    is refused. The preset's HO modal offsets are ``Mc·s`` with the store's command
+    is refused. The LGS source is the model ``lgs_terms`` or a measured HDF5 table
+    ``lgs_table_path`` pinned by its ``lgs_table_sha256`` (:mod:`morfeo_calib.ncpa.measured`;
+    its axes replace the nodes). The preset's HO modal offsets are ``Mc·s`` with the store's command
     matrix of this configuration at the elevation node nearest the preset's, when one lies
     within ``command_matrix_tolerance_deg`` (else the LUT's pupil-DM fit).
     """
@@ -484,6 +486,8 @@ class NCPA(Frozen):
     sodium_margin_m: NonNegFloat = 2000.0
     basis_max_noll: Annotated[int, Field(ge=5, le=231)] = 21
     lgs_terms: tuple[LGSNCPATerm, ...] = ()
+    lgs_table_path: str | None = None
+    lgs_table_sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = None
     ref_terms: tuple[RefNCPATerm, ...] = ()
     max_preset_rms_nm: PositiveFloat = 300.0
     command_matrix_tolerance_deg: NonNegFloat = 5.0
@@ -506,6 +510,10 @@ class NCPA(Frozen):
                 raise ValueError(f"{what}: each Noll index at most once (got {js})")
             if any(j > self.basis_max_noll for j in js):
                 raise ValueError(f"{what}: Noll indices must be ≤ basis_max_noll")
+        if (self.lgs_table_path is None) != (self.lgs_table_sha256 is None):
+            raise ValueError("lgs_table_path and lgs_table_sha256 go together")
+        if self.lgs_table_path is not None and self.lgs_terms:
+            raise ValueError("give lgs_terms (a model) or lgs_table_path (a measured table)")
         g = self.ref_gain
         if len(g.r_magnitudes) < 1 or any(
             b <= a for a, b in zip(g.r_magnitudes[:-1], g.r_magnitudes[1:], strict=False)

@@ -2,7 +2,8 @@
 ``ref_gain_lut`` (the Ref integrator gain per R magnitude and frame rate).
 
 ``ncpa_lut``: one product for every condition (the table spans them): the model of
-``ncpa.lgs_terms`` (:mod:`morfeo_calib.ncpa.model`) on the nodes of the axes, its modal
+``ncpa.lgs_terms`` (:mod:`morfeo_calib.ncpa.model`) on the nodes of the axes, or the
+measured table ``ncpa.lgs_table_path`` (:mod:`morfeo_calib.ncpa.measured`), its modal
 images on the pupil DM's modes (``modal_bases``), its slope images per LGS WFS, the
 interpolation-error estimate; version 1, the root of its lineage
 (:mod:`morfeo_calib.ncpa.lut`).
@@ -19,6 +20,7 @@ import numpy as np
 from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.ncpa.axes import LUTAxes
 from morfeo_calib.ncpa.lut import NCPALut
+from morfeo_calib.ncpa.measured import read_lgs_table
 from morfeo_calib.ncpa.model import basis_noll, lgs_table, modal_images, zernike_slopes
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
@@ -35,6 +37,8 @@ LUT_READS = (
     "ncpa.sodium_margin_m",
     "ncpa.basis_max_noll",
     "ncpa.lgs_terms",
+    "ncpa.lgs_table_path",
+    "ncpa.lgs_table_sha256",
 )
 
 
@@ -42,8 +46,11 @@ def build_lut(cfg, m2c: dict[str, np.ndarray]) -> NCPALut:
     """The model LUT of ``cfg`` (module docstring); ``m2c``: every DM's M2C by name."""
     ncpa = cfg.ncpa
     basis = basis_noll(ncpa)
-    axes = LUTAxes.from_config(ncpa)
-    table = lgs_table(ncpa, basis, axes, cfg.lgs.sodium_altitude_m)
+    if ncpa.lgs_table_path is not None:
+        axes, table = read_lgs_table(ncpa, basis)
+    else:
+        axes = LUTAxes.from_config(ncpa)
+        table = lgs_table(ncpa, basis, axes, cfg.lgs.sodium_altitude_m)
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     return NCPALut(
         axes=axes,
@@ -63,7 +70,7 @@ def _lut(ctx: StageContext) -> StageResult:
         lut.to_datasets(),
         {
             **lut.metadata(),
-            "source": "model",
+            "source": "model" if ctx.cfg.ncpa.lgs_table_path is None else "measured_table",
             "parent_key": None,
             "max_interpolation_error_nm": float(np.max(err) / 1e-9),
             "max_rms_nm": float(np.max(np.linalg.norm(lut.coefficients, axis=-1)) / 1e-9),
