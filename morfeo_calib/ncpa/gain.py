@@ -38,7 +38,7 @@ from morfeo_calib.control.transfer import from_controller
 from morfeo_calib.ncpa.axes import AxisOutOfRange
 from morfeo_calib.units import NM
 
-_N_FREQ = 6000
+_N_FREQ = 3000
 
 
 @dataclass(frozen=True)
@@ -91,8 +91,13 @@ def ramp_error(controller, delay_frames: float, gain: float) -> float:
 
 def cost_terms(controller, delay_frames: float, gain: float, m: GainModel) -> tuple[float, ...]:
     """(noise, TIQSA leak, tracking) RMS [m] per Ref mode at ``gain``."""
-    noise = math.sqrt(m.noise_var_m2 * noise_gain(controller, delay_frames, gain, m.rate_hz))
-    tiqsa = math.sqrt(tiqsa_leak_var(controller, delay_frames, gain, m))
+    f = _freqs(m.rate_hz)
+    tf = noise_transfer(_controller(controller, gain), delay_frames)
+    n2 = np.abs(tf.frequency_response(f, m.rate_hz)) ** 2
+    noise = math.sqrt(m.noise_var_m2 * float(np.trapezoid(n2, f)) * 2.0 / m.rate_hz)
+    fc = m.tiqsa_corner_hz
+    psd = m.tiqsa_rms_m**2 * (2.0 / (math.pi * fc)) / (1.0 + (f / fc) ** 2)
+    tiqsa = math.sqrt(float(np.trapezoid(psd * n2, f)))
     track = m.drift_m_per_frame * ramp_error(controller, delay_frames, gain)
     return noise, tiqsa, track
 
@@ -119,7 +124,7 @@ def optimal_gain(controller, delay_frames: float, m: GainModel, max_leak_m: floa
     if hi <= lo:
         g = lo
     else:
-        grid = np.linspace(math.log(lo), math.log(hi), 49)
+        grid = np.linspace(math.log(lo), math.log(hi), 33)
         vals = [j(x) for x in grid]
         i = int(np.argmin(vals))
         a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
