@@ -16,6 +16,7 @@ from . import (
     config_cmd,
     control_cmd,
     misreg_cmd,
+    ncpa_cmd,
     schedule_cmd,
     store_cmd,
     validate_cmd,
@@ -41,6 +42,7 @@ app.add_typer(config_cmd.app, name="config")
 app.add_typer(control_cmd.app, name="control")
 app.add_typer(store_cmd.app, name="store")
 app.add_typer(misreg_cmd.app, name="misreg")
+app.add_typer(ncpa_cmd.app, name="ncpa")
 schedule_cmd.register(app)
 build_cmd.register(app)
 validate_cmd.register(app)

@@ -427,6 +427,56 @@ def _schedule(cfg: SystemConfig) -> Iterator[ConfigProblem]:
             )
 
 
+def _strictly_increasing(v) -> bool:
+    return all(b > a for a, b in zip(v[:-1], v[1:], strict=False))
+
+
+def _ncpa(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    ncpa = cfg.ncpa
+    loc = ("ncpa",)
+    for name in ("elevation_nodes_deg", "sodium_altitude_nodes_m"):
+        v = getattr(ncpa, name)
+        if len(v) < 2 or not _strictly_increasing(v):
+            yield ConfigProblem(
+                loc + (name,), "must hold at least two strictly increasing values", list(v)
+            )
+    n = 360.0 / ncpa.derotation_step_deg
+    if abs(n - round(n)) > 1e-9 or round(n) < 3:
+        yield ConfigProblem(
+            loc + ("derotation_step_deg",),
+            "must divide 360° into at least 3 steps",
+            ncpa.derotation_step_deg,
+        )
+    for what in ("lgs_terms", "ref_terms"):
+        js = [t.noll for t in getattr(ncpa, what)]
+        if len(set(js)) != len(js):
+            yield ConfigProblem(loc + (what,), "each Noll index at most once", js)
+        for i, j in enumerate(js):
+            if j > ncpa.basis_max_noll:
+                yield ConfigProblem(
+                    loc + (what, i, "noll"),
+                    f"must be ≤ basis_max_noll ({ncpa.basis_max_noll})",
+                    j,
+                )
+    if (ncpa.lgs_table_path is None) != (ncpa.lgs_table_sha256 is None):
+        yield ConfigProblem(
+            loc + ("lgs_table_path",),
+            "lgs_table_path and lgs_table_sha256 go together",
+            ncpa.lgs_table_path,
+        )
+    if ncpa.lgs_table_path is not None and ncpa.lgs_terms:
+        yield ConfigProblem(
+            loc + ("lgs_table_path",),
+            "give lgs_terms (a model) or lgs_table_path (a measured table), not both",
+            ncpa.lgs_table_path,
+        )
+    mags = ncpa.ref_gain.r_magnitudes
+    if len(mags) < 1 or not _strictly_increasing(mags):
+        yield ConfigProblem(
+            loc + ("ref_gain", "r_magnitudes"), "must be strictly increasing", list(mags)
+        )
+
+
 CHECKS = (
     _atmosphere,
     _lgs,
@@ -438,6 +488,7 @@ CHECKS = (
     _misregistration,
     _validation,
     _schedule,
+    _ncpa,
 )
 
 

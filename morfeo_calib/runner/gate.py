@@ -649,4 +649,8 @@ def validate(
         product_set=load_product_set(cfg, store, elev, products),  # freed after its checks
         lgs_disturbances=lgs_disturbances,
     )
+    if cfg.ncpa.validation is not None:  # the NCPA check, opt-in (runner/ncpa_truth.py)
+        from morfeo_calib.runner.ncpa_truth import gate_ncpa
+
+        report = gate_ncpa(cfg, store, products, report)
     return report

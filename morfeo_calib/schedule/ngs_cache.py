@@ -16,19 +16,31 @@ import hashlib
 from collections import OrderedDict
 
 import numpy as np
+from pydantic import BaseModel
 
-from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.pipeline.keys import config_slice
+from morfeo_calib.config.models import DeformableMirror, SystemConfig
 from morfeo_calib.products.canonical import canonical_json
 
-#: What the combiner reads (:func:`~morfeo_calib.tomography.low_order.lo_to_dm_commands`).
-COMBINER_READS = ("telescope", "dms")
+#: What the combiner reads (:func:`~morfeo_calib.tomography.low_order.lo_to_dm_commands`):
+#: the telescope and the DM geometry (every DM field but its mis-registration).
+COMBINER_DM_FIELDS = tuple(f for f in DeformableMirror.model_fields if f != "misregistration")
 _MAX = 4
 _cache: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
 
 
+def _json(value):
+    return value.model_dump(mode="json") if isinstance(value, BaseModel) else value
+
+
 def _key(cfg: SystemConfig) -> str:
-    return hashlib.sha256(canonical_json(config_slice(cfg, COMBINER_READS)).encode()).hexdigest()
+    """Content hash of the fields the combiner reads, read field by field: ``cfg`` may be a
+    stage's restricted view (:class:`~morfeo_calib.pipeline.view.ConfigView`), which
+    exposes the declared fields only (no ``model_dump`` of the whole configuration)."""
+    doc = {
+        "telescope": cfg.telescope.model_dump(mode="json"),
+        "dms": [{f: _json(getattr(d, f)) for f in COMBINER_DM_FIELDS} for d in cfg.dms],
+    }
+    return hashlib.sha256(canonical_json(doc).encode()).hexdigest()
 
 
 def lo_combiner(cfg: SystemConfig) -> dict[str, np.ndarray]:
