@@ -144,6 +144,10 @@ def toy_package(tmp_path, monkeypatch):
     (root / "toyconcept" / "stage.py").write_text(textwrap.dedent(TOY_MODULE))
     (root / "nostage").mkdir()
     (root / "nostage" / "__init__.py").write_text("")
+    # the real built-in types are registered first (once per process): the discovery
+    # redirected below must not become the one that loads them, or they would be missing
+    # for every later test
+    registry.names()
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(plugins, "_ROOT", root)
     monkeypatch.setattr(plugins, "_PACKAGE", "toyroot")

@@ -81,7 +81,8 @@ def test_a_field_rotation_rebuilds_the_ngs_products_only(mini_cfg):
     a = _keys(mini_cfg, {"elevation_deg": 60.0, "field_rotation_deg": 0.0})
     b = _keys(mini_cfg, {"elevation_deg": 60.0, "field_rotation_deg": 1.146})
     changed = {n for n in a if a[n] != b[n]}
-    assert changed == {"lo_reconstructor", "ref_reconstructor", "multirate_lut"}
+    # ref_gain_lut follows its input, the Ref reconstructor (its modal noise propagation)
+    assert changed == {"lo_reconstructor", "ref_reconstructor", "multirate_lut", "ref_gain_lut"}
 
 
 def test_no_condition_is_angle_zero_and_keeps_plain_build_keys(mini_cfg):
