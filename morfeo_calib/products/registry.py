@@ -265,9 +265,10 @@ def products_schema() -> dict:
 
 #: Types that no stage writes (yet): ``misregistration`` is written by the SPRINT
 #: estimation (:mod:`morfeo_calib.misregistration.product`; open, and nothing required:
-#: an estimate may hold no pair, and its layout is still evolving); ``ncpa_lut`` and
-#: ``validation_report`` are reserved names, with no writer and no dataset declared
-#: until their stage lands.
+#: an estimate may hold no pair, and its layout is still evolving); ``ncpa_preset`` by
+#: ``morfeo-calib ncpa preset`` (:func:`morfeo_calib.ncpa.preset.make_preset`);
+#: ``validation_report`` is a reserved name, with no writer and no dataset declared
+#: until its stage lands.
 _NO_STAGE = (
     ProductType(
         "misregistration",
@@ -291,9 +292,20 @@ _NO_STAGE = (
         closed=False,
     ),
     ProductType(
-        "ncpa_lut",
+        "ncpa_preset",
         1,
-        "Non-common-path aberration look-up tables and truth-sensing offsets [m] (reserved).",
+        "Truth-sensing preset for one observing condition: LGS modal offsets [m] and slope "
+        "offsets per LGS WFS [rad], Ref slope offsets per Ref WFS [rad], with the LUT key "
+        "and version used.",
+        required_conditions=("elevation_deg", "derotation_deg", "sodium_altitude_m"),
+        datasets=(
+            DatasetSpec("basis_noll", "1", ("mode",), "Noll index of each Zernike basis mode"),
+            DatasetSpec("lgs/coefficients", "m", ("mode",), "LGS-path Zernike coefficients"),
+            DatasetSpec("lgs/modal_offsets", "m", ("dm_mode",), "HO modal offsets r"),
+            DatasetSpec("lgs/slope_offsets/*", "rad", ("slope",), "per LGS WFS"),
+            DatasetSpec("ref/coefficients/*", "m", ("mode",), "per Ref WFS", False),
+            DatasetSpec("ref/slope_offsets/*", "rad", ("slope",), "per Ref WFS", False),
+        ),
     ),
     ProductType(
         "validation_report",
@@ -303,7 +315,7 @@ _NO_STAGE = (
 )
 
 #: Types with no writer yet (they declare no dataset).
-RESERVED = ("ncpa_lut", "validation_report")
+RESERVED = ("validation_report",)
 
 
 def builtin_types() -> list[ProductType]:

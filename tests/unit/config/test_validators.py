@@ -184,6 +184,18 @@ CASES = [
         "validation.true_dm_misregistration.DM9",
         "no DM of that name",
     ),
+    (_set("ncpa", "elevation_nodes_deg", [50.0, 40.0]), "ncpa.elevation_nodes_deg", "increasing"),
+    (_set("ncpa", "sodium_altitude_nodes_m", [9e4]), "ncpa.sodium_altitude_nodes_m", "two"),
+    (_set("ncpa", "derotation_step_deg", 7.0), "ncpa.derotation_step_deg", "divide 360"),
+    (_set("ncpa", "derotation_step_deg", 180.0), "ncpa.derotation_step_deg", "at least 3"),
+    (_set("ncpa", "lgs_terms", [{"noll": 5}, {"noll": 5}]), "ncpa.lgs_terms", "at most once"),
+    (_set("ncpa", "ref_terms", [{"noll": 30, "x_nm": 1.0}]), "ncpa.ref_terms[0].noll", "≤ basis"),
+    (_set("ncpa", "lgs_table_path", "lgs.h5"), "ncpa.lgs_table_path", "go together"),
+    (
+        _set("ncpa", "ref_gain", {"r_magnitudes": [17.0, 16.0]}),
+        "ncpa.ref_gain.r_magnitudes",
+        "strictly increasing",
+    ),
 ]
 
 
