@@ -276,7 +276,11 @@ def test_failed_export_leaves_nothing(tiny_store, tmp_path):
 
 def test_unexportable_type_is_refused(tiny_store, tmp_path):
     st, _ = tiny_store
-    st.write(_prod("ttf_filter", "ttf00001", {"basis": (np.zeros((2, 2)), "1", ("slope", "component"))}, {}))
+    st.write(
+        _prod(
+            "ttf_filter", "ttf00001", {"basis": (np.zeros((2, 2)), "1", ("slope", "component"))}, {}
+        )
+    )
     with pytest.raises(ExportError, match="cannot be exported"):
         export_specula(st, ["ttf0"], tmp_path / "out")
 
