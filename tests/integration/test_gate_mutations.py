@@ -82,7 +82,7 @@ def test_correct_products_pass_the_gate(good_reports, seed):
     assert names[0] == "mc_factors" and "field_tip_tilt_ratio" in names  # algebraic, then loop
     assert all("margin" in c and c["margin"] >= 0 for c in doc["checks"])
     # 2 loop-analysis checks per analysed loop (HO, LO tip-tilt, LO focus, Ref)
-    assert sum(n.endswith(('_worst_mode_sensitivity_peak', '_unstable_modes')) for n in names) == 8
+    assert sum(n.endswith(("_worst_mode_sensitivity_peak", "_unstable_modes")) for n in names) == 8
 
 
 def _fails(report, *names):

@@ -79,7 +79,6 @@ def _writer(root: str, seed: int, park_at: int) -> None:
     registry.register(registry.ProductType("test_store", 1, "store test (child process)"))
     from morfeo_calib.products.store import Store
 
-
     store = Store(root)  # opening (or creating) the store is not part of the count
     if park_at > 0:
         _park_after_fsync(park_at)
