@@ -13,6 +13,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from morfeo_calib.config import load_config
+from morfeo_calib.config.conditions import configured_elevation
 from morfeo_calib.config.models import Loops
 from morfeo_calib.control.adapters import analyze_config, loop_transfers
 from morfeo_calib.control.adapters import lo_multirate as _lo_multirate
@@ -92,7 +93,7 @@ def _products_analysis(cfg, store: Path, elevation: float | None) -> dict:
     from morfeo_calib.runner.loop import load_products
     from morfeo_calib.runner.loop_analysis import analyze_products
 
-    elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+    elev = configured_elevation(cfg) if elevation is None else elevation
     products = load_products(cfg, Store(store, create=False), elev)
     return {k: a for k, a in analyze_products(cfg, products).items()}
 

@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from morfeo_calib.config import load_config
+from morfeo_calib.config.conditions import configured_elevation, zenith_from_elevation
 from morfeo_calib.errors import MorfeoError, ValidationFailed
 from morfeo_calib.misregistration.campaign import (  # noqa: F401 (re-exported)
     estimate_into_store,
@@ -92,12 +93,12 @@ def execute(
     cfg = load_config(config)
     bases = store_bases(cfg, store_dir)
     if from_runner:
-        elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+        elev = configured_elevation(cfg) if elevation is None else elevation
         check_number("--elevation", elev, 10.0, 90.0, low_open=True, unit="°")
         check_number("--seed", seed, 0, MAX_SEED)
         meas = measure_from_runner(
             cfg,
-            90.0 - elev,
+            zenith_from_elevation(elev),
             seed=seed,
             noise=noise,
             repeats=repeats,

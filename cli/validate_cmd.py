@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from morfeo_calib.config import load_config
+from morfeo_calib.config.conditions import configured_elevation
 from morfeo_calib.errors import ValidationFailed
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import GateReport, validate
@@ -73,7 +74,7 @@ def execute(
     cfg, notes = effective_config(configured, products)
     applied = [n for n in notes if n.applied]
     if applied:
-        el = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation is None else elevation
+        el = configured_elevation(cfg) if elevation is None else elevation
         missing = stale_products(configured, cfg, products, el)
         if missing:
             for n in applied:

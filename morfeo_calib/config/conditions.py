@@ -29,6 +29,11 @@ def elevation_from_zenith(zenith_angle_deg: float) -> float:
     return 90.0 - float(zenith_angle_deg)
 
 
+def configured_elevation(cfg: Any) -> float:
+    """The configuration's own elevation [deg] (``90° − atmosphere.zenith_angle_deg``)."""
+    return elevation_from_zenith(cfg.atmosphere.zenith_angle_deg)
+
+
 @dataclass(frozen=True)
 class Conditions:
     """The observing conditions of one node: the elevation [deg] (more to come)."""

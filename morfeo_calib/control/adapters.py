@@ -27,6 +27,19 @@ from morfeo_calib.control.transfer import (
 RATE_TOL = 1e-9
 
 
+def configured_loops(cfg) -> dict:
+    """``{loop: (config loop, controller)}`` of the four loops the products close — the
+    HO loop, the LO tip-tilt and focus controllers, the Ref (truth-sensing) loop — in the
+    order and with the names of the ``temporal_filters`` product."""
+    lo = cfg.loops.lo
+    return {
+        "ho": (cfg.loops.ho, cfg.loops.ho.controller),
+        "lo_tip_tilt": (lo, lo.controller),
+        "lo_focus": (lo, lo.focus_controller),
+        "ref": (cfg.loops.ref, cfg.loops.ref.controller),
+    }
+
+
 def from_controller(controller: Controller) -> TransferFunction:
     """The transfer function of a configured controller (``Integrator`` or ``IIRFilter``)."""
     if isinstance(controller, Integrator):

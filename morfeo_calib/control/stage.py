@@ -19,22 +19,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from morfeo_calib.control.adapters import analyze_config, from_controller
+from morfeo_calib.control.adapters import analyze_config, configured_loops, from_controller
 from morfeo_calib.control.filters import gain_ramp
 from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
-
-
-def _loops(cfg) -> dict:
-    lo = cfg.loops.lo
-    return {
-        "ho": (cfg.loops.ho, cfg.loops.ho.controller),
-        "lo_tip_tilt": (lo, lo.controller),
-        "lo_focus": (lo, lo.focus_controller),
-        "ref": (cfg.loops.ref, cfg.loops.ref.controller),
-    }
 
 
 def compute(ctx: StageContext) -> StageResult:
@@ -43,7 +33,7 @@ def compute(ctx: StageContext) -> StageResult:
     datasets["lo_tip_tilt/tracking_gain"] = Dataset(
         np.asarray(ctx.cfg.loops.lo.tracking_gain), "1", ()
     )
-    for name, (loop, controller) in _loops(ctx.cfg).items():
+    for name, (loop, controller) in configured_loops(ctx.cfg).items():
         tf = from_controller(controller)
         num = np.asarray(tf.num, dtype=float)  # the gain is already in num
         den = np.asarray(tf.den, dtype=float)

@@ -70,9 +70,11 @@ import numpy as np
 import scipy.linalg as sla
 
 from morfeo_calib.config.models import Integrator, SystemConfig
+from morfeo_calib.control.adapters import configured_loops
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.runner.checks import GateCheck, check
 from morfeo_calib.runner.physical_model import PhysicalModel
+from morfeo_calib.tomography.ttf import TTFFilter
 
 #: Rows of ``Mc`` recomputed at once by :func:`mc_factor_error`.
 ROW_BLOCK = 512
@@ -307,17 +309,7 @@ def ttf_basis(centroids: list[np.ndarray]) -> np.ndarray:
     """Block-diagonal orthonormal basis ``U`` (n_slopes, 3 n_wfs) of each LGS WFS's tip,
     tilt and focus slope signatures (x slopes then y slopes; tip: x = 1, tilt: y = 1,
     focus: the subaperture centroid ``(x_i, y_i)`` [m]), so that ``F_TTF = I − U Uᵀ``."""
-    blocks = []
-    for c in centroids:
-        c = np.asarray(c, dtype=float)
-        n = c.shape[0]
-        a = np.zeros((2 * n, 3))
-        a[:n, 0] = 1.0
-        a[n:, 1] = 1.0
-        a[:n, 2] = c[:, 0]
-        a[n:, 2] = c[:, 1]
-        blocks.append(np.linalg.qr(a)[0])
-    return sla.block_diag(*blocks)
+    return TTFFilter.from_centres([np.asarray(c, dtype=float) for c in centroids]).basis()
 
 
 def mc_factor_error(mc, r, p, pi, u) -> float:
@@ -412,15 +404,8 @@ def _rows(pm: PhysicalModel, names: list[str]) -> np.ndarray:
 # --------------------------------------------------------------------------- filters
 
 
-def config_loops(cfg: SystemConfig) -> dict:
-    """``{loop: (config loop, controller)}`` of the ``temporal_filters`` loops."""
-    lo = cfg.loops.lo
-    return {
-        "ho": (cfg.loops.ho, cfg.loops.ho.controller),
-        "lo_tip_tilt": (lo, lo.controller),
-        "lo_focus": (lo, lo.focus_controller),
-        "ref": (cfg.loops.ref, cfg.loops.ref.controller),
-    }
+#: ``{loop: (config loop, controller)}`` of the ``temporal_filters`` loops.
+config_loops = configured_loops
 
 
 def controller_response(controller, z: np.ndarray) -> np.ndarray:

@@ -93,6 +93,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from morfeo_calib.config.conditions import configured_elevation, zenith_from_elevation
 from morfeo_calib.config.models import DMMisregistration, SystemConfig
 from morfeo_calib.errors import ProductIntegrityError
 from morfeo_calib.products.store import Store
@@ -332,7 +333,7 @@ def strehl_threshold_at(cfg: SystemConfig, strehl_min: float, elevation_deg: flo
     elevation: the residual variance of a turbulence-limited loop scales with the
     airmass ``X``, so a Maréchal Strehl ``exp(−σ²)`` scales as ``S^(X/X_ref)`` (0.02 at
     60° is 0.0012 at 30°; the campaign's false positive at 30° was 0.0186 < 0.02)."""
-    x = 1.0 / math.cos(math.radians(90.0 - elevation_deg))
+    x = 1.0 / math.cos(math.radians(zenith_from_elevation(elevation_deg)))
     x_ref = 1.0 / math.cos(math.radians(cfg.atmosphere.zenith_angle_deg))
     return float(strehl_min ** (x / x_ref)) if strehl_min > 0 else 0.0
 
@@ -491,7 +492,9 @@ def validate_products(
     base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     duration = max(base.duration_s, steps / rate)
     opt = replace(base, duration_s=duration)
-    pm = PhysicalModel(cfg, zenith_angle_deg=90.0 - elevation_deg, seed=seed, options=opt)
+    pm = PhysicalModel(
+        cfg, zenith_angle_deg=zenith_from_elevation(elevation_deg), seed=seed, options=opt
+    )
     for name in inhibited:
         pm.inhibit(name)
     if product_set is not None:
@@ -631,7 +634,7 @@ def validate(
     th = thresholds or GateThresholds.from_config(cfg)
     if steps is not None:
         th = replace(th, steps=int(steps))
-    elev = 90.0 - cfg.atmosphere.zenith_angle_deg if elevation_deg is None else elevation_deg
+    elev = configured_elevation(cfg) if elevation_deg is None else elevation_deg
     try:
         products = load_products(cfg, store, elev)
     except (KeyError, ValueError, IndexError) as exc:

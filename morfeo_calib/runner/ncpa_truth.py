@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from morfeo_calib.config.conditions import zenith_from_elevation
 from morfeo_calib.modes.zernike import zernike_basis
 from morfeo_calib.ncpa.model import (
     basis_noll,
@@ -221,7 +222,7 @@ def gate_ncpa(cfg, store, products, report):
         products,
         preset,
         cond,
-        zenith_angle_deg=90.0 - v.elevation_deg,
+        zenith_angle_deg=zenith_from_elevation(v.elevation_deg),
         steps=v.steps,
         ref_steps=v.ref_steps,
         ref_speedup=v.ref_speedup,
