@@ -91,6 +91,8 @@ def r0_zenith_m(cfg: SystemConfig) -> float:
     atm = cfg.atmosphere
     if atm.r0_m is not None:
         return atm.r0_m
+    if atm.seeing_arcsec is None:  # the validators reject this; a model built past them
+        raise ValueError("atmosphere: give exactly one of 'seeing_arcsec' or 'r0_m' (neither)")
     lam = atm.reference_wavelength_nm * NM
     return 0.98 * lam / (atm.seeing_arcsec * ARCSEC)
 

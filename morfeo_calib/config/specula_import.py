@@ -368,7 +368,7 @@ def _atmosphere(m: _Mapper, cfg: dict) -> None:
     for key, ours in (("wind_speed", "wind_speed_m_s"), ("wind_direction", "wind_direction_deg")):
         owner = m.input_owner(a, key)
         v = _constant(m, owner, f"{a}.inputs.{key}")
-        if v is None:
+        if owner is None or v is None:
             raise SpeculaImportError(f"{a}.inputs.{key}", "missing")
         vals = _nums(owner, "constant", v)
         if len(vals) == 1 and len(heights) > 1:
@@ -391,7 +391,8 @@ def _sensors(m: _Mapper, cfg: dict, dt: float) -> list[_Wfs]:
     if not shs:
         raise SpeculaImportError("<root>", "no SH wavefront sensor")
     wfs, out = [], []
-    lgs_src, ngs_src = [], {}  # source objects, in SH order
+    lgs_src: list[str] = []  # source objects, in SH order
+    ngs_src: dict[str, tuple[float, float, list[str]]] = {}
     for sh in shs:
         src = m.input_owner(sh, "in_ef")
         ef = (m.p[sh].get("inputs") or {}).get("in_ef")
@@ -595,7 +596,7 @@ def _dms(m: _Mapper, cfg: dict, pixel_pitch: float) -> None:
                 "tag '<N>pix_<n>nacts' / '<N>p_<n>a' is needed)",
             )
         m.used[dm].update({"ifunc_ref", "ifunc_object"})
-        d = {
+        d: dict[str, Any] = {
             "name": dm,
             "conjugation_m": _num(dm, "height", m.get(dm, "height", 0.0)),
             "pitch_m": round(pitch, 6),
@@ -670,7 +671,7 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
             for s in m.consumers(c) if m.p[c].get("class") == "CCD" else [c]:
                 if m.p[s].get("class") in ("ShSlopec",):
                     slopec_kind[s], slopec_wfs[s] = kind_of[sh], sh
-    loops: dict[str, dict] = {}
+    loops: dict[str, Any] = {}
     for rec in m.of_class("Modalrec", *_POLC):
         feeds = [o for _, o in _refs(m.p, rec) if o in slopec_kind]
         kinds = {slopec_kind[o] for o in feeds}
@@ -709,7 +710,7 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
                 loops["ref"] = {"rate_hz": rate, "delay_frames": delay}
                 if ctl:
                     loops["ref"]["controller"] = ctl
-    defaults = {
+    defaults: dict[str, dict[str, Any]] = {
         "ho": {"controller": {"kind": "integrator", "gain": 0.25}},
         "lo": {
             "controller": {"kind": "integrator", "gain": 0.4},
@@ -738,7 +739,7 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
 
 
 def map_specula(
-    params: dict, *, name: str = "specula", skipped: Mapping[str, str] = ()
+    params: dict, *, name: str = "specula", skipped: Mapping[str, str] | None = None
 ) -> ImportResult:
     """Our configuration document from combined SPECULA ``params`` (pure; see module doc)."""
     _check_graph(params)
@@ -760,7 +761,7 @@ def map_specula(
         '160, or the guide-star field + 10"); polar_coordinates angles taken as our position '
         "angles (x = array axis 1, towards y)"
     )
-    unmapped = dict(skipped)
+    unmapped = dict(skipped or {})
     for obj, keys in m.used.items():
         cls = params[obj].get("class")
         untouched = [k for k in params[obj] if k not in keys | m.routing]

@@ -202,7 +202,7 @@ def _zoom_max(
     cand = np.flatnonzero((finite >= left) & (finite >= right))
     cand = cand[np.argsort(finite[cand])[::-1][:n_best]]
     best_v, best_w = -np.inf, math.nan
-    for i in cand:
+    for i in map(int, cand):
         v_i, w_i = _refine_max(f, w[max(i - 1, 0)], w[min(i + 1, n - 1)], finite[i], w[i])
         if v_i > best_v:
             best_v, best_w = v_i, w_i
@@ -373,11 +373,11 @@ def _forbidden_intervals(lp: _LoopPolys, s_max: float) -> list[tuple[float, floa
     n = w.size
     out = []
     for s0, s1 in zip(starts, stops, strict=True):
-        i = s0 + int(np.argmin(km[s0:s1]))
+        i = int(s0) + int(np.argmin(km[s0:s1]))
         lo_v, _ = _refine_max(
             lambda x: -kpm(x)[0], w[max(i - 1, 0)], w[min(i + 1, n - 1)], -km[i], w[i]
         )
-        i = s0 + int(np.argmax(kp[s0:s1]))
+        i = int(s0) + int(np.argmax(kp[s0:s1]))
         hi_v, _ = _refine_max(
             lambda x: kpm(x)[1], w[max(i - 1, 0)], w[min(i + 1, n - 1)], kp[i], w[i]
         )

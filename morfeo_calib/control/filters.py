@@ -57,7 +57,8 @@ class DiscreteFilter:
         if isinstance(num, TransferFunction):
             if den is not None:
                 raise ValueError("give a TransferFunction or (num, den), not both")
-            num, den = num.num, num.den
+            den = num.den
+            num = num.num
         if den is None:
             raise ValueError("a denominator is needed")
         b = np.asarray(num, dtype=float)
@@ -132,11 +133,11 @@ class DiscreteFilter:
     def step(self, x: np.ndarray | float, mask: np.ndarray | None = None) -> np.ndarray:
         """Advance one frame with input ``x`` (shape ``(n_modes,)`` or scalar) on the
         channels of ``mask`` (all when ``None``); return every channel's output."""
-        x = np.broadcast_to(np.asarray(x, dtype=float), (self.n_modes,))
+        u = np.broadcast_to(np.asarray(x, dtype=float), (self.n_modes,))
         if self.ramp is not None:
-            x = x * self.ramp[np.minimum(self.frames, self.ramp.size - 1)]
+            u = u * self.ramp[np.minimum(self.frames, self.ramp.size - 1)]
         if mask is None:
-            y = self._advance(x, slice(None))
+            y = self._advance(u, slice(None))
             self.frames += 1
             self._out = y
             return y
@@ -144,7 +145,7 @@ class DiscreteFilter:
         if not m.any():
             return self._out
         out = self._out.copy()
-        out[m] = self._advance(x[m], m)
+        out[m] = self._advance(u[m], m)
         self.frames[m] += 1
         self._out = out
         return out

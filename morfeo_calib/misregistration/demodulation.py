@@ -83,7 +83,7 @@ def _dtft(x: np.ndarray, freqs: np.ndarray, frame_rate: float) -> np.ndarray:
 def check_probe_frequencies(
     n_frames: int,
     frame_rate_hz: float,
-    frequencies_hz: Sequence[float],
+    frequencies_hz: Sequence[float] | np.ndarray,
     min_separation_bins: float = MIN_SEPARATION_BINS,
 ) -> np.ndarray:
     """Validate the probe frequencies against the record; return them as an array [Hz]."""
@@ -177,7 +177,7 @@ def demodulate(
     slopes: np.ndarray,
     commands: np.ndarray,
     frame_rate_hz: float,
-    frequencies_hz: Sequence[float],
+    frequencies_hz: Sequence[float] | np.ndarray,
     *,
     reference: np.ndarray | None = None,
     min_separation_bins: float = MIN_SEPARATION_BINS,

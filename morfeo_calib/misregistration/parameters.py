@@ -53,7 +53,7 @@ def vector(m: Misregistration, names: Sequence[str]) -> np.ndarray:
 
 
 def with_vector(
-    m: Misregistration, names: Sequence[str], values: Sequence[float]
+    m: Misregistration, names: Sequence[str], values: Sequence[float] | np.ndarray
 ) -> Misregistration:
     """``m`` with the parameters ``names`` set to ``values`` (SI)."""
     check_names(names)

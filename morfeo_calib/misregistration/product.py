@@ -34,7 +34,7 @@ import numpy as np
 
 from morfeo_calib.config.loader import config_sha256
 from morfeo_calib.config.models import SystemConfig
-from morfeo_calib.misregistration.combine import WFS_PARAMETERS
+from morfeo_calib.misregistration.combine import WFS_PARAMETERS, CombinedEstimate
 from morfeo_calib.misregistration.measurement import MeasuredInteraction
 from morfeo_calib.misregistration.parameters import PairEstimate
 from morfeo_calib.modes.planes import ModalBasis
@@ -72,7 +72,7 @@ class EstimationOutcome:
     """Pair estimates, their combination and the overall verdict."""
 
     pairs: tuple[PairEstimate, ...]
-    combined: object  # combine.CombinedEstimate
+    combined: CombinedEstimate | None  # None when a pair failed (nothing combined)
     dm_estimates: dict[str, Misregistration]
     valid: bool
     reasons: tuple[str, ...]
@@ -252,13 +252,14 @@ def to_product(
         if name in outcome.dm_std_pitch:
             dm_meta[name]["std_pitch"] = _finite_or_none(outcome.dm_std_pitch[name])
     wfs_meta = {}
-    for name in getattr(comb, "wfs_estimated", ()) or ():
-        vals = comb.wfs[name].values()
-        out[f"wfs/{name}/pupil"] = Dataset(vals, "SI", ("parameter",))
-        out[f"wfs/{name}/covariance"] = Dataset(
-            np.asarray(comb.wfs_covariance[name], float), "SI", ("parameter", "parameter")
-        )
-        wfs_meta[name] = dict(zip(WFS_PARAMETERS, (float(v) for v in vals), strict=True))
+    if comb is not None:
+        for name in comb.wfs_estimated:
+            vals = comb.wfs[name].values()
+            out[f"wfs/{name}/pupil"] = Dataset(vals, "SI", ("parameter",))
+            out[f"wfs/{name}/covariance"] = Dataset(
+                np.asarray(comb.wfs_covariance[name], float), "SI", ("parameter", "parameter")
+            )
+            wfs_meta[name] = dict(zip(WFS_PARAMETERS, (float(v) for v in vals), strict=True))
     degeneracies = [
         {"description": str(d.description), "singular_value": float(d.singular_value)}
         for d in (getattr(comb, "degeneracies", None) or ())

@@ -159,6 +159,7 @@ class SampledInfluence:
         cols = d[:, 0] / self.pixel_m + 0.5 * (nx - 1) + 3.0
         rows = d[:, 1] / self.pixel_m + 0.5 * (ny - 1) + 3.0
         out = np.zeros(len(d))
+        groups: list[tuple[int, slice | np.ndarray]]
         if self.shared:
             groups = [(0, slice(None))]
         else:
@@ -251,6 +252,7 @@ def make_influence(spec: InfluenceFunction, pitch: float) -> tuple[np.ndarray | 
     """IF model of a config entry: ``(positions from the file or None, influence)``."""
     if spec.kind == "gaussian":
         return None, GaussianInfluence(pitch, spec.coupling)
+    assert spec.path is not None  # the model's validator: kind 'file' needs a path
     return load_influence_hdf5(spec.path)
 
 

@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.products.canonical import canonical_json
+
+if TYPE_CHECKING:
+    from morfeo_calib.pipeline.view import ConfigView
 
 #: Condition values are rounded before hashing so that 57.3 and 57.300000000001 agree.
 CONDITION_DECIMALS = 9
@@ -41,11 +44,11 @@ def _walk(cur: Any, parts: list[str], path: str) -> Any:
     return cur
 
 
-def config_slice(cfg: SystemConfig, reads: Iterable[str]) -> dict[str, Any]:
+def config_slice(cfg: SystemConfig | ConfigView, reads: Iterable[str]) -> dict[str, Any]:
     """The values of the dotted ``reads`` paths in the resolved configuration (a stage's
     restricted :class:`~morfeo_calib.pipeline.view.ConfigView` answers for its declared
     fields only)."""
-    if hasattr(type(cfg), "declared_slice"):
+    if hasattr(cfg, "declared_slice"):
         return cfg.declared_slice(reads)
     dump = cfg.model_dump(mode="json")
     return {path: _get(dump, path) for path in sorted(set(reads))}

@@ -466,7 +466,7 @@ def _export_filters(w: _Writer, prod: Product, n_modes: Mapping[str, int]) -> No
         num = prod.datasets[f"{loop}/num"].data
         den = prod.datasets[f"{loop}/den"].data
         n = int(n_modes.get(loop, 1))
-        extra = {"MC_NMODE": (n, "identical filters, one per mode")}
+        extra: dict[str, tuple[float, str]] = {"MC_NMODE": (n, "identical filters, one per mode")}
         if f"{loop}/delay_frames" in prod.datasets:
             extra["MC_DELAY"] = (
                 float(prod.datasets[f"{loop}/delay_frames"].data),

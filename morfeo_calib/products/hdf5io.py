@@ -160,7 +160,7 @@ def canonical_array(data: np.ndarray) -> np.ndarray:
 def array_sha256(data: np.ndarray) -> str:
     """Hex SHA-256 of the C-contiguous little-endian bytes of ``data``."""
     arr = canonical_array(np.asarray(data))
-    return hashlib.sha256(arr.reshape(-1).view(np.uint8)).hexdigest()
+    return hashlib.sha256(arr.reshape(-1).view(np.uint8).data).hexdigest()
 
 
 def header_digest(attrs: dict, datasets: dict[str, dict]) -> str:
@@ -480,6 +480,7 @@ def read_root_attributes(f: h5py.File, path: str | os.PathLike) -> dict:
         )
     out: dict = {}
     for name in sorted(present):
+        value: object
         try:
             raw = f.attrs[name]
             if name == "schema_version":
@@ -550,7 +551,7 @@ def _dataset_attrs(h: h5py.Dataset, path, name: str) -> dict:
             "sha256": _str_attr(h.attrs["sha256"]),
             "shape": tuple(h.shape),
         }
-        if len(out["dims"]) != h.ndim:
+        if len(dims) != h.ndim:
             raise ValueError(f"dims {dims!r} do not match the {h.ndim}-d shape {h.shape}")
         if canonical_dtype(h.dtype) != out["dtype"]:
             raise ValueError(f"stored dtype {h.dtype} differs from the recorded {out['dtype']}")
@@ -600,7 +601,7 @@ def hash_dataset(
     digest = hashlib.sha256()
     try:
         for block in iter_blocks(h, block_bytes):
-            digest.update(canonical_array(np.asarray(block)).reshape(-1).view(np.uint8))
+            digest.update(canonical_array(np.asarray(block)).reshape(-1).view(np.uint8).data)
     except _H5_ERRORS as exc:
         raise _read_error(path, name or h.name, exc) from None
     return digest.hexdigest()

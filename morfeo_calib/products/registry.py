@@ -206,8 +206,8 @@ def get(name: str) -> ProductType:
     with _lock:
         pt = _types.get(name)
         if pt is None:
-            known = ", ".join(sorted(_types)) or "none"
-            raise ProductIntegrityError(f"unknown product type {name!r} (registered: {known})")
+            registered = ", ".join(sorted(_types)) or "none"
+            raise ProductIntegrityError(f"unknown product type {name!r} (registered: {registered})")
         return pt
 
 

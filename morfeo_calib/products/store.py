@@ -34,6 +34,7 @@ import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -755,6 +756,17 @@ class DatasetDiff:
     max_rel: float | None = None
 
 
+class _Sides(TypedDict):
+    """The :class:`DatasetDiff` fields that describe each side of a comparison."""
+
+    shape_a: tuple | None
+    shape_b: tuple | None
+    dtype_a: str | None
+    dtype_b: str | None
+    units_a: str | None
+    units_b: str | None
+
+
 def _block_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     if x.dtype.kind == "b":
         x = x.astype(np.int8)
@@ -795,7 +807,7 @@ def diff(path_a: str | os.PathLike, path_b: str | os.PathLike) -> list[DatasetDi
         for name in sorted(names_a | names_b):
             ha = fa[name] if name in names_a else None
             hb = fb[name] if name in names_b else None
-            common = {
+            common: _Sides = {
                 "shape_a": tuple(ha.shape) if ha is not None else None,
                 "shape_b": tuple(hb.shape) if hb is not None else None,
                 "dtype_a": ha.dtype.str if ha is not None else None,
@@ -826,6 +838,7 @@ def _units(h) -> str | None:
 
 
 def _paired_blocks(ha, hb, path_a, path_b, name) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    slices: list[tuple[()] | slice]
     if ha.ndim == 0 or ha.size == 0:
         slices = [()]
     else:

@@ -79,6 +79,8 @@ def accumulate_normal_equations(
         count += 1
     if count != w.size:
         raise ValueError(f"{count} directions given, {w.size} weights")
+    if m_acc is None or c_acc is None:
+        raise ValueError("no directions given: the normal equations are empty")
     return m_acc, c_acc
 
 

@@ -96,7 +96,10 @@ def cog_noise_variance(
 
 
 def elongation(
-    centres_m: np.ndarray, launch_m: Sequence[float], range_m: float, thickness_m: float
+    centres_m: np.ndarray,
+    launch_m: Sequence[float] | np.ndarray,
+    range_m: float,
+    thickness_m: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Elongation length ``ΔH·r/H²`` [rad] and direction angle [rad] per subaperture.
 
@@ -225,7 +228,7 @@ class StackedNoise:
 
 def lgs_slope_noise(
     centres_m: np.ndarray,
-    launch_m: Sequence[float],
+    launch_m: Sequence[float] | np.ndarray,
     range_m: float,
     thickness_m: float,
     n_photons,

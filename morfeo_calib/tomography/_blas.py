@@ -15,10 +15,15 @@ the GIL during the call.
 
 from __future__ import annotations
 
+import builtins
 import ctypes
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import cython_blas, cython_lapack
+
+if TYPE_CHECKING:
+    from _ctypes import CFuncPtr
 
 _get_name = ctypes.pythonapi.PyCapsule_GetName
 _get_name.restype = ctypes.c_char_p
@@ -28,7 +33,7 @@ _get_pointer.restype = ctypes.c_void_p
 _get_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
 
 _NARGS = {"gemm": 13, "syrk": 10, "trsm": 11, "potrf": 5, "pocon": 9}
-_FUNCS: dict[str, ctypes._CFuncPtr] = {}
+_FUNCS: dict[str, CFuncPtr] = {}
 _INT_MAX = 2**31 - 1
 
 
@@ -66,7 +71,7 @@ class _Args:
             raise ValueError(f"dimension {v} does not fit a 32-bit BLAS int")
         return self._ref(ctypes.c_int(int(v)))
 
-    def real(self, v: float) -> int:
+    def real(self, v: float) -> builtins.int:  # `int` here is the method above
         return self._ref(self._real(v))
 
 

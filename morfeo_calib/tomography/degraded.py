@@ -63,7 +63,8 @@ def slope_index(sizes: Sequence[int], present: Sequence[bool]) -> tuple[np.ndarr
     if len(sizes) != len(present):
         raise ValueError(f"{len(sizes)} WFS sizes for {len(present)} validity flags")
     edges = np.cumsum([0, *sizes])
-    kept, missing = [], []
+    kept: list[np.ndarray] = []
+    missing: list[np.ndarray] = []
     for i, ok in enumerate(present):
         (kept if ok else missing).append(np.arange(edges[i], edges[i + 1]))
     if not kept:

@@ -26,6 +26,13 @@ def test_r0_from_seeing(morfeo_cfg):
     assert derived.r0_los_m(morfeo_cfg) == pytest.approx(derived.r0_zenith_m(morfeo_cfg) * x**-0.6)
 
 
+def test_r0_without_seeing_or_r0_names_the_fields(mini_cfg):
+    atm = mini_cfg.atmosphere.model_copy(update={"seeing_arcsec": None, "r0_m": None})
+    cfg = mini_cfg.model_copy(update={"atmosphere": atm})
+    with pytest.raises(ValueError, match="seeing_arcsec.*r0_m"):
+        derived.r0_zenith_m(cfg)
+
+
 def test_lgs_directions_follow_the_sky_convention(morfeo_cfg):
     srcs = derived.lgs_sources(morfeo_cfg)
     assert [s.name for s in srcs] == [f"LGS{k}" for k in range(1, 7)]

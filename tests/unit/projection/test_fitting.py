@@ -129,3 +129,9 @@ def test_direction_count_must_match_weights():
         accumulate_normal_equations([(a, b)], [0.5, 0.5])
     with pytest.raises(ValueError):
         accumulate_normal_equations([(a, np.ones((3, 1)))], [1.0])
+
+
+def test_no_direction_is_an_error_not_none():
+    # zero directions and zero weights agree in count, but M and C do not exist
+    with pytest.raises(ValueError, match="no directions"):
+        accumulate_normal_equations([], [])
