@@ -63,6 +63,7 @@ WEIGHT_SUM_TOL = 1e-6
 def _check(
     periods: Sequence[float], weights: Sequence[float], integer: bool = True
 ) -> tuple[tuple, np.ndarray]:
+    per: tuple[float, ...]
     if integer:
         per = tuple(int(n) for n in periods)
         if any(n < 1 or n != p for n, p in zip(per, periods, strict=True)):

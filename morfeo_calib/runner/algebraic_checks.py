@@ -137,6 +137,16 @@ class ProductSet:
     ref_to_dm: np.ndarray | None = None
     keys: dict[str, str] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # each loop's fields come from one product pair: all present or all absent
+        for group in (
+            ("lo_matrices", "lo_observed", "lo_combiner"),
+            ("ref_matrices", "ref_observed", "ref_to_dm"),
+        ):
+            given = [getattr(self, n) is not None for n in group]
+            if any(given) and not all(given):
+                raise ValueError(f"ProductSet: {', '.join(group)} are given together or not at all")
+
 
 # --------------------------------------------------------------------------- loading
 
@@ -283,12 +293,12 @@ def check_shapes(cfg: SystemConfig, pm: PhysicalModel, ps: ProductSet) -> None:
         for pat, r in mats.items():
             _expect(f"multirate_lut/{label}", k(f"multirate_lut/{label}/{_label(pat)}"),
                     f"R ({_label(pat)})", r, (n_m, n_s))  # fmt: skip
-    if ps.lo_combiner is not None:
+    if ps.lo_combiner is not None and ps.lo_matrices is not None:  # together (__post_init__)
         n_lo = next(iter(ps.lo_matrices.values())).shape[0]
         for d in pm.dms:
             _expect("lo_reconstructor", k("lo_reconstructor"), f"combiner/{d.name}",
                     ps.lo_combiner[d.name], (d.n_actuators, n_lo))  # fmt: skip
-    if ps.ref_to_dm is not None:
+    if ps.ref_to_dm is not None and ps.ref_matrices is not None:  # together (__post_init__)
         n_ref = next(iter(ps.ref_matrices.values())).shape[0]
         if ps.ref_to_dm.shape != (n_modes, n_ref):
             raise ProductIntegrityError(
@@ -605,11 +615,11 @@ def algebraic_checks(
         leak = ttf_leak(ps.mc, sig, n2)
         out.append(check(f"mc_ttf_blind_{w}", leak, th.max_ttf_leak, "<="))
     out += filter_checks(cfg, ps.filters, th)
-    if ps.lo_matrices is not None:
+    if ps.lo_matrices is not None and ps.lo_combiner is not None:
         sensors = [w.name for w in cfg.wfs if w.kind == "lo"]
         resp = lo_response(pm, sensors, ps.lo_combiner)
         out += lo_lut_checks(pm, sensors, ps.lo_matrices, ps.lo_observed, resp, th)
-    if ps.ref_matrices is not None:
+    if ps.ref_matrices is not None and ps.ref_to_dm is not None:
         sensors = [w.name for w in cfg.wfs if w.kind == "ref"]
         resp = ref_response(pm, sensors, ps.m2c, ps.ref_to_dm)
         out += ref_lut_checks(pm, sensors, ps.ref_matrices, ps.ref_observed, resp, th)

@@ -66,7 +66,7 @@ class LGSDisturbance:
             self.pm.set_sodium_altitude_error(self.altitude_errors_m(k))
         if not self.jitter_rad:
             return None
-        out = 0.0
+        out = np.zeros(self.signatures[0].shape[0])  # ≥ 1 LGS (the rows above)
         for sig in self.signatures:
             out = out + sig @ (self.jitter_rad * self.rng.standard_normal(2))
         return out

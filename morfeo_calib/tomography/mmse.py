@@ -129,8 +129,8 @@ class _Prior:
                 raise ValueError(f"prior has size {cphi_inv.shape[0]}, D has {n} modes")
         else:
             self.kind = "blocks"
-            self.obj = [np.asarray(b) for b in cphi_inv]
-            self.offsets = np.cumsum([0] + [b.shape[0] for b in self.obj])
+            self.blocks = [np.asarray(b) for b in cphi_inv]
+            self.offsets = np.cumsum([0] + [b.shape[0] for b in self.blocks])
             if self.offsets[-1] != n:
                 raise ValueError(f"prior blocks cover {self.offsets[-1]} modes, D has {n}")
 
@@ -142,7 +142,7 @@ class _Prior:
             for j in range(0, nmat.shape[1], 2048):
                 nmat[:, j : j + 2048] += self.obj[:, j : j + 2048].astype(nmat.dtype)
         else:
-            for b, o in zip(self.obj, self.offsets[:-1], strict=True):
+            for b, o in zip(self.blocks, self.offsets[:-1], strict=True):
                 nmat[o : o + b.shape[0], o : o + b.shape[0]] += b.astype(nmat.dtype)
 
     def apply(self, x: np.ndarray) -> np.ndarray:
@@ -152,7 +152,7 @@ class _Prior:
         if self.kind == "dense":
             return self.obj @ x
         return np.concatenate(
-            [b @ x[o : o + b.shape[0]] for b, o in zip(self.obj, self.offsets[:-1], strict=True)]
+            [b @ x[o : o + b.shape[0]] for b, o in zip(self.blocks, self.offsets[:-1], strict=True)]
         )
 
 

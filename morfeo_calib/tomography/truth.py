@@ -27,6 +27,7 @@ modes not kept are exactly zero. Weights: inverse Ref slope noise variances
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 
@@ -79,8 +80,9 @@ def ref_interaction(
     rows = []
     for w in sensors:
         g = wfs_geometry(cfg, w.name, zenith_angle_deg)
-        blocks = [
-            interaction_block(cfg, g, planes[f"L{i}"], m2c=m).modal for i, m in enumerate(m2c)
+        blocks = [  # modal: m2c is given
+            cast(np.ndarray, interaction_block(cfg, g, planes[f"L{i}"], m2c=m).modal)
+            for i, m in enumerate(m2c)
         ]
         rows.append(np.hstack(blocks).astype(float))
     edges = np.cumsum([0] + [len(r) for r in rows])
@@ -90,7 +92,7 @@ def ref_interaction(
 
 def ref_weights(cfg: SystemConfig, noise: bool = True) -> np.ndarray:
     """Slope weights: inverse noise variances [rad⁻²] (``noise``) or ones."""
-    parts = []
+    parts: list[np.ndarray] = []
     for w in ref_sensors(cfg):
         sn = wfs_slope_noise(cfg, w)
         parts += [1.0 / sn.xx, 1.0 / sn.yy] if noise else [np.ones(2 * sn.n_subap)]

@@ -11,6 +11,7 @@ from morfeo_calib.config.models import IIRFilter, Integrator
 from morfeo_calib.control.adapters import from_controller
 from morfeo_calib.runner.algebraic_checks import (
     Filter,
+    ProductSet,
     closed_loop_radius,
     controller_response,
     filter_response,
@@ -122,3 +123,17 @@ def test_check_margins():
     assert not c.passed and c.margin == pytest.approx(-0.2)
     assert not check("z", math.nan, 1.0, "<=").passed
     assert check("w", math.inf, 1.0, "<=").margin == -math.inf
+
+
+def test_product_set_loop_fields_come_together():
+    z = np.zeros((1, 1))
+    base = dict(mc=z, h=None, d_dm=z, r=z, p=z, pi=None, lgs_centroids={}, m2c={}, filters={})
+    lo = {"lo_matrices": {(True,): z}, "lo_observed": {(True,): (0,)}, "lo_combiner": {"DM": z}}
+    ref = {"ref_matrices": {(True,): z}, "ref_observed": {(True,): (0,)}, "ref_to_dm": z}
+    ProductSet(**base)
+    ProductSet(**base, **lo, **ref)
+    for group in (lo, ref):
+        for missing in group:
+            partial = {k: v for k, v in group.items() if k != missing}
+            with pytest.raises(ValueError, match="together"):
+                ProductSet(**base, **partial)
