@@ -89,8 +89,9 @@ def reduced_reconstructor(
     if not obs:
         return r, ()
     sw = np.sqrt(w[rows])
-    do = d[np.ix_(rows, obs)] * sw[:, None]
-    r[np.ix_(obs, rows)] = np.linalg.pinv(do) * sw[None, :]
+    cols = np.asarray(obs, dtype=int)
+    do = d[np.ix_(rows, cols)] * sw[:, None]
+    r[np.ix_(cols, rows)] = np.linalg.pinv(do) * sw[None, :]
     return r, obs
 
 
@@ -106,7 +107,9 @@ def fast_pattern(validity: Pattern, rates_hz: Sequence[float], max_ratio: float 
     return tuple(bool(x) for x in v & (rates >= fastest / max_ratio))
 
 
-def dc_weights(validity: Pattern, variances: Sequence[float] | None = None) -> np.ndarray:
+def dc_weights(
+    validity: Pattern, variances: Sequence[float] | np.ndarray | None = None
+) -> np.ndarray:
     """Per-sensor weights (sum 1) of the tip-tilt DC average over all valid sensors.
 
     ``variances``: each sensor's tip-tilt noise variance [rad²] (inverse-variance weights);
