@@ -95,7 +95,7 @@ class WFSPupil:
         return np.array([self.shift_x_m, self.shift_y_m, self.rotation_rad, self.magnification])
 
     @classmethod
-    def from_values(cls, v: Sequence[float]) -> WFSPupil:
+    def from_values(cls, v: Sequence[float] | np.ndarray) -> WFSPupil:
         return cls(*(float(x) for x in v))
 
     def pupil_map(self) -> AffineMap:
@@ -381,7 +381,7 @@ def combine_pairs(
         wv = {w: WFSPupil.from_values(xv[slot_wfs[w]]) for w in wfs_est}
         return dmv, wv
 
-    def linearise(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def linearise(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """Whitened residual r, whitened Jacobian (scaled units), χ²."""
         dmv, wv = unpack(xv)
         rows, res = [], []
