@@ -169,6 +169,7 @@ def fit_update(
         )
     else:
         reason = ""
+        assert parent.counts is not None  # NCPALut.__post_init__ fills it
         lut = replace(
             parent,
             coefficients=new,
