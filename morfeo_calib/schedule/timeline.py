@@ -118,6 +118,8 @@ def node_conditions(cfg: SystemConfig, grids: NodeGrids, loop: str, index: int) 
         )
         return {"elevation_deg": round(el, NODE_DECIMALS), PFDM_ROTATION: round(pf, NODE_DECIMALS)}
     step = grids.lo_step_deg if loop == "lo" else grids.ref_step_deg
+    if step is None:
+        raise ValueError(f"loop {loop!r} has no nodes: the configuration has no Ref WFS")
     return {FIELD_ROTATION: round(_wrap_deg(index * step), NODE_DECIMALS)}
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -62,6 +63,12 @@ def test_node_conditions(mini_cfg):
     assert tl.node_conditions(mini_cfg, g, "lo", -3)["field_rotation_deg"] == pytest.approx(
         -3 * g.lo_step_deg
     )
+
+
+def test_ref_node_conditions_without_ref_wfs_is_a_clear_error(mini_cfg):
+    g = dataclasses.replace(tl.node_grids(mini_cfg), ref_step_deg=None, ref_allowed_deg=None)
+    with pytest.raises(ValueError, match="no Ref WFS"):
+        tl.node_conditions(mini_cfg, g, "ref", 1)
 
 
 def test_night_origin_is_local_noon(mini_cfg):
