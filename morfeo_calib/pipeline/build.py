@@ -14,7 +14,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from morfeo_calib.config.conditions import Conditions
 from morfeo_calib.config.loader import config_sha256
@@ -118,10 +118,16 @@ def visible_reads(stages: Iterable[Stage]) -> dict[str, tuple[str, ...]]:
     return {name: tuple(sorted(v)) for name, v in out.items()}
 
 
+class KeyLookup(Protocol):
+    """What :func:`plan` asks of a store: whether it holds a key."""
+
+    def has(self, key: str) -> bool: ...
+
+
 def plan(
     cfg: SystemConfig,
     graph: StageGraph,
-    store: Store,
+    store: KeyLookup,
     targets: Iterable[str] | None = None,
     nodes: list[Mapping[str, Any]] | None = None,
     trace: dict[str, set[str]] | None = None,
@@ -237,7 +243,7 @@ def node_keys(
 ) -> list[tuple[str, dict, str]]:
     """Every ``(product type, conditions, key)`` the plan of ``targets`` holds at ``node``
     (the products independent of the node included)."""
-    items = plan(cfg, graph, _NoStore(), targets, [node])  # type: ignore[arg-type]
+    items = plan(cfg, graph, _NoStore(), targets, [node])
     return [(it.stage.product, it.conditions, it.key) for it in items]
 
 
