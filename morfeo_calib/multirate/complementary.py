@@ -123,7 +123,7 @@ class ComplementaryFilter(_Scheme):
     def __init__(
         self,
         fast_controller: TransferFunction,
-        slow_periods_frames: Sequence[int],
+        slow_periods_frames: Sequence[float],
         weights: Sequence[float],
         tracking_gain: float,
         n_modes: int = 1,

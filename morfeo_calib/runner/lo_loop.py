@@ -46,6 +46,7 @@ command it had reached.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,6 +56,9 @@ from morfeo_calib.multirate.complementary import ComplementaryFilter
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
+
+if TYPE_CHECKING:
+    from morfeo_calib.runner.loop import ControllerSpec
 
 TIP_TILT = (0, 1)
 #: Default tracking gain of the complementary filter's offset, per fast LO cycle
@@ -73,8 +77,8 @@ class LOProducts:
     observed: dict[Pattern, tuple[int, ...]]
     dc_weights: np.ndarray  # (n_sensors,) all-valid tip-tilt DC weights, sum 1
     combiner: dict[str, np.ndarray]  # DM -> (n_actuators, n_lo_modes) [m per mode unit]
-    tip_tilt: object  # ControllerSpec of "lo_tip_tilt"
-    focus: object  # ControllerSpec of "lo_focus" (all LO modes but tip/tilt)
+    tip_tilt: ControllerSpec  # of "lo_tip_tilt"
+    focus: ControllerSpec  # of "lo_focus" (all LO modes but tip/tilt)
     tracking_gain: float = TRACKING_GAIN
     keys: dict[str, str] = field(default_factory=dict)
 
@@ -105,8 +109,8 @@ class LOLoop:
         self._tt_frames = 0
         self._tt_base = np.zeros(2)
         self._tt_cmd = np.zeros(2)
-        self._groups = None
-        self._tt = None
+        self._groups: tuple[Pattern, Pattern, list[int]] | None = None
+        self._tt: ComplementaryFilter | MaskedController | None = None
         self.delay = DelayLine(products.tip_tilt.delay_frames, pm.n_commands)
         self.modes = np.zeros(n)
         self.pattern_counts: dict[Pattern, int] = {}
@@ -157,6 +161,7 @@ class LOLoop:
             return
         if self._groups is None or self._groups[0] != valid:
             self._configure(valid)
+        assert self._groups is not None and self._tt is not None  # set by _configure
         _, fast, slow = self._groups
         pattern, s = self.bank.take()
         if not all(p for p, f in zip(pattern, fast, strict=True) if f):

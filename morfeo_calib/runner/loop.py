@@ -571,12 +571,13 @@ def run_loop(
     fifo = DelayLine(products.ho.delay_frames, n_modes)
 
     lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
-    lo = LOLoop(pm, products.lo, rate) if lo_on else None
+    lo = LOLoop(pm, products.lo, rate) if lo_on and products.lo is not None else None
     tt_on = bool(ngs_tip_tilt and not lo_on and products.lo_tip_tilt is not None and cfg.dms)
-    truth_on = bool(truth_loop and products.truth is not None)
-    if truth_on and not polc and products.d_dm is None:
-        truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
-    truth = TruthLoop(pm, products.truth, rate) if truth_on else None
+    ref = products.truth if truth_loop else None
+    if ref is not None and not polc and products.d_dm is None:
+        ref = None  # the integrator law needs D_DM for the Ref offset's slopes
+    truth_on = ref is not None
+    truth = TruthLoop(pm, ref, rate) if ref is not None else None
     r_off = np.zeros(n_modes)
     preset = np.zeros(n_modes) if modal_offset is None else np.ravel(modal_offset).astype(float)
     if preset.size != n_modes:
@@ -586,8 +587,8 @@ def run_loop(
     offset_on = truth_on or modal_offset is not None
     if geometric_bias is not None and np.shape(geometric_bias) != (pm.n_slopes,):
         raise ValueError(f"geometric_bias must have {pm.n_slopes} values")
-    if truth_on and products.truth.to_dm.shape[0] != n_modes:
-        raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
+    if ref is not None and ref.to_dm.shape[0] != n_modes:
+        raise ValueError(f"the Ref offset has {ref.to_dm.shape[0]} DM modes")
     bias = None
     lgs_rows = [(n, pm.slope_slices[n].stop - pm.slope_slices[n].start) for n in lgs]
     if lgs_slope_bias is not None:
@@ -598,6 +599,7 @@ def run_loop(
         tt_dm = cfg.dms[0].name
         lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
         spec = products.lo_tip_tilt
+        assert spec is not None  # tt_on
         tt_ctl = LinearController(spec.num, spec.den, 2, spec.gain_ramp)
         tt_fifo = DelayLine(spec.delay_frames, 2)
         tt_cols = pm.command_slices[tt_dm]
@@ -625,6 +627,8 @@ def run_loop(
         plane = np.einsum("dk,kl,dl->d", t, cov, t)
         return np.maximum(res.wfe_m**2 - plane, 0.0)
 
+    d_dm = products.d_dm if offset_on and not polc else None  # set then (checked above)
+    h = products.h if polc else None  # set then (checked above)
     opd_frozen = pm.layer_opd(0.0) if frozen else None
     for k in range(steps):
         t = 0.0 if frozen else k * dt
@@ -648,12 +652,12 @@ def run_loop(
             m = ho.hold()  # no LGS measurement this frame: the HO command is held
             e = np.zeros(n_modes)
         else:
-            if offset_on and not polc:
-                e = -(products.mc @ (s - products.d_dm @ (r_off + preset)))
+            if d_dm is not None:  # offset_on and not polc
+                e = -(products.mc @ (s - d_dm @ (r_off + preset)))
             else:
                 e = -(products.mc @ s)
-            if polc:
-                e -= products.h @ applied_m
+            if h is not None:  # polc
+                e -= h @ applied_m
                 if offset_on:
                     e += r_off + preset
             m = ho.step(e)
@@ -665,9 +669,9 @@ def run_loop(
         if tt_on:
             lo_s = pm.read(geo, wfs_names=lo_names)
             nxt[tt_cols] += tt_vec @ tt_fifo.push(tt_ctl.step(-(r_tt @ lo_s)))
-        if lo_on:
+        if lo is not None:
             nxt = nxt + lo.step(geo)
-        if truth_on:
+        if truth is not None:
             r_off = truth.step(geo)
         frames_run = k + 1
         if k >= settle_frames:
@@ -698,11 +702,13 @@ def run_loop(
             n_ol += 1
         applied = nxt
         applied_m = nxt_m
-    ngs = {"lo_loop": "products" if lo_on else ("runner_tip_tilt" if tt_on else "off"),
-           "truth_loop": truth_on}  # fmt: skip
-    if lo_on:
+    ngs: dict[str, object] = {
+        "lo_loop": "products" if lo_on else ("runner_tip_tilt" if tt_on else "off"),
+        "truth_loop": truth_on,
+    }
+    if lo is not None:
         ngs["lo_patterns"] = {_pattern_label(p): n for p, n in lo.pattern_counts.items()}
-    if truth_on:
+    if truth is not None:
         ngs["ref_patterns"] = {_pattern_label(p): n for p, n in truth.pattern_counts.items()}
         ngs["ref_offset_rms_m"] = float(np.sqrt(np.mean(r_off**2)))
 
@@ -719,7 +725,7 @@ def run_loop(
         stroke_mx = {d: v / NM for d, v in stroke_max.items()}
         growth = _quarter_growth(np.asarray(cnorm[settle_frames:]))
         res_growth = _quarter_growth(np.asarray(field_series))
-    ol = np.sqrt(acc_ol / n_ol) / NM if n_ol else inf
+    ol_wfe = np.sqrt(acc_ol / n_ol) / NM if n_ol else inf
     ol_tt = np.sqrt(acc_ol_tt / n_ol) / NM if n_ol else inf
     lam = pm.options.science_wavelength_m
     return LoopResult(
@@ -728,7 +734,7 @@ def run_loop(
         in_field=pm.directions.in_field.copy(),
         wfe_nm=wfe,
         wfe_tt_removed_nm=wfe_tt,
-        open_loop_wfe_nm=ol,
+        open_loop_wfe_nm=ol_wfe,
         open_loop_wfe_tt_removed_nm=ol_tt,
         strehl=marechal_strehl(wfe * NM, lam),
         strehl_tt_removed=marechal_strehl(wfe_tt * NM, lam),

@@ -31,6 +31,7 @@ loop's.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,9 @@ from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
+
+if TYPE_CHECKING:
+    from morfeo_calib.runner.loop import ControllerSpec
 
 Pattern = tuple[bool, ...]
 
@@ -50,7 +54,7 @@ class TruthProducts:
     matrices: dict[Pattern, np.ndarray]  # pattern -> R (n_ref_modes, n_ref_slopes) [m/rad]
     observed: dict[Pattern, tuple[int, ...]]
     to_dm: np.ndarray  # Π P E (n_dm_modes, n_ref_modes) [m/m]
-    controller: object  # ControllerSpec of "ref"
+    controller: ControllerSpec  # of "ref"
     keys: dict[str, str] = field(default_factory=dict)
 
     @property
