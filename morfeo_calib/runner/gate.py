@@ -289,6 +289,8 @@ def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, products: Loop
     check: a product built for the wrong geometry (elevation node, mis-registration)
     disagrees with what the telescope-side model measures.
     """
+    if products.d_dm is None:
+        raise ValueError("the loop products carry no D_DM (loaded for an LGS validity pattern)")
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     rows = np.concatenate(
         [np.arange(pm.slope_slices[w].start, pm.slope_slices[w].stop) for w in lgs]

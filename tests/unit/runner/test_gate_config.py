@@ -6,15 +6,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from morfeo_calib.config import parse_config
 from morfeo_calib.runner.gate import (
     GateThresholds,
+    dm_interaction_mismatch,
     runner_misregistration,
     runner_options,
     true_dm_misregistration,
 )
+from morfeo_calib.runner.loop import ControllerSpec, LoopProducts
 from morfeo_calib.runner.physical_model import RunnerOptions
 from morfeo_calib.runner.propagation import Misregistration
 from tests.conftest import MINI, mutated_yaml
@@ -109,3 +112,10 @@ def test_explicit_options_win_dm_by_dm():
         "DM1": Misregistration(shift_y_m=0.3),
     }
     assert runner_options(parse_config(MINI.read_text())).dm_misregistration == {}
+
+
+def test_dm_interaction_mismatch_needs_the_products_d_dm(mini_cfg):
+    spec = ControllerSpec(np.ones(1), np.ones(1), 1.0, np.ones(1), 500.0)
+    products = LoopProducts(mc=np.zeros((1, 1)), m2c={}, ho=spec)  # no D_DM
+    with pytest.raises(ValueError, match="D_DM"):
+        dm_interaction_mismatch(mini_cfg, None, products)
