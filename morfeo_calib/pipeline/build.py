@@ -170,7 +170,7 @@ def plan(
                         key,
                         inputs,
                         store.has(key),
-                        st.estimate(cfg),
+                        st.cost(cfg, conds),
                         visible[st.name],
                     )
                 )

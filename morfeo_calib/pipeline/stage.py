@@ -21,7 +21,9 @@ A :class:`Stage` declares
   (:class:`~morfeo_calib.pipeline.view.ConfigView`: reading any other field raises
   :class:`~morfeo_calib.pipeline.view.UndeclaredRead`), its conditions, its inputs, and
   ``ctx.map`` for independent blocks;
-* ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``;
+* ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``; a fan-out
+  stage whose cost depends on the variant gives ``variant_estimate(cfg, conditions)``
+  instead (the node's conditions merged with the variant's), see :meth:`Stage.cost`;
 * ``variants(cfg) -> list[dict]`` (optional, given the same restricted view): a
   fan-out — the stage writes one product per variant, each variant's entries merged
   into the node's conditions (e.g. one reconstructor per sensor-validity pattern,
@@ -112,10 +114,18 @@ class Stage:
     estimate: Callable[[SystemConfig], Estimate] = lambda cfg: Estimate()
     #: given the restricted view of the configuration (a ConfigView, duck-typed)
     variants: Callable[[Any], list[dict[str, Any]]] | None = None
+    #: the cost of one product from its conditions (variant included); overrides estimate
+    variant_estimate: Callable[[SystemConfig, Mapping[str, Any]], Estimate] | None = None
 
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:
             raise ValueError(f"stage {self.name!r} reads nothing: its key would be constant")
+
+    def cost(self, cfg: SystemConfig, conditions: Mapping[str, Any]) -> Estimate:
+        """The estimate of one product of this stage at ``conditions``."""
+        if self.variant_estimate is not None:
+            return self.variant_estimate(cfg, conditions)
+        return self.estimate(cfg)
 
     @property
     def product(self) -> str:

@@ -12,7 +12,8 @@ Appendix C).
   and, in its metadata, the multivariable analysis of the HO loop it closes
   (:func:`~morfeo_calib.control.stage.polc_result`).
 * ``degraded_command_matrix``: a fan-out over the LGS validity patterns with one or two
-  LGS missing, reading ``degraded_reconstructor`` variant by variant; product type
+  LGS missing, each an exact Woodbury update from the nominal ``PiPR`` and the whitened
+  slope-space matrix ``slope_space_matrix`` (no new MMSE solve); product type
   ``command_matrix`` with the extra condition ``lgs_validity``. ``Mc`` keeps the full
   slope width, with zero columns for the missing WFS; ``H`` is its POLC matrix. The MMSE
   solves depend on the layer interaction only, so a new DM placement rebuilds ``Mc`` and
@@ -46,15 +47,19 @@ from morfeo_calib.projection.command import command_matrix, polc_from_command
 from morfeo_calib.projection.fitting import projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
 from morfeo_calib.schedule.conditions import dm_placement
+from morfeo_calib.sensors.noise import noise_covariance
+from morfeo_calib.tomography.degraded import degraded_command, update_condition_bound
 from morfeo_calib.tomography.stage import (
-    degraded_ttf,
+    NOISE_READS,
+    degraded_flops,
+    degraded_memory,
     layer_names,
     lgs_names,
     lgs_patterns,
     lgs_sizes,
+    slope_space_from_product,
     stacked,
     ttf_from_product,
-    update_from_product,
     valid_lgs,
 )
 
@@ -172,24 +177,38 @@ def _polc(ctx: StageContext) -> StageResult:
 def _degraded(ctx: StageContext) -> StageResult:
     """Mc (full slope width, zero columns for the missing LGS) and H of one pattern.
 
-    ``Π P R_K = (Π P R)[:, K] + (Π P R)[:, M] T`` from the nominal command matrix's
-    ``PiPR`` and the pattern's Woodbury update ``T`` (``degraded_reconstructor``): exact,
-    at ``2 r |M| |K|`` flops instead of a new MMSE solve. Then ``Mc_K = Π P R_K F_TTF,K``
-    (the TTF filter of the valid LGS) and ``H = I − Mc_K D_DM,K``.
+    ``Π P R_K = (Π P R)[:, K] + (Y B̂_MK) W_K`` with ``Y = (Π P R)[:, M] W_M⁻¹ Ŝ⁻¹``,
+    from the nominal command matrix's ``PiPR`` and the whitened slope-space matrix
+    (:func:`~morfeo_calib.tomography.degraded.degraded_command`): exact, with no new
+    MMSE solve and no degraded ``R_K``. Then ``Mc_K = Π P R_K F_TTF,K`` (the nominal
+    TTF filter restricted to the valid LGS: it is block diagonal over the WFS) and
+    ``H = I − Mc_K D_DM,K``.
     """
     cfg = ctx.cfg
     keep = valid_lgs(cfg, ctx)
     lgs = lgs_names(cfg)
-    layers = ctx.inputs["layer_interaction"]
-    update = update_from_product(ctx.inputs["degraded_reconstructor"])
-    q_k = update.apply(ctx.input_array("command_matrix", "PiPR"))
-    mc_valid = degraded_ttf(cfg, layers, keep).apply_right(q_k, overwrite=True)
+    present = [bool(v) for v in ctx.conditions["lgs_validity"]]
+    space = ctx.inputs["slope_space_matrix"]
+    noise = noise_covariance(cfg, "lgs", ctx.zenith_angle_deg)
+    blocks = slope_space_from_product(cfg, space)
+    upd = degraded_command(ctx.input_array("command_matrix", "PiPR"), blocks, noise.parts, present)
+    mc_valid = upd.q
+    u = ctx.input_array("ttf_filter", "basis")  # F_TTF = I − U Uᵀ, 3 columns per LGS
+    sizes = [int(x) for x in space.metadata["n_slopes"]]
+    off = np.cumsum([0, *sizes])
+    at = 0
+    for w, ok in enumerate(present):
+        if not ok:
+            continue
+        blk = mc_valid[:, at : at + sizes[w]]
+        uw = u[off[w] : off[w + 1], 3 * w : 3 * w + 3].astype(blk.dtype, copy=False)
+        blk -= (blk @ uw) @ uw.T
+        at += sizes[w]
     d_keep = stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg))
     h = polc_from_command(mc_valid, d_keep)
-    sizes = [layers.metadata["wfs"][w]["n_slopes"] for w in lgs]
-    mc = np.zeros((mc_valid.shape[0], sum(sizes)), dtype=mc_valid.dtype)
-    mc[:, update.kept] = mc_valid
-    rec = ctx.inputs["degraded_reconstructor"].metadata
+    mc = np.zeros((mc_valid.shape[0], int(off[-1])), dtype=mc_valid.dtype)
+    mc[:, upd.kept] = mc_valid
+    bound = update_condition_bound(space.metadata["nominal_condition_estimate"], upd.lambda_min)
     return StageResult(
         {
             "Mc": Dataset(mc, "m/rad", ("dm_mode", "slope")),
@@ -197,21 +216,18 @@ def _degraded(ctx: StageContext) -> StageResult:
         },
         {
             "missing": [w for w in lgs if w not in keep],
-            "method": rec["method"],
-            "lambda_min": rec["lambda_min"],
-            "condition_estimate": rec["condition_estimate"],
+            "method": "woodbury update of the nominal reconstruction (whitened slope space)",
+            "lambda_min": upd.lambda_min,
+            # an upper bound on κ(N_K): κ(N) / λ_min(I − B̂_MM)
+            "condition_estimate": bound,
+            "flops": degraded_flops(cfg, present),
         },
     )
 
 
-def _est_degraded(cfg) -> Estimate:
-    m, _, r, b = lgs_sizes(cfg)
-    mm = sum(
-        sorted((derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"), reverse=True)[:2]
-    )
-    return Estimate(
-        float(b * (3 * r * m + mm * (m - mm))), 2.0 * r * mm * (m - mm) + 2.0 * r * r * m
-    )
+def _est_degraded(cfg, conditions) -> Estimate:
+    present = conditions["lgs_validity"]
+    return Estimate(degraded_memory(cfg, present), degraded_flops(cfg, present))
 
 
 def _est_mc(cfg) -> Estimate:
@@ -302,11 +318,13 @@ DEGRADED_STAGE = Stage(
     "degraded_command_matrix",
     COMMAND_MATRIX,
     _degraded,
-    reads=("wfs",),
-    inputs=("degraded_reconstructor", "command_matrix", "layer_interaction", "interaction"),
+    reads=NOISE_READS,
+    inputs=("slope_space_matrix", "command_matrix", "ttf_filter", "interaction"),
     conditions=("elevation_deg", "pfdm_rotation_deg", "lgs_validity"),
     variants=lgs_patterns,
-    description="Command matrices (and POLC H) with one or two LGS missing.",
-    estimate=_est_degraded,
+    version=2,
+    description="Command matrices (and POLC H) with one or two LGS missing, as exact "
+    "updates of the nominal one.",
+    variant_estimate=_est_degraded,
 )
 STAGES = (STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE, DEGRADED_STAGE)

@@ -1,57 +1,63 @@
-"""Degraded MMSE reconstructors (one or more LGS WFS missing) as exact updates of the
-nominal one.
+"""Degraded MMSE command matrices (one or more LGS WFS missing) as exact updates of the
+nominal reconstruction.
 
 The nominal reconstructor (:mod:`.mmse`) is ``R = N⁻¹ D̃ᵀ Cn⁻¹`` with
 ``N = D̃ᵀ Cn⁻¹ D̃ + Cφ⁻¹`` over the stacked, TTF-filtered LGS slopes ``D̃ = F_TTF D``.
-Both ``Cn`` (per-WFS noise) and ``F_TTF`` (per-WFS tip-tilt-focus projector) are block
-diagonal over the WFS, so losing the WFS of the slope set ``M`` (keeping ``K``) removes
-the rows ``M`` of the measurement model and nothing else:
+Both ``Cn`` (per-WFS noise, whitened by ``W``, ``Wᵀ W = Cn⁻¹``, lower triangular 2×2 per
+subaperture) and ``F_TTF`` are block diagonal over the WFS, so losing the WFS of the
+slope set ``M`` (keeping ``K``) removes the rows ``M`` of the measurement model and
+nothing else: ``N_K = N − D̃_Mᵀ C_M⁻¹ D̃_M``, ``R_K = N_K⁻¹ D̃_Kᵀ C_K⁻¹``.
 
-    N_K = N − D̃_Mᵀ C_M⁻¹ D̃_M ,      R_K = N_K⁻¹ D̃_Kᵀ C_K⁻¹ .
+**Whitened slope-space matrix.** With ``G = W D̃`` the matrix
 
-Woodbury's identity, written with the *slope-space matrix* ``B = D̃ R`` (slopes →
-slopes predicted by the reconstruction, m × m, computed once per node), gives
+    B̂ = G N⁻¹ Gᵀ = W (D̃ R) W⁻¹          (m × m, symmetric, eigenvalues in [0, 1))
 
-    R_K = R[:, K] + R[:, M] T ,     T = (I − B_MM)⁻¹ B_MK        (|M| × |K|),
+is computed once per node (``R W⁻¹ = N⁻¹ Gᵀ``). Being symmetric, only its WFS-pair
+blocks ``B̂_wv`` with ``w ≥ v`` are formed and stored (:func:`slope_space_blocks`), and
+the diagonal blocks only on their lower triangle by column panels: ``n m (m + p)``
+flops for panels of width ``p`` dividing the WFS sizes, against ``2 m² n`` for the
+general product ``D̃ R``. The rows of one WFS of ``G`` and the columns of one WFS of
+``R W⁻¹`` are formed one at a time, so no stacked ``G`` is ever held.
 
-exactly (in exact arithmetic): ``N⁻¹ D̃_Mᵀ = R_M C_M`` and
-``(C_M − D̃_M N⁻¹ D̃_Mᵀ)⁻¹ = (I − B_MM)⁻¹ C_M⁻¹``. ``I − B_MM`` is similar to the SPD
-``I − C_M^{-1/2} D̃_M N⁻¹ D̃_Mᵀ C_M^{-1/2}``: its eigenvalues are real and in ``(0, 1]``
-(``B_MM``'s lie in ``[0, 1)`` because ``N ≻ D̃_Mᵀ C_M⁻¹ D̃_M``), so the small solve is
-well posed; it is done in float64 whatever the dtype of ``B``.
+**Woodbury update, in the cheapest order.** Woodbury's identity gives
+``R_K = R[:, K] + R[:, M] T`` with ``T = (I − B_MM)⁻¹ B_MK``, ``B = D̃ R = W⁻¹ B̂ W``;
+in whitened form ``T = W_M⁻¹ Ŝ⁻¹ B̂_MK W_K`` with ``Ŝ = I − B̂_MM`` symmetric positive
+definite (``N ≻ D̃_Mᵀ C_M⁻¹ D̃_M``; its eigenvalues are those of ``I − B_MM``, in
+``(0, 1]``). Everything downstream is linear in ``R``: for the nominal ``Q = Π P R``
+(r × m, ``PiPR`` of the command matrix)
 
-Everything downstream is linear in ``R``: for any left factor ``L`` (``Π P``),
-``L R_K = (L R)[:, K] + (L R)[:, M] T``, so the degraded command and POLC matrices come
-from the nominal ``Q = Π P R`` (r × m) and ``T`` at ``2 r |M| |K|`` flops — the
-``n × m`` degraded ``R_K`` itself need never be formed.
+    Q_K^deg = Q[:, K] + (Y B̂_MK) W_K ,       Y = (Q[:, M] W_M⁻¹) Ŝ⁻¹   (r × |M|)
+
+(:func:`degraded_command`): a Cholesky of ``Ŝ`` (``|M|³/3``, float64), ``r`` right-hand
+sides (``2 r |M|²``, float64) and one ``r × |M| × |K|`` product (``2 r |M| |K|``, in
+the dtype of ``B̂``) — with ``r`` (DM modes) ≪ ``|K|``, cheaper than forming
+``T`` (``2 |M|² |K|``). Neither ``T`` nor the ``n × m`` degraded ``R_K`` is formed.
 
 Conditioning: ``N_K = N^{1/2} (I − E) N^{1/2}`` where ``I − E`` has the eigenvalues of
-``I − B_MM`` and ones, so ``κ(N_K) ≤ κ(N) / λ_min(I − B_MM)``
-(:func:`update_condition_bound`).
+``Ŝ`` and ones, so ``κ(N_K) ≤ κ(N) / λ_min(Ŝ)`` (:func:`update_condition_bound`).
 
-Costs (m slopes, n layer modes, r DM modes): ``B`` is ``2 m² n`` once per node; each
-pattern is an LU of ``|M|`` (``⅔|M|³``), the solve ``2 |M|² |K|`` and ``2 r |M| |K|``
-for ``Q`` — against ``n m_K (n + 2 m_K) + n³/3`` for the direct solve.
+Slopes of one WFS are ordered all x then all y (:mod:`morfeo_calib.sensors.noise`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
 
+from morfeo_calib.sensors.noise import SlopeNoise
 
-def slope_space_matrix(d_filtered: np.ndarray, r: np.ndarray, *, block: int = 4096) -> np.ndarray:
-    """``B = D̃ R`` (m × m) [rad/rad], in the dtype of ``r``, by row blocks of ``D̃``."""
-    d = np.asarray(d_filtered)
-    if d.shape[1] != r.shape[0] or d.shape[0] != r.shape[1]:
-        raise ValueError(f"D̃ is {d.shape}, R is {r.shape}: expected D̃ (m × n), R (n × m)")
-    out = np.empty((d.shape[0], d.shape[0]), dtype=r.dtype)
-    for i in range(0, d.shape[0], block):
-        np.matmul(d[i : i + block].astype(r.dtype, copy=False), r, out=out[i : i + block])
-    return out
+#: Width of the column panels of the diagonal blocks of B̂ (lower triangle only).
+PANEL = 1024
+#: Inverse power iterations for λ_min(Ŝ).
+POWER_ITERATIONS = 60
+
+Blocks = Mapping[tuple[int, int], np.ndarray]
+
+
+# ------------------------------------------------------------------ index helpers
 
 
 def slope_index(sizes: Sequence[int], present: Sequence[bool]) -> tuple[np.ndarray, np.ndarray]:
@@ -75,76 +81,226 @@ def _cat(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0, dtype=int)
 
 
-@dataclass(frozen=True)
-class PatternUpdate:
-    """The update of one validity pattern: ``R_K = R[:, kept] + R[:, missing] @ t``."""
+def _offsets(sizes: Sequence[int]) -> np.ndarray:
+    return np.cumsum([0, *sizes])
 
+
+# ------------------------------------------------------------------ whitening, per WFS
+
+
+def whiten_rows(part: SlopeNoise, a: np.ndarray) -> np.ndarray:
+    """``W a`` (rows: the slopes of one WFS, x then y) in place; returns ``a``."""
+    n = part.n_subap
+    if a.shape[0] != 2 * n:
+        raise ValueError(f"{a.shape[0]} rows, the WFS has {2 * n} slopes")
+    w11, w21, w22 = (w.astype(a.dtype).reshape(-1, 1) for w in part.whitening())
+    x, y = a[:n], a[n:]
+    y *= w22
+    y += w21 * x
+    x *= w11
+    return a
+
+
+def whiten_cols(part: SlopeNoise, a: np.ndarray) -> np.ndarray:
+    """``a W`` (columns: the slopes of one WFS) in place; returns ``a``."""
+    n = part.n_subap
+    if a.shape[1] != 2 * n:
+        raise ValueError(f"{a.shape[1]} columns, the WFS has {2 * n} slopes")
+    w11, w21, w22 = (w.astype(a.dtype) for w in part.whitening())
+    x, y = a[:, :n], a[:, n:]
+    x *= w11
+    x += y * w21
+    y *= w22
+    return a
+
+
+def unwhiten_cols(part: SlopeNoise, a: np.ndarray) -> np.ndarray:
+    """``a W⁻¹ = a L`` (``L = chol(C)`` per 2×2 block) in place; returns ``a``."""
+    n = part.n_subap
+    if a.shape[1] != 2 * n:
+        raise ValueError(f"{a.shape[1]} columns, the WFS has {2 * n} slopes")
+    l11 = np.sqrt(part.xx)
+    l21 = part.xy / l11
+    l22 = np.sqrt(part.yy - l21**2)
+    x, y = a[:, :n], a[:, n:]
+    x *= l11.astype(a.dtype)
+    x += y * l21.astype(a.dtype)
+    y *= l22.astype(a.dtype)
+    return a
+
+
+# ------------------------------------------------------------------ slope space
+
+
+def slope_space_blocks(
+    g_rows: Callable[[int], np.ndarray],
+    r: np.ndarray,
+    parts: Sequence[SlopeNoise],
+    *,
+    panel: int = PANEL,
+) -> tuple[dict[tuple[int, int], np.ndarray], float]:
+    """The lower WFS-pair blocks ``B̂_wv`` (``w ≥ v``) of ``B̂ = G N⁻¹ Gᵀ`` [1].
+
+    ``g_rows(w)`` returns the TTF-filtered interaction rows ``D̃_w`` of WFS ``w``
+    (m_w × n, a new array: it is whitened in place), ``r`` the nominal ``R`` (n × m),
+    ``parts`` the noise of each WFS. Blocks are in the dtype of ``r``; the diagonal
+    ones are computed on their lower triangle (column panels of width ``panel``) and
+    mirrored. Returns the blocks and the multiply-add flops spent
+    (= :func:`slope_space_flops`).
+    """
+    if panel < 1:
+        raise ValueError(f"panel must be ≥ 1, got {panel}")
+    sizes = [p.n_slopes for p in parts]
+    off = _offsets(sizes)
+    if r.shape[1] != off[-1]:
+        raise ValueError(f"R has {r.shape[1]} slopes, the noise {off[-1]}")
+    dt = r.dtype
+    n = r.shape[0]
+    blocks: dict[tuple[int, int], np.ndarray] = {}
+    flops = 0.0
+    for w, pw in enumerate(parts):
+        g = np.asarray(g_rows(w))
+        if g.shape != (sizes[w], n):
+            raise ValueError(f"rows of WFS {w}: shape {g.shape}, expected {(sizes[w], n)}")
+        g = whiten_rows(pw, g.astype(dt, copy=False))
+        for v in range(w + 1):
+            x = unwhiten_cols(parts[v], np.array(r[:, off[v] : off[v + 1]], dtype=dt))
+            if v < w:
+                blocks[(w, v)] = g @ x
+                flops += 2.0 * sizes[w] * sizes[v] * n
+            else:
+                blk = np.empty((sizes[w], sizes[w]), dtype=dt)
+                for j in range(0, sizes[w], panel):
+                    jb = min(panel, sizes[w] - j)
+                    blk[j:, j : j + jb] = g[j:] @ x[:, j : j + jb]
+                    flops += 2.0 * (sizes[w] - j) * jb * n
+                _mirror_lower_(blk)
+                blocks[(w, w)] = blk
+            del x
+        del g
+    return blocks, flops
+
+
+def _mirror_lower_(a: np.ndarray, chunk: int = 1024) -> None:
+    """Copy the lower triangle of the square ``a`` into its upper triangle, in place."""
+    n = a.shape[0]
+    for j0 in range(0, n, chunk):
+        j1 = min(n, j0 + chunk)
+        blk = a[j0:j1, j0:j1]
+        iu = np.triu_indices(j1 - j0, 1)
+        blk[iu] = blk.T[iu]
+        a[j0:j1, j1:] = a[j1:, j0:j1].T
+
+
+def slope_space_flops(sizes: Sequence[int], n: int, panel: int = PANEL) -> float:
+    """Flops of :func:`slope_space_blocks` (``n m (m + p)`` when ``p`` divides every
+    WFS size)."""
+    total = 0.0
+    for w, mw in enumerate(sizes):
+        for v in range(w):
+            total += 2.0 * mw * sizes[v] * n
+        for j in range(0, mw, panel):
+            total += 2.0 * (mw - j) * min(panel, mw - j) * n
+    return total
+
+
+def block(blocks: Blocks, i: int, j: int) -> np.ndarray:
+    """``B̂_ij`` from the lower blocks (a transposed view above the diagonal)."""
+    return blocks[(i, j)] if i >= j else blocks[(j, i)].T
+
+
+# ------------------------------------------------------------------ one pattern
+
+
+@dataclass(frozen=True)
+class DegradedCommand:
+    """``Q_K^deg`` (r × |K|, the kept slopes in stacking order) of one pattern."""
+
+    q: np.ndarray
     kept: np.ndarray
     missing: np.ndarray
-    t: np.ndarray  # (|M|, |K|), float64
-    lambda_min: float  # smallest eigenvalue of I − B_MM (in (0, 1])
-
-    def apply(self, left_r: np.ndarray) -> np.ndarray:
-        """``(L R)_K`` from the nominal ``L R`` (rows: anything, columns: all slopes)."""
-        lr = np.asarray(left_r)
-        out = np.array(lr[:, self.kept], copy=True)
-        if self.missing.size:
-            out += (lr[:, self.missing] @ self.t.astype(lr.dtype, copy=False)).astype(out.dtype)
-        return out
+    lambda_min: float  # smallest eigenvalue of Ŝ = I − B̂_MM (in (0, 1])
+    flops: float
 
 
-def _lambda_min(lu, n: int, iterations: int = 60, seed: int = 0) -> float:
-    """Smallest eigenvalue of ``S = I − B_MM`` by inverse power iteration on its LU.
-
-    The eigenvalues of ``S`` are real and positive (see the module docstring), so the
-    dominant eigenvalue of ``S⁻¹`` is ``1/λ_min``; the Rayleigh-like ratio ``‖S⁻¹x‖/‖x‖``
-    converges to it from below.
-    """
+def _lambda_min(factor, n: int, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
+    """Smallest eigenvalue of the SPD ``Ŝ`` by inverse power iteration on its Cholesky
+    factor; ``‖Ŝ⁻¹x‖/‖x‖`` converges to ``1/λ_min`` from below."""
     x = np.random.default_rng(seed).standard_normal(n)
     x /= np.linalg.norm(x)
     est = 0.0
     for _ in range(iterations):
-        y = sla.lu_solve(lu, x)
+        y = sla.cho_solve(factor, x)
         est = float(np.linalg.norm(y))
         x = y / est
     return 1.0 / est
 
 
-def pattern_update(b: np.ndarray, kept: np.ndarray, missing: np.ndarray) -> PatternUpdate:
-    """``T = (I − B_MM)⁻¹ B_MK`` for one pattern (float64 LU with partial pivoting)."""
-    kept = np.asarray(kept, dtype=int)
-    missing = np.asarray(missing, dtype=int)
-    if missing.size == 0:
-        return PatternUpdate(kept, missing, np.zeros((0, kept.size)), 1.0)
-    s = -np.asarray(b[np.ix_(missing, missing)], dtype=np.float64)
-    s[np.diag_indices_from(s)] += 1.0
-    lu = sla.lu_factor(s, check_finite=True)
-    rhs = np.asarray(b[np.ix_(missing, kept)], dtype=np.float64)
-    t = sla.lu_solve(lu, rhs)
-    lam = _lambda_min(lu, missing.size)
-    if not np.isfinite(t).all() or lam <= 0.0:
+def degraded_command(
+    q: np.ndarray,
+    blocks: Blocks,
+    parts: Sequence[SlopeNoise],
+    present: Sequence[bool],
+) -> DegradedCommand:
+    """``Π P R_K`` of one validity pattern from the nominal ``Q = Π P R`` (r × m).
+
+    ``Q_K^deg = Q[:, K] + (Y B̂_MK) W_K``, ``Y = (Q[:, M] W_M⁻¹) Ŝ⁻¹`` (module
+    docstring). Raises ``ValueError`` when ``Ŝ`` is not positive definite (the nominal
+    reconstruction does not describe the pattern).
+    """
+    sizes = [p.n_slopes for p in parts]
+    off = _offsets(sizes)
+    kept, missing = slope_index(sizes, present)
+    if q.shape[1] != off[-1]:
+        raise ValueError(f"Q has {q.shape[1]} slopes, the noise {off[-1]}")
+    miss_w = [i for i, ok in enumerate(present) if not ok]
+    keep_w = [i for i, ok in enumerate(present) if ok]
+    if not miss_w:
+        return DegradedCommand(np.array(q, copy=True), kept, missing, 1.0, 0.0)
+    mo = _offsets([sizes[i] for i in miss_w])  # offsets inside the missing set
+    nm = int(mo[-1])
+    s = np.empty((nm, nm))
+    for a, i in enumerate(miss_w):
+        for b, j in enumerate(miss_w):
+            s[mo[a] : mo[a + 1], mo[b] : mo[b + 1]] = -block(blocks, i, j)
+    s[np.diag_indices(nm)] += 1.0
+    try:
+        factor = sla.cho_factor(s, lower=True, overwrite_a=True, check_finite=True)
+    except np.linalg.LinAlgError as exc:
         raise ValueError(
-            f"I − B_MM is singular for the missing slopes (λ_min {lam:.3g}): "
+            "I − B̂_MM is not positive definite for the missing slopes: "
             "the nominal reconstructor does not describe this pattern"
-        )
-    return PatternUpdate(kept, missing, t, lam)
+        ) from exc
+    lam = _lambda_min(factor, nm)
+    qm = np.empty((q.shape[0], nm))
+    for a, i in enumerate(miss_w):
+        qm[:, mo[a] : mo[a + 1]] = q[:, off[i] : off[i + 1]]
+        unwhiten_cols(parts[i], qm[:, mo[a] : mo[a + 1]])
+    y = sla.cho_solve(factor, qm.T, overwrite_b=True).T.astype(q.dtype)  # Y = Q̂_M Ŝ⁻¹
+    del qm, s, factor
+    out = np.empty((q.shape[0], kept.size), dtype=q.dtype)
+    ko = _offsets([sizes[j] for j in keep_w])
+    for c, j in enumerate(keep_w):
+        z = np.zeros((q.shape[0], sizes[j]), dtype=q.dtype)
+        for a, i in enumerate(miss_w):
+            bij = block(blocks, i, j)
+            z += y[:, mo[a] : mo[a + 1]] @ bij.astype(q.dtype, copy=False)
+        out[:, ko[c] : ko[c + 1]] = q[:, off[j] : off[j + 1]] + whiten_cols(parts[j], z)
+    r = q.shape[0]
+    flops = degraded_command_flops(sizes, r, present)
+    return DegradedCommand(out, kept, missing, lam, flops)
 
 
-def update_condition_bound(nominal_condition: float, update: PatternUpdate) -> float:
-    """Upper bound on ``κ(N_K)``: ``κ(N) / λ_min(I − B_MM)``."""
-    return float(nominal_condition) / update.lambda_min
+def degraded_command_flops(sizes: Sequence[int], r: int, present: Sequence[bool]) -> float:
+    """Flops of :func:`degraded_command`: Cholesky ``|M|³/3``, ``λ_min`` iterations
+    ``2 it |M|²``, solve ``2 r |M|²``, product ``2 r |M| |K|``."""
+    nm = float(sum(s for s, ok in zip(sizes, present, strict=True) if not ok))
+    k = float(sum(sizes)) - nm
+    if nm == 0:
+        return 0.0
+    return nm**3 / 3.0 + 2.0 * POWER_ITERATIONS * nm**2 + 2.0 * r * nm**2 + 2.0 * r * nm * k
 
 
-def update_flops(m: int, n: int, r: int, n_missing: int) -> dict[str, float]:
-    """FLOPs of the update path for one pattern (``B`` counted once per node apart)."""
-    k = m - n_missing
-    return {
-        "lu": 2.0 / 3.0 * n_missing**3,
-        "solve": 2.0 * n_missing**2 * k,
-        "product": 2.0 * r * n_missing * k,
-    }
-
-
-def slope_space_flops(m: int, n: int) -> float:
-    """FLOPs of ``B = D̃ R`` (once per node)."""
-    return 2.0 * m * m * n
+def update_condition_bound(nominal_condition: float, lambda_min: float) -> float:
+    """Upper bound on ``κ(N_K)``: ``κ(N) / λ_min(Ŝ)``."""
+    return float(nominal_condition) / float(lambda_min)

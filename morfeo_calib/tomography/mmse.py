@@ -304,10 +304,29 @@ def mmse_reconstructor(
     block: int = 512,
     residual_columns: int = 8,
     seed: int = 0,
+    overwrite_d: bool = False,
 ) -> tuple[np.ndarray, MMSEDiagnostics]:
-    """``R = (Dᵀ Cn⁻¹ D + Cφ⁻¹)⁻¹ Dᵀ Cn⁻¹`` (n × m, Fortran order) and diagnostics."""
+    """``R = (Dᵀ Cn⁻¹ D + Cφ⁻¹)⁻¹ Dᵀ Cn⁻¹`` (n × m) and diagnostics.
+
+    With ``overwrite_d``, a whitening ``cn_inv`` and ``d`` contiguous in ``dtype``, ``R``
+    is computed in the memory of ``d`` (``G = W D``, then ``Gᵀ W = Dᵀ Cn⁻¹`` in place,
+    then the solve): peak memory ``D`` + ``N`` only, and ``R`` comes back C-ordered when
+    ``d`` is Fortran-ordered. The residual is then measured on a random row sketch,
+    ``‖Yᵀ(N R − Dᵀ Cn⁻¹)‖ / ‖Yᵀ Dᵀ Cn⁻¹‖`` with ``NY`` and ``Yᵀ Dᵀ Cn⁻¹`` formed from
+    the operators before they are overwritten. Otherwise ``R`` is Fortran-ordered and
+    the residual is that of a few random columns.
+    """
     dt = _dtype(d, dtype)
     noise, prior = _Noise(cn_inv), _Prior(cphi_inv, d.shape[1])
+    m, n = d.shape
+    flops = {
+        "normal": float(n * n * m if noise.can_whiten else 2.0 * n * n * m),
+        "cholesky": cholesky_flops(n),
+        "solve": 2.0 * n * n * m,
+    }
+    contiguous = d.flags.c_contiguous or d.flags.f_contiguous
+    if overwrite_d and noise.can_whiten and d.dtype == dt and contiguous and d.flags.writeable:
+        return _mmse_in_place(d, noise, prior, dt, method, block, residual_columns, seed, flops)
     timings: dict = {}
     nmat = _normal(d, noise, prior, dt, False, timings)[0]  # drop G = W D at once
     f, anorm = _factor(nmat, method, block, timings)
@@ -323,12 +342,36 @@ def mmse_reconstructor(
     res = _normal_op(np.asarray(r[:, cols], dtype=np.float64), d, noise, prior, False) - b_cols
     residual = float(np.linalg.norm(res) / np.linalg.norm(b_cols))
     timings["diagnostics"] += time.perf_counter() - t0
-    m, n = d.shape
-    flops = {
-        "normal": float(n * n * m if noise.can_whiten else 2.0 * n * n * m),
-        "cholesky": cholesky_flops(n),
-        "solve": 2.0 * n * n * m,
-    }
+    return r, _diagnostics(f, anorm, dt, residual, timings, flops)
+
+
+def _mmse_in_place(d, noise, prior, dt, method, block, k, seed, flops, chunk: int = 1024):
+    """:func:`mmse_reconstructor` in the memory of ``d`` (see there)."""
+    timings: dict = {}
+    nmat, (_, g) = _normal(d, noise, prior, dt, True, timings)  # g is d, whitened
+    t0 = time.perf_counter()
+    m, n = g.shape
+    y = np.random.default_rng(seed).standard_normal((n, max(1, k)))
+    gy = np.empty((m, y.shape[1]))
+    ny = prior.apply(y).astype(np.float64)
+    for i in range(0, m, chunk):
+        gi = np.asarray(g[i : i + chunk], dtype=np.float64)
+        gy[i : i + chunk] = gi @ y
+        ny += gi.T @ gy[i : i + chunk]
+    sketch_rhs = np.array(gy.T)  # Yᵀ Gᵀ, then ← Yᵀ Gᵀ W = Yᵀ Dᵀ Cn⁻¹
+    noise.whiten_cols_(sketch_rhs)
+    timings["diagnostics"] = time.perf_counter() - t0
+    f, anorm = _factor(nmat, method, block, timings)
+    t0 = time.perf_counter()
+    rhs = noise.whiten_cols_(g.T)  # Gᵀ W = Dᵀ Cn⁻¹ in place (n × m)
+    r = f.solve(rhs, overwrite_b=True)
+    timings["solve"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    got = np.empty_like(sketch_rhs)
+    for j in range(0, m, 4 * chunk):
+        got[:, j : j + 4 * chunk] = ny.T @ np.asarray(r[:, j : j + 4 * chunk], dtype=np.float64)
+    residual = float(np.linalg.norm(got - sketch_rhs) / np.linalg.norm(sketch_rhs))
+    timings["diagnostics"] += time.perf_counter() - t0
     return r, _diagnostics(f, anorm, dt, residual, timings, flops)
 
 

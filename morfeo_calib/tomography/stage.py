@@ -13,16 +13,15 @@ from :mod:`~morfeo_calib.tomography.ngs_stage`, the NGS-loop reconstructors
   focus-filtered LGS slopes). ``Cφ`` is diagonal in the KL bases: each layer's KL
   variances (whole profile at zenith) × its compressed Cn² fraction at this elevation ×
   airmass. ``Cn`` is the elongation-aware LGS noise covariance.
-* ``slope_space_matrix``: ``B = D̃ R`` [rad/rad] over the stacked LGS slopes, once per
-  node (``2 m² n`` flops).
-* ``degraded_reconstructor``: a fan-out over the LGS validity patterns with one or two
-  LGS missing (seed: the HO loop keeps running, at lower performance), with the extra
-  condition ``lgs_validity``: the exact Woodbury update ``T = (I − B_MM)⁻¹ B_MK`` of the
-  nominal reconstructor (:mod:`~morfeo_calib.tomography.degraded`), not a new MMSE solve
-  — ``R_K = R[:, K] + R[:, M] T`` equals the direct solve for the valid LGS to rounding.
-  Its command matrices are the ``degraded_command_matrix`` stage of
-  :mod:`morfeo_calib.projection.stage`, which applies ``T`` to the nominal ``Π P R``
-  variant by variant (same :func:`lgs_patterns`).
+* ``slope_space_matrix``: the whitened ``B̂ = W D̃ R W⁻¹ = G N⁻¹ Gᵀ`` [1] over the
+  stacked LGS slopes, once per node, stored as its lower WFS-pair blocks ``B/<w>/<v>``
+  (``w`` at or after ``v`` in config order; B̂ is symmetric): ``n m (m + p)`` flops
+  instead of ``2 m² n``. Every degraded command matrix is an exact Woodbury update from
+  it (:mod:`~morfeo_calib.tomography.degraded`): the ``degraded_command_matrix`` stage
+  of :mod:`morfeo_calib.projection.stage`, one per LGS validity pattern with one or two
+  LGS missing (:func:`lgs_patterns`; seed: the HO loop keeps running, at lower
+  performance). No degraded ``R_K`` (nor the ``T`` of the update) is formed or stored:
+  nothing consumes it.
 
 The projection, command matrix and POLC stages are in :mod:`morfeo_calib.projection.stage`,
 the multirate look-up tables in :mod:`morfeo_calib.multirate.stage`.
@@ -42,13 +41,9 @@ from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.degraded import (
-    PatternUpdate,
-    pattern_update,
-    slope_index,
+    degraded_command_flops,
+    slope_space_blocks,
     slope_space_flops,
-    slope_space_matrix,
-    update_condition_bound,
-    update_flops,
 )
 from morfeo_calib.tomography.mmse import mmse_reconstructor
 from morfeo_calib.tomography.ngs_stage import LO_STAGE, REF_STAGE
@@ -69,9 +64,25 @@ _lgs = lgs_names
 _layers = layer_names
 
 
-def stacked(product: Product, kind: str, rows: list[str], cols: list[str]) -> np.ndarray:
-    """Stack interaction blocks ``kind/<row>/<col>/modal`` into one matrix."""
-    return np.block([[product.datasets[f"{kind}/{r}/{c}/modal"].data for c in cols] for r in rows])
+def stacked(
+    product: Product, kind: str, rows: list[str], cols: list[str], dtype=None, order="C"
+) -> np.ndarray:
+    """Stack interaction blocks ``kind/<row>/<col>/modal`` into one matrix; with
+    ``dtype``, written block by block into one array of that dtype and ``order``."""
+    blocks = [[product.datasets[f"{kind}/{r}/{c}/modal"].data for c in cols] for r in rows]
+    if dtype is None:
+        return np.block(blocks)
+    heights = [b[0].shape[0] for b in blocks]
+    widths = [b.shape[1] for b in blocks[0]]
+    out = np.empty((sum(heights), sum(widths)), dtype=dtype, order=order)
+    i = 0
+    for row, h in zip(blocks, heights, strict=True):
+        j = 0
+        for b, w in zip(row, widths, strict=True):
+            out[i : i + h, j : j + w] = b
+            j += w
+        i += h
+    return out
 
 
 def ttf_from_product(cfg, interaction: Product) -> TTFFilter:
@@ -114,12 +125,13 @@ def _reconstructor(ctx: StageContext) -> StageResult:
     z = ctx.zenith_angle_deg
     inter = ctx.inputs["layer_interaction"]
     bases = bases_from_product(ctx.inputs["modal_bases"])
-    d = stacked(inter, "layer", _lgs(cfg), _layers(cfg)).astype(np.float64)
-    ttf = ttf_from_product(cfg, inter)
-    d_f = ttf.apply(d)
+    # D̃ stacked once, in the configured dtype (Fortran order, so that R comes back
+    # C-ordered), TTF-filtered in place; R is then computed in its memory
+    d_f = stacked(inter, "layer", _lgs(cfg), _layers(cfg), dtype=cfg.compute.dtype, order="F")
+    ttf_from_product(cfg, inter).apply(d_f, overwrite=True)
     cphi = layer_prior_variances(cfg, bases, z)
     cn = noise_covariance(cfg, "lgs", z)
-    r, diag = mmse_reconstructor(d_f, cn, 1.0 / cphi, dtype=cfg.compute.dtype)
+    r, diag = mmse_reconstructor(d_f, cn, 1.0 / cphi, dtype=cfg.compute.dtype, overwrite_d=True)
     return StageResult(
         {
             "R": Dataset(np.ascontiguousarray(r), "m/rad", ("layer_mode", "slope")),
@@ -158,64 +170,42 @@ def lgs_slope_sizes(cfg, inter: Product) -> list[int]:
 
 
 def _slope_space(ctx: StageContext) -> StageResult:
-    """``B = D̃ R`` over the stacked LGS slopes (:mod:`~morfeo_calib.tomography.degraded`)."""
+    """The lower WFS-pair blocks of ``B̂ = G N⁻¹ Gᵀ`` (:func:`slope_space_blocks`)."""
     cfg = ctx.cfg
     inter = ctx.inputs["layer_interaction"]
     rec = ctx.inputs["reconstructor"]
-    d = stacked(inter, "layer", _lgs(cfg), _layers(cfg)).astype(np.float64)
-    d_f = ttf_from_product(cfg, inter).apply(d, overwrite=True)
-    b = slope_space_matrix(d_f, rec.datasets["R"].data)
+    r = rec.datasets["R"].data
+    lgs, layers = _lgs(cfg), _layers(cfg)
+    noise = noise_covariance(cfg, "lgs", ctx.zenith_angle_deg)
+
+    def rows(w: int) -> np.ndarray:  # D̃_w = F_w D_w of one WFS, in the dtype of R
+        d = stacked(inter, "layer", [lgs[w]], layers, dtype=r.dtype)
+        return degraded_ttf(cfg, inter, [lgs[w]]).apply(d, overwrite=True)
+
+    blocks, flops = slope_space_blocks(rows, r, noise.parts)
     return StageResult(
-        {"B": Dataset(b, "rad/rad", ("slope", "slope"))},
         {
-            "wfs": _lgs(cfg),
+            f"B/{lgs[w]}/{lgs[v]}": Dataset(b, "1", ("slope", "slope"))
+            for (w, v), b in blocks.items()
+        },
+        {
+            "wfs": lgs,
             "n_slopes": lgs_slope_sizes(cfg, inter),
             "nominal_condition_estimate": rec.metadata["condition_estimate"],
+            "flops": flops,
         },
     )
 
 
-def _degraded_reconstructor(ctx: StageContext) -> StageResult:
-    """The Woodbury update ``T`` of one validity pattern: ``R_K = R[:, K] + R[:, M] T``.
-
-    Exact for the MMSE reconstructor of the valid LGS only (their slopes stacked and
-    TTF-filtered, their own noise): losing a WFS removes whole rows of the measurement
-    model (:mod:`~morfeo_calib.tomography.degraded`). The degraded ``R_K`` itself is
-    never formed; ``degraded_command_matrix`` applies ``T`` to the nominal ``Π P R``.
-    """
-    cfg = ctx.cfg
-    keep = valid_lgs(cfg, ctx)
-    space = ctx.inputs["slope_space_matrix"]
-    b = space.datasets["B"].data
-    kept, missing = slope_index(space.metadata["n_slopes"], ctx.conditions["lgs_validity"])
-    up = pattern_update(b, kept, missing)
-    bound = update_condition_bound(space.metadata["nominal_condition_estimate"], up)
-    return StageResult(
-        {
-            "T": Dataset(up.t.astype(b.dtype), "1", ("missing_slope", "kept_slope")),
-            "kept": Dataset(kept.astype(np.int64), "1", ("kept_slope",)),
-            "missing": Dataset(missing.astype(np.int64), "1", ("missing_slope",)),
-        },
-        {
-            "wfs": keep,
-            "missing": [w for w in _lgs(cfg) if w not in keep],
-            "lambda_min": up.lambda_min,
-            # an upper bound on κ(N_K): κ(N) / λ_min(I − B_MM)
-            "condition_estimate": bound,
-            "method": "woodbury update of the nominal reconstructor",
-        },
-    )
-
-
-def update_from_product(product: Product):
-    """The :class:`~morfeo_calib.tomography.degraded.PatternUpdate` of a
-    ``degraded_reconstructor`` product."""
-    return PatternUpdate(
-        product.datasets["kept"].data,
-        product.datasets["missing"].data,
-        np.asarray(product.datasets["T"].data),
-        float(product.metadata["lambda_min"]),
-    )
+def slope_space_from_product(cfg, product: Product) -> dict[tuple[int, int], np.ndarray]:
+    """The lower blocks ``{(w, v): B̂_wv}`` (WFS indices, config order) of a
+    ``slope_space_matrix`` product."""
+    lgs = _lgs(cfg)
+    return {
+        (w, v): product.datasets[f"B/{lgs[w]}/{lgs[v]}"].data
+        for w in range(len(lgs))
+        for v in range(w + 1)
+    }
 
 
 def lgs_sizes(cfg):
@@ -227,28 +217,52 @@ def lgs_sizes(cfg):
     return slopes, modes, dm, item
 
 
+def lgs_slope_counts(cfg) -> list[int]:
+    """Slopes of each LGS WFS (config order), from the configuration."""
+    return [derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"]
+
+
 def _est_r(cfg) -> Estimate:
+    """The input ``layer_interaction``, the stacked ``D̃`` (which becomes ``G``, then
+    ``R``, in place) and ``N``: ``2 m n + n²``; normal matrix ``n² m`` (lower triangle),
+    Cholesky ``n³/3``, solve ``2 n² m``."""
     m, n, _, b = lgs_sizes(cfg)
     return Estimate(float(b * (2 * m * n + n * n)), float(m * n * n + n**3 / 3 + 2 * n * n * m))
 
 
 def _est_b(cfg) -> Estimate:
+    """Inputs ``D`` and ``R``, the lower blocks of ``B̂``, one WFS of ``G`` and of
+    ``R W⁻¹``; flops of :func:`slope_space_blocks`."""
     m, n, _, b = lgs_sizes(cfg)
-    return Estimate(float(b * (2 * m * n + m * m)), slope_space_flops(m, n))
+    sizes = lgs_slope_counts(cfg)
+    lower = sum(sizes[w] * sizes[v] for w in range(len(sizes)) for v in range(w + 1))
+    return Estimate(
+        float(b * (2 * m * n + lower + 2 * max(sizes) * n)), slope_space_flops(sizes, n)
+    )
 
 
-def _largest_missing(cfg) -> tuple[int, int]:
-    """(slopes, LGS WFS) of the worst pattern: the two largest LGS missing."""
-    sizes = sorted((derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"), reverse=True)
-    return sum(sizes[:2]), len(sizes)
+def degraded_flops(cfg, present) -> float:
+    """Flops of one degraded pattern: the update
+    (:func:`~morfeo_calib.tomography.degraded.degraded_command_flops`), the TTF filter of
+    the kept slopes (``12 r |K|``) and the POLC ``H = I − Mc_K D_DM,K`` (``2 r² |K|``)."""
+    sizes = lgs_slope_counts(cfg)
+    _, _, r, _ = lgs_sizes(cfg)
+    k = sum(s for s, ok in zip(sizes, present, strict=True) if ok)
+    return degraded_command_flops(sizes, r, present) + 12.0 * r * k + 2.0 * r * r * k
 
 
-def _est_update(cfg) -> Estimate:
-    m, n, r, b = lgs_sizes(cfg)
-    mm, _ = _largest_missing(cfg)
-    f = update_flops(m, n, r, mm)
-    # B (read), the float64 |M|² LU and |M|×|K| right-hand side
-    return Estimate(float(b * m * m + 8 * (mm * mm + 2 * mm * (m - mm))), f["lu"] + f["solve"])
+def degraded_memory(cfg, present) -> float:
+    """Bytes of one degraded pattern: the inputs (lower blocks of ``B̂``, ``Mc`` and
+    ``PiPR``, the DM interaction ``D_DM``), ``Ŝ`` and ``Q[:, M] W_M⁻¹`` in float64,
+    ``Y``, the degraded ``Mc`` (kept and full width), ``D_DM,K`` and ``H`` in float64."""
+    m, _, r, b = lgs_sizes(cfg)
+    sizes = lgs_slope_counts(cfg)
+    nm = sum(s for s, ok in zip(sizes, present, strict=True) if not ok)
+    k = m - nm
+    lower = sum(sizes[w] * sizes[v] for w in range(len(sizes)) for v in range(w + 1))
+    inputs = b * (lower + 2 * r * m + m * r)
+    work = 8 * (nm * nm + r * nm) + b * (r * nm + r * k + r * m) + 8 * (k * r + r * r)
+    return float(inputs + work)
 
 
 NOISE_READS = (
@@ -295,22 +309,19 @@ RECONSTRUCTOR = ProductType(
 
 SLOPE_SPACE_MATRIX = ProductType(
     "slope_space_matrix",
-    1,
-    "B = D̃ R [rad/rad]: the nominal reconstruction's slope-space matrix over the stacked "
-    "LGS slopes, from which each degraded reconstructor is an exact Woodbury update.",
+    2,
+    "Whitened slope-space matrix B̂ = W D̃ R W⁻¹ = G N⁻¹ Gᵀ [1] of the nominal "
+    "reconstruction over the stacked LGS slopes (symmetric: its lower WFS-pair blocks), "
+    "from which each degraded command matrix is an exact Woodbury update.",
     required_conditions=("elevation_deg",),
-    datasets=(DatasetSpec("B", "rad/rad", ("slope", "slope"), "B = F_TTF D R"),),
-)
-DEGRADED_RECONSTRUCTOR = ProductType(
-    "degraded_reconstructor",
-    1,
-    "Woodbury update of the MMSE reconstructor for one LGS validity pattern: "
-    "R_K = R[:, kept] + R[:, missing] T, T = (I - B_MM)^-1 B_MK.",
-    required_conditions=("elevation_deg", "lgs_validity"),
     datasets=(
-        DatasetSpec("T", "1", ("missing_slope", "kept_slope"), "(I - B_MM)^-1 B_MK"),
-        DatasetSpec("kept", "1", ("kept_slope",), "stacked-slope indices of the valid LGS"),
-        DatasetSpec("missing", "1", ("missing_slope",), "stacked-slope indices of the lost LGS"),
+        DatasetSpec(
+            "B/*/*",
+            "1",
+            ("slope", "slope"),
+            "B̂ block of the row WFS and the column WFS (the row WFS at or after the column "
+            "WFS in config order)",
+        ),
     ),
 )
 
@@ -330,6 +341,7 @@ RECONSTRUCTOR_STAGE = Stage(
     reads=NOISE_READS + PROFILE_READS + ("reconstruction", "compute.dtype"),
     inputs=("layer_interaction", "modal_bases"),
     conditions=("elevation_deg",),
+    version=2,
     description="MMSE tomographic reconstructor on TTF-filtered LGS slopes.",
     estimate=_est_r,
 )
@@ -337,29 +349,19 @@ SLOPE_SPACE_STAGE = Stage(
     "slope_space_matrix",
     SLOPE_SPACE_MATRIX,
     _slope_space,
-    reads=("wfs",),
+    reads=NOISE_READS,
     inputs=("layer_interaction", "reconstructor"),
     conditions=("elevation_deg",),
-    description="B = D̃ R, from which every degraded reconstructor is an exact update.",
+    version=2,
+    description="Whitened B̂ = G N⁻¹ Gᵀ (lower blocks), from which every degraded "
+    "command matrix is an exact update.",
     estimate=_est_b,
-)
-DEGRADED_RECONSTRUCTOR_STAGE = Stage(
-    "degraded_reconstructor",
-    DEGRADED_RECONSTRUCTOR,
-    _degraded_reconstructor,
-    reads=("wfs",),
-    inputs=("slope_space_matrix",),
-    conditions=("elevation_deg", "lgs_validity"),
-    variants=lgs_patterns,
-    description="Woodbury updates of the MMSE reconstructor with one or two LGS missing.",
-    estimate=_est_update,
 )
 
 STAGES = (
     TTF_STAGE,
     RECONSTRUCTOR_STAGE,
     SLOPE_SPACE_STAGE,
-    DEGRADED_RECONSTRUCTOR_STAGE,
     LO_STAGE,
     REF_STAGE,
 )

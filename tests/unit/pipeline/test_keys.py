@@ -38,8 +38,8 @@ def test_a_dm_placement_change_rebuilds_the_dm_geometry_and_keeps_the_rest(mini_
     ]
     same = {n for n in keys[0] if keys[0][n] == keys[1][n]}
     kept = {"modal_bases", "projection", "temporal_filters", "layer_interaction", "ttf_filter"}
-    kept |= {"reconstructor", "degraded_reconstructor", "lo_reconstructor", "multirate_lut"}
-    kept |= {"slope_space_matrix"}  # the degraded updates' B = D̃ R: layers only
+    kept |= {"reconstructor", "lo_reconstructor", "multirate_lut"}
+    kept |= {"slope_space_matrix"}  # the degraded updates' B̂ = G N⁻¹ Gᵀ: layers only
     assert same == kept | {"ref_reconstructor", "ncpa_lut", "ref_gain_lut"}
     assert {"interaction", "virtual_to_physical", "command_matrix", "polc"}.isdisjoint(same)
     assert "degraded_command_matrix" not in same

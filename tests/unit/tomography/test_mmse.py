@@ -137,3 +137,21 @@ def test_gram_by_panels(order):
     out = np.empty((17, 17), order="F")
     _gram_(g, out, panel=5)
     np.testing.assert_allclose(np.tril(out), np.tril(g.T @ g), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", ["F", "C"])
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-9), (np.float32, 1e-4)])
+def test_in_place_route_equals_the_wiener_form(system, order, dtype, tol):
+    """``overwrite_d``: R in the memory of D (C-ordered from a Fortran D), the residual
+    on a row sketch; the same R as the Wiener form."""
+    d, noise, blocks, cphi = system
+    wiener = wiener_reconstructor(d, noise, cphi)
+    work = np.array(d, dtype=dtype, order=order)
+    r, diag = mmse_reconstructor(
+        work, noise, invert_prior_blocks(blocks), dtype=dtype, overwrite_d=True
+    )
+    assert np.shares_memory(r, work) and r.dtype == dtype
+    assert r.flags.c_contiguous == (order == "F")
+    err = np.linalg.norm(r - wiener) / np.linalg.norm(wiener)
+    assert err < tol
+    assert diag.residual < (1e-12 if dtype == np.float64 else 1e-5)
