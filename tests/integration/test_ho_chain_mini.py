@@ -166,7 +166,10 @@ def test_ttf_signals_recover_each_lgs_tip_tilt_focus(mini_cfg, built):
     np.testing.assert_allclose(tt, 1e-6, rtol=1e-9)
 
 
-@pytest.mark.parametrize("missing", [(0,), (2,), (1, 4), (0, 5)])
+_PATTERNS = [(i,) for i in range(6)] + [(i, j) for i in range(6) for j in range(i + 1, 6)]
+
+
+@pytest.mark.parametrize("missing", _PATTERNS)
 def test_degraded_products_equal_the_direct_mmse_solve(mini_cfg, built, missing):
     """The Woodbury-updated degraded Mc and H equal a direct MMSE solve over the valid
     LGS only (the oracle: their own slopes, TTF filter and noise) to ≤ 1e-8 relative."""
@@ -210,3 +213,13 @@ def test_degraded_products_equal_the_direct_mmse_solve(mini_cfg, built, missing)
     h = got.datasets["H"].data
     assert np.linalg.norm(h - h_direct) / np.linalg.norm(h_direct) <= 1e-8
     assert got.metadata["method"].startswith("woodbury")
+
+
+def test_stages_spend_the_flops_the_plan_says(mini_cfg, built):
+    """The slope-space stage counts the flops of its products; the plan estimated them."""
+    store, report, prod = built
+    (it,) = [i for i in report.items if i.stage.name == "slope_space_matrix"]
+    assert prod["slope_space_matrix"].metadata["flops"] == it.estimate.flops
+    for i in report.items:
+        if i.stage.name == "degraded_command_matrix":
+            assert store.read(i.key).metadata["flops"] == i.estimate.flops
