@@ -303,11 +303,22 @@ def run_plan(
             made[key] = store.read(key)
         return made[key]
 
-    needed_later = {k for it in items for k in it.input_keys.values()}
-    for item in items:
+    # a product is held only until the last item that reads it (full-scale inputs are
+    # several GiB each: a node must not accumulate them)
+    last_use: dict[str, int] = {}
+    for i, it in enumerate(items):
+        for k in it.input_keys.values():
+            last_use[k] = i
+
+    def release(done: int) -> None:
+        for k in [k for k in made if last_use.get(k, -1) <= done]:
+            del made[k]
+
+    for index, item in enumerate(items):
         if item.cached:
             report.cached.append(item.key)
             notify("cached", item, {})
+            release(index)
             continue
         inputs = {name: product_for(k) for name, k in item.input_keys.items()}
         rec = None if trace is None else trace.setdefault(item.stage.name, set())
@@ -351,7 +362,9 @@ def run_plan(
         dt = time.perf_counter() - t0
         report.computed.append(item.key)
         report.seconds[item.key] = dt
-        if item.key in needed_later:
+        if last_use.get(item.key, -1) > index:
             made[item.key] = product
+        del inputs, ctx, result, product
+        release(index)
         notify("done", item, {"seconds": dt})
     return report

@@ -294,3 +294,53 @@ def test_fan_out_feeds_a_fan_out_over_the_same_variants(mini_cfg, tmp_path):
                   conditions=("validity",), variants=lambda cfg: patterns(cfg)[:1])  # fmt: skip
     with pytest.raises(ValueError, match="fan-out"):
         plan(mini_cfg, StageGraph([a, other]), store)
+
+
+def test_a_product_is_released_after_its_last_reader(mini_cfg, tmp_path):
+    """The build holds an input product only until the last stage that reads it."""
+    import gc
+    import weakref
+
+    seen: dict[str, weakref.ref] = {}
+
+    def blocks(ctx):
+        seen["pupil"] = weakref.ref(ctx.inputs["pupil"])
+        return _blocks(ctx)
+
+    def late(ctx):  # reads lgs only: pupil's product must be gone by now
+        gc.collect()
+        assert seen["pupil"]() is None
+        return StageResult({"x": Dataset(np.asarray(1.0), "1", ())})
+
+    g = _stages()
+    graph = StageGraph(
+        [
+            g["pupil"],
+            g["lgs"],
+            Stage("blocks", "test_blocks", blocks, reads=("lgs.radius_arcsec",),
+                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
+            Stage("late", "test_lgs", late, reads=("name",), inputs=("lgs", "blocks"),
+                  conditions=("elevation_deg",)),
+        ]
+    )  # fmt: skip
+    store = Store(tmp_path)
+    items = plan(mini_cfg, graph, store, None, [{"elevation_deg": 60.0}])
+    assert [it.stage.name for it in items][-1] == "late"
+    report = run_plan(mini_cfg, items, store, make_executor(serial=True))
+    assert len(report.computed) == 4
+
+
+def test_a_variant_estimate_sees_the_variant(mini_cfg, tmp_path):
+    from morfeo_calib.pipeline.stage import Estimate
+
+    fan = Stage(
+        "fan",
+        "test_pupil",
+        _pupil,
+        reads=("ngs",),
+        conditions=("validity",),
+        variants=lambda cfg: [{"validity": [True, False]}, {"validity": [True, True]}],
+        variant_estimate=lambda cfg, c: Estimate(1.0, float(sum(c["validity"]))),
+    )
+    items = plan(mini_cfg, StageGraph([fan]), Store(tmp_path))
+    assert sorted(it.estimate.flops for it in items) == [1.0, 2.0]
