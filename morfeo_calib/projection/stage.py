@@ -327,4 +327,8 @@ DEGRADED_STAGE = Stage(
     "updates of the nominal one.",
     variant_estimate=_est_degraded,
 )
-STAGES = (STAGE, PROJECTION_STAGE, COMMAND_STAGE, POLC_STAGE, DEGRADED_STAGE)
+# The degraded stage first: the build (inputs first, depth first) then runs
+# slope_space_matrix before command_matrix and polc, so that the reconstructor R and the
+# layer interaction (5 GiB each at full scale) are released before the command matrices
+# are held.
+STAGES = (STAGE, PROJECTION_STAGE, DEGRADED_STAGE, COMMAND_STAGE, POLC_STAGE)

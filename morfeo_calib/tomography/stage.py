@@ -254,14 +254,17 @@ def degraded_flops(cfg, present) -> float:
 def degraded_memory(cfg, present) -> float:
     """Bytes of one degraded pattern: the inputs (lower blocks of ``B̂``, ``Mc`` and
     ``PiPR``, the DM interaction ``D_DM``), ``Ŝ`` and ``Q[:, M] W_M⁻¹`` in float64,
-    ``Y``, the degraded ``Mc`` (kept and full width), ``D_DM,K`` and ``H`` in float64."""
+    ``Y``, the degraded ``Mc`` (kept and full width), ``D_DM,K``, and ``H`` with the
+    float64 copies of ``Mc_K`` and ``D_DM,K`` it is computed from (a sum over phases
+    that do not all overlap: an upper bound)."""
     m, _, r, b = lgs_sizes(cfg)
     sizes = lgs_slope_counts(cfg)
     nm = sum(s for s, ok in zip(sizes, present, strict=True) if not ok)
     k = m - nm
     lower = sum(sizes[w] * sizes[v] for w in range(len(sizes)) for v in range(w + 1))
     inputs = b * (lower + 2 * r * m + m * r)
-    work = 8 * (nm * nm + r * nm) + b * (r * nm + r * k + r * m) + 8 * (k * r + r * r)
+    work = 8 * (nm * nm + r * nm) + b * (r * nm + r * k + r * m + k * r)
+    work += 8 * (2 * k * r + r * r)  # the float64 copies of Mc_K and D_DM,K for H
     return float(inputs + work)
 
 
