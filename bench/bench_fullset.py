@@ -68,7 +68,7 @@ def _float64_flops(cfg, present) -> float:
     _, _, r, _ = lgs_sizes(cfg)
     nm = sum(s for s, ok in zip(sizes, present, strict=True) if not ok)
     k = sum(sizes) - nm
-    return nm**3 / 3 + 120 * nm**2 + 2 * r * nm**2 + 2 * r * r * k
+    return nm**3 / 3 + 2 * 21 * 8 * nm**2 + 2 * r * nm**2 + 2 * r * r * k
 
 
 def plan_figures(cfg) -> dict:

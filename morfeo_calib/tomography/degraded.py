@@ -51,8 +51,9 @@ from morfeo_calib.sensors.noise import SlopeNoise
 
 #: Width of the column panels of the diagonal blocks of B̂ (lower triangle only).
 PANEL = 1024
-#: Inverse power iterations for λ_min(Ŝ).
-POWER_ITERATIONS = 60
+#: Block inverse iteration for λ_min(Ŝ): vectors and iterations.
+LAMBDA_BLOCK = 8
+LAMBDA_ITERATIONS = 20
 
 Blocks = Mapping[tuple[int, int], np.ndarray]
 
@@ -223,17 +224,18 @@ class DegradedCommand:
     flops: float
 
 
-def _lambda_min(factor, n: int, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
-    """Smallest eigenvalue of the SPD ``Ŝ`` by inverse power iteration on its Cholesky
-    factor; ``‖Ŝ⁻¹x‖/‖x‖`` converges to ``1/λ_min`` from below."""
-    x = np.random.default_rng(seed).standard_normal(n)
-    x /= np.linalg.norm(x)
-    est = 0.0
-    for _ in range(iterations):
-        y = sla.cho_solve(factor, x)
-        est = float(np.linalg.norm(y))
-        x = y / est
-    return 1.0 / est
+def _lambda_min(factor, n: int, seed: int = 0) -> float:
+    """Smallest eigenvalue of the SPD ``Ŝ`` by block inverse (subspace) iteration on its
+    Cholesky factor: :data:`LAMBDA_BLOCK` vectors, :data:`LAMBDA_ITERATIONS` solves with
+    that many right-hand sides (BLAS-3), then Rayleigh–Ritz; the largest Ritz value of
+    ``Ŝ⁻¹`` converges to ``1/λ_min`` from below."""
+    k = min(LAMBDA_BLOCK, n)
+    x = np.linalg.qr(np.random.default_rng(seed).standard_normal((n, k)))[0]
+    for _ in range(LAMBDA_ITERATIONS):
+        x = np.linalg.qr(sla.cho_solve(factor, x, check_finite=False))[0]
+    y = sla.cho_solve(factor, x, check_finite=False)
+    ritz = np.linalg.eigvalsh(0.5 * (x.T @ y + y.T @ x))
+    return 1.0 / float(ritz[-1])
 
 
 def degraded_command(
@@ -292,13 +294,15 @@ def degraded_command(
 
 
 def degraded_command_flops(sizes: Sequence[int], r: int, present: Sequence[bool]) -> float:
-    """Flops of :func:`degraded_command`: Cholesky ``|M|³/3``, ``λ_min`` iterations
-    ``2 it |M|²``, solve ``2 r |M|²``, product ``2 r |M| |K|``."""
+    """Flops of :func:`degraded_command`: Cholesky ``|M|³/3``, ``λ_min`` by block
+    inverse iteration ``2 (it + 1) b |M|²`` (``b`` vectors, ``it`` iterations), solve
+    ``2 r |M|²``, product ``2 r |M| |K|``."""
     nm = float(sum(s for s, ok in zip(sizes, present, strict=True) if not ok))
     k = float(sum(sizes)) - nm
     if nm == 0:
         return 0.0
-    return nm**3 / 3.0 + 2.0 * POWER_ITERATIONS * nm**2 + 2.0 * r * nm**2 + 2.0 * r * nm * k
+    power = 2.0 * (LAMBDA_ITERATIONS + 1) * min(LAMBDA_BLOCK, nm) * nm**2
+    return nm**3 / 3.0 + power + 2.0 * r * nm**2 + 2.0 * r * nm * k
 
 
 def update_condition_bound(nominal_condition: float, lambda_min: float) -> float:

@@ -128,7 +128,7 @@ def test_update_flops_count_the_cheapest_order():
     sizes, r = [100] * 6, 30
     present = [False, False, True, True, True, True]
     nm, k = 200.0, 400.0
-    want = nm**3 / 3 + 2 * 60 * nm**2 + 2 * r * nm**2 + 2 * r * nm * k
+    want = nm**3 / 3 + 2 * 21 * 8 * nm**2 + 2 * r * nm**2 + 2 * r * nm * k
     assert degraded_command_flops(sizes, r, present) == want
     assert degraded_command_flops(sizes, r, [True] * 6) == 0.0
 

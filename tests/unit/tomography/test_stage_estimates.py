@@ -50,7 +50,8 @@ def test_slope_space_estimate_is_the_lower_blocks_only(mini_cfg):
 
 
 def test_degraded_estimate_follows_each_pattern(mini_cfg):
-    """Per pattern: Cholesky ``|M|³/3``, 60 inverse-power steps ``2·60 |M|²``, the solve
+    """Per pattern: Cholesky ``|M|³/3``, λ_min by 21 solves with 8 right-hand sides
+    ``2·21·8 |M|²``, the solve
     with ``r`` right-hand sides ``2 r |M|²``, the product ``2 r |M| |K|``, the TTF
     filter ``12 r |K|`` and the POLC ``2 r² |K|``."""
     m_w, _, r, _ = _sizes(mini_cfg)
@@ -62,7 +63,7 @@ def test_degraded_estimate_follows_each_pattern(mini_cfg):
         for missing in itertools.combinations(range(6), k):
             nm = sum(m_w[i] for i in missing)
             kk = m - nm
-            f = nm**3 / 3 + 120 * nm**2 + 2 * r * nm**2 + 2 * r * nm * kk
+            f = nm**3 / 3 + 2 * 21 * 8 * nm**2 + 2 * r * nm**2 + 2 * r * nm * kk
             want[tuple(i not in missing for i in range(6))] = f + 12 * r * kk + 2 * r * r * kk
     for it in items:
         assert it.estimate.flops == want[tuple(it.conditions["lgs_validity"])]
