@@ -35,7 +35,7 @@ from morfeo_calib.config.models import (
 from morfeo_calib.optics.footprint import Footprint, footprint, metapupil_diameter
 from morfeo_calib.optics.grids import square_grid_positions
 from morfeo_calib.optics.pupil import PupilGeometry
-from morfeo_calib.sensors.lenslets import LensletGrid, valid_subapertures
+from morfeo_calib.sensors.lenslets import LensletGrid, PupilImage, valid_subapertures
 from morfeo_calib.units import ARCSEC, DEG, NM
 
 #: Seed Table 4 (``tab:proj``): (radius ″, number of directions, weight per direction).
@@ -227,27 +227,48 @@ def footprint_on(cfg: SystemConfig, src: Source, distance_m: float) -> Footprint
 # ------------------------------------------------------------------ sensors
 
 
+def pupil_image(wfs: WavefrontSensor) -> PupilImage:
+    """The configured registration of the pupil image on ``wfs``'s lenslets."""
+    r = wfs.pupil_registration
+    return PupilImage(
+        shift_x=r.shift_x_subap,
+        shift_y=r.shift_y_subap,
+        magnification=r.magnification,
+        anamorphosis_0=r.anamorphosis_0,
+        anamorphosis_45=r.anamorphosis_45,
+    )
+
+
 def lenslet_grid(cfg: SystemConfig, wfs: WavefrontSensor) -> LensletGrid:
-    return LensletGrid(wfs.n_subap, cfg.telescope.diameter_m, wfs.lenslet_rotation_deg * DEG)
+    return LensletGrid(
+        wfs.n_subap, cfg.telescope.diameter_m, wfs.lenslet_rotation_deg * DEG, pupil_image(wfs)
+    )
 
 
 @lru_cache(maxsize=64)
 def _valid_map_cached(
-    n: int, diameter: float, rotation: float, pupil_geom: PupilGeometry, threshold: float
+    n: int,
+    diameter: float,
+    rotation: float,
+    pupil_geom: PupilGeometry,
+    threshold: float,
+    image: PupilImage,
 ) -> np.ndarray:
-    m = valid_subapertures(LensletGrid(n, diameter, rotation), pupil_geom, threshold)
+    m = valid_subapertures(LensletGrid(n, diameter, rotation, image), pupil_geom, threshold)
     m.setflags(write=False)
     return m
 
 
 def valid_subaperture_map(cfg: SystemConfig, wfs: WavefrontSensor) -> np.ndarray:
-    """Boolean (n_subap, n_subap) map of valid subapertures (read-only, cached)."""
+    """Boolean (n_subap, n_subap) map of valid subapertures (read-only, cached); they
+    follow the registered pupil image (``wfs.pupil_registration``)."""
     return _valid_map_cached(
         wfs.n_subap,
         cfg.telescope.diameter_m,
         wfs.lenslet_rotation_deg * DEG,
         pupil(cfg),
         wfs.illumination_threshold,
+        pupil_image(wfs),
     )
 
 

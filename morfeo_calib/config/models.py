@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -136,12 +136,35 @@ class NaturalGuideStar(Frozen):
 # ---------------------------------------------------------------------------- sensors
 
 
+class PupilRegistration(Frozen):
+    """Registration of the pupil image on a WFS's lenslet array (seed Sec. "WFS Pupil
+    Image Control"; :mod:`morfeo_calib.sensors.lenslets`).
+
+    The pupil point ``p`` [m] is imaged on the lenslets at
+    ``S · R(−lenslet_rotation) · p + d · (shift_x_subap, shift_y_subap)`` (lenslet frame
+    at pupil scale, ``d`` the lenslet pitch): the lenslet rotation first, then the
+    stretch ``S = [[1+m+a0, a45], [a45, 1+m−a0]]`` (``m`` = ``magnification``, ``a0``/``a45``
+    the anamorphosis terms, along the lenslet axes), then the shift in **fractions of a
+    subaperture** along the lenslet axes u (x) and v (y); positive: the pupil image
+    moves towards +u/+v. Identity (all zero) by default; ``pupil estimate`` fits it from
+    subaperture flux maps and a valid ``pupil_registration`` product supersedes it.
+    """
+
+    shift_x_subap: Annotated[float, Field(ge=-5, le=5, allow_inf_nan=False)] = 0.0
+    shift_y_subap: Annotated[float, Field(ge=-5, le=5, allow_inf_nan=False)] = 0.0
+    magnification: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_0: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_45: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+
+
 class WavefrontSensor(Frozen):
     """A Shack-Hartmann (or full-aperture, ``n_subap`` = 1) wavefront sensor.
 
     ``source`` names the guide star: ``LGS1``… for the asterism's beacons (kind
     ``lgs``), or an NGS name (kinds ``lo`` and ``ref``). The field stop ``fov_arcsec``
     cannot exceed the pixel window ``pixels_per_subap × pixel_scale_arcsec``.
+    ``pupil_registration``: the pupil image on the lenslets (:class:`PupilRegistration`);
+    the valid subapertures and the interaction model follow it.
     """
 
     name: Annotated[str, Field(min_length=1)]
@@ -158,6 +181,16 @@ class WavefrontSensor(Frozen):
     illumination_threshold: Annotated[float, Field(gt=0, le=1)] = 0.5
     read_noise_e: NonNegFloat = 0.5
     throughput: Annotated[float, Field(gt=0, le=1)] = 0.3
+    pupil_registration: PupilRegistration = PupilRegistration()
+
+    @model_serializer(mode="wrap")
+    def _omit_nominal_registration(self, handler):
+        # The nominal registration is left out of dumps, so that configurations that do
+        # not use it keep their product keys and geometry fingerprints.
+        out = handler(self)
+        if isinstance(out, dict) and self.pupil_registration == PupilRegistration():
+            out.pop("pupil_registration", None)
+        return out
 
 
 # ------------------------------------------------------------------------------- DMs
@@ -420,6 +453,17 @@ class Validation(Frozen):
     lgs_jitter_rms_arcsec: NonNegFloat = 0.05
     sodium_differential_m: NonNegFloat = 10.0
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
+    #: The runner's *true* pupil image on the lenslets of named WFSs (the simulated
+    #: telescope); a WFS not named is truly as ``wfs[i].pupil_registration`` says.
+    true_wfs_pupil: dict[str, PupilRegistration] = Field(default_factory=dict)
+
+    @model_serializer(mode="wrap")
+    def _omit_empty_pupil_truth(self, handler):
+        # Left out of dumps when empty: configurations without it keep their keys.
+        out = handler(self)
+        if isinstance(out, dict) and not self.true_wfs_pupil:
+            out.pop("true_wfs_pupil", None)
+        return out
 
 
 # ------------------------------------------------------------------- update schedule

@@ -416,6 +416,14 @@ def _validation(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 f"no DM of that name; DMs: {sorted(names)}",
                 name,
             )
+    wfs_names = {w.name for w in cfg.wfs}
+    for name in v.true_wfs_pupil:
+        if name not in wfs_names:
+            yield ConfigProblem(
+                ("validation", "true_wfs_pupil", name),
+                f"no WFS of that name; WFSs: {sorted(wfs_names)}",
+                name,
+            )
 
 
 def _schedule(cfg: SystemConfig) -> Iterator[ConfigProblem]:

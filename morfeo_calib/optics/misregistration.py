@@ -7,7 +7,8 @@ Frames (all metres, ``x`` along array axis 1, ``y`` along axis 0, angles positiv
   (:class:`~morfeo_calib.sensors.lenslets.LensletGrid`); slopes are measured along
   ``u`` (x slopes) and ``v`` (y slopes);
 * **pupil frame** ``(x, y)``: the telescope pupil; ``(x, y) = R(ρ)(u, v)`` for a lenslet
-  array rotated by ``ρ``;
+  array rotated by ``ρ`` and a nominal pupil image, ``R(ρ) S⁻¹ ((u, v) − d·shift)`` for a
+  registered one (:class:`~morfeo_calib.sensors.lenslets.PupilImage`);
 * **beam frame** of a plane at distance ``h`` along the line of sight: where the ray
   through pupil point ``p`` from a source in direction ``θ`` at range ``H`` crosses the
   plane, ``p_h = (1 − h/H) p + θ h`` (cone compression and shift,
@@ -164,7 +165,12 @@ def pupil_to_plane(
 
 
 def lenslet_to_pupil(grid: LensletGrid) -> AffineMap:
-    """Lenslet frame → pupil frame of ``grid`` (its :meth:`LensletGrid.to_pupil` as a matrix)."""
+    """Lenslet frame → pupil frame of ``grid`` (its :meth:`LensletGrid.to_pupil` as an
+    affine map: lenslet rotation and the registration of the pupil image,
+    :class:`~morfeo_calib.sensors.lenslets.PupilImage`)."""
+    if not grid.pupil_image.is_identity:
+        a, b = grid.pupil_matrix()
+        return AffineMap.from_arrays(a, b)
     x, y = grid.to_pupil(np.array([1.0, 0.0]), np.array([0.0, 1.0]))  # images of e_u, e_v
     return AffineMap.from_arrays(np.array([[x[0], x[1]], [y[0], y[1]]]), (0.0, 0.0))
 

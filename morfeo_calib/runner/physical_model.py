@@ -60,7 +60,7 @@ from morfeo_calib.runner.science import (
     ScienceResult,
     science_directions,
 )
-from morfeo_calib.runner.sh_model import ShackHartmannWFS, subaperture_sampling
+from morfeo_calib.runner.sh_model import ShackHartmannWFS, TruePupilImage, subaperture_sampling
 from morfeo_calib.runner.sh_noise import wfs_noise_model
 from morfeo_calib.units import ARCSEC
 
@@ -72,7 +72,9 @@ class RunnerOptions:
     ``dm_misregistration`` is the true placement of each DM (by name) for every source;
     ``wfs_dm_misregistration[(wfs, dm)]`` adds a further placement error of that DM as
     seen by that WFS only (applied after the DM's own). ``spot_fwhm_arcsec`` overrides
-    the intrinsic spot FWHM of named WFSs.
+    the intrinsic spot FWHM of named WFSs. ``wfs_pupil`` is the true pupil image on the
+    lenslets of named WFSs (:class:`~morfeo_calib.runner.sh_model.TruePupilImage`); a WFS
+    not named takes ``validation.true_wfs_pupil``, else its configured registration.
     """
 
     oversampling: int = 2
@@ -86,6 +88,7 @@ class RunnerOptions:
     spot_fwhm_arcsec: dict[str, float] = field(default_factory=dict)
     dm_misregistration: dict[str, Misregistration] = field(default_factory=dict)
     wfs_dm_misregistration: dict[tuple[str, str], Misregistration] = field(default_factory=dict)
+    wfs_pupil: dict[str, TruePupilImage] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,11 +163,16 @@ class PhysicalModel:
         unknown = set(opt.spot_fwhm_arcsec) - {w.name for w in cfg.wfs}
         if unknown:
             raise ValueError(f"spot FWHM for unknown WFS: {sorted(unknown)}")
+        unknown = set(opt.wfs_pupil) - {w.name for w in cfg.wfs}
+        if unknown:
+            raise ValueError(f"true pupil image for unknown WFS: {sorted(unknown)}")
         self.wfs: list[ShackHartmannWFS] = []
         self.slope_slices: dict[str, slice] = {}
         start = 0
         for w in cfg.wfs:
-            smp = subaperture_sampling(cfg, w, self.pixel_m, opt.slope_frame)
+            smp = subaperture_sampling(
+                cfg, w, self.pixel_m, opt.slope_frame, opt.wfs_pupil.get(w.name)
+            )
             fwhm = opt.spot_fwhm_arcsec.get(w.name)
             noise = wfs_noise_model(
                 cfg,

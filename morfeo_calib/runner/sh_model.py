@@ -3,11 +3,23 @@
 Independent of ``interaction/``: this is the simulated truth.
 
 **Sampling.** Each WFS samples the pupil on its own lenslet-aligned grid: every valid
-subaperture (``config.derived.valid_subaperture_map``; lenslet rotation included) carries
+subaperture (``config.derived.valid_subaperture_map``: the RTC's configured set) carries
 m × m points at spacing ``d/m`` in the lenslet frame (d the lenslet pitch, m chosen so
 that d/m is close to the runner's pupil pixel, :func:`subaperture_sampling`), mapped to
-the pupil frame by the lenslet rotation. A point is illuminated when the pupil transmits
-there (point sampling of the annulus and spiders).
+the pupil frame by the lenslet rotation and the *true* pupil image on the lenslets
+(:class:`TruePupilImage`). A point is illuminated when the pupil transmits there (point
+sampling of the annulus and spiders).
+
+**True pupil image** (:class:`TruePupilImage`, the runner's own code, independent of
+``sensors/lenslets``): the pupil point p [m] is imaged at lenslet-frame point
+``w = S·R(−ρ)·p + d·(s_x, s_y)`` (ρ the lenslet rotation, ``S = [[1+m+a0, a45], [a45,
+1+m−a0]]``, shift in subapertures along the lenslet axes; the convention of
+``wfs[i].pupil_registration``), so a lenslet-frame sample w looks at
+``p = R(ρ)·S⁻¹·(w − d·s)``. By default it is the configured registration; the gate's
+truth (``validation.true_wfs_pupil``) overrides it. Slopes stay gradients along the
+lenslet axes (what the detector measures; a magnified pupil image reads tilts divided
+by ``1 + m``). A configured valid subaperture that the true pupil leaves without an
+illuminated sample pair reads zero (no spot) when the true image is displaced.
 
 **Slopes.** The geometric slope is the mean OPD gradient over the illuminated part of
 the subaperture — what a centroiding SH measures for a diffraction-free spot, and the
@@ -47,6 +59,7 @@ import scipy.sparse as sp
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import SystemConfig, WavefrontSensor
 from morfeo_calib.runner.sh_noise import NoiseModel
+from morfeo_calib.units import DEG
 
 SLOPE_FRAMES = ("lenslet", "pupil")
 
@@ -105,30 +118,96 @@ class SubapertureSampling:
         return c * vx + s * vy, -s * vx + c * vy
 
 
+@dataclass(frozen=True)
+class TruePupilImage:
+    """The runner's true pupil image on a lenslet array (module docstring): shift in
+    subapertures along the lenslet axes, magnification and anamorphosis (dimensionless)."""
+
+    shift_x_subap: float = 0.0
+    shift_y_subap: float = 0.0
+    magnification: float = 0.0
+    anamorphosis_0: float = 0.0
+    anamorphosis_45: float = 0.0
+
+    @classmethod
+    def from_config(cls, reg) -> TruePupilImage:
+        """From a ``PupilRegistration`` of the configuration."""
+        return cls(
+            float(reg.shift_x_subap),
+            float(reg.shift_y_subap),
+            float(reg.magnification),
+            float(reg.anamorphosis_0),
+            float(reg.anamorphosis_45),
+        )
+
+    @property
+    def is_nominal(self) -> bool:
+        return self == TruePupilImage()
+
+    def lenslet_to_pupil(
+        self, u: np.ndarray, v: np.ndarray, rotation_rad: float, pitch_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Pupil points [m] seen by lenslet-frame points (u, v) [m]: ``R(ρ)·S⁻¹·(w − d·s)``."""
+        g = 1.0 + self.magnification
+        sxx, syy, sxy = g + self.anamorphosis_0, g - self.anamorphosis_0, self.anamorphosis_45
+        det = sxx * syy - sxy * sxy
+        a = np.asarray(u, dtype=float) - pitch_m * self.shift_x_subap
+        b = np.asarray(v, dtype=float) - pitch_m * self.shift_y_subap
+        p = (syy * a - sxy * b) / det  # S⁻¹ (symmetric 2×2)
+        q = (-sxy * a + sxx * b) / det
+        c, s = math.cos(rotation_rad), math.sin(rotation_rad)
+        return c * p - s * q, s * p + c * q
+
+
+def true_pupil_image(cfg: SystemConfig, wfs: WavefrontSensor, override=None) -> TruePupilImage:
+    """The runner's true pupil image of ``wfs``: ``override`` (a TruePupilImage or a
+    ``PupilRegistration``), else ``validation.true_wfs_pupil[wfs]``, else the configured
+    ``wfs.pupil_registration``."""
+    if isinstance(override, TruePupilImage):
+        return override
+    if override is not None:
+        return TruePupilImage.from_config(override)
+    reg = cfg.validation.true_wfs_pupil.get(wfs.name, wfs.pupil_registration)
+    return TruePupilImage.from_config(reg)
+
+
+def _lenslet_centres(n: int, pitch_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lenslet-frame centres (n, n) [m]: column j along u (axis 1), row i along v."""
+    c = (np.arange(n) - 0.5 * (n - 1)) * pitch_m
+    return np.meshgrid(c, c)
+
+
 def samples_per_subaperture(pitch_m: float, spacing_m: float) -> int:
     """Sub-grid size m across a lenslet of ``pitch_m`` for a target spacing (≥ 2)."""
     return max(2, round(pitch_m / spacing_m))
 
 
 def subaperture_sampling(
-    cfg: SystemConfig, wfs: WavefrontSensor, spacing_m: float, frame: str = "lenslet"
+    cfg: SystemConfig,
+    wfs: WavefrontSensor,
+    spacing_m: float,
+    frame: str = "lenslet",
+    pupil_image: TruePupilImage | None = None,
 ) -> SubapertureSampling:
-    """Sample points and slope operator of ``wfs`` at about ``spacing_m`` (module docstring)."""
+    """Sample points and slope operator of ``wfs`` at about ``spacing_m`` (module
+    docstring); ``pupil_image``: the true pupil image (default :func:`true_pupil_image`)."""
     if frame not in SLOPE_FRAMES:
         raise ValueError(f"frame must be one of {SLOPE_FRAMES}")
-    grid = derived.lenslet_grid(cfg, wfs)
+    image = true_pupil_image(cfg, wfs, pupil_image)
+    pitch = cfg.telescope.diameter_m / wfs.n_subap
+    rotation = wfs.lenslet_rotation_deg * DEG
     valid = np.array(derived.valid_subaperture_map(cfg, wfs), dtype=bool)
     pup = derived.pupil(cfg)
-    m = samples_per_subaperture(grid.pitch, spacing_m)
-    h = grid.pitch / m
-    uu, vv = grid.centres_local()
+    m = samples_per_subaperture(pitch, spacing_m)
+    h = pitch / m
+    uu, vv = _lenslet_centres(wfs.n_subap, pitch)
     uc, vc = uu[valid], vv[valid]  # row-major order of the valid subapertures
     nv = uc.size
     off = (np.arange(m) - 0.5 * (m - 1)) * h
     u = uc[:, None, None] + off[None, None, :]  # (nv, m[v], m[u])
     v = vc[:, None, None] + off[None, :, None]
     u, v = np.broadcast_arrays(u, v)
-    x, y = grid.to_pupil(u, v)
+    x, y = _to_pupil(image, u, v, rotation, pitch)
     lit = pup.transmission(x, y)
     idx = np.full(lit.shape, -1, dtype=np.int64)
     idx[lit] = np.arange(int(lit.sum()))
@@ -141,14 +220,14 @@ def subaperture_sampling(
         a[axis], b[axis] = slice(None, -1), slice(1, None)
         pair = lit[tuple(a)] & lit[tuple(b)]
         n_pairs = pair.sum(axis=(1, 2))
-        if np.any(n_pairs == 0):
+        if np.any(n_pairs == 0) and image.is_nominal:
             bad = int(np.flatnonzero(n_pairs == 0)[0])
             raise ValueError(
                 f"{wfs.name}: valid subaperture {bad} has no illuminated sample pair "
                 f"along {'u' if axis == 2 else 'v'}; sample the pupil more finely"
             )
         k = np.broadcast_to(np.arange(nv)[:, None, None], pair.shape)[pair]
-        w = 1.0 / (h * n_pairs[k])
+        w = 1.0 / (h * n_pairs[k])  # a dark subaperture has no pair: its row stays zero
         i_lo, i_hi = idx[tuple(a)][pair], idx[tuple(b)][pair]
         rows += [row0 + k, row0 + k]
         cols += [i_hi, i_lo]
@@ -159,20 +238,21 @@ def subaperture_sampling(
     )
     g.sum_duplicates()
     if frame == "pupil":
-        c, s = math.cos(grid.rotation), math.sin(grid.rotation)
+        c, s = math.cos(rotation), math.sin(rotation)
         eye = sp.identity(nv, format="csr")
         g = sp.bmat([[c * eye, -s * eye], [s * eye, c * eye]], format="csr") @ g
 
     count = lit.sum(axis=(1, 2))
-    cu = np.where(lit, u, 0.0).sum(axis=(1, 2)) / count
-    cv = np.where(lit, v, 0.0).sum(axis=(1, 2)) / count
-    cx, cy = grid.to_pupil(cu, cv)
+    safe = np.maximum(count, 1)
+    cu = np.where(count > 0, np.where(lit, u, 0.0).sum(axis=(1, 2)) / safe, uc)
+    cv = np.where(count > 0, np.where(lit, v, 0.0).sum(axis=(1, 2)) / safe, vc)
+    cx, cy = _to_pupil(image, cu, cv, rotation, pitch)
     csx, csy = (cu, cv) if frame == "lenslet" else (cx, cy)
     return SubapertureSampling(
         name=wfs.name,
         n_subap=wfs.n_subap,
-        pitch_m=grid.pitch,
-        rotation_rad=grid.rotation,
+        pitch_m=pitch,
+        rotation_rad=rotation,
         samples_per_subap=m,
         frame=frame,
         valid=valid,
@@ -186,6 +266,14 @@ def subaperture_sampling(
         centre_sy=csy,
         gradient=g.tocsr(),
     )
+
+
+def _to_pupil(image: TruePupilImage, u, v, rotation: float, pitch: float):
+    """Lenslet-frame points → pupil points; the nominal image is the bare rotation."""
+    if image.is_nominal:
+        c, s = np.cos(rotation), np.sin(rotation)
+        return c * u - s * v, s * u + c * v
+    return image.lenslet_to_pupil(u, v, rotation, pitch)
 
 
 # ------------------------------------------------------------------ the sensor

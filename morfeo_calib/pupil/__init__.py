@@ -1,0 +1,1 @@
+"""WFS pupil-image registration: fit from subaperture flux maps, product, application."""
