@@ -17,6 +17,7 @@ from . import (
     control_cmd,
     misreg_cmd,
     ncpa_cmd,
+    pupil_cmd,
     schedule_cmd,
     store_cmd,
     validate_cmd,
@@ -43,6 +44,7 @@ app.add_typer(control_cmd.app, name="control")
 app.add_typer(store_cmd.app, name="store")
 app.add_typer(misreg_cmd.app, name="misreg")
 app.add_typer(ncpa_cmd.app, name="ncpa")
+app.add_typer(pupil_cmd.app, name="pupil")
 schedule_cmd.register(app)
 build_cmd.register(app)
 validate_cmd.register(app)

@@ -136,12 +136,19 @@ def execute(
 
 
 def apply_estimates(cfg, store: Store):
-    """``cfg`` with the store's latest valid mis-registration estimate applied (printed)."""
+    """``cfg`` with the store's latest valid mis-registration estimate and pupil
+    registrations applied (printed). The mis-registration estimate is matched against the
+    file's geometry first; the pupil registrations then replace the WFSs' own."""
     from morfeo_calib.misregistration.apply import effective_config
+    from morfeo_calib.pupil.apply import effective_config as pupil_config
 
     cfg, notes = effective_config(cfg, store)
     for n in notes:
         tag = "[yellow]misregistration[/]" if n.applied else "misregistration"
+        console.print(f"{tag} {n.describe()}")
+    cfg, pupil_notes = pupil_config(cfg, store)
+    for n in pupil_notes:
+        tag = "[yellow]pupil[/]" if n.applied else "pupil"
         console.print(f"{tag} {n.describe()}")
     return cfg
 

@@ -72,7 +72,21 @@ def execute(
     # the products build made: the newest mis-registration estimate, when applicable
     configured = load_config(config)
     cfg, notes = effective_config(configured, products)
+    from morfeo_calib.pupil.apply import effective_config as pupil_config
+
+    cfg, pupil_notes = pupil_config(cfg, products)
+    for n in pupil_notes:
+        console.print(f"{'[yellow]pupil[/]' if n.applied else 'pupil'} {n.describe()}")
     applied = [n for n in notes if n.applied]
+    if any(n.applied for n in pupil_notes) and not applied:
+        el = configured_elevation(cfg) if elevation is None else elevation
+        missing = stale_products(configured, cfg, products, el)
+        if missing:
+            console.print(
+                f"[yellow]warning[/]: the store lacks the products built with the pupil "
+                f"estimate ({', '.join(missing)}): validate tests products older than the "
+                "applied estimate; run build first"
+            )
     if applied:
         el = configured_elevation(cfg) if elevation is None else elevation
         missing = stale_products(configured, cfg, products, el)

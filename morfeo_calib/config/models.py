@@ -417,6 +417,31 @@ class MisregistrationEstimation(Frozen):
     estimate_wfs_pupils: bool = False
 
 
+# ---------------------------------------------------------- pupil-image registration
+
+PupilParameter = Literal["shift_x", "shift_y", "magnification", "anamorphosis_0", "anamorphosis_45"]
+
+
+class PupilEstimation(Frozen):
+    """Fit of each WFS's pupil registration from subaperture flux maps (``pupil
+    estimate``; :mod:`morfeo_calib.pupil`; seed Sec. "WFS Pupil Image Control").
+
+    ``parameters`` are fitted (the others held at zero) with the flux scale. A WFS's
+    estimate is valid when the fit converged, its χ²/dof against the stated noise is
+    within ``max_chi2_sigma`` standard deviations of 1 (``1 + k·√(2/dof)``) and its 1σ
+    edge displacement (:func:`morfeo_calib.pupil.product.edge_displacement_subap`) is at
+    most ``max_std_subap``. ``build`` applies the newest ``pupil_registration`` product's
+    valid estimates for the WFSs whose pupil-edge image moves by more than
+    ``update_threshold_subap`` subapertures from the configured registration.
+    """
+
+    parameters: tuple[PupilParameter, ...] = (
+        "shift_x", "shift_y", "magnification", "anamorphosis_0", "anamorphosis_45")  # fmt: skip
+    max_chi2_sigma: PositiveFloat = 5.0
+    max_std_subap: PositiveFloat = 0.01
+    update_threshold_subap: PositiveFloat = 0.02
+
+
 # ------------------------------------------------------------------ validation gate
 
 
@@ -659,3 +684,12 @@ class SystemConfig(Frozen):
     validation: Validation = Validation()
     schedule: Schedule = Schedule()
     ncpa: NCPA = NCPA()
+    pupil: PupilEstimation = PupilEstimation()
+
+    @model_serializer(mode="wrap")
+    def _omit_default_pupil_estimation(self, handler):
+        # Left out of dumps when default: configurations without it keep their hashes.
+        out = handler(self)
+        if isinstance(out, dict) and self.pupil == PupilEstimation():
+            out.pop("pupil", None)
+        return out

@@ -271,6 +271,21 @@ def products_schema() -> dict:
 #: until its stage lands.
 _NO_STAGE = (
     ProductType(
+        "pupil_registration",
+        1,
+        "Pupil-image registration per WFS fitted from subaperture flux maps: shift "
+        "[subaperture, lenslet axes], magnification, anamorphosis, their noise covariance, "
+        "the flux map and the normalised residual; validity per WFS.",
+        datasets=(
+            DatasetSpec("wfs/*/registration", "1", ("field",), "PupilImage fields", False),
+            DatasetSpec("wfs/*/covariance", "1", ("param", "param"), "noise covariance", False),
+            DatasetSpec("wfs/*/flux", "1", ("v", "u"), "measured flux per lenslet", False),
+            DatasetSpec("wfs/*/flux_std", "1", ("v", "u"), "its 1-sigma noise", False),
+            DatasetSpec("wfs/*/residual", "1", ("v", "u"), "(F - M) / sigma", False),
+        ),
+        closed=False,
+    ),
+    ProductType(
         "misregistration",
         1,
         "SPRINT estimate: per (WFS, DM) pair the parameters (shift [m], rotation [rad], "

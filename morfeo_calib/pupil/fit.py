@@ -99,7 +99,8 @@ class PupilFit:
     @property
     def std(self) -> np.ndarray:
         """1σ of ``parameters`` (then of ``scale``)."""
-        return np.sqrt(np.diag(self.covariance))
+        d = np.diag(self.covariance)
+        return np.sqrt(np.where(d >= 0, d, np.inf))  # a non-positive variance: unknown
 
     def std_of(self, name: str) -> float:
         return float(self.std[self.parameters.index(name)]) if name in self.parameters else 0.0
@@ -146,6 +147,11 @@ def fit_pupil(
     if unknown or not params:
         raise BadFlux(f"parameters {list(params)}: each must be one of {list(PARAMETERS)}")
     flux.check(grid.n)
+    if grid.n * grid.n <= len(params) + 1:
+        raise BadFlux(
+            f"{flux.wfs}: {grid.n}×{grid.n} lenslets cannot constrain {len(params)} "
+            "registration parameters and the flux scale"
+        )
     data = np.asarray(flux.flux, dtype=float).ravel()
     w = 1.0 / np.asarray(flux.std, dtype=float).ravel()
     start, scale = initial_guess(flux, grid)
