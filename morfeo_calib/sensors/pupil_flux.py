@@ -124,19 +124,18 @@ def spider_area(poly: np.ndarray, pupil: PupilGeometry) -> np.ndarray:
     form. Vanes overlap only within ``w / (2 sin(π/n))`` of the axis, inside any central
     obstruction larger than that (the ELT's), so their areas add.
     """
-    total = np.zeros(poly.shape[:-2])
     if not (pupil.n_spiders and pupil.spider_width > 0):
-        return total
+        return np.zeros(poly.shape[:-2])
     half = 0.5 * pupil.spider_width
-    for k in range(pupil.n_spiders):
-        ang = pupil.spider_angle + 2.0 * np.pi * k / pupil.n_spiders
-        e = np.array([np.cos(ang), np.sin(ang)])
-        e_perp = np.array([-e[1], e[0]])
-        q = clip_half_plane(poly, -e, np.array(0.0))
-        q = clip_half_plane(q, e_perp, np.array(half))
-        q = clip_half_plane(q, -e_perp, np.array(half))
-        total = total + _annulus_area(q, pupil)
-    return total
+    ang = pupil.spider_angle + 2.0 * np.pi * np.arange(pupil.n_spiders) / pupil.n_spiders
+    shape = (pupil.n_spiders,) + (1,) * (poly.ndim - 2)  # vanes on a leading axis
+    e = np.stack([np.cos(ang), np.sin(ang)], axis=-1).reshape(shape + (2,))
+    e_perp = np.stack([-e[..., 1], e[..., 0]], axis=-1)
+    h = np.full(shape, half)
+    q = clip_half_plane(np.broadcast_to(poly, shape[:1] + poly.shape), -e, np.zeros(shape))
+    q = clip_half_plane(q, e_perp, h)
+    q = clip_half_plane(q, -e_perp, h)
+    return _annulus_area(q, pupil).sum(axis=0)
 
 
 def annulus_fraction(grid: LensletGrid, pupil: PupilGeometry, spiders: bool = False) -> np.ndarray:

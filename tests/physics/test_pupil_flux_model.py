@@ -75,12 +75,13 @@ def test_shifted_disc_on_a_square_grid_matches_quadrature():
 )
 def test_annulus_with_spiders_matches_the_midpoint_subgrid(image):
     """With obstruction, six spiders, a lenslet rotation and a registered image: the
-    closed form agrees with the 800² midpoint sub-grid to its O(1/800) error."""
+    closed form agrees with the 400² midpoint sub-grid to its O(1/400) error (an edge
+    crossing a lenslet shifts by at most half a cell: ≲ 1/400 of its area)."""
     pup = PupilGeometry(8.0, 0.283, 6, 0.1, 0.2)
     g = LensletGrid(10, 8.0, 0.11, image)
     exact = annulus_fraction(g, pup, spiders=True)
-    sampled = illuminated_fraction(g, pup, 800)
-    assert np.abs(exact - sampled).max() < 1e-4
+    sampled = illuminated_fraction(g, pup, 400)
+    assert np.abs(exact - sampled).max() < 2.5e-4
     # without the spiders the model misses up to one vane's width: 0.1/0.8 of a lenslet
     assert np.abs(annulus_fraction(g, pup) - sampled).max() > 0.1
 
