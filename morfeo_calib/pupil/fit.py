@@ -183,7 +183,7 @@ def fit_pupil(
         normal = jw.T @ jw
         grad = jw.T @ rw
         improved = False
-        for _ in range(30):
+        for _ in range(12):  # damping up to 1e12× the start: a stationary point
             step = np.linalg.solve(normal + lam * np.diag(np.diag(normal)), grad)
             trial = x + step
             if not (np.all(np.isfinite(trial)) and trial[-1] > 0):

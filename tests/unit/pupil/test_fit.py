@@ -32,8 +32,8 @@ def test_noise_free_model_map_is_recovered_exactly(lgs):
 
 
 def test_reported_sigma_matches_the_spread(lgs):
-    """Shift-only fits of 24 noisy maps (photon + read noise): the spread of the estimates agrees with the
-    reported 1σ (within the sampling error of 24 draws, ±30 %)."""
+    """Shift-only fits of 24 noisy maps (photon + read noise): the spread of the
+    estimates agrees with the reported 1σ (within the sampling error of 24 draws, ±30 %)."""
     grid, pup = lgs
     flux = model_flux(grid, pup, PupilImage(0.3, -0.12), 1900.0)
     std = np.sqrt(flux + 49.0)
