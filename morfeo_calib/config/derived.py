@@ -211,7 +211,26 @@ def plane_grid(cfg: SystemConfig, distance_m: float, pitch_m: float) -> np.ndarr
     )
 
 
+def actuator_reach_m(dm: DeformableMirror) -> float:
+    """Distance [m] at which ``dm``'s Gaussian influence function falls to
+    ``actuator_min_influence`` of its peak: ``p·√(ln(1/t)/ln(1/c))`` (``c`` the coupling)."""
+    c = dm.influence.coupling
+    return dm.pitch_m * math.sqrt(math.log(1.0 / dm.actuator_min_influence) / math.log(1.0 / c))
+
+
 def dm_actuator_positions(cfg: SystemConfig, dm: DeformableMirror) -> np.ndarray:
+    """Actuator centres (n, 2) [m] of ``dm`` in its plane (``DeformableMirror`` docstring):
+    the explicit list, or the grid actuators kept by their centre (within half a pitch of
+    the lit annulus) or by the reach of their influence function."""
+    if dm.actuator_positions_m is not None:
+        return np.array(dm.actuator_positions_m, dtype=float).reshape(-1, 2)
+    if dm.actuator_selection == "influence":
+        return square_grid_positions(
+            0.5 * plane_metapupil_m(cfg, dm.conjugation_m),
+            dm.pitch_m,
+            inner_radius=plane_inner_radius_m(cfg, dm.conjugation_m),
+            margin=actuator_reach_m(dm) / dm.pitch_m,
+        )
     return plane_grid(cfg, dm.conjugation_m, dm.pitch_m)
 
 

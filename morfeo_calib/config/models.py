@@ -237,7 +237,14 @@ class DeformableMirror(Frozen):
 
     Actuators lie on a square grid of pitch ``pitch_m`` (projected on the conjugate
     plane) over the meta-pupil of the technical field; the usable actuator count is
-    derived (actuators seen by at least one direction of the technical field).
+    derived. ``actuator_selection`` says which grid actuators are kept
+    (:func:`morfeo_calib.config.derived.dm_actuator_positions`): ``centre`` (default) —
+    actuators whose centre lies within half a pitch of the annulus the technical field
+    lights on the plane; ``influence`` — every actuator whose influence function reaches
+    ``actuator_min_influence`` of its peak somewhere in that annulus (e.g. behind the
+    central obstruction; Gaussian influence functions). ``actuator_positions_m`` gives an
+    explicit list of actuator centres (x, y) [m] in the DM plane instead, on the lattice
+    ``k · pitch_m`` (the runner's separable DM model needs it), no duplicates.
     """
 
     name: Annotated[str, Field(min_length=1)]
@@ -248,6 +255,24 @@ class DeformableMirror(Frozen):
     first_mode: Annotated[int, Field(ge=1)] = 2
     modal_basis: Literal["kl", "zonal", "zernike"] = "kl"
     misregistration: DMMisregistration = DMMisregistration()
+    actuator_selection: Literal["centre", "influence"] = "centre"
+    actuator_min_influence: Annotated[float, Field(gt=0, lt=1)] = 0.01
+    actuator_positions_m: tuple[tuple[Finite, Finite], ...] | None = Field(
+        default=None, min_length=1
+    )
+
+    @model_serializer(mode="wrap")
+    def _omit_default_actuator_set(self, handler):
+        # Left out of dumps when default: configurations without them keep their keys.
+        out = handler(self)
+        if isinstance(out, dict):
+            defaults = {"actuator_selection": "centre", "actuator_min_influence": 0.01}
+            for k, v in defaults.items():
+                if out.get(k) == v:
+                    out.pop(k, None)
+            if out.get("actuator_positions_m", 0) is None:
+                out.pop("actuator_positions_m", None)
+        return out
 
 
 # ------------------------------------------------------------------------ projection

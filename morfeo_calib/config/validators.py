@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 
+import numpy as np
+
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import Controller, IIRFilter, Loop, SystemConfig
 from morfeo_calib.control import analysis
@@ -207,6 +209,34 @@ def _grid_too_large(cfg: SystemConfig, loc: tuple, distance_m: float, pitch_m: f
     )
 
 
+def _actuator_list(i: int, dm) -> Iterator[ConfigProblem]:
+    """An explicit actuator list: on the lattice k·pitch, no duplicates."""
+    if dm.actuator_positions_m is None:
+        return
+    loc = ("dms", i, "actuator_positions_m")
+    if dm.influence.kind == "file":
+        yield ConfigProblem(loc, "a file influence gives its own actuator positions", None)
+        return
+    pos = np.array(dm.actuator_positions_m, dtype=float)
+    k = pos / dm.pitch_m
+    off = np.abs(k - np.round(k)).max(axis=1)
+    for j in np.flatnonzero(off > 1e-9)[:1]:
+        yield ConfigProblem(
+            loc + (int(j),),
+            f"not on the actuator lattice k·pitch_m ({dm.pitch_m:g} m)",
+            list(dm.actuator_positions_m[j]),
+        )
+    keys = [tuple(x) for x in np.round(k).astype(np.int64)]
+    seen: dict[tuple, int] = {}
+    for j, key in enumerate(keys):
+        if key in seen:
+            yield ConfigProblem(
+                loc + (j,), f"duplicate of actuator {seen[key]}", list(dm.actuator_positions_m[j])
+            )
+            return
+        seen[key] = j
+
+
 def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     names: set[str] = set()
     for i, dm in enumerate(cfg.dms):
@@ -216,6 +246,18 @@ def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
         too_large = _grid_too_large(cfg, ("dms", i, "pitch_m"), dm.conjugation_m, dm.pitch_m)
         if too_large is not None:
             yield too_large
+            continue
+        bad_list = list(_actuator_list(i, dm))
+        if bad_list:
+            yield from bad_list
+            continue
+        if dm.actuator_selection == "influence" and dm.influence.kind != "gaussian":
+            yield ConfigProblem(
+                ("dms", i, "actuator_selection"),
+                "'influence' needs Gaussian influence functions (a file gives its own "
+                "actuator positions)",
+                dm.actuator_selection,
+            )
             continue
         n_act = len(derived.dm_actuator_positions(cfg, dm))
         last = dm.first_mode + dm.n_modes - 1
