@@ -23,6 +23,23 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
+#: Fields left out of configuration dumps at their default (``name: default as JSON``),
+#: so that configurations that do not use them keep their product keys and hashes; a
+#: stage that declares one of them reads the default (:mod:`morfeo_calib.pipeline.keys`).
+OMITTED_AT_DEFAULT: dict[str, object] = {
+    "pupil_registration": {
+        "shift_x_subap": 0.0,
+        "shift_y_subap": 0.0,
+        "magnification": 0.0,
+        "anamorphosis_0": 0.0,
+        "anamorphosis_45": 0.0,
+    },
+    "true_wfs_pupil": {},
+    "actuator_selection": "centre",
+    "actuator_min_influence": 0.01,
+    "actuator_positions_m": None,
+}
+
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]

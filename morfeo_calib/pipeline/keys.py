@@ -16,7 +16,7 @@ import hashlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.config.models import OMITTED_AT_DEFAULT, SystemConfig
 from morfeo_calib.products.canonical import canonical_json
 
 #: Condition values are rounded before hashing so that 57.3 and 57.300000000001 agree.
@@ -29,26 +29,58 @@ def _get(tree: Any, path: str) -> Any:
     return _walk(tree, path.split("."), path)
 
 
+class _AtDefault:
+    """A field left out of the dump at its default (``OMITTED_AT_DEFAULT``)."""
+
+    def __init__(self, value: Any):
+        self.value = value
+
+
 def _walk(cur: Any, parts: list[str], path: str) -> Any:
     for i, part in enumerate(parts):
         if part == "*":
             if not isinstance(cur, list):
                 raise KeyError(f"configuration field before '*' in {path!r} is not a list")
             return [_walk(el, parts[i + 1 :], path) for el in cur]
+        if isinstance(cur, Mapping) and part not in cur and part in OMITTED_AT_DEFAULT:
+            if i + 1 < len(parts):
+                raise KeyError(f"configuration path {path!r} goes below a defaulted field")
+            return _AtDefault(OMITTED_AT_DEFAULT[part])
         if not isinstance(cur, Mapping) or part not in cur:
             raise KeyError(f"configuration has no field {path!r}")
         cur = cur[part]
     return cur
 
 
+def _all_default(v: Any) -> bool:
+    return isinstance(v, _AtDefault) or (
+        isinstance(v, list) and bool(v) and all(_all_default(x) for x in v)
+    )
+
+
+def _resolve(v: Any) -> Any:
+    if isinstance(v, _AtDefault):
+        return v.value
+    if isinstance(v, list):
+        return [_resolve(x) for x in v]
+    return v
+
+
 def config_slice(cfg: SystemConfig, reads: Iterable[str]) -> dict[str, Any]:
     """The values of the dotted ``reads`` paths in the resolved configuration (a stage's
     restricted :class:`~morfeo_calib.pipeline.view.ConfigView` answers for its declared
-    fields only)."""
+    fields only). A field of ``OMITTED_AT_DEFAULT`` at its default everywhere is left
+    out of the slice (the key is that of a configuration without the field); set
+    anywhere, the path holds every element's value."""
     if hasattr(type(cfg), "declared_slice"):
         return cfg.declared_slice(reads)
     dump = cfg.model_dump(mode="json")
-    return {path: _get(dump, path) for path in sorted(set(reads))}
+    out = {}
+    for path in sorted(set(reads)):
+        v = _get(dump, path)
+        if not _all_default(v):
+            out[path] = _resolve(v)
+    return out
 
 
 def normalise_conditions(conditions: Mapping[str, Any], keep: Iterable[str]) -> dict[str, Any]:
