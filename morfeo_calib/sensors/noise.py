@@ -310,8 +310,15 @@ def wfs_slope_noise(
     grid = derived.lenslet_grid(cfg, wfs)
     valid = derived.valid_subaperture_map(cfg, wfs)
     xx, yy = grid.centres_local()
+    if not grid.pupil_image.is_identity:
+        # the pupil points the lenslets look at, on axes parallel to the lenslets
+        px, py = grid.to_pupil(xx, yy)
+        cr, sr = math.cos(grid.rotation), math.sin(grid.rotation)
+        xx, yy = cr * px + sr * py, -sr * px + cr * py
     centres = np.column_stack([xx[valid], yy[valid]])
     frac = illuminated_fraction(grid, derived.pupil(cfg))[valid]
+    if not grid.pupil_image.is_identity:  # pupil area imaged on a lenslet: frac·d²/det S
+        frac = frac / float(np.linalg.det(grid.pupil_image.stretch()))
     t_int = 1.0 / wfs.frame_rate_hz
     fwhm = spot_fwhm_rad or default_spot_fwhm_rad(cfg, wfs, zenith_angle_deg)
     pix = wfs.pixel_scale_arcsec * ARCSEC
