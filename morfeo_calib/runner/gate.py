@@ -532,6 +532,10 @@ def validate_products(
         "true_dm_misregistration": {name: asdict(m) for name, m in opt.dm_misregistration.items()},
         "loop_run": True,
     }
+    if cfg.validation.true_wfs_pupil:  # the runner's true pupil images (when set)
+        run["true_wfs_pupil"] = {
+            name: r.model_dump(mode="json") for name, r in cfg.validation.true_wfs_pupil.items()
+        }
     if not all(c.passed for c in pre) and not loop_after_algebraic_failure:
         run["loop_run"] = False
         report = GateReport(
