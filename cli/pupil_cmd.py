@@ -98,6 +98,11 @@ def execute(
             raise MorfeoError(f"--measured {measured}: no such file")
         maps = read_flux(measured)
         if wfs:
+            missing = sorted(set(wfs) - {m.wfs for m in maps})
+            if missing:
+                raise MorfeoError(
+                    f"--wfs {missing}: not in {measured.name}; it holds {[m.wfs for m in maps]}"
+                )
             maps = [m for m in maps if m.wfs in set(wfs)]
         source = f"file {measured.name}"
     verdicts = estimate_all(cfg, maps)
