@@ -21,7 +21,24 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
+
+#: Fields left out of configuration dumps at their default (``name: default as JSON``),
+#: so that configurations that do not use them keep their product keys and hashes; a
+#: stage that declares one of them reads the default (:mod:`morfeo_calib.pipeline.keys`).
+OMITTED_AT_DEFAULT: dict[str, object] = {
+    "pupil_registration": {
+        "shift_x_subap": 0.0,
+        "shift_y_subap": 0.0,
+        "magnification": 0.0,
+        "anamorphosis_0": 0.0,
+        "anamorphosis_45": 0.0,
+    },
+    "true_wfs_pupil": {},
+    "actuator_selection": "centre",
+    "actuator_min_influence": 0.01,
+    "actuator_positions_m": None,
+}
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -136,12 +153,35 @@ class NaturalGuideStar(Frozen):
 # ---------------------------------------------------------------------------- sensors
 
 
+class PupilRegistration(Frozen):
+    """Registration of the pupil image on a WFS's lenslet array (seed Sec. "WFS Pupil
+    Image Control"; :mod:`morfeo_calib.sensors.lenslets`).
+
+    The pupil point ``p`` [m] is imaged on the lenslets at
+    ``S · R(−lenslet_rotation) · p + d · (shift_x_subap, shift_y_subap)`` (lenslet frame
+    at pupil scale, ``d`` the lenslet pitch): the lenslet rotation first, then the
+    stretch ``S = [[1+m+a0, a45], [a45, 1+m−a0]]`` (``m`` = ``magnification``, ``a0``/``a45``
+    the anamorphosis terms, along the lenslet axes), then the shift in **fractions of a
+    subaperture** along the lenslet axes u (x) and v (y); positive: the pupil image
+    moves towards +u/+v. Identity (all zero) by default; ``pupil estimate`` fits it from
+    subaperture flux maps and a valid ``pupil_registration`` product supersedes it.
+    """
+
+    shift_x_subap: Annotated[float, Field(ge=-5, le=5, allow_inf_nan=False)] = 0.0
+    shift_y_subap: Annotated[float, Field(ge=-5, le=5, allow_inf_nan=False)] = 0.0
+    magnification: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_0: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    anamorphosis_45: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+
+
 class WavefrontSensor(Frozen):
     """A Shack-Hartmann (or full-aperture, ``n_subap`` = 1) wavefront sensor.
 
     ``source`` names the guide star: ``LGS1``… for the asterism's beacons (kind
     ``lgs``), or an NGS name (kinds ``lo`` and ``ref``). The field stop ``fov_arcsec``
     cannot exceed the pixel window ``pixels_per_subap × pixel_scale_arcsec``.
+    ``pupil_registration``: the pupil image on the lenslets (:class:`PupilRegistration`);
+    the valid subapertures and the interaction model follow it.
     """
 
     name: Annotated[str, Field(min_length=1)]
@@ -158,6 +198,16 @@ class WavefrontSensor(Frozen):
     illumination_threshold: Annotated[float, Field(gt=0, le=1)] = 0.5
     read_noise_e: NonNegFloat = 0.5
     throughput: Annotated[float, Field(gt=0, le=1)] = 0.3
+    pupil_registration: PupilRegistration = PupilRegistration()
+
+    @model_serializer(mode="wrap")
+    def _omit_nominal_registration(self, handler):
+        # The nominal registration is left out of dumps, so that configurations that do
+        # not use it keep their product keys and geometry fingerprints.
+        out = handler(self)
+        if isinstance(out, dict) and self.pupil_registration == PupilRegistration():
+            out.pop("pupil_registration", None)
+        return out
 
 
 # ------------------------------------------------------------------------------- DMs
@@ -204,7 +254,14 @@ class DeformableMirror(Frozen):
 
     Actuators lie on a square grid of pitch ``pitch_m`` (projected on the conjugate
     plane) over the meta-pupil of the technical field; the usable actuator count is
-    derived (actuators seen by at least one direction of the technical field).
+    derived. ``actuator_selection`` says which grid actuators are kept
+    (:func:`morfeo_calib.config.derived.dm_actuator_positions`): ``centre`` (default) —
+    actuators whose centre lies within half a pitch of the annulus the technical field
+    lights on the plane; ``influence`` — every actuator whose influence function reaches
+    ``actuator_min_influence`` of its peak somewhere in that annulus (e.g. behind the
+    central obstruction; Gaussian influence functions). ``actuator_positions_m`` gives an
+    explicit list of actuator centres (x, y) [m] in the DM plane instead, on the lattice
+    ``k · pitch_m`` (the runner's separable DM model needs it), no duplicates.
     """
 
     name: Annotated[str, Field(min_length=1)]
@@ -215,6 +272,24 @@ class DeformableMirror(Frozen):
     first_mode: Annotated[int, Field(ge=1)] = 2
     modal_basis: Literal["kl", "zonal", "zernike"] = "kl"
     misregistration: DMMisregistration = DMMisregistration()
+    actuator_selection: Literal["centre", "influence"] = "centre"
+    actuator_min_influence: Annotated[float, Field(gt=0, lt=1)] = 0.01
+    actuator_positions_m: tuple[tuple[Finite, Finite], ...] | None = Field(
+        default=None, min_length=1
+    )
+
+    @model_serializer(mode="wrap")
+    def _omit_default_actuator_set(self, handler):
+        # Left out of dumps when default: configurations without them keep their keys.
+        out = handler(self)
+        if isinstance(out, dict):
+            defaults = {"actuator_selection": "centre", "actuator_min_influence": 0.01}
+            for k, v in defaults.items():
+                if out.get(k) == v:
+                    out.pop(k, None)
+            if out.get("actuator_positions_m", 0) is None:
+                out.pop("actuator_positions_m", None)
+        return out
 
 
 # ------------------------------------------------------------------------ projection
@@ -384,6 +459,31 @@ class MisregistrationEstimation(Frozen):
     estimate_wfs_pupils: bool = False
 
 
+# ---------------------------------------------------------- pupil-image registration
+
+PupilParameter = Literal["shift_x", "shift_y", "magnification", "anamorphosis_0", "anamorphosis_45"]
+
+
+class PupilEstimation(Frozen):
+    """Fit of each WFS's pupil registration from subaperture flux maps (``pupil
+    estimate``; :mod:`morfeo_calib.pupil`; seed Sec. "WFS Pupil Image Control").
+
+    ``parameters`` are fitted (the others held at zero) with the flux scale. A WFS's
+    estimate is valid when the fit converged, its χ²/dof against the stated noise is
+    within ``max_chi2_sigma`` standard deviations of 1 (``1 + k·√(2/dof)``) and its 1σ
+    edge displacement (:func:`morfeo_calib.pupil.product.edge_displacement_subap`) is at
+    most ``max_std_subap``. ``build`` applies the newest ``pupil_registration`` product's
+    valid estimates for the WFSs whose pupil-edge image moves by more than
+    ``update_threshold_subap`` subapertures from the configured registration.
+    """
+
+    parameters: tuple[PupilParameter, ...] = (
+        "shift_x", "shift_y", "magnification", "anamorphosis_0", "anamorphosis_45")  # fmt: skip
+    max_chi2_sigma: PositiveFloat = 5.0
+    max_std_subap: PositiveFloat = 0.01
+    update_threshold_subap: PositiveFloat = 0.02
+
+
 # ------------------------------------------------------------------ validation gate
 
 
@@ -420,6 +520,17 @@ class Validation(Frozen):
     lgs_jitter_rms_arcsec: NonNegFloat = 0.05
     sodium_differential_m: NonNegFloat = 10.0
     true_dm_misregistration: dict[str, DMMisregistration] = Field(default_factory=dict)
+    #: The runner's *true* pupil image on the lenslets of named WFSs (the simulated
+    #: telescope); a WFS not named is truly as ``wfs[i].pupil_registration`` says.
+    true_wfs_pupil: dict[str, PupilRegistration] = Field(default_factory=dict)
+
+    @model_serializer(mode="wrap")
+    def _omit_empty_pupil_truth(self, handler):
+        # Left out of dumps when empty: configurations without it keep their keys.
+        out = handler(self)
+        if isinstance(out, dict) and not self.true_wfs_pupil:
+            out.pop("true_wfs_pupil", None)
+        return out
 
 
 # ------------------------------------------------------------------- update schedule
@@ -615,3 +726,12 @@ class SystemConfig(Frozen):
     validation: Validation = Validation()
     schedule: Schedule = Schedule()
     ncpa: NCPA = NCPA()
+    pupil: PupilEstimation = PupilEstimation()
+
+    @model_serializer(mode="wrap")
+    def _omit_default_pupil_estimation(self, handler):
+        # Left out of dumps when default: configurations without it keep their hashes.
+        out = handler(self)
+        if isinstance(out, dict) and self.pupil == PupilEstimation():
+            out.pop("pupil", None)
+        return out
