@@ -11,6 +11,7 @@ from rich.table import Table
 from typer.core import TyperCommand
 
 from morfeo_calib.config import load_config
+from morfeo_calib.errors import MorfeoError
 from morfeo_calib.pipeline.build import (
     BuildReport,
     PlanItem,
@@ -21,6 +22,16 @@ from morfeo_calib.pipeline.build import (
     record_manifest,
     run_plan,
 )
+from morfeo_calib.pipeline.cluster import (
+    MEMORY_RESOURCE,
+    ClusterReport,
+    NodeSpec,
+    connect,
+    placements,
+    run_tasks,
+    split_tasks,
+)
+from morfeo_calib.pipeline.clusters import CLUSTERS, local_cluster, slurm_cluster, slurm_config
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
@@ -74,8 +85,12 @@ def execute(
     quiet: bool = False,
     use_estimates: bool = True,
     verify_cache: bool = False,
-) -> BuildReport | None:
+    cluster: str | None = None,
+    workers: int | None = None,
+) -> BuildReport | ClusterReport | None:
     cfg = load_config(config)
+    scheduler = scheduler or cfg.compute.scheduler_address
+    check_cluster_options(cfg, scheduler, cluster, workers)
     graph = default_graph()
     nodes = elevation_nodes(cfg, elevation, elevations)
     # A dry run never creates the store; a missing store simply holds nothing yet.
@@ -83,8 +98,10 @@ def execute(
     if use_estimates and isinstance(store, Store):
         cfg = apply_estimates(cfg, store)
     items = plan(cfg, graph, store, stages or None, nodes)
+    corrupt = []
     if isinstance(store, Store):
         for item, problems in recheck_cached(items, store, full=verify_cache):
+            corrupt.append(item.key)
             err_console.print(
                 f"[bold yellow]warning:[/] cached {escape(item.stage.name)} product is corrupt, "
                 + ("it will be rebuilt" if dry_run else "rebuilding it")
@@ -95,9 +112,19 @@ def execute(
                 err_console.print("  " + msg, markup=False, soft_wrap=True)
     if dry_run:
         print_plan(items)
+        if cluster == "slurm":
+            print_job_script(cfg)
     check_memory(cfg, items)
     if dry_run:
         return None
+    if scheduler or cluster:
+        spec = NodeSpec(tuple(stages) if stages else None)
+        report = build_on_cluster(
+            cfg, graph, store, spec, nodes, scheduler, cluster, workers, corrupt, quiet
+        )
+        record_manifest(cfg, graph, store, stages or None, nodes)
+        console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
+        return report
     executor = make_executor(scheduler, cfg.compute.n_workers)
     try:
         with Progress(
@@ -133,6 +160,113 @@ def execute(
     record_manifest(cfg, graph, store, stages or None, nodes)
     console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
     return report
+
+
+def check_cluster_options(cfg, scheduler: str | None, cluster: str | None, workers) -> None:
+    """Refuse (exit 2) ``--cluster`` values, combinations and worker counts that make no
+    sense, before anything runs."""
+    if cluster is not None and cluster not in CLUSTERS:
+        raise MorfeoError(f"--cluster must be one of {', '.join(CLUSTERS)} (got {cluster!r})")
+    if cluster is not None and scheduler:
+        raise MorfeoError(
+            "give --cluster (start a cluster) or --scheduler / compute.scheduler_address "
+            "(use a running one), not both"
+        )
+    if workers is not None and not 1 <= workers <= 1024:
+        raise MorfeoError(f"--workers must be in [1, 1024] (got {workers})")
+    if cluster == "slurm":
+        slurm_config(cfg)
+
+
+def print_job_script(cfg) -> None:
+    """The SLURM job script ``--cluster slurm`` would submit (nothing is submitted)."""
+    sc = slurm_cluster(cfg)
+    try:
+        s = cfg.compute.slurm
+        console.print(
+            f"SLURM job script ({s.jobs} job{'s' * (s.jobs != 1)} of {s.processes} worker"
+            f"{'s' * (s.processes != 1)}):",
+        )
+        console.print(sc.job_script(), markup=False, highlight=False, soft_wrap=True)
+    finally:
+        sc.close()
+
+
+def build_on_cluster(
+    cfg,
+    graph,
+    store: Store,
+    spec: NodeSpec,
+    nodes: list[dict],
+    scheduler: str | None,
+    cluster: str | None,
+    workers: int | None,
+    force=(),
+    quiet: bool = False,
+) -> ClusterReport:
+    """Build the nodes as independent tasks (:mod:`morfeo_calib.pipeline.cluster`) on the
+    scheduler at ``scheduler``, or on a cluster started for the build: ``"local"``
+    (``workers`` or ``compute.n_workers`` worker processes sharing the memory budget) or
+    ``"slurm"`` (``compute.slurm``). No cluster is started when nothing is missing."""
+    from distributed import Client
+
+    from morfeo_calib.pipeline.build import memory_limit_bytes
+
+    tasks = split_tasks(cfg, graph, store, spec, nodes, force)
+    n_todo = sum(1 for t in tasks if t.n_build)
+    if not n_todo:
+        return ClusterReport(tasks)
+    declared = None
+    if scheduler:
+        client, started = connect(scheduler), None
+    elif cluster == "slurm":
+        started = slurm_cluster(cfg)
+        s = cfg.compute.slurm
+        per = s.memory_gib * 2**30 / s.processes
+        declared = {
+            f"slurm-{i}": {"resources": {MEMORY_RESOURCE: per}}
+            for i in range(s.jobs * s.processes)
+        }
+        placements(tasks, declared)  # refuse before submitting any job
+        started.scale(jobs=s.jobs)
+        client = Client(started)
+    else:
+        n = workers or cfg.compute.n_workers
+        started = local_cluster(cfg, n, memory_limit_bytes(cfg)[0])
+        client = Client(started)
+
+    def listener(event: str, task, info: dict) -> None:
+        if quiet:
+            return
+        if event == "done":
+            console.print(
+                f"  {escape(task.name)}: {len(info['computed'])} built, "
+                f"{len(info['cached'])} up to date (worker {escape(info['worker'])})"
+            )
+        elif event == "failed":
+            err_console.print(f"  {escape(task.name)}: failed", soft_wrap=True)
+
+    if not quiet:
+        console.print(
+            f"{n_todo} task{'s' * (n_todo != 1)} on "
+            + (scheduler if scheduler else f"a {cluster or 'local'} cluster")
+        )
+    try:
+        return run_tasks(
+            client,
+            cfg,
+            store,
+            tasks,
+            spec,
+            threads=cfg.compute.threads_per_worker,
+            listener=listener,
+            force=force,
+            workers=declared,
+        )
+    finally:
+        client.close()
+        if started is not None:
+            started.close()
 
 
 def apply_estimates(cfg, store: Store):
@@ -175,7 +309,20 @@ def register(app: typer.Typer) -> None:
             None, "--elevations", help="Elevation grid START:STOP:STEP [deg]."
         ),
         scheduler: str = typer.Option(
-            None, "--scheduler", help="Address of an existing dask.distributed scheduler."
+            None,
+            "--scheduler",
+            help="Address of an existing dask.distributed scheduler: the nodes run there as "
+            "independent tasks (default: compute.scheduler_address).",
+        ),
+        cluster: str = typer.Option(
+            None,
+            "--cluster",
+            help="Start a dask cluster for the build: 'local' (worker processes on this "
+            "machine) or 'slurm' (compute.slurm, dask-jobqueue; with --dry-run the job "
+            "script is printed).",
+        ),
+        workers: int = typer.Option(
+            None, "--workers", help="Worker processes of --cluster local (compute.n_workers)."
         ),
         dry_run: bool = typer.Option(
             False, "--dry-run", help="Print the plan (cache hits, memory, FLOPs); write nothing."
@@ -209,4 +356,6 @@ def register(app: typer.Typer) -> None:
             dry_run,
             use_estimates=not ignore_estimates,
             verify_cache=verify_cache,
+            cluster=cluster,
+            workers=workers,
         )

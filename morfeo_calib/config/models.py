@@ -320,6 +320,39 @@ class Loops(Frozen):
 # ---------------------------------------------------------------------------- compute
 
 
+class Slurm(Frozen):
+    """A SLURM allocation of dask workers (``build --cluster slurm``, dask-jobqueue).
+
+    One job runs ``processes`` worker processes sharing its ``cores`` and ``memory_gib``;
+    each worker declares its share of the memory as its ``MEMORY`` resource, so a node
+    is placed only on a worker that can hold it. ``walltime`` is SLURM's
+    ``[D-]HH:MM:SS``; ``job_extra_directives`` are extra ``#SBATCH`` options
+    (``"--constraint=skylake"``), ``job_script_prologue`` shell lines run before the
+    worker starts (``"module load python"``).
+    """
+
+    queue: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.,-]+$")]
+    account: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")] | None = None
+    cores: Annotated[int, Field(ge=1, le=1024)] = 16
+    processes: Annotated[int, Field(ge=1, le=1024)] = 1
+    memory_gib: PositiveFloat = 64.0
+    walltime: Annotated[str, Field(pattern=r"^(\d+-)?\d{1,3}:[0-5]\d:[0-5]\d$")] = "04:00:00"
+    jobs: Annotated[int, Field(ge=1, le=10000)] = 1
+    job_extra_directives: tuple[str, ...] = ()
+    job_script_prologue: tuple[str, ...] = ()
+    local_directory: str | None = None
+    interface: str | None = None
+
+    @model_validator(mode="after")
+    def _processes_fit(self) -> Slurm:
+        if self.processes > self.cores:
+            raise ValueError(
+                f"processes ({self.processes}) must not exceed cores ({self.cores}): "
+                "each worker process needs at least one core"
+            )
+        return self
+
+
 class Compute(Frozen):
     """Numerical precision and dask execution options."""
 
@@ -330,6 +363,8 @@ class Compute(Frozen):
     #: Memory budget of a build [GiB]: a plan whose largest stage needs more is refused
     #: before anything runs (default ``None``: the machine's available memory).
     memory_limit_gib: PositiveFloat | None = None
+    #: The SLURM allocation ``build --cluster slurm`` asks for (``None``: not configured).
+    slurm: Slurm | None = None
 
 
 # ----------------------------------------------------------- mis-registration (SPRINT)
