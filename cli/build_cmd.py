@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -120,7 +121,7 @@ def execute(
     if scheduler or cluster:
         spec = NodeSpec(tuple(stages) if stages else None)
         report = build_on_cluster(
-            cfg, graph, store, spec, nodes, scheduler, cluster, workers, corrupt, quiet
+            cfg, graph, store, [(spec, nodes)], scheduler, cluster, workers, corrupt, quiet
         )
         record_manifest(cfg, graph, store, stages or None, nodes)
         console.print(f"[green]build complete[/]: {report.summary()} in {store_dir}")
@@ -196,44 +197,51 @@ def build_on_cluster(
     cfg,
     graph,
     store: Store,
-    spec: NodeSpec,
-    nodes: list[dict],
+    groups: list[tuple[NodeSpec, list[dict]]],
     scheduler: str | None,
     cluster: str | None,
     workers: int | None,
     force=(),
     quiet: bool = False,
 ) -> ClusterReport:
-    """Build the nodes as independent tasks (:mod:`morfeo_calib.pipeline.cluster`) on the
-    scheduler at ``scheduler``, or on a cluster started for the build: ``"local"``
+    """Build the nodes of each ``(spec, nodes)`` group as independent tasks
+    (:mod:`morfeo_calib.pipeline.cluster`) on the scheduler at ``scheduler``, or on a
+    cluster started for the build: ``"local"``
     (``workers`` or ``compute.n_workers`` worker processes sharing the memory budget) or
     ``"slurm"`` (``compute.slurm``). No cluster is started when nothing is missing."""
     from distributed import Client
 
     from morfeo_calib.pipeline.build import memory_limit_bytes
 
-    tasks = split_tasks(cfg, graph, store, spec, nodes, force)
+    tasks = [
+        t for spec, nodes in groups for t in split_tasks(cfg, graph, store, spec, nodes, force)
+    ]
     n_todo = sum(1 for t in tasks if t.n_build)
     if not n_todo:
         return ClusterReport(tasks)
-    declared = None
+    declared = None  # the workers a cluster started here will have, placed before it starts
+    if cluster == "slurm":
+        s = cfg.compute.slurm
+        n, per = s.jobs * s.processes, s.memory_gib * 2**30 / s.processes
+    elif not scheduler:
+        n = workers or cfg.compute.n_workers
+        budget = memory_limit_bytes(cfg)[0]
+        per = math.inf if budget is None else budget / n
+    if not scheduler:
+        declared = {
+            f"{cluster or 'local'}-{i}": {"resources": {MEMORY_RESOURCE: per}} for i in range(n)
+        }
+        placements(tasks, declared)  # refuse before starting anything
     if scheduler:
         client, started = connect(scheduler), None
     elif cluster == "slurm":
         started = slurm_cluster(cfg)
-        s = cfg.compute.slurm
-        per = s.memory_gib * 2**30 / s.processes
-        declared = {
-            f"slurm-{i}": {"resources": {MEMORY_RESOURCE: per}}
-            for i in range(s.jobs * s.processes)
-        }
-        placements(tasks, declared)  # refuse before submitting any job
         started.scale(jobs=s.jobs)
         client = Client(started)
     else:
-        n = workers or cfg.compute.n_workers
-        started = local_cluster(cfg, n, memory_limit_bytes(cfg)[0])
+        started = local_cluster(cfg, n, budget)
         client = Client(started)
+        declared = None  # its workers are connected: place on what they declare
 
     def listener(event: str, task, info: dict) -> None:
         if quiet:
@@ -257,7 +265,6 @@ def build_on_cluster(
             cfg,
             store,
             tasks,
-            spec,
             threads=cfg.compute.threads_per_worker,
             listener=listener,
             force=force,

@@ -215,39 +215,45 @@ def build_cmd(
         False, "--with-ngs", help="Also build the LO and Ref nodes (cheap; else on demand)."
     ),
     scheduler: str = typer.Option(
-        None, "--scheduler", help="Address of an existing dask.distributed scheduler."
+        None,
+        "--scheduler",
+        help="Address of an existing dask.distributed scheduler (default: "
+        "compute.scheduler_address, else a local cluster).",
+    ),
+    cluster: str = typer.Option(
+        None,
+        "--cluster",
+        help="Cluster started for the build: 'local' (default; compute.n_workers worker "
+        "processes) or 'slurm' (compute.slurm, dask-jobqueue).",
+    ),
+    workers: int = typer.Option(
+        None, "--workers", help="Worker processes of the local cluster (compute.n_workers)."
     ),
 ) -> None:
-    """Build every HO node of the night missing from the store (nodes already there are
-    not recomputed; node-independent products are built once)."""
-    from morfeo_calib.pipeline.build import run_plan
-    from morfeo_calib.pipeline.executors import make_executor
+    """Build every HO node of the night missing from the store, each node an independent
+    dask task on worker processes (nodes already in the store are not recomputed;
+    node-independent products are built once, first)."""
+    from morfeo_calib.pipeline.cluster import NodeSpec
     from morfeo_calib.products.store import Store
-    from morfeo_calib.schedule.products import nodes_items
     from morfeo_calib.schedule.timeline import night_plan
+
+    from .build_cmd import build_on_cluster, check_cluster_options
 
     tgt = _target(target)
     cfg, _, catalog = _setup(config, store)
+    scheduler = scheduler or cfg.compute.scheduler_address
+    check_cluster_options(cfg, scheduler, cluster, workers)
     p = night_plan(cfg, tgt, night, start, end)
     st = Store(store)
     loops = ("ho", "lo", "ref") if with_ngs else ("ho",)
-    items = []
+    groups = []
     for loop in loops:
         nodes = p.nodes(loop)
-        items += nodes_items(cfg, catalog.graph, st, loop, nodes)
+        groups.append((NodeSpec(loop=loop), nodes))
         todo = sum(not catalog.summary(loop, n)["in_store"] for n in nodes)
         console.print(f"{loop.upper()}: {len(nodes)} nodes, {todo} to build")
-    seen, unique = set(), []
-    for it in items:
-        if it.key not in seen:
-            seen.add(it.key)
-            unique.append(it)
-    executor = make_executor(scheduler, cfg.compute.n_workers)
-    try:
-        report = run_plan(cfg, unique, st, executor)
-    finally:
-        executor.close()
-    secs = np.asarray(list(report.seconds.values()) or [0.0])
+    report = build_on_cluster(cfg, catalog.graph, st, groups, scheduler, cluster, workers)
+    secs = np.asarray([s for r in report.results.values() for s in r["seconds"].values()] or [0.0])
     console.print(
         f"[green]schedule build complete[/]: {report.summary()} in {store} "
         f"({secs.sum():.1f} s of stage time)"

@@ -112,6 +112,7 @@ class NodeTask:
     memory_bytes: float
     flops: float
     n_build: int
+    spec: NodeSpec = NodeSpec()
 
 
 @dataclass
@@ -162,18 +163,20 @@ def split_tasks(
             if uses[it.key] > 1 and not it.cached:
                 shared.setdefault(it.key, it)
     tasks = []
+    prefix = "" if spec.loop is None else f"{spec.loop}:"
     if shared:
         todo = list(shared.values())
-        tasks.append(_task("shared", per_node[0][0], tuple(shared), todo))
+        tasks.append(_task(prefix + "shared", per_node[0][0], tuple(shared), todo, spec))
     for node, items in per_node:
         todo = [it for it in items if not it.cached and it.key not in shared]
-        tasks.append(_task(canonical_json(node), node, None, todo))
+        tasks.append(_task(prefix + canonical_json(node), node, None, todo, spec))
     return tasks
 
 
-def _task(name: str, node: dict, keys, todo: list[PlanItem]) -> NodeTask:
+def _task(name: str, node: dict, keys, todo: list[PlanItem], spec: NodeSpec) -> NodeTask:
     mem = max((it.estimate.memory_bytes for it in todo), default=0.0)
-    return NodeTask(name, node, keys, mem, sum(it.estimate.flops for it in todo), len(todo))
+    flops = sum(it.estimate.flops for it in todo)
+    return NodeTask(name, node, keys, mem, flops, len(todo), spec)
 
 
 def build_task(
@@ -285,7 +288,6 @@ def run_tasks(
     cfg: SystemConfig,
     store: Store,
     tasks: list[NodeTask],
-    spec: NodeSpec,
     graph_factory: str = DEFAULT_GRAPH,
     threads: int = 1,
     listener: Listener | None = None,
@@ -320,7 +322,6 @@ def run_tasks(
                 cfg,
                 store,
                 batch,
-                spec,
                 graph_factory,
                 threads,
                 force,
@@ -333,9 +334,7 @@ def run_tasks(
     return report
 
 
-def _run_batch(
-    client, cfg, store, batch, spec, graph_factory, threads, force, where, report, notify
-):
+def _run_batch(client, cfg, store, batch, graph_factory, threads, force, where, report, notify):
     if not batch:
         return
     from distributed import as_completed
@@ -348,12 +347,12 @@ def _run_batch(
                 cfg,
                 str(store.root),
                 graph_factory,
-                spec,
+                t.spec,
                 t.node,
                 t.keys,
                 threads,
                 force,
-                key=f"morfeo-node-{t.name}-{time.time_ns()}",
+                key=f"morfeo-{t.name}-{time.time_ns()}",
                 pure=False,
                 **where[t.name],
             )

@@ -53,6 +53,11 @@ def big_graph():
     return _with_estimate(2**30)
 
 
+def huge_graph():
+    """The default graph with the reconstructor declaring 1 TiB (more than any worker)."""
+    return _with_estimate(2**40)
+
+
 def killing_graph():
     """The default graph; in a worker of the test cluster (which has the flag's path in
     its environment) the first reconstructor write kills the worker: its temporary file
@@ -152,7 +157,7 @@ def _build(client, root, factory="morfeo_calib.pipeline.registry:default_graph",
     store = Store(root)
     spec = NodeSpec(TARGETS)
     tasks = split_tasks(cfg, load_graph(factory), store, spec, nodes)
-    return tasks, run_tasks(client, cfg, store, tasks, spec, graph_factory=factory)
+    return tasks, run_tasks(client, cfg, store, tasks, graph_factory=factory)
 
 
 # -------------------------------------------------------------------------------- tests
@@ -210,22 +215,35 @@ def test_a_killed_worker_leaves_no_product_and_the_rebuild_completes(
     built = _checksums(root)
     assert set(built) < set(serial)  # the killed node's reconstructor is missing
     assert all(built[k] == serial[k] for k in built)
-    client.wait_for_workers(2, timeout=300)  # the nanny restarts the worker
     _, report = _build(client, root, f"{HERE}:killing_graph")  # the flag is set: no kill
     assert _checksums(root) == serial
     assert 1 <= len(report.computed) < len(serial)  # only what was missing
 
 
-def test_no_worker_big_enough_is_exit_2_before_anything_runs(cluster, tmp_path, morfeo_path):
-    spec, _, _ = cluster
-    cfg = tmp_path / "morfeo.yaml"
-    cfg.write_text(
-        mutated_yaml(morfeo_path, lambda d: d["compute"].update(memory_limit_gib=100000))
+def test_no_worker_big_enough_is_refused_before_anything_runs(cluster, tmp_path):
+    from morfeo_calib.pipeline.cluster import PlacementError
+
+    _, client, _ = cluster
+    with pytest.raises(PlacementError) as err:
+        _build(client, tmp_path / "store", f"{HERE}:huge_graph", NODES[:1])
+    assert err.value.exit_code == 2
+    assert "needs ≈ 1.02e+03 GiB but the largest worker of the cluster declares 4 GiB" in str(
+        err.value
     )
+    assert _checksums(tmp_path / "store") == {}
+
+
+def test_cli_local_cluster_too_small_for_a_stage_is_exit_2(tmp_path):
+    # a 3 MiB budget passes the whole-build check (the reconstructor needs 2.2 MiB) but
+    # two workers declare 1.5 MiB each: refused before any worker starts
+    cfg = tmp_path / "mini.yaml"
+    cfg.write_text(mutated_yaml(MINI, lambda d: d["compute"].update(memory_limit_gib=0.003)))
     r = run("build", "reconstructor", "--config", str(cfg), "--store", str(tmp_path / "s"),
-            "--scheduler", spec.scheduler_address)  # fmt: skip
+            "--cluster", "local", "--workers", "2")  # fmt: skip
     assert r.returncode == 2, r.stderr + r.stdout
-    assert "the largest worker of the cluster declares 4 GiB" in r.stderr, r.stderr
+    assert "needs ≈ 0.00219 GiB but the largest worker of the cluster declares 0.0015 GiB" in (
+        r.stderr
+    ), r.stderr
     assert "Traceback" not in r.stderr
     from morfeo_calib.products.store import Store
 
