@@ -15,7 +15,7 @@ PYTEST_ARGS ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,plot,peer,fits]'
+	$(BIN)/python -m pip install --quiet -e '.[test,plot,peer,fits,slurm]'
 	touch $(STAMP)
 
 venv: $(STAMP)
