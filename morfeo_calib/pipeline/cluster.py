@@ -34,6 +34,7 @@ nodes that completed keep their (complete) products and a rerun builds only the 
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib
 import math
 import os
@@ -389,11 +390,11 @@ def _classify(task: NodeTask, exc: BaseException) -> MorfeoError:
             "system or its nanny for exceeding its memory); nothing of that task was "
             "written — rerun to build it"
         )
-    if isinstance(exc, (OSError, TimeoutError)) or type(exc).__name__ in (
-        "CommClosedError",
-        "CancelledError",
-    ):
-        return SchedulerLost(f"lost the dask scheduler while building {task.name}: {exc}")
+    # CommClosedError is an OSError; a future cancelled under us (the scheduler restarted
+    # or lost our client) a concurrent.futures.CancelledError
+    if isinstance(exc, (OSError, TimeoutError, concurrent.futures.CancelledError)):
+        why = str(exc) or type(exc).__name__
+        return SchedulerLost(f"lost the dask scheduler while building {task.name}: {why}")
     from morfeo_calib.pipeline.build import StageFailed
 
     return StageFailed(f"task {task.name} failed in a worker: {type(exc).__name__}: {exc}")

@@ -156,3 +156,26 @@ def test_a_task_no_worker_can_hold_is_refused():
     assert "needs ≈ 14.2 GiB but the largest worker of the cluster declares 1 GiB" in str(ei.value)
     with pytest.raises(PlacementError, match="has no worker"):
         placements([_task("x", 1)], {})
+
+
+def test_failures_in_workers_map_to_their_exit_codes():
+    from concurrent.futures import CancelledError
+
+    from distributed.comm.core import CommClosedError
+    from distributed.scheduler import KilledWorker
+
+    from morfeo_calib.pipeline.build import StageFailed
+    from morfeo_calib.pipeline.cluster import SchedulerLost, WorkerLost, _classify
+
+    t = _task('{"elevation_deg":60.0}', 1)
+    lost = _classify(t, KilledWorker("morfeo-x", "tcp://w:1", []))
+    assert isinstance(lost, WorkerLost) and lost.exit_code == 5
+    assert "died while building" in str(lost) and "\n" not in str(lost)
+    for exc in (CommClosedError("in <TCP>: Stream is closed"), CancelledError(), TimeoutError()):
+        gone = _classify(t, exc)
+        assert isinstance(gone, SchedulerLost) and gone.exit_code == 2, exc
+        assert str(gone).startswith("lost the dask scheduler while building")
+    failed = _classify(t, ZeroDivisionError("float division by zero"))
+    assert isinstance(failed, StageFailed) and failed.exit_code == 4
+    own = StageFailed("stage 'reconstructor' failed at 60°: LinAlgError")
+    assert _classify(t, own) is own
