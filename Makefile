@@ -10,7 +10,7 @@ CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
 
-.PHONY: run test test-heavy bench schemas lint typecheck clean venv venv-specula test-specula bench-specula
+.PHONY: run test test-heavy bench bench-night schemas lint typecheck clean venv venv-specula test-specula bench-specula
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,10 @@ test-heavy: $(STAMP)
 ## Benchmarks: JSON figures under bench/results/.
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
+
+## A night of HO nodes on N dask workers (bench/results/night.json; docs/cluster.md).
+bench-night: $(STAMP)
+	$(BIN)/python -m bench.run night
 
 ## Regenerate the JSON Schemas from the models (a test checks they are current).
 schemas: $(STAMP)
