@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -129,7 +130,9 @@ def measure_mini(n_workers: int) -> dict:
 def main() -> dict:
     from morfeo_calib.config import load_config
 
+    load_start = os.getloadavg()
     one, two = measure_mini(1), measure_mini(2)
+    load_end = os.getloadavg()
     t_node_mini = one["wall_s"] / one["nodes"]
     efficiency = one["wall_s"] / (2.0 * two["wall_s"])
     gemm_alone = one["gemm_gflops_per_worker"][0]
@@ -139,6 +142,19 @@ def main() -> dict:
     node_flops, shared_flops = _node_flops(cfg, _ho_nodes(cfg, 2))
     t_node_full = node_flops / (gemm_alone * 1e9)
     t_shared_full = shared_flops / (gemm_alone * 1e9)
+
+    # the whole machine's GEMM rate of the full-scale HO chain bench (an earlier run, its
+    # BLAS on every core): the same extrapolation for one worker = this whole machine
+    hochain = json.loads((RESULTS / "hochain.json").read_text())
+    ref = {
+        "gemm_gflops": hochain["gemm_gflops"],
+        "gemm_n": hochain["gemm_n"],
+        "date_utc": hochain["machine"]["date_utc"],
+        "hochain_ratio_to_gemm": hochain["ratio_to_gemm"],
+    }
+    t_node_machine = node_flops / (ref["gemm_gflops"] * 1e9)
+    ref["full_node_s_whole_machine_plan_extrapolation"] = t_node_machine
+    ref["machines_to_keep_up_with_seed_4min"] = math.ceil(t_node_machine / SEED_HO_UPDATE_S)
 
     sched = json.loads((RESULTS / "schedule.json").read_text())["nodes_per_night_morfeo"]
     nights = {}
@@ -159,6 +175,10 @@ def main() -> dict:
                 for w in WORKERS
             },
             "workers_to_keep_up_with_shortest_interval": math.ceil(t_node_full / shortest),
+            "night_wall_h_on_n_whole_machines_hochain_gemm": {
+                str(w): math.ceil(n / w) * t_node_machine / 3600.0 for w in WORKERS
+            },
+            "machines_to_keep_up_with_shortest_interval": math.ceil(t_node_machine / shortest),
         }
     figures = {
         "mini_1_worker": one,
@@ -177,11 +197,16 @@ def main() -> dict:
         "full_shared_s_one_worker_plan_extrapolation": t_shared_full,
         "seed_ho_update_s": SEED_HO_UPDATE_S,
         "workers_to_keep_up_with_seed_4min": math.ceil(t_node_full / SEED_HO_UPDATE_S),
+        "reference_whole_machine": ref,
+        "load_average_1min_start_end": [load_start[0], load_end[0]],
         "nights": nights,
         "note": (
             "full-scale figures are a plan extrapolation: the plan's FLOP estimate of a "
             "node's products over the float32 GEMM rate of one dask worker process (one "
-            "BLAS thread) of this machine, measured in this run; mini figures are measured"
+            "BLAS thread) of this machine, measured in this run (and, in "
+            "reference_whole_machine, over the whole machine's GEMM rate of hochain.json); "
+            "mini figures are measured; the machine is shared (load_average_1min_start_end): "
+            "compare only figures of one run"
         ),
     }
     write_result("night", figures)

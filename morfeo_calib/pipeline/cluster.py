@@ -392,9 +392,17 @@ def _classify(task: NodeTask, exc: BaseException) -> MorfeoError:
         )
     # CommClosedError is an OSError; a future cancelled under us (the scheduler restarted
     # or lost our client) a concurrent.futures.CancelledError
-    if isinstance(exc, (OSError, TimeoutError, concurrent.futures.CancelledError)):
-        why = str(exc) or type(exc).__name__
-        return SchedulerLost(f"lost the dask scheduler while building {task.name}: {why}")
+    if isinstance(exc, concurrent.futures.CancelledError):
+        why = "the connection to the scheduler was lost and the task cancelled"
+    elif isinstance(exc, (OSError, TimeoutError)):
+        why = " ".join((str(exc) or type(exc).__name__).split())
+    else:
+        why = None
+    if why is not None:
+        return SchedulerLost(
+            f"lost the dask scheduler while building {task.name} ({why}); nothing of that "
+            "task was written — rerun once the scheduler is back"
+        )
     from morfeo_calib.pipeline.build import StageFailed
 
     return StageFailed(f"task {task.name} failed in a worker: {type(exc).__name__}: {exc}")

@@ -15,6 +15,7 @@ import dataclasses
 import os
 import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -248,3 +249,67 @@ def test_cli_local_cluster_too_small_for_a_stage_is_exit_2(tmp_path):
     from morfeo_calib.products.store import Store
 
     assert Store(tmp_path / "s").entries() == []
+
+
+SCHEDULER_PID = "MORFEO_TEST_SCHEDULER_PID"
+
+
+def scheduler_killing_graph():
+    """The default graph; in a worker with the scheduler's pid in its environment, the
+    first product write (the modal bases) kills the scheduler (its temporary written)."""
+    import morfeo_calib.products.store as store_mod
+    from morfeo_calib.pipeline.registry import default_graph
+
+    if SCHEDULER_PID not in os.environ or getattr(store_mod, "_test_kill_hook", False):
+        return default_graph()
+    real = store_mod.stage_product
+
+    def stage_then_kill_scheduler(product, final):
+        staged = real(product, final)
+        os.kill(int(os.environ[SCHEDULER_PID]), signal.SIGKILL)
+        signal.pause()  # the worker waits, as a long stage would, until it is stopped
+        return staged
+
+    store_mod.stage_product = stage_then_kill_scheduler
+    store_mod._test_kill_hook = True
+    return default_graph()
+
+
+def test_the_scheduler_gone_mid_build_is_a_clear_error_and_no_partial_product(tmp_path):
+    import socket
+
+    from morfeo_calib.pipeline.cluster import SchedulerLost, connect
+    from morfeo_calib.products.store import Store
+
+    with socket.socket() as s:  # a free port for the scheduler
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    py = [sys.executable, "-m"]
+    sched = subprocess.Popen([*py, "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                              "--port", str(port), "--no-dashboard"],
+                             stderr=subprocess.DEVNULL)  # fmt: skip
+    worker = None
+    try:
+        client = connect(address, timeout_s=120)  # hang guard, not a threshold
+        worker = subprocess.Popen([*py, "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                   "--no-dashboard", "--no-nanny", "--resources", f"MEMORY={BIG}"],
+                                  env={**os.environ, SCHEDULER_PID: str(sched.pid)},
+                                  stderr=subprocess.DEVNULL)  # fmt: skip
+        client.wait_for_workers(1, timeout=300)
+        root = tmp_path / "store"
+        with pytest.raises(SchedulerLost) as err:
+            _build(client, root, f"{HERE}:scheduler_killing_graph", NODES[:1])
+        assert err.value.exit_code == 2
+        assert str(err.value).startswith("lost the dask scheduler while building")
+        assert "\n" not in str(err.value)
+        assert sched.wait(timeout=60) == -signal.SIGKILL
+        client.close()
+    finally:
+        sched.kill()
+        if worker is not None:
+            worker.kill()
+            worker.wait(timeout=60)
+    st = Store(root)  # opening the store removes the dead worker's temporary
+    assert list(root.rglob(".*.tmp")) == [] and st.orphans() == []
+    assert st.entries() == [] and st.verify() == []
