@@ -24,6 +24,7 @@ from tests.conftest import MINI, mutated_yaml
 from tests.integration.test_cli_config import EXE, HANG_GUARD_S, run
 
 distributed = pytest.importorskip("distributed")
+pytestmark = pytest.mark.slow
 
 TARGETS = ("reconstructor",)
 NODES = [{"elevation_deg": 50.0}, {"elevation_deg": 60.0}]
