@@ -3,9 +3,12 @@
 * ``serial``: a plain loop (tests, debugging);
 * ``local`` (default): dask's threaded scheduler with ``compute.n_workers`` threads —
   the numerical kernels release the GIL, and nothing is pickled;
-* ``distributed``: an existing ``dask.distributed`` scheduler at ``--scheduler ADDRESS``
-  (``tcp://host:8786``), e.g. one started by dask-jobqueue on a SLURM cluster; the
-  block functions must then be importable module-level functions.
+* ``distributed``: the blocks of a stage on an existing ``dask.distributed`` scheduler
+  (``tcp://host:8786``); the block functions must then be picklable.
+
+``build --scheduler`` / ``--cluster`` do not use the latter: they run whole condition
+nodes as tasks on the workers (:mod:`morfeo_calib.pipeline.cluster`), each node's blocks
+on its worker's threads.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""``build --scheduler ADDRESS`` runs the blocks on an existing dask.distributed cluster."""
+"""``build --scheduler ADDRESS`` runs the build on an existing dask.distributed cluster
+(its nodes as tasks: :mod:`morfeo_calib.pipeline.cluster`)."""
 
 from __future__ import annotations
 
