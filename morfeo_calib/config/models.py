@@ -567,7 +567,7 @@ class NCPA(Frozen):
     basis Noll 5…``basis_max_noll``. A preset outside the elevation or sodium nodes by
     more than the margin is refused; within the margin the edge value is used.
     A preset whose LGS modal offset or any Ref offset exceeds ``max_preset_rms_nm`` RMS
-    is refused. The LGS source is the model ``lgs_terms`` or a measured HDF5 table
+    is refused. The LGS source is the model ``lgs_terms`` or a measured HDF5/FITS table
     ``lgs_table_path`` pinned by its ``lgs_table_sha256`` (:mod:`morfeo_calib.ncpa.measured`;
     its axes replace the nodes). The preset's HO modal offsets are ``Mc·s`` with the store's command
     matrix of this configuration at the elevation node nearest the preset's, when one lies

@@ -233,3 +233,41 @@ def test_ref_gain_lookup(store):
         "100",
     )
     assert r.returncode == 2 and "fainter" in r.stderr
+
+
+def _table_yaml(tmp_path, table):
+    from morfeo_calib.ncpa.measured import file_sha256
+
+    def edit(d):
+        d["ncpa"].pop("lgs_terms", None)
+        d["ncpa"].update(lgs_table_path=str(table), lgs_table_sha256=file_sha256(table))
+
+    cfg = tmp_path / "table.yaml"
+    cfg.write_text(mutated_yaml(MINI, edit))
+    return cfg
+
+
+def test_build_from_a_fits_table_and_its_refusal(store, tmp_path):
+    """``build ncpa_lut`` from a measured FITS table; a NaN in it: exit 2, nothing written."""
+    from morfeo_calib.ncpa.measured import write_lgs_table_fits
+
+    el, rot, na = np.array([40.0, 60.0, 80.0]), np.arange(8) * 45.0, np.array([85e3, 95e3])
+    c = 2e-8 * np.random.default_rng(0).standard_normal((3, 8, 2, 2))
+    good = write_lgs_table_fits(tmp_path / "good.fits", el, rot, na, (5, 6), c)
+    bad_c = c.copy()
+    bad_c[2, 3, 1, 0] = np.nan
+    bad = write_lgs_table_fits(tmp_path / "bad.fits", el, rot, na, (5, 6), bad_c)
+    before = {e.key for e in Store(store).entries()}
+    r = run("build", "ncpa_lut", "--config", str(_table_yaml(tmp_path, bad)), "--store", str(store))
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "bad.fits" in r.stderr and "non-finite" in r.stderr and "Traceback" not in r.stderr
+    assert {e.key for e in Store(store).entries()} == before
+    r = run(
+        "build", "ncpa_lut", "--config", str(_table_yaml(tmp_path, good)), "--store", str(store)
+    )
+    assert r.returncode == 0, r.stderr
+    new = [e for e in Store(store).entries("ncpa_lut") if e.key not in before]
+    assert len(new) == 1
+    p = Store(store).read(new[0].key)
+    assert p.metadata["source"] == "measured_table"
+    np.testing.assert_array_equal(p.datasets["coefficients"].data[..., 1], c[..., 1])
