@@ -2,7 +2,9 @@
 
 An HO node needs the command matrix, the POLC matrix and the degraded command matrices
 (and what they are built from); an LO node the LO reconstructor and the LO multirate
-tables; a Ref node the Ref reconstructor and the Ref multirate tables. The keys are the
+tables; a Ref node the Ref reconstructor, the Ref multirate tables and the Ref gain table
+(``ref_gain_lut``: its gains follow the modal noise propagation of the Ref reconstructor,
+which turns with the asterism at each field-rotation node). The keys are the
 pipeline's (:func:`~morfeo_calib.pipeline.build.plan`), so a node built by ``schedule
 build`` or by ``build`` is found by both.
 """
@@ -20,7 +22,7 @@ from morfeo_calib.products.canonical import canonical_json
 TARGETS = {
     "ho": ("command_matrix", "polc", "degraded_command_matrix"),
     "lo": ("lo_reconstructor", "multirate_lut"),
-    "ref": ("ref_reconstructor", "multirate_lut"),
+    "ref": ("ref_reconstructor", "multirate_lut", "ref_gain_lut"),
 }
 
 

@@ -85,6 +85,30 @@ def test_a_field_rotation_rebuilds_the_ngs_products_only(mini_cfg):
     assert changed == {"lo_reconstructor", "ref_reconstructor", "multirate_lut", "ref_gain_lut"}
 
 
+def test_a_ref_node_holds_what_a_field_rotation_rebuilds(mini_cfg):
+    """Every Ref-side product a field rotation rebuilds is a target of the Ref node (so a
+    ``schedule build`` node is complete): the gain table included, whose gains follow the
+    modal noise of the Ref reconstructor (mini: 2.0e-4 at 0°, 1.8e-4 at 30° for R = 12 at
+    100 Hz). The LGS-path NCPA LUT does not turn with the field and is no node product."""
+    from morfeo_calib.schedule.products import node_items
+
+    def ref_keys(rho):
+        node = {"elevation_deg": 60.0, "field_rotation_deg": rho}
+        items = node_items(mini_cfg, default_graph(), _Empty(), "ref", node)
+        out: dict[str, set[str]] = {}
+        for it in items:
+            out.setdefault(it.stage.name, set()).add(it.key)
+        return out
+
+    a, b = ref_keys(0.0), ref_keys(1.146)
+    assert {"ref_reconstructor", "multirate_lut", "ref_gain_lut"} <= set(a)
+    assert "ncpa_lut" not in a and "lo_reconstructor" not in a
+    changed = {n for n in a if a[n] != b[n]}
+    assert changed == {"ref_reconstructor", "multirate_lut", "ref_gain_lut"}
+    whole = _keys(mini_cfg, {"elevation_deg": 60.0, "field_rotation_deg": 0.0})
+    assert a["ref_gain_lut"] == whole["ref_gain_lut"]  # the pipeline's keys
+
+
 def test_no_condition_is_angle_zero_and_keeps_plain_build_keys(mini_cfg):
     """A node without the new conditions hashes as before (conditions absent)."""
     plain = _keys(mini_cfg, {"elevation_deg": 60.0})
