@@ -54,6 +54,10 @@ from morfeo_calib.modes.influence import Influence, influence_matrix
 from morfeo_calib.modes.low_order import default_spacing, plane_grid_samples
 from morfeo_calib.modes.zernike import zernike_basis
 
+#: Absolute tolerance (× the largest variance) of the KL clusters (degenerate modes),
+#: with :data:`~morfeo_calib.modes.canonical.CLUSTER_RTOL`.
+KL_CLUSTER_ATOL = 1e-13
+
 
 @dataclass(frozen=True, eq=False)
 class KLBasis:
@@ -173,7 +177,7 @@ def kl_basis(
     m2c[:, n_fixed:] = canonical_eigenvectors(
         lam,
         m2c[:, n_fixed:],
-        atol=1e-13,
+        atol=KL_CLUSTER_ATOL,
         reference=reference_vectors(n_act, range(n_fixed, total)),
     )
     return KLBasis(

@@ -13,6 +13,17 @@ already kept of at least ``rtol`` of its own norm; the kept set is then estimate
 weighted least squares ``R_o = (D_oᵀ W D_o)⁻¹ D_oᵀ W`` (``W``: slope weights, e.g. inverse
 noise variances). Noise-free, ``R D_o = I`` on the kept modes.
 
+Degenerate modes (``groups``: e.g. the clusters of equal KL variances,
+:func:`morfeo_calib.modes.canonical.clusters`) are kept or dropped **whole**, at the
+priority of their first member: with ``C`` the group's weighted columns and ``N`` their
+part orthogonal to the columns already kept, the group is kept when every combination
+``u`` of its modes has at least ``rtol`` of its signal new, ``min_u ‖N u‖/‖C u‖ ≥ rtol``
+(the smallest singular value of ``N T⁻¹``, ``C = Q T``; for one mode the rule above). A
+rotation inside the group (``C → C U``, which an eigen-solver may return) changes neither
+this test nor the span of the kept modes, so the selection does not depend on it; a
+mode-by-mode test would keep a different member of a pair. A group whose columns are
+linearly dependent (a combination invisible) is dropped.
+
 Multi-rate rule (:func:`fast_pattern`, used by :meth:`ReconstructorLUT.select`): among the
 sensors valid this cycle, one whose frame rate is *strictly below* ``1/max_ratio``
 (default 1/10) of the fastest valid sensor's rate is removed from the pattern used for the
@@ -48,25 +59,53 @@ def observable_modes(
     weights: np.ndarray | None = None,
     priority: Sequence[int] | None = None,
     rtol: float = 1e-6,
+    groups: Sequence[Sequence[int]] | None = None,
 ) -> tuple[int, ...]:
-    """Mode indices (sorted) kept by the greedy rank test of the module docstring."""
+    """Mode indices (sorted) kept by the greedy rank test of the module docstring, each of
+    ``groups`` (disjoint index sets; the other modes are groups of one) kept or dropped
+    whole."""
     d = np.asarray(d, dtype=float)
     sw = np.ones(d.shape[0]) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
     dw = d * sw[:, None]
     order = range(d.shape[1]) if priority is None else priority
+    group_of: dict[int, tuple[int, ...]] = {}
+    for g in groups or ():
+        members = tuple(int(j) for j in g)
+        for j in members:
+            if j in group_of:
+                raise ValueError(f"mode {j} is in two groups")
+            group_of[j] = members
     q = np.zeros((d.shape[0], 0))
     kept: list[int] = []
+    seen: set[int] = set()
     for j in order:
-        c = dw[:, j]
-        norm = np.linalg.norm(c)
-        if norm == 0.0:
+        if j in seen:
             continue
+        members = group_of.get(int(j), (int(j),))
+        seen.update(members)
+        if len(members) == 1:
+            c = dw[:, j]
+            norm = np.linalg.norm(c)
+            if norm == 0.0:
+                continue
+            r = c - q @ (q.T @ c)
+            r = r - q @ (q.T @ r)  # re-orthogonalise
+            nr = np.linalg.norm(r)
+            if nr > rtol * norm:
+                kept.append(int(j))
+                q = np.column_stack([q, r / nr])
+            continue
+        c = dw[:, list(members)]
+        t = np.linalg.qr(c, mode="r")
+        diag = np.abs(np.diag(t))
+        if diag.size < len(members) or diag.min() <= 1e-12 * max(diag.max(), 1e-300):
+            continue  # a combination of the group is invisible (or no signal at all)
         r = c - q @ (q.T @ c)
-        r = r - q @ (q.T @ r)  # re-orthogonalise
-        nr = np.linalg.norm(r)
-        if nr > rtol * norm:
-            kept.append(int(j))
-            q = np.column_stack([q, r / nr])
+        r = r - q @ (q.T @ r)
+        new = np.linalg.svd(np.linalg.solve(t.T, r.T).T, compute_uv=False)
+        if new.min() > rtol:
+            kept.extend(members)
+            q = np.column_stack([q, np.linalg.qr(r)[0]])
     return tuple(sorted(kept))
 
 
@@ -77,6 +116,7 @@ def reduced_reconstructor(
     weights: np.ndarray | None = None,
     priority: Sequence[int] | None = None,
     rtol: float = 1e-6,
+    groups: Sequence[Sequence[int]] | None = None,
 ) -> tuple[np.ndarray, tuple[int, ...]]:
     """``(R (n_modes, n_slopes), observed mode indices)`` for one validity pattern."""
     d = np.asarray(d, dtype=float)
@@ -85,7 +125,7 @@ def reduced_reconstructor(
     r = np.zeros((d.shape[1], d.shape[0]))
     if rows.size == 0:
         return r, ()
-    obs = observable_modes(d[rows], w[rows], priority, rtol)
+    obs = observable_modes(d[rows], w[rows], priority, rtol, groups)
     if not obs:
         return r, ()
     sw = np.sqrt(w[rows])
@@ -159,12 +199,13 @@ def build_lut(
     rtol: float = 1e-6,
     rates_hz: Sequence[float] | None = None,
     max_ratio: float = 10.0,
+    groups: Sequence[Sequence[int]] | None = None,
 ) -> ReconstructorLUT:
     """Reduced reconstructors for every non-empty pattern of ``len(slices)`` sensors."""
     d = np.asarray(d, dtype=float)
     mats: dict[Pattern, np.ndarray] = {}
     obs: dict[Pattern, tuple[int, ...]] = {}
     for p in all_patterns(len(slices)):
-        mats[p], obs[p] = reduced_reconstructor(d, slices, p, weights, priority, rtol)
+        mats[p], obs[p] = reduced_reconstructor(d, slices, p, weights, priority, rtol, groups)
     rates = None if rates_hz is None else tuple(float(r) for r in rates_hz)
     return ReconstructorLUT(d.shape[1], d.shape[0], mats, obs, rates, max_ratio)

@@ -20,7 +20,7 @@ from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.schedule.conditions import ngs_frame
 from morfeo_calib.tomography.low_order import lo_dc_weights, lo_reconstructor, lo_sensors
-from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c
+from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c, layer_variances
 from morfeo_calib.tomography.truth import ref_reconstructor, ref_sensors
 
 
@@ -40,7 +40,9 @@ def _lut(ctx: StageContext) -> StageResult:
     if loop == "lo":
         r, observed = lo_reconstructor(cfg, eff)
     else:
-        r, observed = ref_reconstructor(cfg, eff, layer_m2c=layer_m2c(ctx))
+        r, observed = ref_reconstructor(
+            cfg, eff, layer_m2c=layer_m2c(ctx), layer_variances=layer_variances(ctx)
+        )
     out = {
         "R": Dataset(r, "1/rad" if loop == "lo" else "m/rad", ("mode", "slope")),
         "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
@@ -78,5 +80,7 @@ STAGE = Stage(
     inputs=("modal_bases",),
     conditions=("loop", "validity", "field_rotation_deg"),
     variants=_variants,
+    # 2: the Ref patterns keep or drop degenerate KL clusters whole (the LO ones unchanged)
+    version=2,
     description="One LO / Ref reconstructor per sensor-validity pattern.",
 )

@@ -83,10 +83,16 @@ def layer_m2c(ctx: StageContext) -> list[np.ndarray]:
     return [bases[f"L{i}"].m2c for i in range(len(ctx.cfg.reconstruction))]
 
 
+def layer_variances(ctx: StageContext) -> list[np.ndarray]:
+    """The layers' KL variances (their degenerate clusters are kept or dropped whole)."""
+    bases = bases_from_product(ctx.inputs["modal_bases"])
+    return [bases[f"L{i}"].variances for i in range(len(ctx.cfg.reconstruction))]
+
+
 def _ref(ctx: StageContext) -> StageResult:
     cfg = ngs_frame(ctx.cfg, ctx.conditions)
     m2c = layer_m2c(ctx)
-    r, kept = ref_reconstructor(cfg, layer_m2c=m2c)
+    r, kept = ref_reconstructor(cfg, layer_m2c=m2c, layer_variances=layer_variances(ctx))
     _, _, counts = ref_interaction(cfg, layer_m2c=m2c)
     return StageResult(
         {
@@ -138,5 +144,7 @@ REF_STAGE = Stage(
     reads=NGS_READS + ("reconstruction", "compute.dtype", "atmosphere.zenith_angle_deg"),
     inputs=("modal_bases",),
     conditions=("field_rotation_deg",),
+    # 2: degenerate KL clusters kept or dropped whole (multirate.lut.observable_modes)
+    version=2,
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
 )

@@ -19,7 +19,10 @@ rank within a layer, interleaved across layers (ground first at each rank), and 
 only when at least ``rtol`` (default 0.3) of its weighted signal norm is new with respect
 to the modes already kept; this keeps the reduced system well conditioned (unweighted
 condition number below 10³ for every pattern on mini, against 2×10³–3×10⁴ when every
-rank-allowed mode is kept). Rows of
+rank-allowed mode is kept). A degenerate cluster of a layer's KL modes (equal variances,
+:func:`morfeo_calib.modes.canonical.clusters` with the KL basis's tolerances; the pairs of
+odd azimuthal order on a square grid) is kept or dropped whole (:func:`ref_groups`), so
+the selection does not depend on the rotation of the basis inside the pair. Rows of
 modes not kept are exactly zero. Weights: inverse Ref slope noise variances
 (:func:`morfeo_calib.sensors.noise.wfs_slope_noise`) or ones.
 """
@@ -32,6 +35,8 @@ import numpy as np
 
 from morfeo_calib.config.models import SystemConfig, WavefrontSensor
 from morfeo_calib.interaction.blocks import interaction_block, wfs_geometry
+from morfeo_calib.modes.canonical import CLUSTER_RTOL, clusters
+from morfeo_calib.modes.kl import KL_CLUSTER_ATOL
 from morfeo_calib.modes.planes import modal_basis, plane_models
 from morfeo_calib.multirate.lut import ReconstructorLUT, build_lut, reduced_reconstructor
 from morfeo_calib.sensors.noise import wfs_slope_noise
@@ -57,6 +62,15 @@ def ref_priority(counts: list[int]) -> list[int]:
     return [int(offsets[i] + k) for k, i in sorted(keys)]
 
 
+def _layer_bases(cfg, counts, layer_m2c, layer_variances):
+    """(M2C, KL variances) of each layer: the given ones, else computed."""
+    if layer_m2c is None:
+        planes = plane_models(cfg)
+        bases = [modal_basis(cfg, planes[f"L{i}"]) for i in range(len(counts))]
+        return [b.m2c for b in bases], [b.variances for b in bases]
+    return list(layer_m2c), None if layer_variances is None else list(layer_variances)
+
+
 def ref_interaction(
     cfg: SystemConfig,
     zenith_angle_deg: float | None = None,
@@ -73,8 +87,7 @@ def ref_interaction(
         raise ValueError("the configuration has no Ref WFS")
     planes = plane_models(cfg)
     counts = ref_mode_counts(cfg, n_modes_per_layer)
-    if layer_m2c is None:
-        layer_m2c = [modal_basis(cfg, planes[f"L{i}"]).m2c for i in range(len(counts))]
+    layer_m2c, _ = _layer_bases(cfg, counts, layer_m2c, None)
     m2c = [np.asarray(layer_m2c[i])[:, :n] for i, n in enumerate(counts)]
     rows = []
     for w in sensors:
@@ -86,6 +99,24 @@ def ref_interaction(
     edges = np.cumsum([0] + [len(r) for r in rows])
     slices = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
     return np.vstack(rows), slices, counts
+
+
+def ref_groups(counts: Sequence[int], variances: Sequence[np.ndarray]) -> list[tuple[int, ...]]:
+    """Degenerate clusters (two modes or more) of the Ref modes in the stacked layer-mode
+    vector: per layer, the clusters of its first ``counts[i]`` KL ``variances`` with the
+    tolerances of the KL basis's canonical form (:mod:`morfeo_calib.modes.kl`). A cluster
+    cut by the count keeps its members below it."""
+    out = []
+    start = 0
+    for n, var in zip(counts, variances, strict=True):
+        if var is None:
+            raise ValueError("the Ref modes need the layers' KL variances (degenerate clusters)")
+        v = np.asarray(var, dtype=float)[:n]
+        for sl in clusters(v, CLUSTER_RTOL, KL_CLUSTER_ATOL):
+            if sl.stop - sl.start > 1:
+                out.append(tuple(range(start + sl.start, start + sl.stop)))
+        start += n
+    return out
 
 
 def ref_weights(cfg: SystemConfig, noise: bool = True) -> np.ndarray:
@@ -104,13 +135,21 @@ def ref_reconstructor(
     rtol: float = REF_RTOL,
     n_modes_per_layer: int = N_MODES_PER_LAYER,
     layer_m2c: Sequence[np.ndarray] | None = None,
+    layer_variances: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, tuple[int, ...]]:
-    """``(R[layer mode, slope], kept modes)`` for the Ref sensors valid in ``validity``."""
-    d, slices, counts = ref_interaction(
-        cfg, n_modes_per_layer=n_modes_per_layer, layer_m2c=layer_m2c
-    )
+    """``(R[layer mode, slope], kept modes)`` for the Ref sensors valid in ``validity``.
+
+    ``layer_m2c`` and ``layer_variances`` (the layers' KL bases, e.g. from the
+    ``modal_bases`` product) go together; without them the bases are computed."""
+    counts = ref_mode_counts(cfg, n_modes_per_layer)
+    m2c, var = _layer_bases(cfg, counts, layer_m2c, layer_variances)
+    if var is None:
+        raise ValueError("layer_m2c needs layer_variances (the KL variances of each layer)")
+    d, slices, counts = ref_interaction(cfg, n_modes_per_layer=n_modes_per_layer, layer_m2c=m2c)
     v = (True,) * len(slices) if validity is None else tuple(validity)
-    return reduced_reconstructor(d, slices, v, ref_weights(cfg, noise), ref_priority(counts), rtol)
+    w = ref_weights(cfg, noise)
+    groups = ref_groups(counts, var)
+    return reduced_reconstructor(d, slices, v, w, ref_priority(counts), rtol, groups)
 
 
 def ref_lut(
@@ -120,6 +159,16 @@ def ref_lut(
     n_modes_per_layer: int = N_MODES_PER_LAYER,
 ) -> ReconstructorLUT:
     """LUT over the ``2^N − 1`` Ref validity patterns, with the 10× multi-rate rule."""
-    d, slices, counts = ref_interaction(cfg, n_modes_per_layer=n_modes_per_layer)
+    counts = ref_mode_counts(cfg, n_modes_per_layer)
+    m2c, var = _layer_bases(cfg, counts, None, None)
+    d, slices, counts = ref_interaction(cfg, n_modes_per_layer=n_modes_per_layer, layer_m2c=m2c)
     rates = [w.frame_rate_hz for w in ref_sensors(cfg)]
-    return build_lut(d, slices, ref_weights(cfg, noise), ref_priority(counts), rtol, rates_hz=rates)
+    return build_lut(
+        d,
+        slices,
+        ref_weights(cfg, noise),
+        ref_priority(counts),
+        rtol,
+        rates_hz=rates,
+        groups=ref_groups(counts, var),
+    )

@@ -40,13 +40,13 @@ def test_preset_and_ref_loop_remove_the_science_path_ncpa(
         command_matrix=mc,
     )
     res = ncpa_residuals(mini_cfg, p, preset, COND, zenith_angle_deg=90.0 - COND.elevation_deg)
-    # measured: 55.1 nm uncorrected (49.0 nm RMS of LGS-path NCPA), 0.51 nm at preset
+    # measured: 54.0 nm uncorrected (49.0 nm RMS of LGS-path NCPA), 0.51 nm at preset
     # (0.9 %: interpolation, the runner's own SH model, the 60° Mc at 57°); 10.4 nm (19 %)
     # with the pupil-DM fit instead of Mc·s
     assert res["uncorrected"] > 40.0, res
     assert res["at_preset"] <= 0.2 * res["uncorrected"], res
-    # the Ref loop (×50, 600 frames ≈ 3.6 τ) cleans up: measured 0.12 nm; without the Ref
-    # offsets it drives the Ref WFS to flat and prints their differential NCPA: 7.3 nm
+    # the Ref loop (×50, 600 frames ≈ 3.6 τ) cleans up: measured 0.14 nm; without the Ref
+    # offsets it drives the Ref WFS to flat and prints their differential NCPA: 7.4 nm
     assert res["after_ref"] < res["at_preset"], res
     assert res["after_ref_without_ref_offsets"] > 10 * res["after_ref"], res
 
@@ -69,7 +69,7 @@ def test_ref_gain_table_gain_keeps_tiqsa_out_of_the_offsets(mini_cfg, ngs_loop_p
         r = run_loop(pm, with_ref_gain(p, k * g), steps, truth_loop=True)
         assert not r.diverged
         offsets[k] = r.ngs["ref_offset_rms_m"] / 1e-9
-    # measured over 1.2 s (600 frames, seed 0): 0.052 nm at the table's 3.5e-5, 2.50 nm at
+    # measured over 1.2 s (600 frames, seed 0): 0.053 nm at the table's 3.7e-5, 2.53 nm at
     # 50× (over 2 s: 0.12 and 4.7 nm)
     assert offsets[50.0] > 10 * offsets[1.0], offsets
     assert offsets[50.0] > 1.0, offsets  # turbulence printed into the offsets, measurably

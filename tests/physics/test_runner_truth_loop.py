@@ -47,15 +47,6 @@ def _model(cfg, steps):
     return PhysicalModel(cfg, seed=0, options=RunnerOptions(duration_s=steps / 500, noise=False))
 
 
-@pytest.mark.xfail(
-    reason="known defect (issue 19/17 notes): the Ref reconstructor's observable-mode "
-    "selection (multirate.lut.observable_modes) is greedy mode by mode, so it keeps one "
-    "member of a degenerate KL pair and drops the other; with the canonical KL bases "
-    "(thread-independent) the kept combination changed and the residual over the field "
-    "is now -8.2..+0.05 nm for the 6 nm asserted (was -3.7..+1.7). Fix: select whole "
-    "degenerate clusters.",
-    strict=False,
-)
 def test_ref_loop_removes_an_lgs_path_astigmatism(mini_cfg, ngs_loop_products):
     steps, every = 600, 50
     truth = ngs_loop_products.truth
@@ -95,13 +86,14 @@ def test_ref_loop_removes_an_lgs_path_astigmatism(mini_cfg, ngs_loop_products):
         series = {k: np.mean(_science_z5_nm(pm, sb[k] - sn[k])[field]) for k in sb}
         z5[on, "series"] = series
     # Without the Ref loop the HO loop nulls the LGS frames: the science path gets -AMP.
-    # Measured: -49.1 nm (field -49.5 … -47.7).
+    # Measured: field -49.1 … -46.9 nm.
     assert np.all(np.abs(z5[False] + AMP_M / 1e-9) < 0.1 * AMP_M / 1e-9), z5[False]
-    # With it, after 600 frames (3.6 τ of the sped-up loop): measured field mean -0.74 nm
-    # (-3.7 … +1.7 nm over the field).
+    # With it, after 600 frames (3.6 τ of the sped-up loop): measured field mean -1.4 nm
+    # (-3.4 … +0.4 nm over the field) with the Ref modes selected cluster-wise (greedy mode
+    # by mode, which split degenerate KL pairs: -8.2 … +0.05 nm).
     assert np.max(np.abs(z5[True])) < 0.12 * AMP_M / 1e-9, z5[True]
     # Decay of the science astigmatism, frames 100 → 400 (after the 10-cycle ramp):
-    # exponential with τ ≈ 1/(g f): measured 0.35 s for 0.33 s (the 2-cycle delay).
+    # exponential with τ ≈ 1/(g f): measured 0.36 s for 0.33 s (the 2-cycle delay).
     s = z5[True, "series"]
     tau_fit = (400 - 100) / 500.0 / math.log(s[100] / s[400])
     assert 0.8 * tau_s < tau_fit < 1.6 * tau_s, (tau_fit, tau_s)
@@ -119,5 +111,5 @@ def test_nominal_ref_loop_does_not_disturb_the_ho_loop(mini_cfg, ngs_loop_produc
         if on:
             # 80 Ref cycles: REFWFS1 fresh in each, REFWFS2 (83.3 Hz) in 66, REFWFS3 in 33.
             assert r.ngs["ref_patterns"] == {"100": 14, "110": 33, "111": 33}
-    # Measured: 0.4504 with, 0.4502 without (seed 0).
+    # Measured: 0.4187 with, 0.4188 without (seed 0).
     assert abs(ratio[True] - ratio[False]) < 0.01 * ratio[False], ratio
