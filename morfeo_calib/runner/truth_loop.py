@@ -52,6 +52,10 @@ class TruthProducts:
     to_dm: np.ndarray  # Π P E (n_dm_modes, n_ref_modes) [m/m]
     controller: object  # ControllerSpec of "ref"
     keys: dict[str, str] = field(default_factory=dict)
+    #: ``observer(frame, r)`` after each Ref cycle: HO frames so far and the offset ``r``
+    #: [m, DM modes] from the next HO frame on (the telemetry of :mod:`~morfeo_calib.
+    #: runner.ref_telemetry`); ``None``: nothing recorded.
+    observer: object = None
 
     @property
     def time_constant_s(self) -> float:
@@ -102,4 +106,6 @@ class TruthLoop:
             else:
                 x = self.ctl.command
             self.offset = self.delay.push(self.p.to_dm @ x)
+            if self.p.observer is not None:
+                self.p.observer(self.bank.frame, self.offset)
         return self.offset
