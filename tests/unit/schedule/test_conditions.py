@@ -88,8 +88,9 @@ def test_a_field_rotation_rebuilds_the_ngs_products_only(mini_cfg):
 def test_a_ref_node_holds_what_a_field_rotation_rebuilds(mini_cfg):
     """Every Ref-side product a field rotation rebuilds is a target of the Ref node (so a
     ``schedule build`` node is complete): the gain table included, whose gains follow the
-    modal noise of the Ref reconstructor (mini: 2.0e-4 at 0°, 1.8e-4 at 30° for R = 12 at
-    100 Hz). The LGS-path NCPA LUT does not turn with the field and is no node product."""
+    modal noise of the Ref reconstructor (mini, R = 12 at 100 Hz: 63 nm per frame at 0°,
+    67.5 nm at 30°; R = 21: gain 2.80e-6 and 2.67e-6). The LGS-path NCPA LUT does not turn
+    with the field and is no node product."""
     from morfeo_calib.schedule.products import node_items
 
     def ref_keys(rho):
