@@ -112,17 +112,24 @@ def _child(c, before):
     return NCPALut.from_product(c["store"].read(new[0].key))
 
 
-@pytest.mark.slow
-def test_runner_telemetry_has_the_update_layout(campaign, ngs_loop_products):
-    o = read_telemetry(campaign["files"][0])
-    n_modes = sum(m.shape[1] for m in ngs_loop_products.m2c.values())
-    assert o.modal_offsets.shape[1] == n_modes and o.dm_modes == campaign["parent"].dm_modes
-    # one sample per Ref cycle (100 Hz: every 5 HO frames), converged from frame 300 on
-    assert o.time_s.size == STEPS // 5 and np.allclose(np.diff(o.time_s), 0.01)
-    assert np.array_equal(o.converged, o.time_s >= SETTLE / 500.0)
+def test_runner_telemetry_has_the_update_layout(mini_cfg, ngs_loop_products, tmp_path):
+    """A short run (60 frames: 12 Ref cycles): one sample per Ref cycle (100 Hz, every 5
+    HO frames), the total offset ``r`` = preset + Ref integrator, read back as written."""
+    p = fast_ref_products(ngs_loop_products, SPEEDUP)
+    cond = NCPACondition(60.0, 120.0, 90000.0)
+    o = record_observation(mini_cfg, p, cond, name="short", steps=60, settle_frames=30)
+    back = read_telemetry(write_telemetry(tmp_path / "short.h5", o))
+    n_modes = sum(m.shape[1] for m in p.m2c.values())
+    assert back.modal_offsets.shape == (12, n_modes)
+    assert back.dm_modes == {d.name: p.m2c[d.name].shape[1] for d in mini_cfg.dms}
+    np.testing.assert_allclose(back.time_s, (np.arange(12) + 1) * 5 / 500.0)
+    assert np.array_equal(back.converged, back.time_s >= 30 / 500.0)
+    assert np.array_equal(back.modal_offsets, o.modal_offsets)
+    assert np.all(back.modal_offsets[0] == 0.0) and np.any(back.modal_offsets[-1] != 0.0)
+    assert np.all(back.elevation_deg == 60.0) and np.all(back.derotation_deg == 120.0)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_update_from_runner_telemetry_moves_the_lut_to_the_flexure(campaign, mini_cfg):
     c = campaign
     before = {e.key for e in c["store"].entries("ncpa_lut")}
@@ -145,7 +152,7 @@ def test_update_from_runner_telemetry_moves_the_lut_to_the_flexure(campaign, min
     assert np.array_equal(child.coefficients[others], parent.coefficients[others])
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_a_lost_loop_in_runner_telemetry_is_rejected(campaign):
     """The same observations plus one whose Ref loop never closed (offsets at the preset
     only, from the same track): rejected in its cell, the fit unchanged."""
