@@ -30,6 +30,7 @@ loop's.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -56,6 +57,10 @@ class TruthProducts:
     to_dm: np.ndarray  # Π P E (n_dm_modes, n_ref_modes) [m/m]
     controller: ControllerSpec  # of "ref"
     keys: dict[str, str] = field(default_factory=dict)
+    #: ``observer(frame, r)`` after each Ref cycle: HO frames so far and the offset ``r``
+    #: [m, DM modes] from the next HO frame on (the telemetry of :mod:`~morfeo_calib.
+    #: runner.ref_telemetry`); ``None``: nothing recorded.
+    observer: Callable[[int, np.ndarray], None] | None = None
 
     @property
     def time_constant_s(self) -> float:
@@ -106,4 +111,6 @@ class TruthLoop:
             else:
                 x = self.ctl.command
             self.offset = self.delay.push(self.p.to_dm @ x)
+            if self.p.observer is not None:
+                self.p.observer(self.bank.frame, self.offset)
         return self.offset
