@@ -377,19 +377,16 @@ def field_uniformity(result: LoopResult) -> dict:
     }
 
 
-def modal_psd(result: LoopResult, max_bins: int = 64) -> dict:
+def modal_psd(result: LoopResult) -> dict:
     """Welch PSDs of the HO modal residual after settling, summed over each DM's modes
-    [m²/Hz] (one-sided), on a common frequency axis [Hz]; empty without a series."""
-    from scipy.signal import welch
-
-    x = result.modal_residual_series
-    if x is None or x.shape[0] < 16 or result.rate_hz <= 0 or not np.all(np.isfinite(x)):
+    [m²/Hz] (one-sided), on a common frequency axis [Hz]; empty without one (accumulated
+    by the loop: :attr:`LoopResult.modal_residual_psd`)."""
+    psd = result.modal_residual_psd
+    if psd is None or result.rate_hz <= 0:
         return {}
-    nper = int(min(x.shape[0], 2 * max_bins))
-    f, p = welch(x, fs=result.rate_hz, nperseg=nper, axis=0, detrend="constant")
     return {
-        "frequency_hz": f.tolist(),
-        "dms": {name: p[:, sl].sum(axis=1).tolist() for name, sl in result.dm_modes.items()},
+        "frequency_hz": psd.frequency_hz.tolist(),
+        "dms": {name: psd.psd[:, sl].sum(axis=1).tolist() for name, sl in result.dm_modes.items()},
     }
 
 

@@ -64,7 +64,10 @@ the residual variance per science direction (the WFE is the square root of that 
 the K-band Maréchal Strehl of the averaged WFE, DM strokes (RMS and max per DM of the
 applied commands over the averaging window), and stability indicators: command-norm and
 residual growth (RMS over the last quarter of the averaging window / RMS over its first
-quarter). A run
+quarter), and the Welch PSD of the HO modal residual — all running accumulators
+(:mod:`~morfeo_calib.runner.loop_metrics`), so the loop's memory does not grow with the
+number of frames (the reported time series is block-averaged beyond
+:data:`SERIES_CAPACITY` samples). A run
 whose command leaves ``divergence_stroke_m`` or turns non-finite stops there and is
 flagged ``diverged``.
 """
@@ -83,12 +86,17 @@ from morfeo_calib.errors import ProductNotFoundError
 from morfeo_calib.multirate.lut import all_patterns
 from morfeo_calib.products.store import Store
 from morfeo_calib.runner.lo_loop import LOLoop, LOProducts
+from morfeo_calib.runner.loop_metrics import PSD, DecimatedSeries, QuarterGrowth, WelchPSD
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.physical_model import PhysicalModel
 from morfeo_calib.runner.science import marechal_strehl
 from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embedding
 
 NM = 1e-9
+#: Science samples kept whole in :attr:`LoopResult.time_s` (block means beyond).
+SERIES_CAPACITY = 4096
+#: Welch segment of the modal residual PSD [frames] (at most; the run's length if shorter).
+PSD_SEGMENT = 128
 
 
 #: The HO (and legacy tip-tilt) controller: the package's one difference-equation class
@@ -426,15 +434,18 @@ class LoopResult:
     diverged: bool
     frames_run: int
     settle_frames: int
-    time_s: np.ndarray  # science sample times
-    field_wfe_tt_removed_nm_series: np.ndarray  # mean over field directions, per sample
-    command_norm_series: np.ndarray  # per frame, ‖c‖ [m]
+    #: Science sample times [s] and the field's TT-removed WFE [nm] (RMS over the field
+    #: directions) at each: exact up to SERIES_CAPACITY samples, block means beyond
+    #: (:class:`~morfeo_calib.runner.loop_metrics.DecimatedSeries`).
+    time_s: np.ndarray
+    field_wfe_tt_removed_nm_series: np.ndarray
     final_commands: np.ndarray | None = None  # actuators applied at the last frame [m]
     ngs: dict = field(default_factory=dict)  # which NGS loops ran, LUT pattern counts
-    #: HO modal residual ``e`` [m RMS of DM mode] per frame after settling (frame, mode):
+    #: Welch PSD [m²/Hz] of the HO modal residual ``e`` (per DM mode) after settling:
     #: what the HO controller integrates (POLC: the pseudo-open-loop estimate minus the
-    #: applied command), for the modal PSDs of the report.
-    modal_residual_series: np.ndarray | None = None
+    #: applied command), for the modal PSDs of the report; None when the series is
+    #: shorter than 16 frames or not finite.
+    modal_residual_psd: PSD | None = None
     rate_hz: float = 0.0
     dm_modes: dict[str, slice] = field(default_factory=dict)  # columns of each DM's modes
 
@@ -611,9 +622,11 @@ def run_loop(
     acc_ol = np.zeros(n_dir)
     acc_ol_tt = np.zeros(n_dir)
     n_sci = n_ol = 0
-    times, field_series = [], []
-    cnorm = []
-    modal_series: list[np.ndarray] = []
+    n_after = max(steps - settle_frames, 0)
+    field_series = DecimatedSeries(SERIES_CAPACITY)
+    field_growth = QuarterGrowth(len(range(settle_frames, steps, science_every)))
+    command_growth = QuarterGrowth(n_after)
+    modal_psd = WelchPSD(n_modes, rate, n_after, PSD_SEGMENT)
     stroke_acc = {d.name: 0.0 for d in pm.dms}
     stroke_max = {d.name: 0.0 for d in pm.dms}
     n_stroke = 0
@@ -671,8 +684,8 @@ def run_loop(
             r_off = truth.step(geo)
         frames_run = k + 1
         if k >= settle_frames:
-            modal_series.append(e)
-        cnorm.append(float(np.linalg.norm(c)))
+            modal_psd.push(e)
+            command_growth.push(float(np.linalg.norm(c)))
         if on_frame is not None:
             on_frame(k, c)
         if not np.all(np.isfinite(nxt)) or np.max(np.abs(nxt)) > divergence_stroke_m:
@@ -684,8 +697,9 @@ def run_loop(
             v_tt = tt_removed_var(res)
             acc_tt += v_tt
             n_sci += 1
-            times.append(t)
-            field_series.append(float(np.sqrt(np.mean(v_tt[pm.directions.in_field]))))
+            field_rms = float(np.sqrt(np.mean(v_tt[pm.directions.in_field])))
+            field_series.push(t, field_rms)
+            field_growth.push(field_rms)
             for d in pm.dms:
                 x = applied[pm.command_slices[d.name]]
                 stroke_acc[d.name] += float(np.mean(x**2))
@@ -717,11 +731,12 @@ def run_loop(
         wfe_tt = np.sqrt(acc_tt / n_sci) / NM
         stroke_rms = {d: math.sqrt(v / n_stroke) / NM for d, v in stroke_acc.items()}
         stroke_mx = {d: v / NM for d, v in stroke_max.items()}
-        growth = _quarter_growth(np.asarray(cnorm[settle_frames:]))
-        res_growth = _quarter_growth(np.asarray(field_series))
+        growth = command_growth.value()
+        res_growth = field_growth.value()
     ol = np.sqrt(acc_ol / n_ol) / NM if n_ol else inf
     ol_tt = np.sqrt(acc_ol_tt / n_ol) / NM if n_ol else inf
     lam = pm.options.science_wavelength_m
+    times, field_values = field_series.arrays()
     return LoopResult(
         labels=pm.directions.labels,
         theta_arcsec=pm.directions.theta / (math.pi / 180 / 3600),
@@ -739,12 +754,11 @@ def run_loop(
         diverged=diverged,
         frames_run=frames_run,
         settle_frames=settle_frames,
-        time_s=np.asarray(times),
-        field_wfe_tt_removed_nm_series=np.asarray(field_series) / NM,
-        command_norm_series=np.asarray(cnorm),
+        time_s=times,
+        field_wfe_tt_removed_nm_series=field_values / NM,
         final_commands=applied.copy(),
         ngs=ngs,
-        modal_residual_series=np.asarray(modal_series).reshape(-1, n_modes),
+        modal_residual_psd=modal_psd.result(),
         rate_hz=float(rate),
         dm_modes=_mode_slices(products),
     )
@@ -760,15 +774,3 @@ def _mode_slices(products: LoopProducts) -> dict[str, slice]:
 
 def _pattern_label(p) -> str:
     return "".join("1" if v else "0" for v in p)
-
-
-def _quarter_growth(x: np.ndarray) -> float:
-    """RMS of the last quarter of ``x`` over the RMS of its first quarter."""
-    n = x.size // 4
-    if n == 0:
-        return math.inf
-    first = math.sqrt(float(np.mean(x[:n] ** 2)))
-    last = math.sqrt(float(np.mean(x[-n:] ** 2)))
-    if first == 0.0:
-        return 1.0 if last == 0.0 else math.inf
-    return last / first

@@ -36,13 +36,23 @@ the screen for a 5 m screen and L0 = 25 m; this scheme is within ~1.5 % there (t
 tests check 2 px … n/2). Below 2–3 px the sampled screen lacks the power above Nyquist
 (≈ 2.5 % of D at 2 px). The low-frequency part has its mean removed.
 
-Frozen flow (``FrozenFlowScreen``): each layer's screen is generated once, square, large
-enough for the layer *window* (the region of the layer plane every runner source samples)
-plus the wind travel over the run; at time t the layer's OPD at a point x is
+Frozen flow (``FrozenFlowScreen``): each layer's screen is a square buffer slightly
+larger than the layer *window* (the region of the layer plane every runner source
+samples), drawn by ``phase_screen`` at t = 0 and then *extruded* as the wind carries it:
+each column or row the window's read needs beyond the buffer is drawn from the von
+Kármán law conditioned on a stencil of the buffer (Assémat et al. 2006,
+:mod:`~morfeo_calib.runner.screen_extension`), the opposite one dropped, so memory does
+not grow with the run length. At time t the layer's OPD at a point x is
 ``screen(x − v t)``. The window is read at sub-pixel shifts by **bilinear interpolation**
 (separable, two passes). Bilinear shifting low-passes the screen near the pixel scale by
 a factor that varies with the sub-pixel phase; at the runner's pixel (half the
-configuration's pupil pixel) that touches only scales well below a subaperture.
+configuration's pupil pixel) that touches only scales well below a subaperture. The
+extruded screen keeps the von Kármán structure function at separations within the
+buffer (the tests check ≤ 3 % to half the buffer); beyond it the stencil's finite
+memory loses part of the scales larger than the buffer when L0 exceeds it (measured:
+D about 4 % low at 4 buffer sides for a buffer of L0; about 25 % low at L0 for a buffer
+of L0/8) — the spatial statistics a frame sees are those of the window, the slow drifts
+over many window crossings are slightly underestimated.
 
 Layers (``atmosphere_layers``) sit at their *true* distance along the line of sight
 (vertical height × airmass); each carries ``r0_layer = r0_los · f^(−3/5)`` with ``f`` its
@@ -54,6 +64,7 @@ component along the elevation axis is neglected.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -64,6 +75,7 @@ from scipy.special import gamma, kv
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.runner.grid import Grid2D
+from morfeo_calib.runner.screen_extension import extrude, extrusion_operators
 from morfeo_calib.units import DEG, NM
 
 #: PSD constant c_W = (24/5 Γ(6/5))^(5/6) Γ(11/6)² / (2 π^(11/3)) ≈ 0.0228956.
@@ -314,9 +326,19 @@ class FrozenFlowScreen:
     """A layer's OPD screen [m] translated by its wind, read on a fixed window grid.
 
     ``window`` is the grid of the layer plane the runner samples (its pixel is the
-    screen's pixel). The square screen covers the window at every time in
-    ``[0, duration_s]``; :meth:`window_opd` at time ``t`` returns the layer OPD on the
-    window, ``screen(x − v t)``, by bilinear interpolation (module docstring).
+    screen's pixel). The screen is a square n × n buffer (n = the window's larger side
+    + 4, :meth:`side`) that the wind *extrudes*: when the window's read needs a column
+    (row) beyond the buffer, a new one is drawn on that side by the conditional von
+    Kármán law of :mod:`~morfeo_calib.runner.screen_extension` and the opposite one is
+    dropped — memory and cost per frame do not depend on the run length. The initial
+    buffer is :func:`phase_screen`. :meth:`window_opd` at time ``t`` returns the layer
+    OPD on the window, ``screen(x − v t)``, by bilinear interpolation.
+
+    The screen is a function of ``t`` alone: the column and row additions happen in one
+    canonical order (by the time each becomes needed, columns first on a tie), whatever
+    the sequence of reads; a read at an earlier time than the buffer holds regenerates
+    the screen from its seed. ``duration_s`` bounds the times a read accepts (the run's
+    length), not the memory.
     """
 
     def __init__(
@@ -340,46 +362,118 @@ class FrozenFlowScreen:
         self._vx = layer.wind_x_m_s / d  # pixels per second
         self._vy = layer.wind_y_m_s / d
         self.n = self.side(layer, window, duration_s)
-        # Window pixel [0, 0] at time t reads screen index k − v t (in pixels).
-        self._kx = math.ceil(max(self._vx, 0.0) * duration_s - 1e-9)
-        self._ky = math.ceil(max(self._vy, 0.0) * duration_s - 1e-9)
+        self._outer_scale_m = float(outer_scale_m)
+        self._subharmonic_levels = int(subharmonic_levels)
+        self._to_opd = wavelength_m / (2.0 * math.pi)
+        # Window pixel [0, 0] at time t reads the infinite screen at (x0 − vx t, y0 − vy t)
+        # [px]; the buffer starts at (0, 0) with the window on the side the wind leaves.
+        self._x0 = float(self.n - 3 - nx) if self._vx > 0 else 0.0
+        self._y0 = float(self.n - 3 - ny) if self._vy > 0 else 0.0
+        self._rng0 = copy.deepcopy(rng)
+        self._ops = None
+        self._restart()
+
+    def _restart(self) -> None:
+        """The buffer at t = 0 (drawn from the seed), no extrusion done."""
+        self._rng = copy.deepcopy(self._rng0)
         phase = phase_screen(
             self.n,
-            d,
-            layer.r0_m,
-            outer_scale_m,
-            rng,
-            subharmonic_levels=subharmonic_levels,
+            self.grid.pixel,
+            self.layer.r0_m,
+            self._outer_scale_m,
+            self._rng,
+            subharmonic_levels=self._subharmonic_levels,
         )
-        self.opd = phase * (wavelength_m / (2.0 * math.pi))
+        self.opd = phase * self._to_opd
+        self._done = [0, 0]  # columns, rows added so far
+        self._bx = self._by = 0  # infinite-screen index of buffer [0, 0]
 
     @staticmethod
-    def side(layer: TurbulentLayer, window: Grid2D, duration_s: float) -> int:
-        """Side [px] of the square screen a layer needs for ``duration_s`` of frozen flow
-        over ``window`` (it grows with the wind travel: memory ∝ side²)."""
-        d = window.pixel
+    def side(layer: TurbulentLayer, window: Grid2D, duration_s: float = 0.0) -> int:
+        """Side [px] of the square screen buffer for ``window``: its larger side + 4
+        (the bilinear read's extra pixel and a margin), independent of the wind and of
+        the run length (``layer`` and ``duration_s`` are accepted for the callers' sake)."""
         ny, nx = window.shape
-        tx = math.ceil(abs(layer.wind_x_m_s / d) * duration_s - 1e-9)
-        ty = math.ceil(abs(layer.wind_y_m_s / d) * duration_s - 1e-9)
-        return sfft.next_fast_len(max(nx + tx, ny + ty) + 2)
+        return sfft.next_fast_len(max(nx, ny) + 4)
+
+    # -------------------------------------------------------------- extrusion
+
+    def _lead(self, axis: int) -> float:
+        """``k0`` of the trigger times ``(c + k0)/|v|`` of the additions along ``axis``.
+
+        Moving towards negative indices, column −c is needed once floor(x0 − v t) ≤ −c:
+        ``k0 = x0 − 1``; towards positive ones, column n − 1 + c once the read's last
+        column floor(x0 + v t) + size reaches it, drawn one pixel early:
+        ``k0 = n − 2 − size − x0`` (the buffer's 4-pixel margin keeps the far side).
+        """
+        size = self.grid.shape[1 - axis]
+        o = self._x0 if axis == 0 else self._y0
+        pos = (self._vx if axis == 0 else self._vy) > 0
+        return o - 1.0 if pos else self.n - 2.0 - size - o
+
+    def _trigger(self, axis: int, c: int) -> float:
+        """Time [s] from which the ``c``-th (≥ 1) addition along ``axis`` (0: columns,
+        1: rows) is needed."""
+        v = abs(self._vx if axis == 0 else self._vy)
+        return (c + self._lead(axis)) / v
+
+    def _needed(self, axis: int, t: float) -> int:
+        """Additions along ``axis`` needed at time ``t``: #{c ≥ 1 : trigger(c) ≤ t}."""
+        v = abs(self._vx if axis == 0 else self._vy)
+        if v == 0.0:
+            return 0
+        c = max(0, int(math.floor(v * t - self._lead(axis))))
+        while self._trigger(axis, c + 1) <= t:
+            c += 1
+        while c > 0 and self._trigger(axis, c) > t:
+            c -= 1
+        return c
+
+    def _advance(self, t: float) -> None:
+        target = [self._needed(0, t), self._needed(1, t)]
+        if target[0] < self._done[0] or target[1] < self._done[1]:
+            self._restart()
+        if target == self._done:
+            return
+        if self._ops is None:
+            self._ops = extrusion_operators(self.n, self.grid.pixel, self._outer_scale_m)
+        scale = self.layer.r0_m ** (-5.0 / 6.0) * self._to_opd
+        sides = ("left" if self._vx > 0 else "right", "top" if self._vy > 0 else "bottom")
+        steps = (-1 if self._vx > 0 else 1, -1 if self._vy > 0 else 1)
+        while self._done != target:
+            nxt = [
+                self._trigger(a, self._done[a] + 1) if self._done[a] < target[a] else math.inf
+                for a in (0, 1)
+            ]
+            a = 0 if nxt[0] <= nxt[1] else 1
+            self.opd = extrude(self.opd, sides[a], self._ops, scale, self._rng)
+            self._done[a] += 1
+            if a == 0:
+                self._bx += steps[0]
+            else:
+                self._by += steps[1]
+
+    # -------------------------------------------------------------- reading
 
     def offsets(self, t: float) -> tuple[float, float]:
-        """Screen coordinates (column, row) [pixels] read by window pixel [0, 0] at ``t``."""
+        """Infinite-screen coordinates (column, row) [px] read by window pixel [0, 0] at
+        ``t``."""
         if t < -1e-12 or t > self.duration_s * (1 + 1e-12) + 1e-12:
             raise ValueError(
                 f"t = {t} s outside the screen's run [0, {self.duration_s}] s; "
                 "build the runner with a longer duration_s"
             )
-        return self._kx - self._vx * t, self._ky - self._vy * t
+        return self._x0 - self._vx * t, self._y0 - self._vy * t
 
     def window_opd(self, t: float) -> np.ndarray:
         """Layer OPD [m] on the window grid at time ``t`` [s], shape ``window.shape``."""
         ox, oy = self.offsets(t)
+        self._advance(max(t, 0.0))
         ny, nx = self.grid.shape
         jx, iy = math.floor(ox), math.floor(oy)
         fx, fy = ox - jx, oy - iy
-        jx = min(max(jx, 0), self.n - nx - 1)
-        iy = min(max(iy, 0), self.n - ny - 1)
+        jx = min(max(jx - self._bx, 0), self.n - nx - 1)
+        iy = min(max(iy - self._by, 0), self.n - ny - 1)
         s = self.opd[iy : iy + ny + 1, jx : jx + nx + 1]
         a = s[:, :-1] + fx * (s[:, 1:] - s[:, :-1]) if fx else s[:, :-1]
         return a[:-1] + fy * (a[1:] - a[:-1]) if fy else a[:-1].copy()

@@ -96,36 +96,51 @@ class StepOutput:
     science: ScienceResult | None
 
 
-#: Bytes per screen pixel: the kept OPD (float64) …
+#: Bytes per screen pixel: the kept OPD buffer (float64) …
 _SCREEN_BYTES_KEPT = 8
 #: … and the transient of generating one (complex spectrum, its transform, the phase).
 _SCREEN_BYTES_TRANSIENT = 40
+#: Stencil points per buffer side of the extrusion operators (two full columns and the
+#: sparse ones, :func:`~morfeo_calib.runner.screen_extension.stencil`), for the estimate.
+_STENCIL_PER_SIDE = 4
 
 
-def check_screen_memory(cfg: SystemConfig, layers, windows, duration_s: float) -> None:
-    """Refuse (MorfeoError, exit 2) a run whose frozen-flow screens would exceed the
+def screen_memory_bytes(layers, windows) -> tuple[int, list[int]]:
+    """Estimated bytes of the frozen-flow screens of ``layers`` over ``windows`` (their
+    buffers, the largest generation transient and the extrusion operators per distinct
+    buffer side), and the sides [px]. Independent of the run length."""
+    sides = [FrozenFlowScreen.side(ly, w) for ly, w in zip(layers, windows, strict=True)]
+    if not sides:
+        return 0, sides
+    ops = sum(8 * n * (_STENCIL_PER_SIDE * n + n) for n in set(sides))
+    need = (
+        _SCREEN_BYTES_KEPT * sum(n * n for n in sides)
+        + _SCREEN_BYTES_TRANSIENT * max(n * n for n in sides)
+        + ops
+    )
+    return need, sides
+
+
+def check_screen_memory(cfg: SystemConfig, layers, windows) -> None:
+    """Refuse (MorfeoError, exit 2) a model whose frozen-flow screens would exceed the
     memory budget (``compute.memory_limit_gib``, default the machine's available
-    memory), before any is generated. The screens grow with the wind travel over the
-    run, so the message names the run length and the largest layer."""
+    memory), before any is generated. The screens are fixed buffers extruded by the
+    wind (:class:`~morfeo_calib.runner.phase_screens.FrozenFlowScreen`): their size
+    depends on the layer windows (the field and the pixel), not on the run length."""
     from morfeo_calib.errors import MorfeoError
     from morfeo_calib.pipeline.build import memory_limit_bytes
 
     limit, source = memory_limit_bytes(cfg)
     if limit is None or not layers:
         return
-    sides = [
-        FrozenFlowScreen.side(ly, w, duration_s) for ly, w in zip(layers, windows, strict=True)
-    ]
-    need = _SCREEN_BYTES_KEPT * sum(n * n for n in sides) + _SCREEN_BYTES_TRANSIENT * max(
-        n * n for n in sides
-    )
+    need, sides = screen_memory_bytes(layers, windows)
     if need > limit:
         k = int(np.argmax(sides))
         raise MorfeoError(
-            f"the runner's phase screens for {duration_s:g} s of frozen flow need ≈ "
-            f"{need / 2**30:.3g} GiB (largest: layer at {layers[k].distance_m:g} m, "
-            f"{sides[k]}×{sides[k]} px), more than the memory budget of "
-            f"{limit / 2**30:.3g} GiB ({source}); run fewer steps"
+            f"the runner's phase screens need ≈ {need / 2**30:.3g} GiB (largest: layer "
+            f"at {layers[k].distance_m:g} m, {sides[k]}×{sides[k]} px), more than the "
+            f"memory budget of {limit / 2**30:.3g} GiB ({source}); use a coarser "
+            "validation.oversampling"
         )
 
 
@@ -203,7 +218,7 @@ class PhysicalModel:
             all_x = np.concatenate([p[0] for p in wfs_pts] + [sci_pts[0]])
             all_y = np.concatenate([p[1] for p in wfs_pts] + [sci_pts[1]])
             planes.append((wfs_pts, sci_pts, bounding_grid(all_x, all_y, self.pixel_m, margin=1)))
-        check_screen_memory(cfg, self.layers, [w for _, _, w in planes], opt.duration_s)
+        check_screen_memory(cfg, self.layers, [w for _, _, w in planes])
         for k, layer in enumerate(self.layers):
             wfs_pts, sci_pts, window = planes[k]
             self.screens.append(

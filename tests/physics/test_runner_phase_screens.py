@@ -174,3 +174,77 @@ def test_screen_opd_scales_with_the_reference_wavelength():
     s = _screen(0.0, 0.0)
     phase = phase_screen(s.n, 0.05, 0.2, 25.0, np.random.default_rng(5))
     np.testing.assert_allclose(s.opd, phase * 500e-9 / (2 * math.pi), rtol=1e-12, atol=0)
+
+
+# ------------------------------------------------------------ extrusion (issue 20)
+
+
+def _strip(vx: float, vy: float, seed: int, frames: int, l0: float) -> tuple[np.ndarray, int]:
+    """The infinite screen [rad] a window's first column (vx) or row (vy) reads as the wind
+    carries it by one pixel per frame: ``frames`` pixels long, the buffer's side wide."""
+    layer = TurbulentLayer(0.0, 0.0, 1.0, 0.2, vx, vy)
+    window = Grid2D(0.0, 0.0, 0.1, (28, 28))
+    s = FrozenFlowScreen(
+        layer, window, float(frames), np.random.default_rng(seed),
+        outer_scale_m=l0, wavelength_m=2 * math.pi,
+    )  # fmt: skip
+    cols = [
+        s.window_opd(float(k))[:, 0] if vx else s.window_opd(float(k))[0] for k in range(frames)
+    ]
+    return np.asarray(cols[::-1]).T, s.n  # (across, along): along in increasing position
+
+
+@pytest.mark.parametrize(("vx", "vy"), [(0.1, 0.0), (0.0, -0.1)])
+def test_extruded_screen_keeps_the_von_karman_structure_function(vx, vy):
+    # A 28 × 28 window (32 px buffer) carried over 50 buffer lengths; L0 = 1.6 m: every
+    # scale of the spectrum fits the stencil, so D must hold at all separations, along
+    # the extrusion (far beyond the buffer) and across it. Independent truth: the closed
+    # form (itself checked against the PSD integral above). 12 seeds: ~1 % noise.
+    l0, r0, d = 1.6, 0.2, 0.1
+    along = {lag: [] for lag in (1, 2, 4, 8, 16, 32, 64, 128)}
+    across = {lag: [] for lag in (1, 2, 4, 8, 14)}
+    for seed in range(12):
+        strip, n = _strip(vx, vy, seed, 1600, l0)
+        strip = strip[:, 2 * n :]  # what the initial FFT buffer held: not extruded
+        for lag, v in along.items():
+            v.append(np.mean((strip[:, lag:] - strip[:, :-lag]) ** 2))
+        for lag, v in across.items():
+            v.append(np.mean((strip[lag:] - strip[:-lag]) ** 2))
+    for table in (along, across):
+        for lag, v in table.items():
+            ratio = float(np.mean(v)) / float(von_karman_structure_function(lag * d, r0, l0))
+            assert ratio == pytest.approx(1.0, abs=0.03), (lag, ratio, table is along)
+
+
+def test_extruded_screen_with_a_large_outer_scale_within_its_buffer():
+    # L0 = 8 buffer sides (the runner's regime or worse): D holds within the buffer; the
+    # stencil's finite memory only shows beyond it (module docstring).
+    l0, r0, d = 25.6, 0.2, 0.1
+    along = {lag: [] for lag in (1, 4, 8, 16)}
+    for seed in range(12):
+        strip, n = _strip(0.1, 0.0, seed, 1600, l0)
+        strip = strip[:, 2 * n :]
+        for lag, v in along.items():
+            v.append(np.mean((strip[:, lag:] - strip[:, :-lag]) ** 2))
+    for lag, v in along.items():
+        ratio = float(np.mean(v)) / float(von_karman_structure_function(lag * d, r0, l0))
+        assert ratio == pytest.approx(1.0, abs=0.04), (lag, ratio)
+
+
+def test_extruded_screen_is_a_function_of_time_alone():
+    # Diagonal wind: columns and rows extruded in one canonical order whatever the reads.
+    times = np.linspace(0.0, 0.6, 31)  # 10 m/s × 0.6 s = 120 px ≫ the 44 px buffer
+    a = _screen(10.0, -7.0, duration=0.6)
+    step_by_step = [a.window_opd(t) for t in times]
+    b = _screen(10.0, -7.0, duration=0.6)
+    for t, w in zip(times[::-1], step_by_step[::-1], strict=True):  # backwards: rewinds
+        np.testing.assert_array_equal(b.window_opd(t), w)
+    c = _screen(10.0, -7.0, duration=0.6)
+    np.testing.assert_array_equal(c.window_opd(0.6), step_by_step[-1])  # one jump
+
+
+def test_extruded_screen_translates_exactly_across_buffers():
+    s = _screen(10.0, 10.0, duration=1.0)  # 200 px along each axis, buffer 44 px
+    for t in (0.0, 0.3, 0.7):
+        w0, w3 = s.window_opd(t), s.window_opd(t + 0.015)  # 3 px along x and y
+        np.testing.assert_allclose(w3[3:, 3:], w0[:-3, :-3], rtol=0, atol=1e-18)
