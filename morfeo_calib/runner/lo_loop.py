@@ -52,7 +52,7 @@ import numpy as np
 from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.multirate.complementary import ComplementaryFilter
-from morfeo_calib.runner.masked_controller import MaskedController
+from morfeo_calib.runner.masked_controller import ControllerSpec, MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
 
@@ -73,8 +73,8 @@ class LOProducts:
     observed: dict[Pattern, tuple[int, ...]]
     dc_weights: np.ndarray  # (n_sensors,) all-valid tip-tilt DC weights, sum 1
     combiner: dict[str, np.ndarray]  # DM -> (n_actuators, n_lo_modes) [m per mode unit]
-    tip_tilt: object  # ControllerSpec of "lo_tip_tilt"
-    focus: object  # ControllerSpec of "lo_focus" (all LO modes but tip/tilt)
+    tip_tilt: ControllerSpec  # "lo_tip_tilt"
+    focus: ControllerSpec  # "lo_focus" (all LO modes but tip/tilt)
     tracking_gain: float = TRACKING_GAIN
     keys: dict[str, str] = field(default_factory=dict)
 

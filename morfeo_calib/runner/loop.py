@@ -1,5 +1,13 @@
 """Closed HO loop of the products under test on the runner's independent physical model.
 
+Structure: :class:`ClosedLoop` holds the loop's state and runs one frame per
+:meth:`ClosedLoop.step`; :class:`LoopMetrics` accumulates the figures
+(:class:`LoopResult`); the products come typed from :mod:`~morfeo_calib.runner.
+loop_products`; every controller is the package's one difference-equation class
+(:class:`~morfeo_calib.runner.masked_controller.MaskedController`, a
+:class:`~morfeo_calib.control.filters.DiscreteFilter`). :func:`run_loop` is the loop run
+to its planned length, with the options as keywords.
+
 Every frame ``k`` (HO rate, ``t_k = k / rate``) the physical model
 (:class:`~morfeo_calib.runner.physical_model.PhysicalModel`) measures the LGS WFS slopes
 ``s_k`` from its own screens and the DM shape applied at that frame (noise, inhibition
@@ -75,22 +83,28 @@ flagged ``diverged``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
 
-from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.control.filters import DelayLine
-from morfeo_calib.errors import ProductNotFoundError
-from morfeo_calib.multirate.lut import all_patterns
-from morfeo_calib.products.store import Store
-from morfeo_calib.runner.lo_loop import LOLoop, LOProducts
+from morfeo_calib.runner.lo_loop import LOLoop, Pattern
 from morfeo_calib.runner.loop_metrics import PSD, DecimatedSeries, QuarterGrowth, WelchPSD
+from morfeo_calib.runner.loop_products import (  # noqa: F401  (the loop's product layer)
+    GATE_STAGES,
+    ControllerSpec,
+    LoopProducts,
+    ProductKeys,
+    load_lo_products,
+    load_products,
+    load_truth_products,
+    planned_keys,
+)
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.physical_model import PhysicalModel
-from morfeo_calib.runner.science import marechal_strehl
-from morfeo_calib.runner.truth_loop import TruthLoop, TruthProducts, layer_embedding
+from morfeo_calib.runner.science import ScienceResult, marechal_strehl
+from morfeo_calib.runner.truth_loop import TruthLoop
 
 NM = 1e-9
 #: Science samples kept whole in :attr:`LoopResult.time_s` (block means beyond).
@@ -103,315 +117,6 @@ PSD_SEGMENT = 128
 #: (:class:`~morfeo_calib.control.filters.DiscreteFilter` with the runner's constructor,
 #: ``LinearController(num, den, n_channels, gain_ramp)``; ``hold()`` skips a frame).
 LinearController = MaskedController
-
-
-@dataclass(frozen=True, eq=False)
-class ControllerSpec:
-    """One loop of ``temporal_filters``: num, den, delay [frames], gain ramp, rate [Hz]."""
-
-    num: np.ndarray
-    den: np.ndarray
-    delay_frames: float
-    gain_ramp: np.ndarray
-    rate_hz: float
-
-    @classmethod
-    def from_product(cls, product, loop: str) -> ControllerSpec:
-        d = product.datasets
-        return cls(
-            num=np.asarray(d[f"{loop}/num"].data, dtype=float),
-            den=np.asarray(d[f"{loop}/den"].data, dtype=float),
-            delay_frames=float(d[f"{loop}/delay_frames"].data),
-            gain_ramp=np.asarray(d[f"{loop}/gain_ramp"].data, dtype=float),
-            rate_hz=float(d[f"{loop}/rate_hz"].data),
-        )
-
-    @property
-    def delay(self) -> float:
-        """Latency [frames of this loop], as the delay line applies it
-        (:class:`~morfeo_calib.control.filters.DelayLine`: fractional, ≥ 1)."""
-        return self.delay_frames
-
-
-@dataclass(frozen=True, eq=False)
-class LoopProducts:
-    """What the loop reads from the store: ``Mc``, the M2C blocks, the controllers."""
-
-    mc: np.ndarray  # (n_dm_modes, n_lgs_slopes)
-    m2c: dict[str, np.ndarray]  # DM name -> (n_actuators, n_modes), config order
-    ho: ControllerSpec
-    lo_tip_tilt: ControllerSpec | None = None
-    law: str = "integrator"
-    h: np.ndarray | None = None  # POLC H (n_dm_modes, n_dm_modes), law "polc"
-    keys: dict[str, str] = field(default_factory=dict)
-    d_dm: np.ndarray | None = None  # the products' D_DM (n_lgs_slopes, n_dm_modes)
-    lo: LOProducts | None = None  # the LO loop's products, when the store holds them
-    truth: TruthProducts | None = None  # the Ref loop's products, idem
-
-    def m2c_blockdiag(self) -> np.ndarray:
-        return sla.block_diag(*self.m2c.values())
-
-
-#: The stages whose products the gate's nominal loop runs: the HO chain, the LO loop
-#: (with its multirate look-up tables) and the Ref loop (their inputs come with them).
-GATE_STAGES = (
-    "command_matrix",
-    "polc",
-    "modal_bases",
-    "temporal_filters",
-    "lo_reconstructor",
-    "ref_reconstructor",
-    "multirate_lut",
-)
-
-
-def planned_keys(
-    cfg: SystemConfig, store: Store, elevation_deg: float, node: dict | None = None
-) -> dict:
-    """Keys of the products the pipeline builds for ``cfg`` at ``elevation_deg`` (and the
-    further HO node conditions ``node``, e.g. ``pfdm_rotation_deg`` of a schedule node).
-
-    ``{(product, canonical conditions): key}`` — what :func:`load_products` loads when
-    the build's manifest does not list a product, so that a store holding builds of
-    several geometries (e.g. before and after a mis-registration update) yields the
-    products of *this* one.
-    """
-    from morfeo_calib.pipeline.build import plan
-    from morfeo_calib.pipeline.registry import default_graph
-    from morfeo_calib.products.canonical import canonical_json
-
-    targets = [*GATE_STAGES, "degraded_command_matrix", "projection", "virtual_to_physical"]
-    items = plan(
-        cfg, default_graph(), store, targets, [{"elevation_deg": elevation_deg, **(node or {})}]
-    )
-    return {(it.stage.product, canonical_json(it.conditions)): it.key for it in items}
-
-
-class ProductKeys:
-    """The keys of the products built for ``cfg`` at one elevation.
-
-    The build's manifest (:meth:`Store.manifest`, recorded for this configuration's
-    SHA-256) first; what it does not list, or lists under a key the store lacks, from the
-    pipeline's plan (:func:`planned_keys`, computed only then). Never a lookup by
-    conditions: products built for another configuration are not loaded.
-    """
-
-    def __init__(
-        self, cfg: SystemConfig, store: Store, elevation_deg: float, node: dict | None = None
-    ):
-        from morfeo_calib.config.loader import config_sha256
-
-        self.cfg, self.store, self.elevation_deg = cfg, store, float(elevation_deg)
-        self.node = dict(node or {})
-        self.recorded = store.manifest(
-            config_sha256(cfg), {"elevation_deg": self.elevation_deg, **self.node}
-        )
-        self._planned: dict | None = None
-
-    def planned(self) -> dict:
-        if self._planned is None:
-            self._planned = planned_keys(self.cfg, self.store, self.elevation_deg, self.node)
-        return self._planned
-
-    def get(self, pair: tuple[str, str]) -> str | None:
-        key = self.recorded.get(pair)
-        if key is not None and self.store.has(key):
-            return key
-        return self.planned().get(pair)
-
-    def missing(self) -> int:
-        """How many of the planned products the store lacks."""
-        return sum(not self.store.has(k) for k in set(self.planned().values()))
-
-
-def _entry(store: Store, planned: ProductKeys, product: str, conditions: dict):
-    """The catalog entry of ``cfg``'s ``product`` at ``conditions``, or
-    ProductNotFoundError (exit 2) saying how many of the configuration's products are
-    missing."""
-    from morfeo_calib.products.canonical import canonical_json
-
-    conds = canonical_json(conditions)
-    key = planned.get((product, conds))
-    if key is not None and store.has(key):
-        return store.entry(key)
-    if key is None:
-        raise ProductNotFoundError(
-            f"the pipeline plans no {product!r} product at {conds} for this configuration"
-        )
-    raise ProductNotFoundError(
-        f"the store has no products for this configuration ({planned.missing()} missing, "
-        f"e.g. {product!r} at {conds}): run build"
-    )
-
-
-def _ngs_lut(store: Store, planned: ProductKeys, loop: str, n: int, keys: dict):
-    """Every pattern of ``loop``'s ``multirate_lut``: (matrices, observed, products)."""
-    mats, observed, prods = {}, {}, {}
-    for p in all_patterns(n):
-        e = _entry(store, planned, "multirate_lut", {"loop": loop, "validity": list(p)})
-        prod = store.read(e.key)
-        mats[p] = np.asarray(prod.datasets["R"].data, dtype=float)
-        observed[p] = tuple(int(k) for k in prod.datasets["observed"].data)
-        prods[p] = prod
-        keys[f"multirate_lut/{loop}/" + "".join("1" if v else "0" for v in p)] = e.key
-    return mats, observed, prods
-
-
-def load_lo_products(cfg: SystemConfig, store: Store, planned: ProductKeys, filters) -> LOProducts:
-    """The LO loop's products (:mod:`~morfeo_calib.runner.lo_loop`); raises
-    :class:`ProductNotFoundError` when the store lacks one."""
-    sensors = tuple(w.name for w in cfg.wfs if w.kind == "lo")
-    if not sensors:
-        raise ProductNotFoundError("no LO WFS in the configuration")
-    keys: dict[str, str] = {}
-    lo = _entry(store, planned, "lo_reconstructor", {})
-    keys["lo_reconstructor"] = lo.key
-    prod = store.read(lo.key)
-    mats, observed, _ = _ngs_lut(store, planned, "lo", len(sensors), keys)
-    full = (True,) * len(sensors)
-    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
-    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
-    if "lo_focus/num" not in filters.datasets:
-        raise ProductNotFoundError("temporal_filters has no lo_focus controller")
-    return LOProducts(
-        sensors=sensors,
-        matrices=mats,
-        observed=observed,
-        dc_weights=np.asarray(prod.datasets["dc_weights"].data, dtype=float),
-        combiner={
-            d.name: np.asarray(prod.datasets[f"combiner/{d.name}"].data, dtype=float)
-            for d in cfg.dms
-        },
-        tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
-        focus=ControllerSpec.from_product(filters, "lo_focus"),
-        tracking_gain=_tracking_gain(cfg, filters),
-        keys=keys,
-    )
-
-
-def _tracking_gain(cfg: SystemConfig, filters) -> float:
-    """g_track of ``temporal_filters`` (older products: the configuration's)."""
-    d = filters.datasets.get("lo_tip_tilt/tracking_gain")
-    return float(cfg.loops.lo.tracking_gain if d is None else d.data)
-
-
-def load_truth_products(
-    cfg: SystemConfig, store: Store, planned: ProductKeys, filters
-) -> TruthProducts:
-    """The Ref loop's products (:mod:`~morfeo_calib.runner.truth_loop`); raises
-    :class:`ProductNotFoundError` when the store lacks one."""
-    from morfeo_calib.projection.stage import pi_block
-
-    sensors = tuple(w.name for w in cfg.wfs if w.kind == "ref")
-    if not sensors:
-        raise ProductNotFoundError("no Ref WFS in the configuration")
-    if "ref/num" not in filters.datasets:
-        raise ProductNotFoundError("temporal_filters has no ref controller")
-    keys: dict[str, str] = {}
-    ref = _entry(store, planned, "ref_reconstructor", {})
-    pe = _entry(store, planned, "projection", {})
-    keys.update(ref_reconstructor=ref.key, projection=pe.key)
-    prod = store.read(ref.key)
-    p = np.asarray(store.read(pe.key).datasets["P"].data, dtype=float)
-    try:
-        ve = _entry(store, planned, "virtual_to_physical", {})
-        pi = pi_block(cfg, store.read(ve.key))
-        keys["virtual_to_physical"] = ve.key
-    except ProductNotFoundError:
-        pi = None  # the command matrix was then built without Π as well
-    if pi is not None:
-        p = pi @ p
-    counts = [int(n) for n in prod.datasets["modes_per_layer"].data]
-    e = layer_embedding(counts, [layer.n_modes for layer in cfg.reconstruction])
-    mats, observed, _ = _ngs_lut(store, planned, "ref", len(sensors), keys)
-    full = (True,) * len(sensors)
-    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
-    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
-    return TruthProducts(
-        sensors=sensors,
-        matrices=mats,
-        observed=observed,
-        to_dm=p @ e,
-        controller=ControllerSpec.from_product(filters, "ref"),
-        keys=keys,
-    )
-
-
-def load_products(
-    cfg: SystemConfig,
-    store: Store,
-    elevation_deg: float,
-    lgs_validity: list[bool] | None = None,
-    *,
-    ngs_loops: bool = True,
-    node: dict | None = None,
-) -> LoopProducts:
-    """Look the loop's products up in ``store`` (``command_matrix`` at ``elevation_deg``).
-
-    Exactly the products built for ``cfg`` are loaded (:class:`ProductKeys`: the build's
-    manifest, else the pipeline's plan); a store that lacks them is refused
-    (ProductNotFoundError: "the store has no products for this configuration (N
-    missing): run build").
-
-    ``lgs_validity`` selects a degraded command matrix (one or two LGS missing), whose
-    product carries its own POLC matrix ``H``.
-
-    ``ngs_loops``: also load the LO loop's (:func:`load_lo_products`) and the Ref loop's
-    (:func:`load_truth_products`) products; each set is left ``None`` when the store
-    lacks one of its products (the runner then falls back to its own tip-tilt loop, and
-    runs no Ref loop).
-
-    ``node``: further HO conditions of the command and POLC matrices (a schedule node's
-    ``pfdm_rotation_deg``).
-    """
-    ho_node = {"elevation_deg": float(elevation_deg), **(node or {})}
-    conds: dict = dict(ho_node)
-    if lgs_validity is not None:
-        conds["lgs_validity"] = [bool(v) for v in lgs_validity]
-    planned = ProductKeys(cfg, store, float(elevation_deg), node)
-    cm = _entry(store, planned, "command_matrix", conds)
-    mb = _entry(store, planned, "modal_basis", {})
-    tf = _entry(store, planned, "temporal_filters", {})
-    mc = store.read(cm.key)
-    basis = store.read(mb.key)
-    filters = store.read(tf.key)
-    law = cfg.loops.ho.law
-    h = None
-    keys = {"command_matrix": cm.key, "modal_basis": mb.key, "temporal_filters": tf.key}
-    if law == "polc" and "H" in mc.datasets:
-        h = np.asarray(mc.datasets["H"].data, dtype=float)
-    elif law == "polc":
-        pe = _entry(store, planned, "polc", ho_node)
-        h = np.asarray(store.read(pe.key).datasets["H"].data, dtype=float)
-        keys["polc"] = pe.key
-    d_dm = None
-    if lgs_validity is None:  # the interaction the products assume, for the gate's check
-        pe = _entry(store, planned, "polc", ho_node)
-        d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
-    lo_products = truth_products = None
-    if ngs_loops:
-        try:
-            lo_products = load_lo_products(cfg, store, planned, filters)
-            keys.update(lo_products.keys)
-        except ProductNotFoundError:
-            lo_products = None
-        try:
-            truth_products = load_truth_products(cfg, store, planned, filters)
-            keys.update(truth_products.keys)
-        except ProductNotFoundError:
-            truth_products = None
-    return LoopProducts(
-        mc=np.asarray(mc.datasets["Mc"].data, dtype=float),
-        m2c={d.name: np.asarray(basis.datasets[f"{d.name}/m2c"].data) for d in cfg.dms},
-        ho=ControllerSpec.from_product(filters, "ho"),
-        lo_tip_tilt=ControllerSpec.from_product(filters, "lo_tip_tilt"),
-        law=law,
-        h=h,
-        keys=keys,
-        d_dm=d_dm,
-        lo=lo_products,
-        truth=truth_products,
-    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -495,6 +200,399 @@ def _tt_plane_cov(pm: PhysicalModel) -> np.ndarray:
     return np.cov(np.vstack([p.x, p.y]), bias=True)
 
 
+@dataclass(frozen=True)
+class LoopOptions:
+    """How :class:`ClosedLoop` runs (the keywords of :func:`run_loop`, which documents
+    them): settling, sampling of the science metrics, which NGS loops run, the
+    divergence threshold [m] and a frozen atmosphere."""
+
+    settle_frames: int | None = None
+    science_every: int = 2
+    open_loop_every: int = 10
+    ngs_tip_tilt: bool = True
+    lo_loop: bool = True
+    truth_loop: bool = True
+    divergence_stroke_m: float = 1e-4
+    frozen: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Injections:
+    """What the loop's controllers do not know about (:func:`run_loop`): static biases
+    (LGS slopes [rad], every WFS's geometric slopes [rad], a modal offset [m]) and
+    per-frame signals (``probe(k)``: actuator strokes [m]; ``lgs_disturbance(k)``: the
+    model's LGS state, and LGS slopes [rad] or None)."""
+
+    lgs_slope_bias: np.ndarray | None = None
+    geometric_bias: np.ndarray | None = None
+    modal_offset: np.ndarray | None = None
+    probe: Callable[[int], np.ndarray] | None = None
+    lgs_disturbance: Callable[[int], np.ndarray | None] | None = None
+
+
+@dataclass(frozen=True)
+class LoopHooks:
+    """Telemetry callbacks: ``on_frame(k, commands)`` (HO actuator commands [m] just
+    computed) and ``on_measurement(k, slopes)`` (the frame's LGS slopes [rad])."""
+
+    on_frame: Callable[[int, np.ndarray], None] | None = None
+    on_measurement: Callable[[int, np.ndarray], None] | None = None
+
+
+class LoopMetrics:
+    """The loop's metrics as running accumulators (module docstring): per-direction
+    variance sums (closed loop, TT removed, open loop), DM strokes, the command-norm and
+    field-residual quarter growths, the modal residual's Welch PSD and the decimated
+    field series. Memory independent of the number of frames."""
+
+    def __init__(
+        self,
+        pm: PhysicalModel,
+        n_modes: int,
+        rate_hz: float,
+        steps: int,
+        settle_frames: int,
+        science_every: int,
+    ) -> None:
+        self.pm = pm
+        n_dir = len(pm.directions)
+        self._cov = _tt_plane_cov(pm)
+        self.acc = np.zeros(n_dir)
+        self.acc_tt = np.zeros(n_dir)
+        self.acc_ol = np.zeros(n_dir)
+        self.acc_ol_tt = np.zeros(n_dir)
+        self.n_sci = self.n_ol = 0
+        n_after = max(steps - settle_frames, 0)
+        self.field_series = DecimatedSeries(SERIES_CAPACITY)
+        self.field_growth = QuarterGrowth(len(range(settle_frames, steps, science_every)))
+        self.command_growth = QuarterGrowth(n_after)
+        self.modal_psd = WelchPSD(n_modes, rate_hz, n_after, PSD_SEGMENT)
+        self.stroke_acc = {d.name: 0.0 for d in pm.dms}
+        self.stroke_max = {d.name: 0.0 for d in pm.dms}
+        self.n_stroke = 0
+
+    def _tt_removed_var(self, res: ScienceResult) -> np.ndarray:
+        t = res.tip_tilt_rad
+        plane = np.einsum("dk,kl,dl->d", t, self._cov, t)
+        return np.maximum(res.wfe_m**2 - plane, 0.0)
+
+    def frame(self, e: np.ndarray, commands: np.ndarray) -> None:
+        """A frame after settling: the HO residual ``e`` [m, DM modes] and ``M2C·m`` [m]."""
+        self.modal_psd.push(e)
+        self.command_growth.push(float(np.linalg.norm(commands)))
+
+    def science(self, t: float, res: ScienceResult, applied: np.ndarray) -> None:
+        """A closed-loop science sample at ``t`` [s] with the actuators ``applied`` [m]."""
+        pm = self.pm
+        self.acc += res.wfe_m**2
+        v_tt = self._tt_removed_var(res)
+        self.acc_tt += v_tt
+        self.n_sci += 1
+        field_rms = float(np.sqrt(np.mean(v_tt[pm.directions.in_field])))
+        self.field_series.push(t, field_rms)
+        self.field_growth.push(field_rms)
+        for d in pm.dms:
+            x = applied[pm.command_slices[d.name]]
+            self.stroke_acc[d.name] += float(np.mean(x**2))
+            self.stroke_max[d.name] = max(self.stroke_max[d.name], float(np.max(np.abs(x))))
+        self.n_stroke += 1
+
+    def open_loop(self, res: ScienceResult) -> None:
+        """An open-loop science sample (the atmosphere alone)."""
+        self.acc_ol += res.wfe_m**2
+        self.acc_ol_tt += self._tt_removed_var(res)
+        self.n_ol += 1
+
+    def result(
+        self,
+        products: LoopProducts,
+        *,
+        diverged: bool,
+        frames_run: int,
+        settle_frames: int,
+        final_commands: np.ndarray,
+        ngs: dict,
+    ) -> LoopResult:
+        pm = self.pm
+        n_dir = len(pm.directions)
+        inf = np.full(n_dir, math.inf)
+        if diverged or self.n_sci == 0:
+            wfe = wfe_tt = inf
+            stroke_rms = {d: math.inf for d in self.stroke_acc}
+            stroke_mx = {d: math.inf for d in self.stroke_acc}
+            growth = res_growth = math.inf
+        else:
+            wfe = np.sqrt(self.acc / self.n_sci) / NM
+            wfe_tt = np.sqrt(self.acc_tt / self.n_sci) / NM
+            stroke_rms = {d: math.sqrt(v / self.n_stroke) / NM for d, v in self.stroke_acc.items()}
+            stroke_mx = {d: v / NM for d, v in self.stroke_max.items()}
+            growth = self.command_growth.value()
+            res_growth = self.field_growth.value()
+        ol = np.sqrt(self.acc_ol / self.n_ol) / NM if self.n_ol else inf
+        ol_tt = np.sqrt(self.acc_ol_tt / self.n_ol) / NM if self.n_ol else inf
+        lam = pm.options.science_wavelength_m
+        times, field_values = self.field_series.arrays()
+        return LoopResult(
+            labels=pm.directions.labels,
+            theta_arcsec=pm.directions.theta / (math.pi / 180 / 3600),
+            in_field=pm.directions.in_field.copy(),
+            wfe_nm=wfe,
+            wfe_tt_removed_nm=wfe_tt,
+            open_loop_wfe_nm=ol,
+            open_loop_wfe_tt_removed_nm=ol_tt,
+            strehl=marechal_strehl(wfe * NM, lam),
+            strehl_tt_removed=marechal_strehl(wfe_tt * NM, lam),
+            stroke_rms_nm=stroke_rms,
+            stroke_max_nm=stroke_mx,
+            command_growth=growth,
+            residual_growth=res_growth,
+            diverged=diverged,
+            frames_run=frames_run,
+            settle_frames=settle_frames,
+            time_s=times,
+            field_wfe_tt_removed_nm_series=field_values / NM,
+            final_commands=final_commands,
+            ngs=ngs,
+            modal_residual_psd=self.modal_psd.result(),
+            rate_hz=float(self.modal_psd.fs),
+            dm_modes=_mode_slices(products),
+        )
+
+
+class ClosedLoop:
+    """The closed loop of ``products`` on the physical model ``pm``, one frame per
+    :meth:`step` (module docstring; :func:`run_loop` documents the options).
+
+    State: the HO controller (:class:`~morfeo_calib.runner.masked_controller.
+    MaskedController`) and its delay line, the NGS loops (the products' LO loop, or the
+    runner's tip-tilt loop; the Ref loop), the actuators applied during the next frame;
+    the metrics (:class:`LoopMetrics`). ``steps`` is the planned run length (it fixes the
+    settling default and the metrics' quarters); :meth:`run` steps to it, or to the
+    divergence, and returns :meth:`result`.
+    """
+
+    def __init__(
+        self,
+        pm: PhysicalModel,
+        products: LoopProducts,
+        steps: int,
+        options: LoopOptions | None = None,
+        injections: Injections | None = None,
+        hooks: LoopHooks | None = None,
+    ) -> None:
+        opt = options or LoopOptions()
+        inj = injections or Injections()
+        self.pm, self.products, self.options = pm, products, opt
+        self.injections = inj
+        self.hooks = hooks or LoopHooks()
+        cfg = pm.cfg
+        if steps < 8:
+            raise ValueError("the loop needs at least 8 frames")
+        self.steps = int(steps)
+        lgs = [s.name for s in pm.wfs if s.kind == "lgs"]
+        n_lgs = sum(pm.slope_slices[n].stop - pm.slope_slices[n].start for n in lgs)
+        if products.mc.shape[1] != n_lgs:
+            raise ValueError(f"Mc has {products.mc.shape[1]} slope columns, the LGS WFSs {n_lgs}")
+        for d in pm.dms:
+            m = products.m2c[d.name]
+            if m.shape[0] != d.n_actuators:
+                raise ValueError(f"{d.name}/m2c has {m.shape[0]} actuators, the DM {d.n_actuators}")
+        b = products.m2c_blockdiag()  # (n_actuators, n_dm_modes)
+        if b.shape[1] != products.mc.shape[0]:
+            raise ValueError(
+                f"Mc has {products.mc.shape[0]} DM modes, the modal bases {b.shape[1]}"
+            )
+        n_modes = b.shape[1]
+        if products.law not in ("integrator", "polc"):
+            raise ValueError(f"unknown HO control law {products.law!r}")
+        polc = products.law == "polc"
+        if polc and (products.h is None or products.h.shape != (n_modes, n_modes)):
+            raise ValueError(f"the POLC law needs H of shape ({n_modes}, {n_modes})")
+        rate = products.ho.rate_hz
+        self.dt = 1.0 / rate
+        if not opt.frozen and steps * self.dt > pm.options.duration_s + 1e-12:
+            raise ValueError(
+                f"{steps} frames at {rate:g} Hz exceed the screens' duration "
+                f"{pm.options.duration_s:g} s (RunnerOptions.duration_s)"
+            )
+        settle = opt.settle_frames
+        if settle is None:
+            settle = min(products.ho.gain_ramp.size + steps // 4, steps // 2)
+        self.settle_frames = int(settle)
+        self.lgs, self.b, self.n_modes, self.polc = lgs, b, n_modes, polc
+        self.ho = MaskedController(products.ho.num, products.ho.den, n_modes, products.ho.gain_ramp)
+        self.fifo = DelayLine(products.ho.delay_frames, n_modes)
+
+        ngs = opt.ngs_tip_tilt
+        self.lo_on = bool(ngs and opt.lo_loop and products.lo is not None)
+        self.lo = LOLoop(pm, products.lo, rate) if products.lo is not None and self.lo_on else None
+        self.tt_on = bool(ngs and not self.lo_on and products.lo_tip_tilt is not None and cfg.dms)
+        truth_on = bool(opt.truth_loop and products.truth is not None)
+        if truth_on and not polc and products.d_dm is None:
+            truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
+        self.truth_on = truth_on
+        self.truth = (
+            TruthLoop(pm, products.truth, rate) if products.truth is not None and truth_on else None
+        )
+        self.r_off = np.zeros(n_modes)
+        mo = inj.modal_offset
+        self.preset = np.zeros(n_modes) if mo is None else np.ravel(mo).astype(float)
+        if self.preset.size != n_modes:
+            raise ValueError(f"modal_offset has {self.preset.size} values, the DM modes {n_modes}")
+        if mo is not None and not polc and products.d_dm is None:
+            raise ValueError("a modal offset with the integrator law needs the products' D_DM")
+        self.offset_on = truth_on or mo is not None
+        if inj.geometric_bias is not None and np.shape(inj.geometric_bias) != (pm.n_slopes,):
+            raise ValueError(f"geometric_bias must have {pm.n_slopes} values")
+        if products.truth is not None and truth_on and products.truth.to_dm.shape[0] != n_modes:
+            raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
+        self.bias = None
+        self.lgs_rows = [(n, pm.slope_slices[n].stop - pm.slope_slices[n].start) for n in lgs]
+        if inj.lgs_slope_bias is not None:
+            self.bias = np.asarray(inj.lgs_slope_bias, dtype=float).ravel()
+            if self.bias.size != n_lgs:
+                raise ValueError(
+                    f"lgs_slope_bias has {self.bias.size} values, the LGS slopes {n_lgs}"
+                )
+        if self.tt_on and products.lo_tip_tilt is not None:
+            tt_dm = cfg.dms[0].name
+            self.lo_names, self.r_tt, self.tt_vec = lo_tip_tilt_reconstructor(
+                pm, products.m2c[tt_dm], tt_dm
+            )
+            spec = products.lo_tip_tilt
+            self.tt_ctl = MaskedController(spec.num, spec.den, 2, spec.gain_ramp)
+            self.tt_fifo = DelayLine(spec.delay_frames, 2)
+            self.tt_cols = pm.command_slices[tt_dm]
+        self.metrics = LoopMetrics(
+            pm, n_modes, rate, self.steps, self.settle_frames, opt.science_every
+        )
+        self.applied = np.zeros(pm.n_commands)
+        self.applied_m = np.zeros(n_modes)
+        self.k = 0
+        self.diverged = False
+        self._opd_frozen = pm.layer_opd(0.0) if opt.frozen else None
+
+    @property
+    def frames_run(self) -> int:
+        return self.k
+
+    def _lgs_frame(self, geo: np.ndarray, extra: np.ndarray | None) -> np.ndarray:
+        """The LGS slopes [rad] of this frame: read, with the static bias and the
+        disturbance ``extra`` on every non-inhibited LGS WFS."""
+        pm = self.pm
+        s = pm.read(geo, wfs_names=self.lgs)
+        if self.bias is not None or extra is not None:
+            live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in self.lgs_rows],
+                             [size for _, size in self.lgs_rows])  # fmt: skip
+            if self.bias is not None:
+                s = s + np.where(live, self.bias, 0.0)
+            if extra is not None:
+                s = s + np.where(live, np.asarray(extra, dtype=float).ravel(), 0.0)
+        return s
+
+    def _residual(self, s: np.ndarray) -> np.ndarray:
+        """The HO modal residual ``e`` [m] of the LGS slopes ``s`` (module docstring)."""
+        p = self.products
+        if self.offset_on and not self.polc:
+            assert p.d_dm is not None
+            e = -(p.mc @ (s - p.d_dm @ (self.r_off + self.preset)))
+        else:
+            e = -(p.mc @ s)
+        if self.polc:
+            assert p.h is not None
+            e -= p.h @ self.applied_m
+            if self.offset_on:
+                e += self.r_off + self.preset
+        return e
+
+    def step(self) -> bool:
+        """Run frame ``k`` (then ``k + 1``); False once the loop has diverged."""
+        if self.diverged:
+            return False
+        if self.k >= self.steps:
+            raise RuntimeError(f"the loop was planned for {self.steps} frames")
+        pm, opt, inj, hooks = self.pm, self.options, self.injections, self.hooks
+        k = self.k
+        t = 0.0 if opt.frozen else k * self.dt
+        opd = self._opd_frozen if self._opd_frozen is not None else pm.layer_opd(t)
+        on_dm = self.applied if inj.probe is None else self.applied + inj.probe(k)
+        geo = pm.geometric_slopes(t, on_dm, opd)
+        if inj.geometric_bias is not None:
+            geo = geo + inj.geometric_bias
+        extra = None if inj.lgs_disturbance is None else inj.lgs_disturbance(k)
+        s = self._lgs_frame(geo, extra)
+        if hooks.on_measurement is not None:
+            hooks.on_measurement(k, s)
+        if all(pm.wfs_by_name(n).inhibited for n in self.lgs):
+            m = self.ho.hold()  # no LGS measurement this frame: the HO command is held
+            e = np.zeros(self.n_modes)
+        else:
+            e = self._residual(s)
+            m = self.ho.step(e)
+        # The delay line: what acts during the next frame (plant z^-delay, the one
+        # delay rule of control.transfer.delay_taps, fractional delays included).
+        nxt_m = self.fifo.push(m)
+        c = self.b @ m
+        nxt = self.b @ nxt_m
+        if self.tt_on:
+            lo_s = pm.read(geo, wfs_names=self.lo_names)
+            nxt[self.tt_cols] += self.tt_vec @ self.tt_fifo.push(
+                self.tt_ctl.step(-(self.r_tt @ lo_s))
+            )
+        if self.lo is not None:
+            nxt = nxt + self.lo.step(geo)
+        if self.truth is not None:
+            self.r_off = self.truth.step(geo)
+        self.k = k + 1
+        after = k >= self.settle_frames
+        if after:
+            self.metrics.frame(e, c)
+        if hooks.on_frame is not None:
+            hooks.on_frame(k, c)
+        if not np.all(np.isfinite(nxt)) or np.max(np.abs(nxt)) > opt.divergence_stroke_m:
+            self.diverged = True
+            return False
+        if after and (k - self.settle_frames) % opt.science_every == 0:
+            self.metrics.science(t, pm.science(t, on_dm, opd), self.applied)
+        if after and (k - self.settle_frames) % opt.open_loop_every == 0:
+            self.metrics.open_loop(pm.science(t, None, opd))
+        self.applied = nxt
+        self.applied_m = nxt_m
+        return True
+
+    def run(self) -> LoopResult:
+        """Step to the planned length (or the divergence); :meth:`result`."""
+        while self.k < self.steps and self.step():
+            pass
+        return self.result()
+
+    def ngs_summary(self) -> dict:
+        """Which NGS loops ran, their look-up table pattern counts, the Ref offset."""
+        ngs: dict = {
+            "lo_loop": "products" if self.lo_on else ("runner_tip_tilt" if self.tt_on else "off"),
+            "truth_loop": self.truth_on,
+        }
+        if self.lo is not None:
+            ngs["lo_patterns"] = {_pattern_label(p): n for p, n in self.lo.pattern_counts.items()}
+        if self.truth is not None:
+            ngs["ref_patterns"] = {
+                _pattern_label(p): n for p, n in self.truth.pattern_counts.items()
+            }
+            ngs["ref_offset_rms_m"] = float(np.sqrt(np.mean(self.r_off**2)))
+        return ngs
+
+    def result(self) -> LoopResult:
+        """The metrics of the frames run so far (:class:`LoopResult`)."""
+        return self.metrics.result(
+            self.products,
+            diverged=self.diverged,
+            frames_run=self.k,
+            settle_frames=self.settle_frames,
+            final_commands=self.applied.copy(),
+            ngs=self.ngs_summary(),
+        )
+
+
 def run_loop(
     pm: PhysicalModel,
     products: LoopProducts,
@@ -506,13 +604,13 @@ def run_loop(
     ngs_tip_tilt: bool = True,
     divergence_stroke_m: float = 1e-4,
     frozen: bool = False,
-    on_frame=None,
+    on_frame: Callable[[int, np.ndarray], None] | None = None,
     lo_loop: bool = True,
     truth_loop: bool = True,
     lgs_slope_bias: np.ndarray | None = None,
-    probe=None,
-    on_measurement=None,
-    lgs_disturbance=None,
+    probe: Callable[[int], np.ndarray] | None = None,
+    on_measurement: Callable[[int, np.ndarray], None] | None = None,
+    lgs_disturbance: Callable[[int], np.ndarray | None] | None = None,
     geometric_bias: np.ndarray | None = None,
     modal_offset: np.ndarray | None = None,
 ) -> LoopResult:
@@ -547,221 +645,29 @@ def run_loop(
     slopes of every frame (static NCPA seen by the sensors, :mod:`~morfeo_calib.runner.
     ncpa_truth`); ``modal_offset`` (m, DM modes) is a static modal offset of the HO loop
     added to the Ref loop's (the NCPA preset from which the Ref integrator starts).
+
+    This is :class:`ClosedLoop` run to ``steps`` (its options grouped in
+    :class:`LoopOptions`, :class:`Injections` and :class:`LoopHooks`).
     """
-    cfg = pm.cfg
-    if steps < 8:
-        raise ValueError("the loop needs at least 8 frames")
-    lgs = [s.name for s in pm.wfs if s.kind == "lgs"]
-    n_lgs = sum(pm.slope_slices[n].stop - pm.slope_slices[n].start for n in lgs)
-    if products.mc.shape[1] != n_lgs:
-        raise ValueError(f"Mc has {products.mc.shape[1]} slope columns, the LGS WFSs {n_lgs}")
-    for d in pm.dms:
-        m = products.m2c[d.name]
-        if m.shape[0] != d.n_actuators:
-            raise ValueError(f"{d.name}/m2c has {m.shape[0]} actuators, the DM {d.n_actuators}")
-    b = products.m2c_blockdiag()  # (n_actuators, n_dm_modes)
-    if b.shape[1] != products.mc.shape[0]:
-        raise ValueError(f"Mc has {products.mc.shape[0]} DM modes, the modal bases {b.shape[1]}")
-    n_modes = b.shape[1]
-    if products.law not in ("integrator", "polc"):
-        raise ValueError(f"unknown HO control law {products.law!r}")
-    polc = products.law == "polc"
-    if polc and (products.h is None or products.h.shape != (n_modes, n_modes)):
-        raise ValueError(f"the POLC law needs H of shape ({n_modes}, {n_modes})")
-    rate = products.ho.rate_hz
-    dt = 1.0 / rate
-    if not frozen and steps * dt > pm.options.duration_s + 1e-12:
-        raise ValueError(
-            f"{steps} frames at {rate:g} Hz exceed the screens' duration "
-            f"{pm.options.duration_s:g} s (RunnerOptions.duration_s)"
-        )
-    if settle_frames is None:
-        settle_frames = min(products.ho.gain_ramp.size + steps // 4, steps // 2)
-    settle_frames = int(settle_frames)
-    ho = LinearController(products.ho.num, products.ho.den, n_modes, products.ho.gain_ramp)
-    fifo = DelayLine(products.ho.delay_frames, n_modes)
-
-    lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
-    lo = LOLoop(pm, products.lo, rate) if lo_on else None
-    tt_on = bool(ngs_tip_tilt and not lo_on and products.lo_tip_tilt is not None and cfg.dms)
-    truth_on = bool(truth_loop and products.truth is not None)
-    if truth_on and not polc and products.d_dm is None:
-        truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
-    truth = TruthLoop(pm, products.truth, rate) if truth_on else None
-    r_off = np.zeros(n_modes)
-    preset = np.zeros(n_modes) if modal_offset is None else np.ravel(modal_offset).astype(float)
-    if preset.size != n_modes:
-        raise ValueError(f"modal_offset has {preset.size} values, the DM modes {n_modes}")
-    if modal_offset is not None and not polc and products.d_dm is None:
-        raise ValueError("a modal offset with the integrator law needs the products' D_DM")
-    offset_on = truth_on or modal_offset is not None
-    if geometric_bias is not None and np.shape(geometric_bias) != (pm.n_slopes,):
-        raise ValueError(f"geometric_bias must have {pm.n_slopes} values")
-    if truth_on and products.truth.to_dm.shape[0] != n_modes:
-        raise ValueError(f"the Ref offset has {products.truth.to_dm.shape[0]} DM modes")
-    bias = None
-    lgs_rows = [(n, pm.slope_slices[n].stop - pm.slope_slices[n].start) for n in lgs]
-    if lgs_slope_bias is not None:
-        bias = np.asarray(lgs_slope_bias, dtype=float).ravel()
-        if bias.size != n_lgs:
-            raise ValueError(f"lgs_slope_bias has {bias.size} values, the LGS slopes {n_lgs}")
-    if tt_on:
-        tt_dm = cfg.dms[0].name
-        lo_names, r_tt, tt_vec = lo_tip_tilt_reconstructor(pm, products.m2c[tt_dm], tt_dm)
-        spec = products.lo_tip_tilt
-        tt_ctl = LinearController(spec.num, spec.den, 2, spec.gain_ramp)
-        tt_fifo = DelayLine(spec.delay_frames, 2)
-        tt_cols = pm.command_slices[tt_dm]
-    cov = _tt_plane_cov(pm)
-
-    n_dir = len(pm.directions)
-    applied = np.zeros(pm.n_commands)
-    applied_m = np.zeros(n_modes)
-    acc = np.zeros(n_dir)
-    acc_tt = np.zeros(n_dir)
-    acc_ol = np.zeros(n_dir)
-    acc_ol_tt = np.zeros(n_dir)
-    n_sci = n_ol = 0
-    n_after = max(steps - settle_frames, 0)
-    field_series = DecimatedSeries(SERIES_CAPACITY)
-    field_growth = QuarterGrowth(len(range(settle_frames, steps, science_every)))
-    command_growth = QuarterGrowth(n_after)
-    modal_psd = WelchPSD(n_modes, rate, n_after, PSD_SEGMENT)
-    stroke_acc = {d.name: 0.0 for d in pm.dms}
-    stroke_max = {d.name: 0.0 for d in pm.dms}
-    n_stroke = 0
-    diverged = False
-    frames_run = 0
-
-    def tt_removed_var(res) -> np.ndarray:
-        t = res.tip_tilt_rad
-        plane = np.einsum("dk,kl,dl->d", t, cov, t)
-        return np.maximum(res.wfe_m**2 - plane, 0.0)
-
-    opd_frozen = pm.layer_opd(0.0) if frozen else None
-    for k in range(steps):
-        t = 0.0 if frozen else k * dt
-        opd = opd_frozen if frozen else pm.layer_opd(t)
-        on_dm = applied if probe is None else applied + probe(k)
-        geo = pm.geometric_slopes(t, on_dm, opd)
-        if geometric_bias is not None:
-            geo = geo + geometric_bias
-        extra = None if lgs_disturbance is None else lgs_disturbance(k)
-        s = pm.read(geo, wfs_names=lgs)
-        if bias is not None or extra is not None:
-            live = np.repeat([not pm.wfs_by_name(n).inhibited for n, _ in lgs_rows],
-                             [size for _, size in lgs_rows])  # fmt: skip
-            if bias is not None:
-                s = s + np.where(live, bias, 0.0)
-            if extra is not None:
-                s = s + np.where(live, np.asarray(extra, dtype=float).ravel(), 0.0)
-        if on_measurement is not None:
-            on_measurement(k, s)
-        if all(pm.wfs_by_name(n).inhibited for n in lgs):
-            m = ho.hold()  # no LGS measurement this frame: the HO command is held
-            e = np.zeros(n_modes)
-        else:
-            if offset_on and not polc:
-                e = -(products.mc @ (s - products.d_dm @ (r_off + preset)))
-            else:
-                e = -(products.mc @ s)
-            if polc:
-                e -= products.h @ applied_m
-                if offset_on:
-                    e += r_off + preset
-            m = ho.step(e)
-        # The delay line: what acts during the next frame (plant z^-delay, the one
-        # delay rule of control.transfer.delay_taps, fractional delays included).
-        nxt_m = fifo.push(m)
-        c = b @ m
-        nxt = b @ nxt_m
-        if tt_on:
-            lo_s = pm.read(geo, wfs_names=lo_names)
-            nxt[tt_cols] += tt_vec @ tt_fifo.push(tt_ctl.step(-(r_tt @ lo_s)))
-        if lo_on:
-            nxt = nxt + lo.step(geo)
-        if truth_on:
-            r_off = truth.step(geo)
-        frames_run = k + 1
-        if k >= settle_frames:
-            modal_psd.push(e)
-            command_growth.push(float(np.linalg.norm(c)))
-        if on_frame is not None:
-            on_frame(k, c)
-        if not np.all(np.isfinite(nxt)) or np.max(np.abs(nxt)) > divergence_stroke_m:
-            diverged = True
-            break
-        if k >= settle_frames and (k - settle_frames) % science_every == 0:
-            res = pm.science(t, on_dm, opd)
-            acc += res.wfe_m**2
-            v_tt = tt_removed_var(res)
-            acc_tt += v_tt
-            n_sci += 1
-            field_rms = float(np.sqrt(np.mean(v_tt[pm.directions.in_field])))
-            field_series.push(t, field_rms)
-            field_growth.push(field_rms)
-            for d in pm.dms:
-                x = applied[pm.command_slices[d.name]]
-                stroke_acc[d.name] += float(np.mean(x**2))
-                stroke_max[d.name] = max(stroke_max[d.name], float(np.max(np.abs(x))))
-            n_stroke += 1
-        if k >= settle_frames and (k - settle_frames) % open_loop_every == 0:
-            ol = pm.science(t, None, opd)
-            acc_ol += ol.wfe_m**2
-            acc_ol_tt += tt_removed_var(ol)
-            n_ol += 1
-        applied = nxt
-        applied_m = nxt_m
-    ngs = {"lo_loop": "products" if lo_on else ("runner_tip_tilt" if tt_on else "off"),
-           "truth_loop": truth_on}  # fmt: skip
-    if lo_on:
-        ngs["lo_patterns"] = {_pattern_label(p): n for p, n in lo.pattern_counts.items()}
-    if truth_on:
-        ngs["ref_patterns"] = {_pattern_label(p): n for p, n in truth.pattern_counts.items()}
-        ngs["ref_offset_rms_m"] = float(np.sqrt(np.mean(r_off**2)))
-
-    inf = np.full(n_dir, math.inf)
-    if diverged or n_sci == 0:
-        wfe = wfe_tt = inf
-        stroke_rms = {d: math.inf for d in stroke_acc}
-        stroke_mx = {d: math.inf for d in stroke_acc}
-        growth = res_growth = math.inf
-    else:
-        wfe = np.sqrt(acc / n_sci) / NM
-        wfe_tt = np.sqrt(acc_tt / n_sci) / NM
-        stroke_rms = {d: math.sqrt(v / n_stroke) / NM for d, v in stroke_acc.items()}
-        stroke_mx = {d: v / NM for d, v in stroke_max.items()}
-        growth = command_growth.value()
-        res_growth = field_growth.value()
-    ol = np.sqrt(acc_ol / n_ol) / NM if n_ol else inf
-    ol_tt = np.sqrt(acc_ol_tt / n_ol) / NM if n_ol else inf
-    lam = pm.options.science_wavelength_m
-    times, field_values = field_series.arrays()
-    return LoopResult(
-        labels=pm.directions.labels,
-        theta_arcsec=pm.directions.theta / (math.pi / 180 / 3600),
-        in_field=pm.directions.in_field.copy(),
-        wfe_nm=wfe,
-        wfe_tt_removed_nm=wfe_tt,
-        open_loop_wfe_nm=ol,
-        open_loop_wfe_tt_removed_nm=ol_tt,
-        strehl=marechal_strehl(wfe * NM, lam),
-        strehl_tt_removed=marechal_strehl(wfe_tt * NM, lam),
-        stroke_rms_nm=stroke_rms,
-        stroke_max_nm=stroke_mx,
-        command_growth=growth,
-        residual_growth=res_growth,
-        diverged=diverged,
-        frames_run=frames_run,
+    options = LoopOptions(
         settle_frames=settle_frames,
-        time_s=times,
-        field_wfe_tt_removed_nm_series=field_values / NM,
-        final_commands=applied.copy(),
-        ngs=ngs,
-        modal_residual_psd=modal_psd.result(),
-        rate_hz=float(rate),
-        dm_modes=_mode_slices(products),
+        science_every=science_every,
+        open_loop_every=open_loop_every,
+        ngs_tip_tilt=ngs_tip_tilt,
+        lo_loop=lo_loop,
+        truth_loop=truth_loop,
+        divergence_stroke_m=divergence_stroke_m,
+        frozen=frozen,
     )
+    injections = Injections(
+        lgs_slope_bias=lgs_slope_bias,
+        geometric_bias=geometric_bias,
+        modal_offset=modal_offset,
+        probe=probe,
+        lgs_disturbance=lgs_disturbance,
+    )
+    hooks = LoopHooks(on_frame=on_frame, on_measurement=on_measurement)
+    return ClosedLoop(pm, products, steps, options, injections, hooks).run()
 
 
 def _mode_slices(products: LoopProducts) -> dict[str, slice]:
@@ -772,5 +678,5 @@ def _mode_slices(products: LoopProducts) -> dict[str, slice]:
     return out
 
 
-def _pattern_label(p) -> str:
+def _pattern_label(p: Pattern) -> str:
     return "".join("1" if v else "0" for v in p)

@@ -10,13 +10,48 @@ sensor-validity pattern does not observe is *held*, not fed a zero — for an II
 differ); the gain ramp advances with each channel's own updates.
 :meth:`~morfeo_calib.control.filters.DiscreteFilter.hold` skips a frame on every channel
 (the HO loop while every LGS is inhibited), the ramp advancing.
+
+:class:`ControllerSpec` is one loop of the ``temporal_filters`` product as the runner
+reads it (the typed reader of its datasets), from which the controllers are built.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from morfeo_calib.control.filters import DiscreteFilter
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerSpec:
+    """One loop of ``temporal_filters``: num, den, delay [frames], gain ramp, rate [Hz]."""
+
+    num: np.ndarray
+    den: np.ndarray
+    delay_frames: float
+    gain_ramp: np.ndarray
+    rate_hz: float
+
+    @classmethod
+    def from_product(cls, product: Any, loop: str) -> ControllerSpec:
+        """Loop ``loop``'s datasets of a read ``temporal_filters`` product."""
+        d = product.datasets
+        return cls(
+            num=np.asarray(d[f"{loop}/num"].data, dtype=float),
+            den=np.asarray(d[f"{loop}/den"].data, dtype=float),
+            delay_frames=float(d[f"{loop}/delay_frames"].data),
+            gain_ramp=np.asarray(d[f"{loop}/gain_ramp"].data, dtype=float),
+            rate_hz=float(d[f"{loop}/rate_hz"].data),
+        )
+
+    @property
+    def delay(self) -> float:
+        """Latency [frames of this loop], as the delay line applies it
+        (:class:`~morfeo_calib.control.filters.DelayLine`: fractional, ≥ 1)."""
+        return self.delay_frames
 
 
 class MaskedController(DiscreteFilter):

@@ -75,7 +75,11 @@ from scipy.special import gamma, kv
 from morfeo_calib.config import derived
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.runner.grid import Grid2D
-from morfeo_calib.runner.screen_extension import extrude, extrusion_operators
+from morfeo_calib.runner.screen_extension import (
+    ExtrusionOperators,
+    extrude,
+    extrusion_operators,
+)
 from morfeo_calib.units import DEG, NM
 
 #: PSD constant c_W = (24/5 Γ(6/5))^(5/6) Γ(11/6)² / (2 π^(11/3)) ≈ 0.0228956.
@@ -370,7 +374,7 @@ class FrozenFlowScreen:
         self._x0 = float(self.n - 3 - nx) if self._vx > 0 else 0.0
         self._y0 = float(self.n - 3 - ny) if self._vy > 0 else 0.0
         self._rng0 = copy.deepcopy(rng)
-        self._ops = None
+        self._ops: ExtrusionOperators | None = None
         self._restart()
 
     def _restart(self) -> None:
@@ -437,6 +441,7 @@ class FrozenFlowScreen:
             return
         if self._ops is None:
             self._ops = extrusion_operators(self.n, self.grid.pixel, self._outer_scale_m)
+        ops = self._ops
         scale = self.layer.r0_m ** (-5.0 / 6.0) * self._to_opd
         sides = ("left" if self._vx > 0 else "right", "top" if self._vy > 0 else "bottom")
         steps = (-1 if self._vx > 0 else 1, -1 if self._vy > 0 else 1)
@@ -446,7 +451,7 @@ class FrozenFlowScreen:
                 for a in (0, 1)
             ]
             a = 0 if nxt[0] <= nxt[1] else 1
-            self.opd = extrude(self.opd, sides[a], self._ops, scale, self._rng)
+            self.opd = extrude(self.opd, sides[a], ops, scale, self._rng)
             self._done[a] += 1
             if a == 0:
                 self._bx += steps[0]

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from morfeo_calib.control.filters import DelayLine
-from morfeo_calib.runner.masked_controller import MaskedController
+from morfeo_calib.runner.masked_controller import ControllerSpec, MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
 
@@ -50,7 +50,7 @@ class TruthProducts:
     matrices: dict[Pattern, np.ndarray]  # pattern -> R (n_ref_modes, n_ref_slopes) [m/rad]
     observed: dict[Pattern, tuple[int, ...]]
     to_dm: np.ndarray  # Π P E (n_dm_modes, n_ref_modes) [m/m]
-    controller: object  # ControllerSpec of "ref"
+    controller: ControllerSpec  # "ref"
     keys: dict[str, str] = field(default_factory=dict)
 
     @property
