@@ -32,17 +32,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from morfeo_calib.control.filters import DelayLine
-from morfeo_calib.runner.masked_controller import MaskedController
+from morfeo_calib.runner.masked_controller import ControllerSpec, MaskedController
 from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
-
-if TYPE_CHECKING:
-    from morfeo_calib.runner.loop import ControllerSpec
 
 Pattern = tuple[bool, ...]
 
@@ -55,7 +51,7 @@ class TruthProducts:
     matrices: dict[Pattern, np.ndarray]  # pattern -> R (n_ref_modes, n_ref_slopes) [m/rad]
     observed: dict[Pattern, tuple[int, ...]]
     to_dm: np.ndarray  # Π P E (n_dm_modes, n_ref_modes) [m/m]
-    controller: ControllerSpec  # of "ref"
+    controller: ControllerSpec  # "ref"
     keys: dict[str, str] = field(default_factory=dict)
     #: ``observer(frame, r)`` after each Ref cycle: HO frames so far and the offset ``r``
     #: [m, DM modes] from the next HO frame on (the telemetry of :mod:`~morfeo_calib.
