@@ -410,6 +410,9 @@ class Validation(Frozen):
     #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
     paired_reference: bool = True
     max_reference_residual_ratio: PositiveFloat = 1.4
+    #: The products' static reconstructor against the runner's MMSE optimum in the same
+    #: modes, by their expected field residual under the runner's statistics.
+    max_reference_model_residual_ratio: PositiveFloat = 1.4
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.

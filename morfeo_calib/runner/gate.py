@@ -153,6 +153,7 @@ class GateThresholds:
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
     max_reference_residual_ratio: float = 1.4
+    max_reference_model_residual_ratio: float = 1.4
     steps: int = 400
     settle_frames: int | None = None
 
@@ -168,6 +169,7 @@ class GateThresholds:
             max_dm_interaction_mismatch=float(v.max_dm_interaction_mismatch),
             max_field_tip_tilt_ratio=float(v.max_field_tip_tilt_ratio),
             max_reference_residual_ratio=float(v.max_reference_residual_ratio),
+            max_reference_model_residual_ratio=float(v.max_reference_model_residual_ratio),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -547,19 +549,30 @@ def validate_products(
     checks = pre + analysis + checks_of(result, steps, th)
     metrics = metrics_of(result)
     if paired_reference and not inhibited and not result.diverged:
-        ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances)
+        from morfeo_calib.runner.mmse_reference import runner_statistics
+
+        stats = runner_statistics(pm)
+        model = reference_model_ratio(stats, products)
+        ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances,
+                                   stats, model.pop("reconstructor"))  # fmt: skip
         ratio = _ratio(result, ref)
         metrics["reference"] = {
+            "kind": "runner_mmse",
             "field_wfe_tt_removed_nm": ref.field_mean(ref.wfe_tt_removed_nm)
             if not ref.diverged
             else math.inf,
             "field_tip_tilt_nm": ref.field_mean(ref.tip_tilt_nm) if not ref.diverged else math.inf,
             "diverged": ref.diverged,
-            "tikhonov": float(cfg.validation.reference_tikhonov),
+            "model_residual_nm": model["products_nm"],
+            "model_optimum_nm": model["optimum_nm"],
+            "model_open_loop_nm": model["open_loop_nm"],
+            "node_pitch_m": stats.node_pitch_m,
         }
         checks = checks + (
             _check("reference_residual_ratio", ratio, th.max_reference_residual_ratio, "<="),
-        )
+            _check("reference_model_residual_ratio", model["ratio"],
+                   th.max_reference_model_residual_ratio, "<="),
+        )  # fmt: skip
     report = GateReport(checks=checks, metrics=metrics, run=run, thresholds=th, products=keys)
     return report, result
 
@@ -573,6 +586,27 @@ def _ratio(result: LoopResult, ref: LoopResult) -> float:
     return result.field_mean(result.wfe_tt_removed_nm) / den if den > 0 else math.inf
 
 
+def reference_model_ratio(stats, products: LoopProducts) -> dict:
+    """The products' static reconstructor ``M2C·Mc`` against the runner's MMSE optimum in
+    the same modes, both by their expected tip-tilt-removed field residual under the
+    runner's own statistics (:func:`~morfeo_calib.runner.mmse_reference.
+    expected_residual`): deterministic, no realisation spread (nm, their ratio, and the
+    optimum's modal reconstructor)."""
+    from morfeo_calib.runner.mmse_reference import expected_residual, mmse_reconstructor
+
+    b = products.m2c_blockdiag()
+    r_opt = mmse_reconstructor(stats, b)
+    opt = expected_residual(stats, b @ r_opt)
+    prod = expected_residual(stats, b @ products.mc)
+    return {
+        "reconstructor": r_opt,
+        "products_nm": prod / 1e-9,
+        "optimum_nm": opt / 1e-9,
+        "open_loop_nm": math.sqrt(stats.open_loop / stats.n_points) / 1e-9,
+        "ratio": prod / opt if opt > 0 else math.inf,
+    }
+
+
 def paired_reference_run(
     cfg: SystemConfig,
     pm: PhysicalModel,
@@ -581,15 +615,18 @@ def paired_reference_run(
     steps: int,
     th: GateThresholds,
     lgs_disturbances: bool = True,
+    statistics=None,
+    reconstructor: np.ndarray | None = None,
 ) -> LoopResult:
-    """The paired reference's closed loop (:mod:`~morfeo_calib.runner.reference`) on the
-    products' model ``pm`` (same screens; its noise sequence restarted, the LGS-only
-    disturbances drawn again from the same seed): one model in memory, not two."""
-    from morfeo_calib.runner.reference import reference_products
+    """The paired reference's closed loop (:func:`~morfeo_calib.runner.reference.
+    mmse_reference_products`: the runner's own MMSE) on the products' model ``pm`` (same
+    screens; its noise sequence restarted, the LGS-only disturbances drawn again from the
+    same seed): one model in memory, not two."""
+    from morfeo_calib.runner.reference import mmse_reference_products
 
     pm.reset_noise()
     pm.set_sodium_altitude_error(0.0)
-    ref = reference_products(cfg, pm, products, float(cfg.validation.reference_tikhonov))
+    ref = mmse_reference_products(cfg, pm, products, statistics, reconstructor)
     dist = None
     if lgs_disturbances:
         v = cfg.validation

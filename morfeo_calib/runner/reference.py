@@ -109,3 +109,41 @@ def reference_products(
         truth=None,
         keys={"reference": "runner"},
     )
+
+
+def mmse_reference_products(
+    cfg: SystemConfig,
+    pm: PhysicalModel,
+    products: LoopProducts,
+    statistics=None,
+    reconstructor: np.ndarray | None = None,
+) -> LoopProducts:
+    """The gate's paired reference since issue 18's second round: the runner's own MMSE
+    (:mod:`~morfeo_calib.runner.mmse_reference`: its layers, Cn², von Kármán covariance,
+    SH and noise models, DMs at their true placement), optimal among reconstructors that
+    drive the DMs through the products' modes (``modal_basis``' M2C, whose own span is
+    checked by the per-mode interaction checks), blind to each LGS's tip/tilt/focus; POLC
+    with ``H = I − R* D M`` (``D`` the runner's push-pull, :func:`measured_interaction`),
+    the configuration's HO controller, the products' LO loop, no Ref loop.
+
+    ``statistics``: the model's :class:`~morfeo_calib.runner.mmse_reference.
+    RunnerStatistics` when already computed, ``reconstructor`` its modal ``R*`` (the
+    gate's model check computes both)."""
+    from morfeo_calib.runner.mmse_reference import mmse_reconstructor, runner_statistics
+
+    b = products.m2c_blockdiag()
+    r = reconstructor
+    if r is None:
+        st = runner_statistics(pm) if statistics is None else statistics
+        r = mmse_reconstructor(st, b)
+    d = measured_interaction(pm) @ b
+    return replace(
+        products,
+        mc=r,
+        ho=config_controller(cfg),
+        law="polc",
+        h=np.eye(r.shape[0]) - r @ d,
+        d_dm=d,
+        truth=None,
+        keys={"reference": "runner_mmse"},
+    )
