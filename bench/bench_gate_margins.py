@@ -11,6 +11,7 @@ summary gives the value range over the runs and the smallest relative margin; pe
 the wall time (``gate_s``, under whatever load the machine had: see ``load_average``).
 
     python -m bench.bench_gate_margins [--seeds 0-7] [--elevations 30,45,60,85] [--store DIR]
+                                       [--name gate_margins]
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def _summary(runs: list[dict]) -> dict:
     return out
 
 
-def sweep(seeds, elevations, store_dir: str | None = None) -> dict:
+def sweep(seeds, elevations, store_dir: str | None = None, name: str = "gate_margins") -> dict:
     from morfeo_calib.config import load_config
     from morfeo_calib.pipeline.build import plan, run_plan
     from morfeo_calib.pipeline.executors import make_executor
@@ -93,9 +94,9 @@ def sweep(seeds, elevations, store_dir: str | None = None) -> dict:
                 })  # fmt: skip
                 doc["false_positives"] = sum(not x["passed"] for x in doc["runs"])
                 doc["summary"] = _summary(doc["runs"])
-                write_result("gate_margins", doc)
+                write_result(name, doc)
         doc["complete"] = True
-        write_result("gate_margins", doc)
+        write_result(name, doc)
     return doc
 
 
@@ -104,8 +105,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--seeds", default="0-7")
     ap.add_argument("--elevations", default=",".join(f"{e:g}" for e in ELEVATIONS))
     ap.add_argument("--store", default=None)
+    ap.add_argument("--name", default="gate_margins", help="result file bench/results/NAME.json")
     a = ap.parse_args(argv)
-    return sweep(_seeds(a.seeds), [float(e) for e in a.elevations.split(",")], a.store)
+    return sweep(_seeds(a.seeds), [float(e) for e in a.elevations.split(",")], a.store, a.name)
 
 
 if __name__ == "__main__":  # pragma: no cover

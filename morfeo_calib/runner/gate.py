@@ -154,6 +154,8 @@ class GateThresholds:
     max_field_tip_tilt_ratio: float = 0.8
     max_reference_residual_ratio: float = 1.4
     max_reference_model_residual_ratio: float = 1.4
+    max_lo_pattern_tip_tilt_ratio: float = 1.0
+    lo_pattern_segment_frames: int = 30
     steps: int = 400
     settle_frames: int | None = None
 
@@ -170,6 +172,8 @@ class GateThresholds:
             max_field_tip_tilt_ratio=float(v.max_field_tip_tilt_ratio),
             max_reference_residual_ratio=float(v.max_reference_residual_ratio),
             max_reference_model_residual_ratio=float(v.max_reference_model_residual_ratio),
+            max_lo_pattern_tip_tilt_ratio=float(v.max_lo_pattern_tip_tilt_ratio),
+            lo_pattern_segment_frames=int(v.lo_pattern_segment_frames),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -573,6 +577,17 @@ def validate_products(
             _check("reference_model_residual_ratio", model["ratio"],
                    th.max_reference_model_residual_ratio, "<="),
         )  # fmt: skip
+    seg = int(th.lo_pattern_segment_frames)
+    if seg > 0 and products.lo is not None and not inhibited and not result.diverged:
+        from morfeo_calib.runner.pattern_checks import lo_pattern_checks
+
+        settle = min(steps // 4, steps - 7 * seg) if steps > 7 * seg else 0
+        if settle > 0:
+            lim = th.max_lo_pattern_tip_tilt_ratio
+            pat, figures = lo_pattern_checks(pm, products, settle=settle, segment=seg,
+                                             threshold=lim)  # fmt: skip
+            checks = checks + pat
+            metrics["lo_patterns"] = figures
     report = GateReport(checks=checks, metrics=metrics, run=run, thresholds=th, products=keys)
     return report, result
 

@@ -41,6 +41,11 @@ every command.
 A sensor inhibited (its NGS lost) is dropped from the patterns; when the set of valid
 sensors changes the tip/tilt filter is rebuilt for the new groups, continuing from the
 command it had reached.
+
+``forced_patterns`` (``[(first HO frame, pattern), ...]``) forces a validity pattern for
+segments of the run (:meth:`~morfeo_calib.runner.ngs_sensors.NGSSensorBank.force`: the
+sensors it marks False are treated as lost), so that each look-up-table pattern can be
+exercised in closed loop (``pattern_counts`` counts the cycles of each pattern).
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.multirate.complementary import ComplementaryFilter
 from morfeo_calib.runner.masked_controller import MaskedController
-from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
+from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period, forced_pattern_at
 from morfeo_calib.runner.physical_model import PhysicalModel
 
 TIP_TILT = (0, 1)
@@ -86,10 +91,17 @@ class LOProducts:
 class LOLoop:
     """The LO loop on the physical model ``pm`` (module docstring)."""
 
-    def __init__(self, pm: PhysicalModel, products: LOProducts, ho_rate_hz: float) -> None:
+    def __init__(
+        self,
+        pm: PhysicalModel,
+        products: LOProducts,
+        ho_rate_hz: float,
+        forced_patterns=None,
+    ) -> None:
         self.pm = pm
         self.p = products
         self.bank = NGSSensorBank(pm, list(products.sensors), ho_rate_hz)
+        self.forced_patterns = list(forced_patterns or ())
         self.cycle = cycle_period(products.tip_tilt.rate_hz, ho_rate_hz)
         n = products.n_modes
         self.combiner = np.zeros((pm.n_commands, n))
@@ -144,6 +156,8 @@ class LOLoop:
     def step(self, geometric: np.ndarray) -> np.ndarray:
         """Feed HO frame ``k``'s geometric slopes [rad]; returns the LO actuator strokes [m]
         to apply from the next frame on (through the delay line, in LO frames)."""
+        if self.forced_patterns:
+            self.bank.force(forced_pattern_at(self.forced_patterns, self.bank.frame))
         self.bank.integrate(geometric)
         k = self.bank.frame - 1
         if (k + 1) % self.cycle == 0:

@@ -437,6 +437,8 @@ class LoopResult:
     modal_residual_series: np.ndarray | None = None
     rate_hz: float = 0.0
     dm_modes: dict[str, slice] = field(default_factory=dict)  # columns of each DM's modes
+    #: field RMS of the closed-loop tip-tilt (plane) part [nm], per science sample
+    field_tip_tilt_nm_series: np.ndarray | None = None
 
     def field_mean(self, values: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.asarray(values)[self.in_field] ** 2)))
@@ -504,6 +506,8 @@ def run_loop(
     lgs_disturbance=None,
     geometric_bias: np.ndarray | None = None,
     modal_offset: np.ndarray | None = None,
+    lo_patterns=None,
+    ref_patterns=None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -536,6 +540,11 @@ def run_loop(
     slopes of every frame (static NCPA seen by the sensors, :mod:`~morfeo_calib.runner.
     ncpa_truth`); ``modal_offset`` (m, DM modes) is a static modal offset of the HO loop
     added to the Ref loop's (the NCPA preset from which the Ref integrator starts).
+
+    ``lo_patterns`` / ``ref_patterns`` (``[(first HO frame, validity pattern), ...]``) force
+    the LO / Ref loop's validity pattern for segments of the run (:mod:`~morfeo_calib.
+    runner.lo_loop`); the result's ``field_tip_tilt_nm_series`` lets a segment's tip-tilt
+    residual be judged on its own.
     """
     cfg = pm.cfg
     if steps < 8:
@@ -571,12 +580,12 @@ def run_loop(
     fifo = DelayLine(products.ho.delay_frames, n_modes)
 
     lo_on = bool(ngs_tip_tilt and lo_loop and products.lo is not None)
-    lo = LOLoop(pm, products.lo, rate) if lo_on else None
+    lo = LOLoop(pm, products.lo, rate, lo_patterns) if lo_on else None
     tt_on = bool(ngs_tip_tilt and not lo_on and products.lo_tip_tilt is not None and cfg.dms)
     truth_on = bool(truth_loop and products.truth is not None)
     if truth_on and not polc and products.d_dm is None:
         truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
-    truth = TruthLoop(pm, products.truth, rate) if truth_on else None
+    truth = TruthLoop(pm, products.truth, rate, ref_patterns) if truth_on else None
     r_off = np.zeros(n_modes)
     preset = np.zeros(n_modes) if modal_offset is None else np.ravel(modal_offset).astype(float)
     if preset.size != n_modes:
@@ -611,7 +620,7 @@ def run_loop(
     acc_ol = np.zeros(n_dir)
     acc_ol_tt = np.zeros(n_dir)
     n_sci = n_ol = 0
-    times, field_series = [], []
+    times, field_series, tt_series = [], [], []
     cnorm = []
     modal_series: list[np.ndarray] = []
     stroke_acc = {d.name: 0.0 for d in pm.dms}
@@ -686,6 +695,8 @@ def run_loop(
             n_sci += 1
             times.append(t)
             field_series.append(float(np.sqrt(np.mean(v_tt[pm.directions.in_field]))))
+            v_plane = np.maximum(res.wfe_m**2 - v_tt, 0.0)[pm.directions.in_field]
+            tt_series.append(float(np.sqrt(np.mean(v_plane))))
             for d in pm.dms:
                 x = applied[pm.command_slices[d.name]]
                 stroke_acc[d.name] += float(np.mean(x**2))
@@ -747,6 +758,7 @@ def run_loop(
         modal_residual_series=np.asarray(modal_series).reshape(-1, n_modes),
         rate_hz=float(rate),
         dm_modes=_mode_slices(products),
+        field_tip_tilt_nm_series=np.asarray(tt_series) / NM,
     )
 
 

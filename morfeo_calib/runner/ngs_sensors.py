@@ -14,6 +14,11 @@ A loop that runs at its own cycle consumes, at each cycle, the frames that arriv
 its last cycle: :meth:`NGSSensorBank.take` returns the *validity pattern* (config order:
 True for a sensor with a fresh frame) and the stacked latest frames (zeros where not
 fresh), what the RTC hands to the look-up table's selector.
+
+A *forced pattern* (:meth:`NGSSensorBank.force`, the gate's way of exercising every
+look-up-table pattern in closed loop) masks sensors for this bank only: a masked sensor
+is treated as lost (its frames are dropped, :meth:`valid` reports it invalid), the
+others run as usual.
 """
 
 from __future__ import annotations
@@ -57,10 +62,22 @@ class NGSSensorBank:
         self._latest = np.zeros(self.n_slopes)
         self._fresh = [False] * len(self.names)
         self.frame = 0
+        self.mask = (True,) * len(self.names)
+
+    def force(self, pattern=None) -> None:
+        """Mask the sensors that ``pattern`` (config order) marks False (module docstring);
+        ``None`` unmasks all."""
+        p = (True,) * len(self.names) if pattern is None else tuple(bool(v) for v in pattern)
+        if len(p) != len(self.names):
+            raise ValueError(f"a pattern of {len(p)} sensors for {self.names}")
+        self.mask = p
 
     def valid(self) -> tuple[bool, ...]:
-        """Sensors not inhibited (their NGS is tracked)."""
-        return tuple(not self.pm.wfs_by_name(n).inhibited for n in self.names)
+        """Sensors not inhibited (their NGS is tracked) nor masked by a forced pattern."""
+        return tuple(
+            m and not self.pm.wfs_by_name(n).inhibited
+            for n, m in zip(self.names, self.mask, strict=True)
+        )
 
     def integrate(self, geometric: np.ndarray) -> None:
         """Add HO frame ``self.frame``'s geometric slopes (full vector); deliver those due."""
@@ -69,7 +86,7 @@ class NGSSensorBank:
             self._acc[i] += geometric[sl]
             self._n[i] += 1
             if (k + 1) % self.periods[i] == 0:
-                if not self.pm.wfs_by_name(name).inhibited:
+                if self.mask[i] and not self.pm.wfs_by_name(name).inhibited:
                     full = np.zeros_like(geometric)
                     full[sl] = self._acc[i] / self._n[i]
                     self._latest[self.rows[i]] = self.pm.read(full, wfs_names=[name])
@@ -89,3 +106,15 @@ class NGSSensorBank:
 def cycle_period(loop_rate_hz: float, ho_rate_hz: float) -> int:
     """HO frames per cycle of a loop running at ``loop_rate_hz`` (integer, ≥ 1)."""
     return frame_periods([loop_rate_hz], ho_rate_hz)[0] if math.isfinite(loop_rate_hz) else 1
+
+
+def forced_pattern_at(schedule, frame: int):
+    """The pattern of ``schedule`` (``[(first HO frame, pattern), ...]``, increasing frames)
+    in force at ``frame``; ``None`` (no forcing) before its first segment or without one."""
+    current = None
+    for start, pattern in schedule or ():
+        if frame >= int(start):
+            current = None if pattern is None else tuple(bool(v) for v in pattern)
+        else:
+            break
+    return current

@@ -22,6 +22,9 @@ its pseudo-open-loop estimate plus ``r`` (1:1, not through the tomographic
 reconstructor); with the integrator law, which has no pseudo-open-loop reference, it is
 the equivalent slope reference ``e = −Mc·(s − D_DM·r)``.
 
+``forced_patterns`` (``[(first HO frame, pattern), ...]``) forces a Ref validity pattern
+for segments of the run, as for the LO loop (:mod:`~morfeo_calib.runner.lo_loop`).
+
 Time constant: an integrator of gain ``g`` at rate ``f`` on a unit plant removes a static
 offset as ``(1 − g)^n`` after ``n`` frames, i.e. ``τ = 1/(g·f)``: 16.7 s for 6e-4 at
 100 Hz (bandwidth ``g·f/2π`` ≈ 0.01 Hz, the seed's), three to four decades below the HO
@@ -36,7 +39,7 @@ import numpy as np
 
 from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.runner.masked_controller import MaskedController
-from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period
+from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period, forced_pattern_at
 from morfeo_calib.runner.physical_model import PhysicalModel
 
 Pattern = tuple[bool, ...]
@@ -76,9 +79,16 @@ def layer_embedding(modes_per_layer, layer_sizes) -> np.ndarray:
 class TruthLoop:
     """The Ref loop on the physical model ``pm`` (module docstring)."""
 
-    def __init__(self, pm: PhysicalModel, products: TruthProducts, ho_rate_hz: float) -> None:
+    def __init__(
+        self,
+        pm: PhysicalModel,
+        products: TruthProducts,
+        ho_rate_hz: float,
+        forced_patterns=None,
+    ) -> None:
         self.p = products
         self.bank = NGSSensorBank(pm, list(products.sensors), ho_rate_hz)
+        self.forced_patterns = list(forced_patterns or ())
         spec = products.controller
         self.cycle = cycle_period(spec.rate_hz, ho_rate_hz)
         n = products.to_dm.shape[1]
@@ -91,6 +101,8 @@ class TruthLoop:
     def step(self, geometric: np.ndarray) -> np.ndarray:
         """Feed HO frame ``k``'s geometric slopes [rad]; returns the modal offset ``r`` [m,
         DM modes] that applies at the next HO frame."""
+        if self.forced_patterns:
+            self.bank.force(forced_pattern_at(self.forced_patterns, self.bank.frame))
         self.bank.integrate(geometric)
         if self.bank.frame % self.cycle == 0:
             pattern, s = self.bank.take()
