@@ -58,7 +58,7 @@ from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.multirate.complementary import ComplementaryFilter
 from morfeo_calib.runner.masked_controller import MaskedController
-from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period, forced_pattern_at
+from morfeo_calib.runner.ngs_sensors import NGSSensorBank, PatternSchedule, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
 
 TIP_TILT = (0, 1)
@@ -101,7 +101,8 @@ class LOLoop:
         self.pm = pm
         self.p = products
         self.bank = NGSSensorBank(pm, list(products.sensors), ho_rate_hz)
-        self.forced_patterns = list(forced_patterns or ())
+        fp = forced_patterns
+        self.forced = fp if isinstance(fp, PatternSchedule) or fp is None else PatternSchedule(fp)
         self.cycle = cycle_period(products.tip_tilt.rate_hz, ho_rate_hz)
         n = products.n_modes
         self.combiner = np.zeros((pm.n_commands, n))
@@ -156,8 +157,9 @@ class LOLoop:
     def step(self, geometric: np.ndarray) -> np.ndarray:
         """Feed HO frame ``k``'s geometric slopes [rad]; returns the LO actuator strokes [m]
         to apply from the next frame on (through the delay line, in LO frames)."""
-        if self.forced_patterns:
-            self.bank.force(forced_pattern_at(self.forced_patterns, self.bank.frame))
+        if self.forced is not None:
+            self.bank.force(self.forced.at(self.bank.frame))
+            self.forced.observe(self.bank.frame, self.bank, geometric)
         self.bank.integrate(geometric)
         k = self.bank.frame - 1
         if (k + 1) % self.cycle == 0:

@@ -118,3 +118,24 @@ def forced_pattern_at(schedule, frame: int):
         else:
             break
     return current
+
+
+class PatternSchedule:
+    """A forced-pattern schedule (``[(first HO frame, pattern), ...]``) that also keeps, when
+    ``record`` is set, the geometric (noise-free, DM included) slopes of its loop's sensors
+    at every HO frame — the runner's truth of what each pattern's loop leaves."""
+
+    def __init__(self, segments, record: bool = False) -> None:
+        self.segments = [(int(a), None if p is None else tuple(bool(v) for v in p))
+                         for a, p in segments]  # fmt: skip
+        self.record = record
+        self.frames: list[int] = []
+        self.slopes: list[np.ndarray] = []
+
+    def at(self, frame: int):
+        return forced_pattern_at(self.segments, frame)
+
+    def observe(self, frame: int, bank: NGSSensorBank, geometric: np.ndarray) -> None:
+        if self.record:
+            self.frames.append(int(frame))
+            self.slopes.append(np.concatenate([geometric[s] for s in bank._slices]))

@@ -27,7 +27,8 @@ import numpy as np
 
 from morfeo_calib.runner.checks import GateCheck
 from morfeo_calib.runner.checks import check as _check
-from morfeo_calib.runner.loop import LoopProducts, LoopResult, run_loop
+from morfeo_calib.runner.loop import LoopProducts, run_loop
+from morfeo_calib.runner.ngs_sensors import PatternSchedule
 from morfeo_calib.runner.physical_model import PhysicalModel
 
 
@@ -42,19 +43,42 @@ def pattern_schedule(n_sensors: int, start: int, segment: int) -> list[tuple[int
     return [(start + i * segment, p) for i, p in enumerate(pats)]
 
 
-def segment_tip_tilt_ratios(result: LoopResult, schedule, steps: int) -> dict[str, float]:
-    """Per pattern: closed-loop field tip-tilt over its segment / the run's open-loop's."""
-    if result.diverged:  # the run stopped: no pattern is judged good
-        return {pattern_label(p): math.inf for _, p in schedule}
-    frames = np.asarray(result.time_s) * result.rate_hz
-    ol = result.field_mean(result.open_loop_tip_tilt_nm)
-    tt = np.asarray(result.field_tip_tilt_nm_series)
+def sensor_tip_tilt(pm: PhysicalModel, names, slopes: np.ndarray) -> np.ndarray:
+    """(n_frames, n_sensors) squared tip-tilt [rad²] of each sensor: the mean x and mean y
+    of its (geometric) slopes, stacked in ``names`` order (x slopes, then y, per sensor)."""
+    out, a = [], 0
+    for n in names:
+        k = pm.slope_slices[n].stop - pm.slope_slices[n].start
+        blk = slopes[:, a : a + k]
+        h = k // 2
+        out.append(np.mean(blk[:, :h], axis=1) ** 2 + np.mean(blk[:, h:], axis=1) ** 2)
+        a += k
+    return np.column_stack(out)
+
+
+def segment_ratios(pm, names, schedule: PatternSchedule, rate_hz: float, steps: int) -> dict:
+    """Per forced pattern: the RMS tip-tilt its valid sensors see in closed loop over its
+    segment (the runner's geometric slopes, DM included), over what they see without
+    correction on the same frames."""
+    frames = np.asarray(schedule.frames)
+    closed = sensor_tip_tilt(pm, names, np.asarray(schedule.slopes))
+    rows = np.concatenate([np.arange(pm.slope_slices[n].start, pm.slope_slices[n].stop)
+                           for n in names])  # fmt: skip
+    segs = schedule.segments
+    first = segs[0][0]
+    keep = frames >= first
+    opened = np.zeros_like(closed)
+    for j in np.flatnonzero(keep):
+        opened[j] = sensor_tip_tilt(
+            pm, names, pm.geometric_slopes(frames[j] / rate_hz)[rows][None]
+        )[0]
     out = {}
-    for i, (s0, p) in enumerate(schedule):
-        s1 = schedule[i + 1][0] if i + 1 < len(schedule) else steps
-        sel = (frames >= s0 - 1e-6) & (frames < s1 - 1e-6)
-        v = float(np.sqrt(np.mean(tt[sel] ** 2))) if sel.any() else math.inf
-        out[pattern_label(p)] = v / ol if ol > 0 else math.inf
+    for i, (s0, p) in enumerate(segs):
+        s1 = segs[i + 1][0] if i + 1 < len(segs) else steps
+        sel = (frames >= s0) & (frames < s1)
+        v = np.asarray(p, dtype=bool)
+        num, den = float(closed[sel][:, v].sum()), float(opened[sel][:, v].sum())
+        out[pattern_label(p)] = math.sqrt(num / den) if sel.any() and den > 0 else math.inf
     return out
 
 
@@ -69,17 +93,20 @@ def lo_pattern_checks(
     """The pattern run (module docstring) on ``pm``: its checks and its figures."""
     if products.lo is None:
         return (), {}
-    schedule = pattern_schedule(len(products.lo.sensors), settle, segment)
-    steps = settle + segment * len(schedule)
+    names = list(products.lo.sensors)
+    schedule = PatternSchedule(pattern_schedule(len(names), settle, segment), record=True)
+    steps = settle + segment * len(schedule.segments)
     pm.reset_noise()
     pm.set_sodium_altitude_error(0.0)
-    r = run_loop(pm, products, steps, settle_frames=settle, science_every=1,
-                 lo_patterns=schedule, truth_loop=False)  # fmt: skip
-    ratios = segment_tip_tilt_ratios(r, schedule, steps)
+    r = run_loop(pm, products, steps, settle_frames=settle, lo_patterns=schedule,
+                 truth_loop=False)  # fmt: skip
+    if r.diverged:  # the run stopped: no pattern is judged good
+        ratios = {pattern_label(p): math.inf for _, p in schedule.segments}
+    else:
+        ratios = segment_ratios(pm, names, schedule, r.rate_hz, steps)
     checks = tuple(
-        _check(f"lo_pattern_{lab}_tip_tilt_ratio", v, threshold, "<=")
-        for lab, v in ratios.items()
-    )  # fmt: skip
+        _check(f"lo_pattern_{lab}_tip_tilt_ratio", v, threshold, "<=") for lab, v in ratios.items()
+    )
     figures = {
         "steps": steps,
         "segment_frames": segment,

@@ -39,7 +39,7 @@ import numpy as np
 
 from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.runner.masked_controller import MaskedController
-from morfeo_calib.runner.ngs_sensors import NGSSensorBank, cycle_period, forced_pattern_at
+from morfeo_calib.runner.ngs_sensors import NGSSensorBank, PatternSchedule, cycle_period
 from morfeo_calib.runner.physical_model import PhysicalModel
 
 Pattern = tuple[bool, ...]
@@ -88,7 +88,8 @@ class TruthLoop:
     ) -> None:
         self.p = products
         self.bank = NGSSensorBank(pm, list(products.sensors), ho_rate_hz)
-        self.forced_patterns = list(forced_patterns or ())
+        fp = forced_patterns
+        self.forced = fp if isinstance(fp, PatternSchedule) or fp is None else PatternSchedule(fp)
         spec = products.controller
         self.cycle = cycle_period(spec.rate_hz, ho_rate_hz)
         n = products.to_dm.shape[1]
@@ -101,8 +102,9 @@ class TruthLoop:
     def step(self, geometric: np.ndarray) -> np.ndarray:
         """Feed HO frame ``k``'s geometric slopes [rad]; returns the modal offset ``r`` [m,
         DM modes] that applies at the next HO frame."""
-        if self.forced_patterns:
-            self.bank.force(forced_pattern_at(self.forced_patterns, self.bank.frame))
+        if self.forced is not None:
+            self.bank.force(self.forced.at(self.bank.frame))
+            self.forced.observe(self.bank.frame, self.bank, geometric)
         self.bank.integrate(geometric)
         if self.bank.frame % self.cycle == 0:
             pattern, s = self.bank.take()

@@ -131,3 +131,34 @@ def test_4_4_6_ms_lo_set_closes_the_loop(mini_cfg, ngs_loop_products):
     assert r.ngs["lo_patterns"]["111"] == STEPS // 3
     assert not r.diverged and r.command_growth < 2.0 and r.residual_growth < 2.0
     assert _tt_ratio(r) < 0.7, _tt_ratio(r)
+
+
+def test_every_lo_pattern_forced_for_a_segment_and_judged_on_its_own(mini_cfg, ngs_loop_products):
+    """The gate's pattern run (runner/pattern_checks.py): each of the 7 LO validity
+    patterns forced for 30 frames selects its own LUT matrix; correct products keep every
+    segment's tip-tilt below the open loop's; a sign-flipped matrix of the LOWFS3-only
+    pattern (never met in a normal run: LOWFS1/2 always deliver) fails in its segment."""
+    import dataclasses
+
+    from morfeo_calib.runner.pattern_checks import lo_pattern_checks, pattern_schedule
+
+    settle, seg = 60, 30
+    sched = pattern_schedule(3, settle, seg)
+    assert [s for s, _ in sched] == [60, 90, 120, 150, 180, 210, 240]
+    steps = settle + 7 * seg
+
+    def run(products):
+        pm = PhysicalModel(mini_cfg, seed=0, options=RunnerOptions(duration_s=steps / 500.0))
+        return lo_pattern_checks(pm, products, settle=settle, segment=seg, threshold=1.0)
+
+    checks, fig = run(ngs_loop_products)
+    assert len(checks) == 7 and all(c.passed for c in checks), [c.describe() for c in checks]
+    assert set(fig["cycles"]) == {"111", "110", "101", "100", "011", "010", "001"}
+    assert fig["cycles"]["001"] == seg // 2  # LOWFS3 alone, at 250 Hz
+    lo = ngs_loop_products.lo
+    mats = {**lo.matrices, (False, False, True): -lo.matrices[(False, False, True)]}
+    bad = dataclasses.replace(ngs_loop_products, lo=dataclasses.replace(lo, matrices=mats))
+    checks, _ = run(bad)
+    failed = {c.name for c in checks if not c.passed}
+    assert "lo_pattern_001_tip_tilt_ratio" in failed
+    assert {c.name: c.value for c in checks}["lo_pattern_111_tip_tilt_ratio"] < 1.0
