@@ -69,18 +69,37 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    (:mod:`~morfeo_calib.runner.lgs_disturbances`), the tip-tilt residual checked on its
    own (``field_tip_tilt_ratio``) and the Strehl threshold scaled with airmass
    (:func:`strehl_threshold_at`).
-3. **Paired reference** (:mod:`~morfeo_calib.runner.reference`, :func:`paired_reference_run`):
-   ``reference_residual_ratio``, the products' field residual over that of the runner's
-   own reconstructor on the same screens and noise. Correct mini products, the gate's
-   runs (seeds 0 – 1 at 30°, 45°, 60°, 85°, disturbances on): 1.06 – 1.26 (30° seed 0:
-   1.22, 45° seed 1: 1.26) → threshold 1.4. An HO gain ten times too low (60°, seed 0):
-   1.46, rejected (and by ``temporal_filters_ho_response``). Not rejected by this ratio:
-   a projection for the small science field (1.15 at 60°, +2.8 % of residual) and a Cn²
-   profile of 85 % ground layer instead of 55 % (1.03: on mini it performs *better* than
-   the configured profile's MMSE, 301 against 326 nm). The reference's own realisation
-   spread (±10 % across seeds and elevations) is what limits it: a 10 % degradation is
-   not detectable with it as it stands (a reference closer to the products, e.g. an
-   MMSE of the runner's own turbulence model, is the next step).
+3. **Paired reference** (:mod:`~morfeo_calib.runner.mmse_reference`,
+   :func:`paired_reference_run`): the runner's own MMSE — its layers, Cn², von Kármán
+   covariance, SH and noise models, DMs at their true placement; no pipeline code —
+   optimal among reconstructors driving the DMs through the products' modes, blind to
+   each LGS's tip/tilt/focus. Two checks:
+
+   * ``reference_model_residual_ratio``: the expected tip-tilt-removed field residual of
+     the products' static reconstructor ``M2C·Mc`` under the runner's statistics over the
+     optimum's — deterministic (no seed spread). Correct mini products: 1.256 (30°),
+     1.330 (45°), 1.299 (60°), 1.273 (85°) → threshold 1.38. At 60°, rebuilt consistently
+     from a mutated configuration: two reconstruction layers instead of three 1.414, the
+     Cn² fractions reversed 1.402 (both rejected); a projection for the small science field
+     1.318 and a Cn² profile of 85 % ground layer 1.262 (better than the configured
+     profile's own products on mini) are not.
+   * ``reference_residual_ratio``: the products' closed-loop field residual over that of
+     the MMSE closed on the same seed, screens, noise and disturbances (POLC, the
+     configuration's controller, the products' LO loop). Correct products: see
+     bench/results/gate_margins.json (60°: 1.02 and 1.10 on seeds 0 and 1; 30° seed 0:
+     1.28) → threshold 1.4. Same seeds at 60°: HO gain ten times too low 1.21 / 1.69 (also
+     rejected by ``temporal_filters_ho_response``), two reconstruction layers 1.17 / 1.46,
+     Cn² reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
+     1.00 / 1.08.
+
+   The correct mini products are themselves 26 – 33 % above the runner's optimum in the
+   model and 2 – 28 % in closed loop, by an amount that changes with the elevation more
+   than the mutations above change it: with a fixed threshold the reference rejects
+   degradations of about +10 % at the elevation where the products are closest to the
+   optimum only, not everywhere.
+4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`): every LO validity
+   pattern forced for a segment of a second closed loop on the same model, each judged on
+   its own (``lo_pattern_<pattern>_tip_tilt_ratio``).
 
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
@@ -135,8 +154,12 @@ class GateThresholds:
       open loop's — ≤ 0.8 (the NGS loops, checked on their own).
     * ``max_reference_residual_ratio``: the products' field WFE (tip-tilt removed) over
       that of the paired reference (:mod:`~morfeo_calib.runner.reference`: the runner's
-      own reconstructor, same seed, screens, noise and disturbances) — check
-      ``reference_residual_ratio``.
+      own MMSE, same seed, screens, noise and disturbances) — check
+      ``reference_residual_ratio``; ``max_reference_model_residual_ratio``: the products'
+      static reconstructor's expected residual under the runner's statistics over the
+      optimum's — ``reference_model_residual_ratio``.
+    * ``max_lo_pattern_tip_tilt_ratio`` / ``lo_pattern_segment_frames``: the pattern run
+      (:mod:`~morfeo_calib.runner.pattern_checks`; 0 frames: none).
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -153,8 +176,8 @@ class GateThresholds:
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
     max_reference_residual_ratio: float = 1.4
-    max_reference_model_residual_ratio: float = 1.4
-    max_lo_pattern_tip_tilt_ratio: float = 1.0
+    max_reference_model_residual_ratio: float = 1.38
+    max_lo_pattern_tip_tilt_ratio: float = 0.5
     lo_pattern_segment_frames: int = 30
     steps: int = 400
     settle_frames: int | None = None

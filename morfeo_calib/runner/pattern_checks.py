@@ -8,14 +8,17 @@ loop it closes. The pattern run closes the products' loops once more on the same
 frames of the normal run, *forces* each non-empty LO pattern in turn for ``segment`` HO
 frames (:meth:`~morfeo_calib.runner.ngs_sensors.NGSSensorBank.force`: the sensors a
 pattern marks False are treated as lost, so the loop selects that pattern's matrix and
-regroups its complementary filter). Each segment's tip-tilt residual is judged on its
-own: the field RMS of the closed-loop tip-tilt over the segment's science samples, over
-the run's open-loop tip-tilt (check ``lo_pattern_<pattern>_tip_tilt_ratio``, ≤
-``max_lo_pattern_tip_tilt_ratio``: a pattern's loop must not leave more tip-tilt than no
-correction at all). Correct mini products (60°/30°, seed 0): 0.24 – 0.79, the
-single-NGS patterns highest (one NGS cannot sense the plate-scale modes); a
-sign-flipped ``001`` matrix: 20 (diverged in its segment), patterns ``100``/``010``
-swapped: 4.2 in the ``010`` segment.
+regroups its complementary filter). Each segment is judged on its own, by the runner's
+truth: the tip-tilt that the pattern's fast sensors see in closed loop (their geometric
+slopes, DM included; the last two thirds of the segment) over what they would see
+uncorrected on the same frames (check ``lo_pattern_<pattern>_tip_tilt_ratio``, ≤
+``max_lo_pattern_tip_tilt_ratio`` = 0.5: a pattern's loop must remove at least half the
+tip-tilt its own sensors see; no correction is 1). Correct products: 0.05 – 0.20 (30°,
+seed 1; the sweep in bench/results/gate_margins.json); a sign-flipped ``001`` matrix:
+6.4 in its segment; the ``100`` and ``010`` matrices swapped: 0.60 and 0.80 (the other
+sensor's matrix reads zeros: no correction, the command held).
+(The science-field tip-tilt of a segment is no criterion: one NGS cannot sense the
+plate-scale modes, and 60 ms of field tip-tilt fluctuate too much against the run's mean.)
 """
 
 from __future__ import annotations
@@ -56,10 +59,21 @@ def sensor_tip_tilt(pm: PhysicalModel, names, slopes: np.ndarray) -> np.ndarray:
     return np.column_stack(out)
 
 
+def fast_sensors(pm: PhysicalModel, names, pattern) -> np.ndarray:
+    """The pattern's *fast* sensors (its valid sensors of the highest frame rate): those
+    whose tip-tilt the LO loop corrects at its full bandwidth; a slower sensor sets the
+    complementary filter's DC offset, with the tracking time constant (0.1 s by default),
+    longer than a segment."""
+    v = np.asarray(pattern, dtype=bool)
+    rate = np.array([pm.wfs_by_name(n).config.frame_rate_hz for n in names], dtype=float)
+    return v & (rate >= rate[v].max() * (1 - 1e-9))
+
+
 def segment_ratios(pm, names, schedule: PatternSchedule, rate_hz: float, steps: int) -> dict:
-    """Per forced pattern: the RMS tip-tilt its valid sensors see in closed loop over its
-    segment (the runner's geometric slopes, DM included), over what they see without
-    correction on the same frames."""
+    """Per forced pattern: the RMS tip-tilt its fast sensors (:func:`fast_sensors`) see in
+    closed loop over its segment, the first third left out (the switch's transient: new
+    matrix, regrouped filter), from the runner's geometric slopes (DM included), over what
+    they see without correction on the same frames."""
     frames = np.asarray(schedule.frames)
     closed = sensor_tip_tilt(pm, names, np.asarray(schedule.slopes))
     rows = np.concatenate([np.arange(pm.slope_slices[n].start, pm.slope_slices[n].stop)
@@ -75,8 +89,8 @@ def segment_ratios(pm, names, schedule: PatternSchedule, rate_hz: float, steps: 
     out = {}
     for i, (s0, p) in enumerate(segs):
         s1 = segs[i + 1][0] if i + 1 < len(segs) else steps
-        sel = (frames >= s0) & (frames < s1)
-        v = np.asarray(p, dtype=bool)
+        sel = (frames >= s0 + (s1 - s0) // 3) & (frames < s1)
+        v = fast_sensors(pm, names, p)
         num, den = float(closed[sel][:, v].sum()), float(opened[sel][:, v].sum())
         out[pattern_label(p)] = math.sqrt(num / den) if sel.any() and den > 0 else math.inf
     return out

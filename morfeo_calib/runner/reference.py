@@ -1,6 +1,11 @@
 """The gate's paired reference: a reconstructor of the runner's own, closed on the same
 screens as the products under test.
 
+The gate closes :func:`mmse_reference_products` (the runner's own MMSE,
+:mod:`~morfeo_calib.runner.mmse_reference`); the regularised least-squares reference
+below (:func:`reference_products`, the first one: its ±10 % realisation spread against
+the products hid 10 % degradations) is kept for comparison and its tests.
+
 What the gate compares the products' closed-loop figures with (ratio thresholds in
 :class:`~morfeo_calib.runner.gate.GateThresholds`): no pipeline code and no product
 enters it but the NGS loops', which both runs share (so that their ratio is the HO

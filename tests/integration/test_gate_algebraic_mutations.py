@@ -90,6 +90,27 @@ def _rotated_pi(ps, cfg):
     return pi
 
 
+def _ttf_of_the_wrong_lgs(ps, cfg):
+    """Mc rebuilt *consistently* (Π P R F) with an F_TTF whose LGSWFS1 block is made from
+    LGSWFS3's subaperture centroids (same count, mirrored lenslet rotation), the stored
+    centroids changed alike: the factor check is satisfied, the runner's own LGSWFS1
+    signatures are not."""
+    from morfeo_calib.runner.algebraic_checks import ttf_basis
+
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    cents = {**ps.lgs_centroids, lgs[0]: ps.lgs_centroids[lgs[2]]}
+    u = ttf_basis([cents[w] for w in lgs])
+    pp = ps.p if ps.pi is None else ps.pi @ ps.p
+    pr = pp @ ps.r
+    return {"mc": pr - (pr @ u) @ u.T, "lgs_centroids": cents}
+
+
+def _consistent_scaled_mc(ps, factor):
+    """Mc and H scaled consistently (H = I − Mc D_DM), the factors left as stored."""
+    mc = factor * ps.mc
+    return {"mc": mc, "h": np.eye(len(ps.h)) - mc @ ps.d_dm}
+
+
 def _wrong_combiner(ps):
     c = dict(ps.lo_combiner)
     c["M4"] = c["M4"][:, [1, 0, 2, 3, 4, 5, 6]]
@@ -199,6 +220,23 @@ MUTATIONS = [
     ("ref_pattern_110_x0_1", lambda ps, pm, cfg: {
         "ref_matrices": {**ps.ref_matrices, P110: 0.1 * ps.ref_matrices[P110]}
     }, ["ref_lut_110_gain"]),
+    # mutations of our own (issue 18, second round: not in the campaign's list)
+    ("ttf_filter_of_the_wrong_lgs", lambda ps, pm, cfg: _ttf_of_the_wrong_lgs(ps, cfg),
+     ["mc_ttf_blind_LGSWFS1"]),
+    ("mc_and_h_scaled_consistently", lambda ps, pm, cfg: _consistent_scaled_mc(ps, 1.15),
+     ["mc_factors"]),
+    ("ref_patterns_010_011_swapped", lambda ps, pm, cfg: {
+        "ref_matrices": _swap_patterns(ps.ref_matrices, P010, (False, True, True))
+    }, ["ref_lut_010_gain", "ref_lut_011_gain", "ref_lut_010_sign", "ref_lut_011_sign"]),
+    ("ref_to_dm_sign_flipped", lambda ps, pm, cfg: {"ref_to_dm": -ps.ref_to_dm},
+     ["ref_lut_111_sign"]),
+    ("lo_pattern_101_x0_3", lambda ps, pm, cfg: {
+        "lo_matrices": {**ps.lo_matrices, (True, False, True): 0.3 * ps.lo_matrices[
+            (True, False, True)]}
+    }, ["lo_lut_101"]),
+    ("ho_gain_ramp_removed", lambda ps, pm, cfg: {
+        "filters": _filter(ps, "ho", gain_ramp=np.ones(1))
+    }, ["temporal_filters_ho_ramp"]),
 ]  # fmt: skip
 
 

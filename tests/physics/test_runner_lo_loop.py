@@ -142,14 +142,14 @@ def test_every_lo_pattern_forced_for_a_segment_and_judged_on_its_own(mini_cfg, n
 
     from morfeo_calib.runner.pattern_checks import lo_pattern_checks, pattern_schedule
 
-    settle, seg = 60, 30
+    settle, seg = 80, 30
     sched = pattern_schedule(3, settle, seg)
-    assert [s for s, _ in sched] == [60, 90, 120, 150, 180, 210, 240]
+    assert [s for s, _ in sched] == [80, 110, 140, 170, 200, 230, 260]
     steps = settle + 7 * seg
 
     def run(products):
         pm = PhysicalModel(mini_cfg, seed=0, options=RunnerOptions(duration_s=steps / 500.0))
-        return lo_pattern_checks(pm, products, settle=settle, segment=seg, threshold=1.0)
+        return lo_pattern_checks(pm, products, settle=settle, segment=seg, threshold=0.5)
 
     checks, fig = run(ngs_loop_products)
     assert len(checks) == 7 and all(c.passed for c in checks), [c.describe() for c in checks]
@@ -161,4 +161,4 @@ def test_every_lo_pattern_forced_for_a_segment_and_judged_on_its_own(mini_cfg, n
     checks, _ = run(bad)
     failed = {c.name for c in checks if not c.passed}
     assert "lo_pattern_001_tip_tilt_ratio" in failed
-    assert {c.name: c.value for c in checks}["lo_pattern_111_tip_tilt_ratio"] < 1.0
+    assert {c.name: c.value for c in checks}["lo_pattern_001_tip_tilt_ratio"] > 3.0
