@@ -417,7 +417,7 @@ class Validation(Frozen):
     #: this many HO frames (0: no pattern run), each segment's field tip-tilt over the
     #: open loop's at most this.
     lo_pattern_segment_frames: Annotated[int, Field(ge=0)] = 30
-    max_lo_pattern_tip_tilt_ratio: PositiveFloat = 0.5
+    max_lo_pattern_tip_tilt_ratio: PositiveFloat = 2.0
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.

@@ -177,7 +177,7 @@ class GateThresholds:
     max_field_tip_tilt_ratio: float = 0.8
     max_reference_residual_ratio: float = 1.4
     max_reference_model_residual_ratio: float = 1.38
-    max_lo_pattern_tip_tilt_ratio: float = 0.5
+    max_lo_pattern_tip_tilt_ratio: float = 2.0
     lo_pattern_segment_frames: int = 30
     steps: int = 400
     settle_frames: int | None = None

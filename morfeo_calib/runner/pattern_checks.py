@@ -12,11 +12,16 @@ regroups its complementary filter). Each segment is judged on its own, by the ru
 truth: the tip-tilt that the pattern's fast sensors see in closed loop (their geometric
 slopes, DM included; the last two thirds of the segment) over what they would see
 uncorrected on the same frames (check ``lo_pattern_<pattern>_tip_tilt_ratio``, ≤
-``max_lo_pattern_tip_tilt_ratio`` = 0.5: a pattern's loop must remove at least half the
-tip-tilt its own sensors see; no correction is 1). Correct products: 0.05 – 0.20 (30°,
-seed 1; the sweep in bench/results/gate_margins.json); a sign-flipped ``001`` matrix:
-6.4 in its segment; the ``100`` and ``010`` matrices swapped: 0.60 and 0.80 (the other
-sensor's matrix reads zeros: no correction, the command held).
+``max_lo_pattern_tip_tilt_ratio`` = 2: a pattern's loop must not leave its own sensors
+with twice the tip-tilt of no correction at all — a loop of the wrong sign or gain
+diverges). The figure is noisy: 20 frames of a single sensor's tip-tilt, against a
+residual set by the switch (the LO modes re-estimated from fewer sensors) and the NGS
+noise; correct products reach 0.05 – 1.04 over seeds 0 – 1 at 30° – 85°
+(bench/results/gate_margins.json: the sweep). A sign-flipped ``001`` matrix: 6.4 in its
+segment (30°, seed 1), or divergence (every pattern then fails); the ``100`` and ``010``
+matrices swapped: 0.60 and 0.80, *not* rejected here (the other sensor's matrix reads
+zeros: no correction, the command held) — the algebraic ``lo_lut_100``/``lo_lut_010``
+reject it.
 (The science-field tip-tilt of a segment is no criterion: one NGS cannot sense the
 plate-scale modes, and 60 ms of field tip-tilt fluctuate too much against the run's mean.)
 """

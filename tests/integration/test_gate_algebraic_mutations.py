@@ -90,19 +90,22 @@ def _rotated_pi(ps, cfg):
     return pi
 
 
-def _ttf_of_the_wrong_lgs(ps, cfg):
-    """Mc rebuilt *consistently* (Π P R F) with an F_TTF whose LGSWFS1 block is made from
-    LGSWFS3's subaperture centroids (same count, mirrored lenslet rotation), the stored
-    centroids changed alike: the factor check is satisfied, the runner's own LGSWFS1
-    signatures are not."""
+def _ttf_in_a_rotated_frame(ps, cfg):
+    """Mc and H rebuilt *consistently* (Π P R F, H = I − Mc D_DM) with an F_TTF whose
+    LGSWFS1 block is made from its subaperture centroids in a lenslet frame rotated by
+    90° ((x, y) → (−y, x): its "focus" signature is then a curl), the stored centroids
+    changed alike: the factor and POLC checks are satisfied, the runner's own LGSWFS1
+    focus signature is not filtered."""
     from morfeo_calib.runner.algebraic_checks import ttf_basis
 
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
-    cents = {**ps.lgs_centroids, lgs[0]: ps.lgs_centroids[lgs[2]]}
+    c = ps.lgs_centroids[lgs[0]]
+    cents = {**ps.lgs_centroids, lgs[0]: np.column_stack([-c[:, 1], c[:, 0]])}
     u = ttf_basis([cents[w] for w in lgs])
     pp = ps.p if ps.pi is None else ps.pi @ ps.p
     pr = pp @ ps.r
-    return {"mc": pr - (pr @ u) @ u.T, "lgs_centroids": cents}
+    mc = pr - (pr @ u) @ u.T
+    return {"mc": mc, "lgs_centroids": cents, "h": np.eye(len(ps.h)) - mc @ ps.d_dm}
 
 
 def _consistent_scaled_mc(ps, factor):
@@ -221,8 +224,8 @@ MUTATIONS = [
         "ref_matrices": {**ps.ref_matrices, P110: 0.1 * ps.ref_matrices[P110]}
     }, ["ref_lut_110_gain"]),
     # mutations of our own (issue 18, second round: not in the campaign's list)
-    ("ttf_filter_of_the_wrong_lgs", lambda ps, pm, cfg: _ttf_of_the_wrong_lgs(ps, cfg),
-     ["mc_ttf_blind_LGSWFS1"]),
+    ("ttf_filter_in_a_rotated_lenslet_frame", lambda ps, pm, cfg: _ttf_in_a_rotated_frame(
+        ps, cfg), ["mc_ttf_blind_LGSWFS1"]),
     ("mc_and_h_scaled_consistently", lambda ps, pm, cfg: _consistent_scaled_mc(ps, 1.15),
      ["mc_factors"]),
     ("ref_patterns_010_011_swapped", lambda ps, pm, cfg: {
@@ -234,9 +237,8 @@ MUTATIONS = [
         "lo_matrices": {**ps.lo_matrices, (True, False, True): 0.3 * ps.lo_matrices[
             (True, False, True)]}
     }, ["lo_lut_101"]),
-    ("ho_gain_ramp_removed", lambda ps, pm, cfg: {
-        "filters": _filter(ps, "ho", gain_ramp=np.ones(1))
-    }, ["temporal_filters_ho_ramp"]),
+    ("ref_claims_delay_0", lambda ps, pm, cfg: {"filters": _filter(ps, "ref", delay_frames=0.0)},
+     ["temporal_filters_ref_delay"]),
 ]  # fmt: skip
 
 
