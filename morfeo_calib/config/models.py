@@ -409,7 +409,7 @@ class Validation(Frozen):
     #: Paired reference (runner/reference.py): the products' field residual over that of
     #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
     paired_reference: bool = True
-    max_reference_residual_ratio: PositiveFloat = 1.4
+    max_reference_residual_ratio: PositiveFloat = 1.5
     #: The products' static reconstructor against the runner's MMSE optimum in the same
     #: modes, by their expected field residual under the runner's statistics.
     max_reference_model_residual_ratio: PositiveFloat = 1.38

@@ -82,21 +82,22 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
      from a mutated configuration: two reconstruction layers instead of three 1.414, the
      Cn² fractions reversed 1.402 (both rejected); a projection for the small science field
      1.318 and a Cn² profile of 85 % ground layer 1.262 (better than the configured
-     profile's own products on mini) are not.
+     profile's own products on mini) are not; at 30° none of the four is (1.260, 1.287,
+     1.275, 1.203 against 1.256 for the correct products).
    * ``reference_residual_ratio``: the products' closed-loop field residual over that of
      the MMSE closed on the same seed, screens, noise and disturbances (POLC, the
-     configuration's controller, the products' LO loop). Correct products: see
-     bench/results/gate_margins.json (60°: 1.02 and 1.10 on seeds 0 and 1; 30° seed 0:
-     1.28) → threshold 1.4. Same seeds at 60°: HO gain ten times too low 1.21 / 1.69 (also
-     rejected by ``temporal_filters_ho_response``), two reconstruction layers 1.17 / 1.46,
-     Cn² reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
-     1.00 / 1.08.
+     configuration's controller, the products' LO loop). Correct products: 1.00 – 1.34
+     over seeds 0 – 1 at 30° – 85° (bench/results/gate_margins.json for the sweep; 60°:
+     1.02 and 1.10, 45° seed 1: 1.34) → threshold 1.5, a gross-error detector. Seeds 0
+     and 1 at 60°: HO gain ten times too low 1.21 / 1.69 (rejected by
+     ``temporal_filters_ho_response``), two reconstruction layers 1.17 / 1.46, Cn²
+     reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
+     1.00 / 1.08: none above 1.5 on both seeds.
 
    The correct mini products are themselves 26 – 33 % above the runner's optimum in the
-   model and 2 – 28 % in closed loop, by an amount that changes with the elevation more
-   than the mutations above change it: with a fixed threshold the reference rejects
-   degradations of about +10 % at the elevation where the products are closest to the
-   optimum only, not everywhere.
+   model and 0 – 34 % in closed loop, by an amount that changes with the elevation and the
+   seed more than the mutations above change it: no fixed ratio threshold passes the
+   correct products everywhere and rejects a 10 % degradation everywhere.
 4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`): every LO validity
    pattern forced for a segment of a second closed loop on the same model, each judged on
    its own (``lo_pattern_<pattern>_tip_tilt_ratio``).
@@ -175,7 +176,7 @@ class GateThresholds:
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 0.8
-    max_reference_residual_ratio: float = 1.4
+    max_reference_residual_ratio: float = 1.5
     max_reference_model_residual_ratio: float = 1.38
     max_lo_pattern_tip_tilt_ratio: float = 2.0
     lo_pattern_segment_frames: int = 30
