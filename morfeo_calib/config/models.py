@@ -413,10 +413,10 @@ class Validation(Frozen):
     #: The products' static reconstructor against the runner's MMSE optimum in the same
     #: modes, by their expected field residual under the runner's statistics.
     max_reference_model_residual_ratio: PositiveFloat = 1.38
-    #: The pattern run (runner/pattern_checks.py): every LO validity pattern forced for
-    #: this many HO frames (0: no pattern run), each segment's field tip-tilt over the
-    #: open loop's at most this.
-    lo_pattern_segment_frames: Annotated[int, Field(ge=0)] = 30
+    #: The pattern run (runner/pattern_checks.py), opt-in: every LO validity pattern forced
+    #: for this many HO frames (0, the default: no pattern run; 30 exercises all seven on
+    #: mini), each segment's tip-tilt on its fast sensors over the uncorrected at most this.
+    lo_pattern_segment_frames: Annotated[int, Field(ge=0)] = 0
     max_lo_pattern_tip_tilt_ratio: PositiveFloat = 2.0
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves

@@ -98,9 +98,12 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    model and 0 – 34 % in closed loop, by an amount that changes with the elevation and the
    seed more than the mutations above change it: no fixed ratio threshold passes the
    correct products everywhere and rejects a 10 % degradation everywhere.
-4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`): every LO validity
-   pattern forced for a segment of a second closed loop on the same model, each judged on
-   its own (``lo_pattern_<pattern>_tip_tilt_ratio``).
+4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`), opt-in
+   (``validation.lo_pattern_segment_frames`` > 0; default 0): every LO validity pattern
+   forced for a segment of a second closed loop on the same model, each judged on its own
+   (``lo_pattern_<pattern>_tip_tilt_ratio``). Not on by default: its per-segment figure
+   is too noisy (correct products up to 4.5 on the sweep, 3 false positives in 24 runs at
+   threshold 2); the algebraic ``lo_lut_<pattern>`` checks judge every pattern's matrix.
 
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
@@ -160,7 +163,7 @@ class GateThresholds:
       static reconstructor's expected residual under the runner's statistics over the
       optimum's — ``reference_model_residual_ratio``.
     * ``max_lo_pattern_tip_tilt_ratio`` / ``lo_pattern_segment_frames``: the pattern run
-      (:mod:`~morfeo_calib.runner.pattern_checks`; 0 frames: none).
+      (:mod:`~morfeo_calib.runner.pattern_checks`; 0 frames, the default: none).
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -179,7 +182,7 @@ class GateThresholds:
     max_reference_residual_ratio: float = 1.5
     max_reference_model_residual_ratio: float = 1.38
     max_lo_pattern_tip_tilt_ratio: float = 2.0
-    lo_pattern_segment_frames: int = 30
+    lo_pattern_segment_frames: int = 0
     steps: int = 400
     settle_frames: int | None = None
 

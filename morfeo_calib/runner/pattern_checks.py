@@ -14,14 +14,15 @@ slopes, DM included; the last two thirds of the segment) over what they would se
 uncorrected on the same frames (check ``lo_pattern_<pattern>_tip_tilt_ratio``, ≤
 ``max_lo_pattern_tip_tilt_ratio`` = 2: a pattern's loop must not leave its own sensors
 with twice the tip-tilt of no correction at all — a loop of the wrong sign or gain
-diverges). The figure is noisy: 20 frames of a single sensor's tip-tilt, against a
+diverges). The figure is noisy — 20 frames of one or two sensors' tip-tilt, against a
 residual set by the switch (the LO modes re-estimated from fewer sensors) and the NGS
-noise; correct products reach 0.05 – 1.04 over seeds 0 – 1 at 30° – 85°
-(bench/results/gate_margins.json: the sweep). A sign-flipped ``001`` matrix: 6.4 in its
-segment (30°, seed 1), or divergence (every pattern then fails); the ``100`` and ``010``
-matrices swapped: 0.60 and 0.80, *not* rejected here (the other sensor's matrix reads
-zeros: no correction, the command held) — the algebraic ``lo_lut_100``/``lo_lut_010``
-reject it.
+noise: correct mini products reach 0.04 – 4.5 over 24 runs (seeds 0 – 5 at 30°, 45°,
+60°, 85°; bench/results/gate_margins.json), 3 above 2 — so the run is opt-in
+(``validation.lo_pattern_segment_frames``, default 0) and the gate's verdict on each
+pattern's matrix is the algebraic ``lo_lut_<pattern>`` check. A sign-flipped ``001``
+matrix: 6.4 in its segment (30°, seed 1), or divergence (every pattern then fails); the
+``100`` and ``010`` matrices swapped: 0.60 and 0.80, not rejected here (the other
+sensor's matrix reads zeros: no correction, the command held).
 (The science-field tip-tilt of a segment is no criterion: one NGS cannot sense the
 plate-scale modes, and 60 ms of field tip-tilt fluctuate too much against the run's mean.)
 """
