@@ -405,7 +405,7 @@ class Validation(Frozen):
     #: Limit on the worst mode's ‖S‖∞ of every loop the products close (the
     #: multivariable loop analysis, :mod:`morfeo_calib.control.multivariable`).
     max_sensitivity_peak: Annotated[float, Field(gt=1)] = 2.0
-    max_field_tip_tilt_ratio: PositiveFloat = 0.8
+    max_field_tip_tilt_ratio: PositiveFloat = 1.0
     #: Paired reference (runner/reference.py): the products' field residual over that of
     #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
     paired_reference: bool = True

@@ -155,7 +155,9 @@ class GateThresholds:
       of a pitch: 0.16.
     * ``max_field_tip_tilt_ratio``: the tip-tilt part of the closed-loop WFE (the
       quadrature difference of total and tip-tilt-removed), RMS over the field, over the
-      open loop's — ≤ 0.8 (the NGS loops, checked on their own).
+      open loop's — ≤ 1.0 (the NGS loops, checked on their own: they must reduce the
+      field tip-tilt; 0.8 until the sweep of bench/results/gate_margins.json found 0.854
+      for correct products at 30°, seed 7; range 0.17 – 0.85 there).
     * ``max_reference_residual_ratio``: the products' field WFE (tip-tilt removed) over
       that of the paired reference (:mod:`~morfeo_calib.runner.reference`: the runner's
       own MMSE, same seed, screens, noise and disturbances) — check
@@ -178,7 +180,7 @@ class GateThresholds:
     max_command_growth: float = 2.0
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
-    max_field_tip_tilt_ratio: float = 0.8
+    max_field_tip_tilt_ratio: float = 1.0
     max_reference_residual_ratio: float = 1.5
     max_reference_model_residual_ratio: float = 1.38
     max_lo_pattern_tip_tilt_ratio: float = 2.0
