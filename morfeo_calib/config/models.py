@@ -540,11 +540,19 @@ class Validation(Frozen):
     #: Limit on the worst mode's ‖S‖∞ of every loop the products close (the
     #: multivariable loop analysis, :mod:`morfeo_calib.control.multivariable`).
     max_sensitivity_peak: Annotated[float, Field(gt=1)] = 2.0
-    max_field_tip_tilt_ratio: PositiveFloat = 0.8
+    max_field_tip_tilt_ratio: PositiveFloat = 1.0
     #: Paired reference (runner/reference.py): the products' field residual over that of
     #: the runner's own reconstructor on the same screens, and its Tikhonov weight.
     paired_reference: bool = True
-    max_reference_residual_ratio: PositiveFloat = 1.4
+    max_reference_residual_ratio: PositiveFloat = 1.5
+    #: The products' static reconstructor against the runner's MMSE optimum in the same
+    #: modes, by their expected field residual under the runner's statistics.
+    max_reference_model_residual_ratio: PositiveFloat = 1.38
+    #: The pattern run (runner/pattern_checks.py), opt-in: every LO validity pattern forced
+    #: for this many HO frames (0, the default: no pattern run; 30 exercises all seven on
+    #: mini), each segment's tip-tilt on its fast sensors over the uncorrected at most this.
+    lo_pattern_segment_frames: Annotated[int, Field(ge=0)] = 0
+    max_lo_pattern_tip_tilt_ratio: PositiveFloat = 2.0
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.

@@ -69,18 +69,41 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    (:mod:`~morfeo_calib.runner.lgs_disturbances`), the tip-tilt residual checked on its
    own (``field_tip_tilt_ratio``) and the Strehl threshold scaled with airmass
    (:func:`strehl_threshold_at`).
-3. **Paired reference** (:mod:`~morfeo_calib.runner.reference`, :func:`paired_reference_run`):
-   ``reference_residual_ratio``, the products' field residual over that of the runner's
-   own reconstructor on the same screens and noise. Correct mini products, the gate's
-   runs (seeds 0 – 1 at 30°, 45°, 60°, 85°, disturbances on): 1.06 – 1.26 (30° seed 0:
-   1.22, 45° seed 1: 1.26) → threshold 1.4. An HO gain ten times too low (60°, seed 0):
-   1.46, rejected (and by ``temporal_filters_ho_response``). Not rejected by this ratio:
-   a projection for the small science field (1.15 at 60°, +2.8 % of residual) and a Cn²
-   profile of 85 % ground layer instead of 55 % (1.03: on mini it performs *better* than
-   the configured profile's MMSE, 301 against 326 nm). The reference's own realisation
-   spread (±10 % across seeds and elevations) is what limits it: a 10 % degradation is
-   not detectable with it as it stands (a reference closer to the products, e.g. an
-   MMSE of the runner's own turbulence model, is the next step).
+3. **Paired reference** (:mod:`~morfeo_calib.runner.mmse_reference`,
+   :func:`paired_reference_run`): the runner's own MMSE — its layers, Cn², von Kármán
+   covariance, SH and noise models, DMs at their true placement; no pipeline code —
+   optimal among reconstructors driving the DMs through the products' modes, blind to
+   each LGS's tip/tilt/focus. Two checks:
+
+   * ``reference_model_residual_ratio``: the expected tip-tilt-removed field residual of
+     the products' static reconstructor ``M2C·Mc`` under the runner's statistics over the
+     optimum's — deterministic (no seed spread). Correct mini products: 1.256 (30°),
+     1.330 (45°), 1.299 (60°), 1.273 (85°) → threshold 1.38. At 60°, rebuilt consistently
+     from a mutated configuration: two reconstruction layers instead of three 1.414, the
+     Cn² fractions reversed 1.402 (both rejected); a projection for the small science field
+     1.318 and a Cn² profile of 85 % ground layer 1.262 (better than the configured
+     profile's own products on mini) are not; at 30° none of the four is (1.260, 1.287,
+     1.275, 1.203 against 1.256 for the correct products).
+   * ``reference_residual_ratio``: the products' closed-loop field residual over that of
+     the MMSE closed on the same seed, screens, noise and disturbances (POLC, the
+     configuration's controller, the products' LO loop). Correct products: 1.00 – 1.34
+     over seeds 0 – 1 at 30° – 85° (bench/results/gate_margins.json for the sweep; 60°:
+     1.02 and 1.10, 45° seed 1: 1.34) → threshold 1.5, a gross-error detector. Seeds 0
+     and 1 at 60°: HO gain ten times too low 1.21 / 1.69 (rejected by
+     ``temporal_filters_ho_response``), two reconstruction layers 1.17 / 1.46, Cn²
+     reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
+     1.00 / 1.08: none above 1.5 on both seeds.
+
+   The correct mini products are themselves 26 – 33 % above the runner's optimum in the
+   model and 0 – 34 % in closed loop, by an amount that changes with the elevation and the
+   seed more than the mutations above change it: no fixed ratio threshold passes the
+   correct products everywhere and rejects a 10 % degradation everywhere.
+4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`), opt-in
+   (``validation.lo_pattern_segment_frames`` > 0; default 0): every LO validity pattern
+   forced for a segment of a second closed loop on the same model, each judged on its own
+   (``lo_pattern_<pattern>_tip_tilt_ratio``). Not on by default: its per-segment figure
+   is too noisy (correct products up to 4.5 on the sweep, 3 false positives in 24 runs at
+   threshold 2); the algebraic ``lo_lut_<pattern>`` checks judge every pattern's matrix.
 
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
@@ -132,11 +155,17 @@ class GateThresholds:
       of a pitch: 0.16.
     * ``max_field_tip_tilt_ratio``: the tip-tilt part of the closed-loop WFE (the
       quadrature difference of total and tip-tilt-removed), RMS over the field, over the
-      open loop's — ≤ 0.8 (the NGS loops, checked on their own).
+      open loop's — ≤ 1.0 (the NGS loops, checked on their own: they must reduce the
+      field tip-tilt; 0.8 until the sweep of bench/results/gate_margins.json found 0.854
+      for correct products at 30°, seed 7; range 0.17 – 0.85 there).
     * ``max_reference_residual_ratio``: the products' field WFE (tip-tilt removed) over
       that of the paired reference (:mod:`~morfeo_calib.runner.reference`: the runner's
-      own reconstructor, same seed, screens, noise and disturbances) — check
-      ``reference_residual_ratio``.
+      own MMSE, same seed, screens, noise and disturbances) — check
+      ``reference_residual_ratio``; ``max_reference_model_residual_ratio``: the products'
+      static reconstructor's expected residual under the runner's statistics over the
+      optimum's — ``reference_model_residual_ratio``.
+    * ``max_lo_pattern_tip_tilt_ratio`` / ``lo_pattern_segment_frames``: the pattern run
+      (:mod:`~morfeo_calib.runner.pattern_checks`; 0 frames, the default: none).
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -151,8 +180,11 @@ class GateThresholds:
     max_command_growth: float = 2.0
     max_residual_growth: float = 2.0
     max_dm_interaction_mismatch: float = 0.06
-    max_field_tip_tilt_ratio: float = 0.8
-    max_reference_residual_ratio: float = 1.4
+    max_field_tip_tilt_ratio: float = 1.0
+    max_reference_residual_ratio: float = 1.5
+    max_reference_model_residual_ratio: float = 1.38
+    max_lo_pattern_tip_tilt_ratio: float = 2.0
+    lo_pattern_segment_frames: int = 0
     steps: int = 400
     settle_frames: int | None = None
 
@@ -168,6 +200,9 @@ class GateThresholds:
             max_dm_interaction_mismatch=float(v.max_dm_interaction_mismatch),
             max_field_tip_tilt_ratio=float(v.max_field_tip_tilt_ratio),
             max_reference_residual_ratio=float(v.max_reference_residual_ratio),
+            max_reference_model_residual_ratio=float(v.max_reference_model_residual_ratio),
+            max_lo_pattern_tip_tilt_ratio=float(v.max_lo_pattern_tip_tilt_ratio),
+            lo_pattern_segment_frames=int(v.lo_pattern_segment_frames),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -550,19 +585,41 @@ def validate_products(
     checks = pre + analysis + checks_of(result, steps, th)
     metrics = metrics_of(result)
     if paired_reference and not inhibited and not result.diverged:
-        ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances)
+        from morfeo_calib.runner.mmse_reference import runner_statistics
+
+        stats = runner_statistics(pm)
+        model = reference_model_ratio(stats, products)
+        ref = paired_reference_run(cfg, pm, products, seed, steps, th, lgs_disturbances,
+                                   stats, model.pop("reconstructor"))  # fmt: skip
         ratio = _ratio(result, ref)
         metrics["reference"] = {
+            "kind": "runner_mmse",
             "field_wfe_tt_removed_nm": ref.field_mean(ref.wfe_tt_removed_nm)
             if not ref.diverged
             else math.inf,
             "field_tip_tilt_nm": ref.field_mean(ref.tip_tilt_nm) if not ref.diverged else math.inf,
             "diverged": ref.diverged,
-            "tikhonov": float(cfg.validation.reference_tikhonov),
+            "model_residual_nm": model["products_nm"],
+            "model_optimum_nm": model["optimum_nm"],
+            "model_open_loop_nm": model["open_loop_nm"],
+            "node_pitch_m": stats.node_pitch_m,
         }
         checks = checks + (
             _check("reference_residual_ratio", ratio, th.max_reference_residual_ratio, "<="),
-        )
+            _check("reference_model_residual_ratio", model["ratio"],
+                   th.max_reference_model_residual_ratio, "<="),
+        )  # fmt: skip
+    seg = int(th.lo_pattern_segment_frames)
+    if seg > 0 and products.lo is not None and not inhibited and not result.diverged:
+        from morfeo_calib.runner.pattern_checks import lo_pattern_checks
+
+        settle = min(steps // 4, steps - 7 * seg) if steps > 7 * seg else 0
+        if settle > 0:
+            lim = th.max_lo_pattern_tip_tilt_ratio
+            pat, figures = lo_pattern_checks(pm, products, settle=settle, segment=seg,
+                                             threshold=lim)  # fmt: skip
+            checks = checks + pat
+            metrics["lo_patterns"] = figures
     report = GateReport(checks=checks, metrics=metrics, run=run, thresholds=th, products=keys)
     return report, result
 
@@ -576,6 +633,27 @@ def _ratio(result: LoopResult, ref: LoopResult) -> float:
     return result.field_mean(result.wfe_tt_removed_nm) / den if den > 0 else math.inf
 
 
+def reference_model_ratio(stats, products: LoopProducts) -> dict:
+    """The products' static reconstructor ``M2C·Mc`` against the runner's MMSE optimum in
+    the same modes, both by their expected tip-tilt-removed field residual under the
+    runner's own statistics (:func:`~morfeo_calib.runner.mmse_reference.
+    expected_residual`): deterministic, no realisation spread (nm, their ratio, and the
+    optimum's modal reconstructor)."""
+    from morfeo_calib.runner.mmse_reference import expected_residual, mmse_reconstructor
+
+    b = products.m2c_blockdiag()
+    r_opt = mmse_reconstructor(stats, b)
+    opt = expected_residual(stats, b @ r_opt)
+    prod = expected_residual(stats, b @ products.mc)
+    return {
+        "reconstructor": r_opt,
+        "products_nm": prod / 1e-9,
+        "optimum_nm": opt / 1e-9,
+        "open_loop_nm": math.sqrt(stats.open_loop / stats.n_points) / 1e-9,
+        "ratio": prod / opt if opt > 0 else math.inf,
+    }
+
+
 def paired_reference_run(
     cfg: SystemConfig,
     pm: PhysicalModel,
@@ -584,15 +662,18 @@ def paired_reference_run(
     steps: int,
     th: GateThresholds,
     lgs_disturbances: bool = True,
+    statistics=None,
+    reconstructor: np.ndarray | None = None,
 ) -> LoopResult:
-    """The paired reference's closed loop (:mod:`~morfeo_calib.runner.reference`) on the
-    products' model ``pm`` (same screens; its noise sequence restarted, the LGS-only
-    disturbances drawn again from the same seed): one model in memory, not two."""
-    from morfeo_calib.runner.reference import reference_products
+    """The paired reference's closed loop (:func:`~morfeo_calib.runner.reference.
+    mmse_reference_products`: the runner's own MMSE) on the products' model ``pm`` (same
+    screens; its noise sequence restarted, the LGS-only disturbances drawn again from the
+    same seed): one model in memory, not two."""
+    from morfeo_calib.runner.reference import mmse_reference_products
 
     pm.reset_noise()
     pm.set_sodium_altitude_error(0.0)
-    ref = reference_products(cfg, pm, products, float(cfg.validation.reference_tikhonov))
+    ref = mmse_reference_products(cfg, pm, products, statistics, reconstructor)
     dist = None
     if lgs_disturbances:
         v = cfg.validation

@@ -85,6 +85,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -153,6 +154,8 @@ class LoopResult:
     modal_residual_psd: PSD | None = None
     rate_hz: float = 0.0
     dm_modes: dict[str, slice] = field(default_factory=dict)  # columns of each DM's modes
+    #: field RMS of the closed-loop tip-tilt (plane) part [nm], per science sample
+    field_tip_tilt_nm_series: np.ndarray | None = None
 
     def field_mean(self, values: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.asarray(values)[self.in_field] ** 2)))
@@ -214,6 +217,10 @@ class LoopOptions:
     truth_loop: bool = True
     divergence_stroke_m: float = 1e-4
     frozen: bool = False
+    #: forced LO / Ref validity patterns: ``[(first HO frame, pattern), ...]`` or a
+    #: :class:`~morfeo_calib.runner.ngs_sensors.PatternSchedule` (None: none forced)
+    lo_patterns: Any = None
+    ref_patterns: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,6 +271,7 @@ class LoopMetrics:
         self.n_sci = self.n_ol = 0
         n_after = max(steps - settle_frames, 0)
         self.field_series = DecimatedSeries(SERIES_CAPACITY)
+        self.tip_tilt_series = DecimatedSeries(SERIES_CAPACITY)
         self.field_growth = QuarterGrowth(len(range(settle_frames, steps, science_every)))
         self.command_growth = QuarterGrowth(n_after)
         self.modal_psd = WelchPSD(n_modes, rate_hz, n_after, PSD_SEGMENT)
@@ -290,6 +298,8 @@ class LoopMetrics:
         self.n_sci += 1
         field_rms = float(np.sqrt(np.mean(v_tt[pm.directions.in_field])))
         self.field_series.push(t, field_rms)
+        v_plane = np.maximum(res.wfe_m**2 - v_tt, 0.0)[pm.directions.in_field]
+        self.tip_tilt_series.push(t, float(np.sqrt(np.mean(v_plane))))
         self.field_growth.push(field_rms)
         for d in pm.dms:
             x = applied[pm.command_slices[d.name]]
@@ -332,6 +342,7 @@ class LoopMetrics:
         ol_tt = np.sqrt(self.acc_ol_tt / self.n_ol) / NM if self.n_ol else inf
         lam = pm.options.science_wavelength_m
         times, field_values = self.field_series.arrays()
+        _, tip_tilt_values = self.tip_tilt_series.arrays()
         return LoopResult(
             labels=pm.directions.labels,
             theta_arcsec=pm.directions.theta / (math.pi / 180 / 3600),
@@ -351,6 +362,7 @@ class LoopMetrics:
             settle_frames=settle_frames,
             time_s=times,
             field_wfe_tt_removed_nm_series=field_values / NM,
+            field_tip_tilt_nm_series=tip_tilt_values / NM,
             final_commands=final_commands,
             ngs=ngs,
             modal_residual_psd=self.modal_psd.result(),
@@ -425,14 +437,20 @@ class ClosedLoop:
 
         ngs = opt.ngs_tip_tilt
         self.lo_on = bool(ngs and opt.lo_loop and products.lo is not None)
-        self.lo = LOLoop(pm, products.lo, rate) if products.lo is not None and self.lo_on else None
+        self.lo = (
+            LOLoop(pm, products.lo, rate, opt.lo_patterns)
+            if products.lo is not None and self.lo_on
+            else None
+        )
         self.tt_on = bool(ngs and not self.lo_on and products.lo_tip_tilt is not None and cfg.dms)
         truth_on = bool(opt.truth_loop and products.truth is not None)
         if truth_on and not polc and products.d_dm is None:
             truth_on = False  # the integrator law needs D_DM for the Ref offset's slopes
         self.truth_on = truth_on
         self.truth = (
-            TruthLoop(pm, products.truth, rate) if products.truth is not None and truth_on else None
+            TruthLoop(pm, products.truth, rate, opt.ref_patterns)
+            if products.truth is not None and truth_on
+            else None
         )
         self.r_off = np.zeros(n_modes)
         mo = inj.modal_offset
@@ -613,6 +631,8 @@ def run_loop(
     lgs_disturbance: Callable[[int], np.ndarray | None] | None = None,
     geometric_bias: np.ndarray | None = None,
     modal_offset: np.ndarray | None = None,
+    lo_patterns: Any = None,
+    ref_patterns: Any = None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -646,6 +666,11 @@ def run_loop(
     ncpa_truth`); ``modal_offset`` (m, DM modes) is a static modal offset of the HO loop
     added to the Ref loop's (the NCPA preset from which the Ref integrator starts).
 
+    ``lo_patterns`` / ``ref_patterns`` (``[(first HO frame, validity pattern), ...]``) force
+    the LO / Ref loop's validity pattern for segments of the run (:mod:`~morfeo_calib.
+    runner.lo_loop`); the result's ``field_tip_tilt_nm_series`` lets a segment's tip-tilt
+    residual be judged on its own.
+
     This is :class:`ClosedLoop` run to ``steps`` (its options grouped in
     :class:`LoopOptions`, :class:`Injections` and :class:`LoopHooks`).
     """
@@ -658,6 +683,8 @@ def run_loop(
         truth_loop=truth_loop,
         divergence_stroke_m=divergence_stroke_m,
         frozen=frozen,
+        lo_patterns=lo_patterns,
+        ref_patterns=ref_patterns,
     )
     injections = Injections(
         lgs_slope_bias=lgs_slope_bias,
