@@ -1,6 +1,7 @@
 """Schedule figures: nodes per night for three declinations, the build time of an HO node
 (mini) and of a PFDM-angle-only node, and the rebuild time of the LO products (the
-reconstructor and its 7 multirate patterns) for a new field rotation.
+reconstructor and its 7 multirate patterns) for a new field rotation, by the stages and by
+the former per-pattern path in the same run.
 
 Written to ``bench/results/schedule.json``. Times are wall-clock on this machine (shared
 cores: compare only figures of the same run).
@@ -100,42 +101,81 @@ def ho_node_build(config: Path) -> dict:
     return out
 
 
+def _direct_lo_pattern(cfg, rho: float, validity: tuple[bool, ...]) -> None:
+    """The former per-pattern path (before the node geometry memo): the NGS frame, the
+    LO interaction, the weights and the tip-tilt variances recomputed for every pattern."""
+    import numpy as np
+
+    from morfeo_calib.multirate.lut import fast_pattern
+    from morfeo_calib.schedule.conditions import ngs_frame
+    from morfeo_calib.tomography.low_order import lo_dc_weights, lo_reconstructor, lo_sensors
+    from morfeo_calib.tomography.ngs_stage import conditioning
+
+    turned = ngs_frame(cfg, {"field_rotation_deg": rho})
+    sensors = lo_sensors(turned)
+    eff = fast_pattern(validity, [w.frame_rate_hz for w in sensors])
+    r, observed = lo_reconstructor(turned, eff)
+    np.asarray(observed, dtype=np.int64)
+    lo_dc_weights(turned, validity)
+    conditioning(r, observed)
+
+
 def lo_node_rebuild(config: Path, repeats: int = 5) -> dict:
     """Compute time of the LO products of a new field-rotation node (through the stages'
-    compute, no store): the 7 multirate patterns of the LO loop (``patterns_*``) and the
-    ``lo_reconstructor`` (``reconstructor_*``: all sensors, plus the LO → DM combiner,
-    which depends on the DM geometry only but is computed with it)."""
+    compute on their restricted config views, no store), each repeat at a field rotation
+    not seen before (the node geometry memo misses once per node):
+
+    * ``patterns_*``: the 7 multirate patterns of the LO loop (the acceptance figure,
+      target ``target_patterns_s``);
+    * ``node_*``: the 7 patterns and the ``lo_reconstructor`` (which adds the LO → DM
+      combiner, memoised per DM geometry);
+    * ``direct_patterns_*``: the same 7 patterns by the former path, in the same run
+      (:func:`_direct_lo_pattern`), for the speed-up.
+    """
     from morfeo_calib.config import load_config
+    from morfeo_calib.multirate import stage as multirate_stage
     from morfeo_calib.pipeline.stage import StageContext
-    from morfeo_calib.tomography import ngs_stage
+    from morfeo_calib.pipeline.view import restricted
     from morfeo_calib.tomography.low_order import lo_sensors
+    from morfeo_calib.tomography.ngs_stage import LO_STAGE
 
     cfg = load_config(config)
-    stages = {st.name: st for st in ngs_stage.STAGES}
-    variants = [v for v in ngs_stage._variants(cfg) if v["loop"] == "lo"]
+    lut = multirate_stage.STAGE
+    lut_view = restricted(cfg, lut.reads, lut.name)
+    lo_view = restricted(cfg, LO_STAGE.reads, LO_STAGE.name)
+    variants = [v for v in multirate_stage._variants(cfg) if v["loop"] == "lo"]
     n_sensors = len(lo_sensors(cfg))
 
     serial = lambda fn, xs: [fn(x) for x in xs]  # noqa: E731
 
     def patterns(rho: float) -> None:
         for v in variants:
-            ctx = StageContext(cfg, {"field_rotation_deg": rho, **v}, {}, serial)
-            stages["multirate_lut"].compute(ctx)
+            lut.compute(StageContext(lut_view, {"field_rotation_deg": rho, **v}, {}, serial))
 
-    def reconstructor(rho: float) -> None:
-        ctx = StageContext(cfg, {"field_rotation_deg": rho}, {}, serial)
-        stages["lo_reconstructor"].compute(ctx)
+    def node(rho: float) -> None:
+        patterns(rho)
+        LO_STAGE.compute(StageContext(lo_view, {"field_rotation_deg": rho}, {}, serial))
+
+    def direct(rho: float) -> None:
+        for v in variants:
+            _direct_lo_pattern(cfg, rho, tuple(v["validity"]))
 
     out = {"patterns": len(variants), "lo_sensors": n_sensors, "target_patterns_s": 0.05}
-    for name, fn, n in (("patterns", patterns, repeats), ("reconstructor", reconstructor, 2)):
-        fn(0.0)  # warm caches (valid-subaperture maps, imports)
+    for k, (name, fn) in enumerate(
+        (("direct_patterns", direct), ("patterns", patterns), ("node", node))
+    ):
+        fn(0.0)  # warm caches (valid-subaperture maps, the combiner, imports)
         times = []
-        for i in range(n):
+        for i in range(repeats):
             t = time.perf_counter()
-            fn(1.145 * (i + 1))
+            fn(1.145 * (i + 1) + 0.01 * k)  # a new field rotation each time
             times.append(time.perf_counter() - t)
         out[f"{name}_seconds_min"] = min(times)
         out[f"{name}_seconds_median"] = sorted(times)[len(times) // 2]
+        out[f"{name}_seconds_max"] = max(times)
+    out["speedup_patterns_median"] = (
+        out["direct_patterns_seconds_median"] / out["patterns_seconds_median"]
+    )
     return out
 
 
@@ -148,7 +188,7 @@ def main() -> dict:
         "nodes_per_night_morfeo": nodes_per_night(morfeo),
         "nodes_per_night_mini": nodes_per_night(mini),
         "ho_node_build_mini": ho_node_build(mini),
-        "lo_node_rebuild_morfeo": lo_node_rebuild(morfeo, repeats=3),
+        "lo_node_rebuild_morfeo": lo_node_rebuild(morfeo),
         "lo_node_rebuild_mini": lo_node_rebuild(mini),
     }
     write_result("schedule", figures)

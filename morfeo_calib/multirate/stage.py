@@ -18,8 +18,9 @@ from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
-from morfeo_calib.schedule.conditions import ngs_frame
-from morfeo_calib.tomography.low_order import lo_dc_weights, lo_reconstructor, lo_sensors
+from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
+from morfeo_calib.schedule.ngs_cache import lo_node_geometry
+from morfeo_calib.tomography.low_order import lo_sensors
 from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c
 from morfeo_calib.tomography.truth import ref_reconstructor, ref_sensors
 
@@ -32,14 +33,18 @@ def _variants(cfg) -> list[dict]:
 
 
 def _lut(ctx: StageContext) -> StageResult:
-    cfg = ngs_frame(ctx.cfg, ctx.conditions)
     loop = ctx.conditions["loop"]
     validity = tuple(bool(v) for v in ctx.conditions["validity"])
-    sensors = lo_sensors(cfg) if loop == "lo" else ref_sensors(cfg)
+    # sensor names, order and frame rates do not turn with the field
+    sensors = lo_sensors(ctx.cfg) if loop == "lo" else ref_sensors(ctx.cfg)
     eff = fast_pattern(validity, [w.frame_rate_hz for w in sensors])
     if loop == "lo":
-        r, observed = lo_reconstructor(cfg, eff)
+        # the node's LO geometry (D, weights), shared by its 7 patterns and the
+        # lo_reconstructor (memoised): only the reduced solve is per pattern
+        g = lo_node_geometry(ctx.cfg, field_rotation_deg(ctx.conditions))
+        r, observed = g.reconstructor(eff)
     else:
+        cfg = ngs_frame(ctx.cfg, ctx.conditions)
         r, observed = ref_reconstructor(cfg, eff, layer_m2c=layer_m2c(ctx))
     out = {
         "R": Dataset(r, "1/rad" if loop == "lo" else "m/rad", ("mode", "slope")),
@@ -47,7 +52,7 @@ def _lut(ctx: StageContext) -> StageResult:
         "effective_validity": Dataset(np.asarray(eff), "1", ("sensor",)),
     }
     if loop == "lo":
-        out["dc_weights"] = Dataset(lo_dc_weights(cfg, validity), "1", ("sensor",))
+        out["dc_weights"] = Dataset(g.dc_weights(validity), "1", ("sensor",))
     return StageResult(
         out, {"wfs": [w.name for w in sensors], "diagnostics": conditioning(r, observed)}
     )

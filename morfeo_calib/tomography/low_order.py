@@ -128,16 +128,33 @@ def lo_interaction(cfg: SystemConfig) -> tuple[np.ndarray, list[slice]]:
     ]
 
 
+def lo_slope_noises(cfg: SystemConfig) -> list:
+    """Each LO WFS's :class:`~morfeo_calib.sensors.noise.SlopeNoise` (config order)."""
+    return [wfs_slope_noise(cfg, w) for w in lo_sensors(cfg)]
+
+
+def weights_from_noises(noises) -> np.ndarray:
+    """Slope weights [rad⁻²] (x slopes then y slopes per sensor) of ``lo_slope_noises``."""
+    parts = []
+    for sn in noises:
+        parts += [1.0 / sn.xx, 1.0 / sn.yy]
+    return np.concatenate(parts)
+
+
+def tip_tilt_variances_from_noises(noises) -> np.ndarray:
+    """Line-of-sight tip-tilt noise variances [rad²] of ``lo_slope_noises``
+    (:func:`lo_tip_tilt_variances`)."""
+    return np.array(
+        [0.5 * (1.0 / np.sum(1.0 / sn.xx) + 1.0 / np.sum(1.0 / sn.yy)) for sn in noises]
+    )
+
+
 def lo_weights(cfg: SystemConfig, noise: bool = True) -> np.ndarray:
     """Slope weights: inverse noise variances [rad⁻²] (``noise``) or ones."""
     sensors = lo_sensors(cfg)
     if not noise:
         return np.ones(sum(2 * derived.n_valid_subapertures(cfg, w) for w in sensors))
-    parts = []
-    for w in sensors:
-        sn = wfs_slope_noise(cfg, w)
-        parts += [1.0 / sn.xx, 1.0 / sn.yy]
-    return np.concatenate(parts)
+    return weights_from_noises(lo_slope_noises(cfg))
 
 
 def lo_tip_tilt_variances(cfg: SystemConfig) -> np.ndarray:
@@ -146,11 +163,7 @@ def lo_tip_tilt_variances(cfg: SystemConfig) -> np.ndarray:
     Tip-tilt of a sensor = mean of its x (and y) slopes; its variance is
     ``½ (1/Σ 1/σx² + 1/Σ 1/σy²)`` over its valid subapertures.
     """
-    out = []
-    for w in lo_sensors(cfg):
-        sn = wfs_slope_noise(cfg, w)
-        out.append(0.5 * (1.0 / np.sum(1.0 / sn.xx) + 1.0 / np.sum(1.0 / sn.yy)))
-    return np.array(out)
+    return tip_tilt_variances_from_noises(lo_slope_noises(cfg))
 
 
 def lo_dc_weights(cfg: SystemConfig, validity: tuple[bool, ...], noise: bool = True) -> np.ndarray:

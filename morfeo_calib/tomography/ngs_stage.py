@@ -18,15 +18,9 @@ from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
-from morfeo_calib.schedule.conditions import ngs_frame
-from morfeo_calib.schedule.ngs_cache import lo_combiner
-from morfeo_calib.tomography.low_order import (
-    LO_MODES,
-    lo_dc_weights,
-    lo_interaction,
-    lo_reconstructor,
-    lo_sensors,
-)
+from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
+from morfeo_calib.schedule.ngs_cache import lo_combiner, lo_node_geometry
+from morfeo_calib.tomography.low_order import LO_MODES, lo_sensors
 from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
 
 
@@ -57,14 +51,15 @@ NGS_READS = (
 
 
 def _lo(ctx: StageContext) -> StageResult:
-    cfg = ngs_frame(ctx.cfg, ctx.conditions)
-    r, observed = lo_reconstructor(cfg)
-    d, _ = lo_interaction(cfg)
+    # the node's LO geometry, shared with its multirate patterns (memoised)
+    g = lo_node_geometry(ctx.cfg, field_rotation_deg(ctx.conditions))
+    r, observed = g.reconstructor()
+    sensors = lo_sensors(ctx.cfg)  # names and order do not turn with the field
     out = {
         "R": Dataset(r, "1/rad", ("lo_mode", "slope")),
-        "D": Dataset(d, "rad", ("slope", "lo_mode")),
+        "D": Dataset(np.array(g.d), "rad", ("slope", "lo_mode")),
         "observed": Dataset(np.asarray(observed, dtype=np.int64), "1", ("mode",)),
-        "dc_weights": Dataset(lo_dc_weights(cfg, (True,) * len(lo_sensors(cfg))), "1", ("sensor",)),
+        "dc_weights": Dataset(g.dc_weights((True,) * len(sensors)), "1", ("sensor",)),
     }
     for dm, c in lo_combiner(ctx.cfg).items():  # DM geometry only (memoised)
         out[f"combiner/{dm}"] = Dataset(c, "m", ("actuator", "lo_mode"))
@@ -72,7 +67,7 @@ def _lo(ctx: StageContext) -> StageResult:
         out,
         {
             "modes": list(LO_MODES),
-            "wfs": [w.name for w in lo_sensors(cfg)],
+            "wfs": [w.name for w in sensors],
             "diagnostics": conditioning(r, observed),
         },
     )
