@@ -504,6 +504,7 @@ def run_loop(
     lgs_disturbance=None,
     geometric_bias: np.ndarray | None = None,
     modal_offset: np.ndarray | None = None,
+    on_science=None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -536,6 +537,11 @@ def run_loop(
     slopes of every frame (static NCPA seen by the sensors, :mod:`~morfeo_calib.runner.
     ncpa_truth`); ``modal_offset`` (m, DM modes) is a static modal offset of the HO loop
     added to the Ref loop's (the NCPA preset from which the Ref integrator starts).
+
+    ``on_science(k, t, commands)`` receives, at each science sample, the actuator strokes
+    [m, all DMs] acting on the science path (what the residual is evaluated with): with
+    the screens a function of time alone, two runs on one model differ in their science
+    residual by exactly the DM shape of the difference of these commands.
     """
     cfg = pm.cfg
     if steps < 8:
@@ -680,6 +686,8 @@ def run_loop(
             break
         if k >= settle_frames and (k - settle_frames) % science_every == 0:
             res = pm.science(t, on_dm, opd)
+            if on_science is not None:
+                on_science(k, t, on_dm)
             acc += res.wfe_m**2
             v_tt = tt_removed_var(res)
             acc_tt += v_tt
