@@ -32,6 +32,7 @@ Units: nm (RMS over the science pupil samples, piston removed).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -85,40 +86,45 @@ def _run(pm: PhysicalModel, cfg: SystemConfig, products: LoopProducts, seed: int
     return res, samples
 
 
-def node_penalty(
+def node_penalties(
     cfg: SystemConfig,
     exact: LoopProducts,
-    node: LoopProducts,
+    nodes: Mapping[str, LoopProducts],
     *,
     elevation_deg: float,
     seed: int = 0,
     options: RunnerOptions | None = None,
     thresholds: GateThresholds | None = None,
-) -> tuple[NodePenalty, LoopResult, LoopResult]:
-    """Run ``exact`` and ``node`` in the gate's closed loop at the true ``elevation_deg``
-    on one model (``options``: the runner's, e.g. the true PFDM rotation as its DM
-    mis-registration) and return the penalty (module docstring) and both loop results."""
+) -> tuple[dict[str, NodePenalty], LoopResult, dict[str, LoopResult]]:
+    """Run ``exact`` and each of ``nodes`` in the gate's closed loop at the true
+    ``elevation_deg`` on one model (``options``: the runner's, e.g. the true PFDM rotation
+    as its DM mis-registration); the penalty of each node (module docstring), the exact
+    run's result and each node's."""
     th = thresholds or GateThresholds.from_config(cfg)
-    exact, node = config_plant(cfg, exact), config_plant(cfg, node)
+    exact = config_plant(cfg, exact)
     base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
-    rate = exact.ho.rate_hz
-    opt = replace(base, duration_s=max(base.duration_s, th.steps / rate))
+    opt = replace(base, duration_s=max(base.duration_s, th.steps / exact.ho.rate_hz))
     pm = PhysicalModel(
         cfg, zenith_angle_deg=zenith_from_elevation(elevation_deg), seed=seed, options=opt
     )
     res_e, s_e = _run(pm, cfg, exact, seed, th)
-    res_n, s_n = _run(pm, cfg, node, seed, th)
-    if res_e.diverged or res_n.diverged or len(s_e) != len(s_n) or not s_e:
-        inf = math.inf
-        return NodePenalty(inf, res_e.field_mean(res_e.wfe_nm), inf, 0), res_e, res_n
     no_atmosphere = [np.zeros_like(w) for w in pm.layer_opd(0.0)]
     field = pm.directions.in_field
-    acc = 0.0
-    for (t, c_e), (t_n, c_n) in zip(s_e, s_n, strict=True):
-        if t != t_n:
-            raise RuntimeError("the paired runs sampled the science at different times")
-        d = pm.science_pupil.evaluate(pm.science_opd(t, c_n - c_e, no_atmosphere))
-        acc += float(np.mean(d.wfe_m[field] ** 2))
-    pen = math.sqrt(acc / len(s_e)) / NM
-    out = NodePenalty(pen, res_e.field_mean(res_e.wfe_nm), res_n.field_mean(res_n.wfe_nm), len(s_e))
-    return out, res_e, res_n
+    exact_wfe = res_e.field_mean(res_e.wfe_nm)
+    penalties, results = {}, {}
+    for name, products in nodes.items():
+        res_n, s_n = _run(pm, cfg, config_plant(cfg, products), seed, th)
+        results[name] = res_n
+        if res_e.diverged or res_n.diverged or len(s_e) != len(s_n) or not s_e:
+            penalties[name] = NodePenalty(math.inf, exact_wfe, math.inf, 0)
+            continue
+        acc = 0.0
+        for (t, c_e), (t_n, c_n) in zip(s_e, s_n, strict=True):
+            if t != t_n:
+                raise RuntimeError("the paired runs sampled the science at different times")
+            d = pm.science_pupil.evaluate(pm.science_opd(t, c_n - c_e, no_atmosphere))
+            acc += float(np.mean(d.wfe_m[field] ** 2))
+        penalties[name] = NodePenalty(
+            math.sqrt(acc / len(s_e)) / NM, exact_wfe, res_n.field_mean(res_n.wfe_nm), len(s_e)
+        )
+    return penalties, res_e, results

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 
 from tests.conftest import MINI
 from tests.integration.test_cli_config import run
@@ -16,10 +18,17 @@ def test_dry_run_writes_nothing(tmp_path):
     assert not store.exists()
 
 
-def test_run_builds_verifies_and_is_incremental(tmp_path):
+def test_run_builds_verifies_and_is_incremental(gate_store, tmp_path):
+    """``run`` on a store that holds the gate's products (a copy of the session's gate
+    store: the cold build of those is the fixture's, through the same pipeline) builds
+    the rest — the degraded chain, the slope-space matrices, … —, verifies the store and
+    ends with the gate."""
     store = tmp_path / "store"
+    shutil.copytree(gate_store.root, store)
     r = run("run", "--config", str(MINI), "--store", str(store))
     assert r.returncode == 0, r.stderr + r.stdout
+    built = re.search(r"(\d+) built, (\d+) up to date", r.stdout)
+    assert built and int(built[1]) > 0 and int(built[2]) > 0, r.stdout
     assert "verified" in r.stdout
     cat = json.loads((store / "catalog.json").read_text())
     assert cat  # products were catalogued

@@ -7,15 +7,22 @@ actuator pitch (0.4 m on mini) while the products assume it is not.
 3. ``build`` applies the estimate (0.5 pitch > the 0.1-pitch threshold) and regenerates
    the products that depend on the DM placement (the reconstructors stay cached);
    ``validate`` passes.
+
+The store starts as a copy of the session's gate store (the products of ``GATE_STAGES``
+for mini: the shifted telescope is a ``validation`` field, which no product reads, so the
+keys are the same), and ``build`` is asked for the gate's stages — what ``validate`` and
+the estimate read; the DM-placement rebuild is the same whatever else is in the store.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
 from morfeo_calib.products.store import Store
+from morfeo_calib.runner.loop import GATE_STAGES
 from tests.conftest import MINI, mutated_yaml
 from tests.integration.test_cli_config import run
 
@@ -32,11 +39,13 @@ def shifted_config(tmp_path_factory):
     return path
 
 
-def test_gate_fails_then_estimate_and_rebuild_make_it_pass(shifted_config, tmp_path):
+def test_gate_fails_then_estimate_and_rebuild_make_it_pass(shifted_config, gate_store, tmp_path):
     store = tmp_path / "store"
+    shutil.copytree(gate_store.root, store)
     cfg = ["--config", str(shifted_config), "--store", str(store)]
-    r = run("build", *cfg)
+    r = run("build", *GATE_STAGES, *cfg)
     assert r.returncode == 0, r.stderr + r.stdout
+    assert "0 built" in r.stdout  # the copied products are this configuration's
 
     before = tmp_path / "before.json"
     r = run("validate", *cfg, "--report", str(before))
@@ -55,7 +64,7 @@ def test_gate_fails_then_estimate_and_rebuild_make_it_pass(shifted_config, tmp_p
     assert abs(m4["shift_y_m"]) < 0.02 * 0.8
 
     counts = {t: len(Store(store).entries(t)) for t in ("interaction", "reconstructor")}
-    r = run("build", *cfg)
+    r = run("build", *GATE_STAGES, *cfg)
     assert r.returncode == 0, r.stderr + r.stdout
     assert "M4" in r.stdout and "applied" in r.stdout
     # only what depends on the DM placement is rebuilt: a new D_DM, the same reconstructors

@@ -36,7 +36,7 @@ from morfeo_calib.runner.loop import load_products
 from morfeo_calib.runner.physical_model import RunnerOptions
 from morfeo_calib.runner.propagation import Misregistration
 from morfeo_calib.schedule.timeline import node_grids
-from morfeo_calib.schedule.tolerance import node_penalty
+from morfeo_calib.schedule.tolerance import node_penalties
 
 TRUE_ELEVATION = 60.0
 BUDGET_NM = 10.0
@@ -121,13 +121,10 @@ def test_paired_science_penalty_is_within_budget_half_way_and_not_on_a_3x_grid(
     nodes, store = nodes_store
     opt = _true_geometry(cfg, nodes)
     exact = _products(cfg, store, nodes["exact"])
-    pen = {
-        name: node_penalty(
-            cfg, exact, _products(cfg, store, nodes[name]),
-            elevation_deg=TRUE_ELEVATION, seed=0, options=opt,
-        )[0]
-        for name in ("exact", "half", "coarse")
-    }  # fmt: skip
+    others = {name: _products(cfg, store, nodes[name]) for name in ("exact", "half", "coarse")}
+    pen, _, _ = node_penalties(
+        cfg, exact, others, elevation_deg=TRUE_ELEVATION, seed=0, options=opt
+    )
     # the pairing is exact: the exact products against themselves add nothing (to rounding)
     assert pen["exact"].penalty_nm < 1e-6
     assert pen["exact"].node_wfe_nm == pytest.approx(pen["exact"].exact_wfe_nm, rel=1e-12)
