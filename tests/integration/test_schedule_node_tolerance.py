@@ -94,8 +94,15 @@ def test_half_way_passes_and_a_3x_grid_fails(mini_cfg, nodes_store):
     out = {}
     for name, n in nodes.items():
         products = _products(cfg, store, n)
+        # the loop runs even where the DM interaction check fails (the 3× node), so that
+        # every node has its science residual
         rep, res = validate_products(
-            cfg, products, elevation_deg=TRUE_ELEVATION, seed=0, options=opt
+            cfg,
+            products,
+            elevation_deg=TRUE_ELEVATION,
+            seed=0,
+            options=opt,
+            loop_after_algebraic_failure=True,
         )
         checks = {c.name: c for c in rep.checks}
         out[name] = (rep, res.field_mean(res.wfe_nm), checks)
