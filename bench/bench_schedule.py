@@ -9,6 +9,9 @@ cores: compare only figures of the same run).
 
 from __future__ import annotations
 
+import json
+import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -161,6 +164,7 @@ def lo_node_rebuild(config: Path, repeats: int = 5) -> dict:
             _direct_lo_pattern(cfg, rho, tuple(v["validity"]))
 
     out = {"patterns": len(variants), "lo_sensors": n_sensors, "target_patterns_s": 0.05}
+    out["load_average_1min_before"] = os.getloadavg()[0]
     for k, (name, fn) in enumerate(
         (("direct_patterns", direct), ("patterns", patterns), ("node", node))
     ):
@@ -173,6 +177,7 @@ def lo_node_rebuild(config: Path, repeats: int = 5) -> dict:
         out[f"{name}_seconds_min"] = min(times)
         out[f"{name}_seconds_median"] = sorted(times)[len(times) // 2]
         out[f"{name}_seconds_max"] = max(times)
+    out["load_average_1min_after"] = os.getloadavg()[0]
     out["speedup_patterns_median"] = (
         out["direct_patterns_seconds_median"] / out["patterns_seconds_median"]
     )
@@ -195,5 +200,23 @@ def main() -> dict:
     return figures
 
 
+def main_lo() -> dict:
+    """Re-measure the LO node rebuild only, keeping the other figures of the last full
+    run in ``bench/results/schedule.json`` (each section says when it was measured)."""
+    from bench.common import RESULTS, machine
+
+    path = RESULTS / "schedule.json"
+    doc = json.loads(path.read_text())
+    figures = {k: v for k, v in doc.items() if k not in ("benchmark", "machine")}
+    figures.setdefault("sections_measured", {"full_run": doc["machine"]["date_utc"]})
+    for name in ("morfeo", "mini"):
+        figures[f"lo_node_rebuild_{name}"] = lo_node_rebuild(
+            ROOT / "data" / "configs" / f"{name}.yaml"
+        )
+    figures["sections_measured"]["lo_node_rebuild"] = machine()["date_utc"]
+    write_result("schedule", figures)
+    return figures
+
+
 if __name__ == "__main__":
-    print(main())
+    print(main_lo() if sys.argv[1:] == ["--lo"] else main())
