@@ -14,11 +14,15 @@ runs on nearly right ones.
 Measured (seeds 1 and 2): first estimate 0.0038 subaperture / 0.038° off, second
 0.0007 subaperture / 0.021° (the runner's own sampling bias in rotation, see
 tests/physics/test_sprint_recovery.py), magnification 0.11 %.
+
+Each pass builds the gate's stages (what the loop reads: ``GATE_STAGES``), the first on a
+copy of the session's gate store (the same products, already built).
 """
 
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 
@@ -31,7 +35,7 @@ from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
 from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
-from morfeo_calib.runner.loop import load_products, run_loop
+from morfeo_calib.runner.loop import GATE_STAGES, load_products, run_loop
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 from morfeo_calib.runner.propagation import Misregistration
 
@@ -41,7 +45,7 @@ TRUE = Misregistration(shift_x_m=0.3 * SUBAP, rotation_rad=math.radians(0.5))
 
 
 def _closed_loop_estimate(cfg, store, seed, modes, shapes, freqs):
-    items = plan(cfg, default_graph(), store, None, elevation_nodes(cfg))
+    items = plan(cfg, default_graph(), store, GATE_STAGES, elevation_nodes(cfg))
     run_plan(cfg, items, store, make_executor(workers=2))
     products = load_products(cfg, store, 90.0 - ZENITH)
     opt = RunnerOptions(duration_s=N_FRAMES / RATE_HZ + 0.1, dm_misregistration={"M4": TRUE})
@@ -73,8 +77,8 @@ def _closed_loop_estimate(cfg, store, seed, modes, shapes, freqs):
     return outcome.dm_estimates["M4"]
 
 
-def test_sprint_on_closed_loop_telemetry_converges_in_two_passes(mini_cfg, tmp_path):
-    store = Store(tmp_path / "store")
+def test_sprint_on_closed_loop_telemetry_converges_in_two_passes(mini_cfg, gate_store, tmp_path):
+    store = Store(shutil.copytree(gate_store.root, tmp_path / "store"))
     modes = probe_modes(mini_cfg, "M4")
     shapes = probe_m2c(mini_cfg, "M4", None, modes)
     freqs = choose_probe_frequencies(len(modes), N_FRAMES, RATE_HZ, 170.0, 245.0, 1.3)
