@@ -59,3 +59,21 @@ def gate_store(mini_cfg, tmp_path_factory):
     items = plan(mini_cfg, default_graph(), store, GATE_STAGES, elevation_nodes(mini_cfg))
     run_plan(mini_cfg, items, store, make_executor(workers=2))
     return store
+
+
+@pytest.fixture(scope="session")
+def full_build(mini_cfg, tmp_path_factory):
+    """Every mini product at the configuration's elevation, built once per session from
+    an empty store by the pipeline with the read tracer on (a traced build computes the
+    same products; the tracer records each stage's undeclared reads instead of failing).
+    ``(store, items, report, trace)``; tests that alter products work on a copy."""
+    from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+
+    store = Store(tmp_path_factory.mktemp("full_store"))
+    trace: dict[str, set[str]] = {}
+    items = plan(mini_cfg, default_graph(), store, nodes=elevation_nodes(mini_cfg), trace=trace)
+    report = run_plan(mini_cfg, items, store, make_executor(workers=2), trace=trace)
+    return store, items, report, trace

@@ -10,20 +10,17 @@ import pytest
 from morfeo_calib.interaction.blocks import wfs_geometry
 from morfeo_calib.interaction.shack_hartmann import slopes_from_phase
 from morfeo_calib.optics.misregistration import lenslet_to_pupil
-from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
-from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.build import elevation_nodes, plan
 from morfeo_calib.pipeline.registry import default_graph
-from morfeo_calib.products.store import Store
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.mmse import wiener_reconstructor
 from morfeo_calib.tomography.stage import stacked, ttf_from_product
 
 
 @pytest.fixture(scope="module")
-def built(mini_cfg, tmp_path_factory):
-    store = Store(tmp_path_factory.mktemp("store"))
-    items = plan(mini_cfg, default_graph(), store, None, elevation_nodes(mini_cfg))
-    report = run_plan(mini_cfg, items, store, make_executor(workers=2))
+def built(full_build):
+    """The session's full mini build (every stage, from an empty store)."""
+    store, items, report, _ = full_build
     products = {it.stage.name: store.read(it.key) for it in items if it.stage.variants is None}
     return store, report, products
 
