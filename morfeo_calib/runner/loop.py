@@ -240,10 +240,13 @@ class Injections:
 @dataclass(frozen=True)
 class LoopHooks:
     """Telemetry callbacks: ``on_frame(k, commands)`` (HO actuator commands [m] just
-    computed) and ``on_measurement(k, slopes)`` (the frame's LGS slopes [rad])."""
+    computed), ``on_measurement(k, slopes)`` (the frame's LGS slopes [rad]) and
+    ``on_science(k, t, strokes)`` (at each science sample, the actuator strokes [m, all
+    DMs] the science residual is evaluated with)."""
 
     on_frame: Callable[[int, np.ndarray], None] | None = None
     on_measurement: Callable[[int, np.ndarray], None] | None = None
+    on_science: Callable[[int, float, np.ndarray], None] | None = None
 
 
 class LoopMetrics:
@@ -572,6 +575,8 @@ class ClosedLoop:
             return False
         if after and (k - self.settle_frames) % opt.science_every == 0:
             self.metrics.science(t, pm.science(t, on_dm, opd), self.applied)
+            if hooks.on_science is not None:
+                hooks.on_science(k, t, on_dm)
         if after and (k - self.settle_frames) % opt.open_loop_every == 0:
             self.metrics.open_loop(pm.science(t, None, opd))
         self.applied = nxt
@@ -633,6 +638,7 @@ def run_loop(
     modal_offset: np.ndarray | None = None,
     lo_patterns: Any = None,
     ref_patterns: Any = None,
+    on_science: Callable[[int, float, np.ndarray], None] | None = None,
 ) -> LoopResult:
     """Run the closed loop for ``steps`` frames (module docstring).
 
@@ -671,6 +677,11 @@ def run_loop(
     runner.lo_loop`); the result's ``field_tip_tilt_nm_series`` lets a segment's tip-tilt
     residual be judged on its own.
 
+    ``on_science(k, t, commands)`` receives, at each science sample, the actuator strokes
+    [m, all DMs] acting on the science path (what the residual is evaluated with): with
+    the screens a function of time alone, two runs on one model differ in their science
+    residual by exactly the DM shape of the difference of these commands.
+
     This is :class:`ClosedLoop` run to ``steps`` (its options grouped in
     :class:`LoopOptions`, :class:`Injections` and :class:`LoopHooks`).
     """
@@ -693,7 +704,7 @@ def run_loop(
         probe=probe,
         lgs_disturbance=lgs_disturbance,
     )
-    hooks = LoopHooks(on_frame=on_frame, on_measurement=on_measurement)
+    hooks = LoopHooks(on_frame=on_frame, on_measurement=on_measurement, on_science=on_science)
     return ClosedLoop(pm, products, steps, options, injections, hooks).run()
 
 
