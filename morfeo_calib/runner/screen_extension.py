@@ -35,6 +35,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg as sla
 
+from morfeo_calib.runner.von_karman import von_karman_structure_function, von_karman_variance
+
 #: Relative diagonal loading tried, in order, if a covariance is not numerically
 #: positive definite (0 first: most are).
 _JITTER = (0.0, 1e-12, 1e-10, 1e-8)
@@ -85,11 +87,6 @@ def extrusion_operators(n: int, pixel_m: float, outer_scale_m: float) -> Extrusi
     """The conditional-mean and innovation operators (cached, read-only) for a buffer of
     side ``n`` and pixel ``pixel_m`` [m], von Kármán outer scale ``outer_scale_m`` [m],
     r0 = 1 m."""
-    from morfeo_calib.runner.phase_screens import (
-        von_karman_structure_function,
-        von_karman_variance,
-    )
-
     rows, cols = stencil(n)
     # Covariance on the integer lattice of offsets (|Δrow|, |Δcol|) ≤ n, then indexed.
     off = np.arange(n + 2, dtype=float)

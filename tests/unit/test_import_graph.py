@@ -128,5 +128,5 @@ def test_products_import_neither_config_nor_stages():
 
 def test_graph_sees_function_level_imports():
     g = import_graph()
-    # runner.loop imports pi_block inside a function
-    assert "morfeo_calib.projection.stage" in g["morfeo_calib.runner.loop"]
+    # runner.loop_products imports pi_block inside a function
+    assert "morfeo_calib.projection.stage" in g["morfeo_calib.runner.loop_products"]

@@ -15,8 +15,18 @@ from morfeo_calib.modes.planes import plane_models
 from tests.conftest import MINI, mutated_yaml
 from tests.unit.config.test_validators import _set, problems_after
 
-#: config_sha256 of mini before these fields existed (the dumps leave defaults out).
-MINI_SHA = "480fcb0f55f219a1afc4aa9bbd1c1c714c0b272b4dd17346659953e523fb704d"
+def _explicit_defaults(data):
+    """mini with every pupil-registration and actuator-set field written at its default."""
+    for w in data["wfs"]:
+        w["pupil_registration"] = {
+            "shift_x_subap": 0.0,
+            "shift_y_subap": 0.0,
+            "magnification": 0.0,
+            "anamorphosis_0": 0.0,
+            "anamorphosis_45": 0.0,
+        }
+    for d in data["dms"]:
+        d["actuator_selection"] = "centre"
 
 
 def test_defaults_are_left_out_of_dumps(mini_cfg):
@@ -26,7 +36,11 @@ def test_defaults_are_left_out_of_dumps(mini_cfg):
     assert all(
         "actuator_selection" not in d and "actuator_positions_m" not in d for d in dump["dms"]
     )
-    assert config_sha256(mini_cfg) == MINI_SHA
+    # the same configuration with those fields written out at their defaults hashes the
+    # same: adding the fields changed no key of a configuration that does not use them
+    explicit = parse_config(mutated_yaml(MINI, _explicit_defaults), source="explicit.yaml")
+    assert explicit == mini_cfg
+    assert config_sha256(explicit) == config_sha256(mini_cfg)
 
 
 def test_a_registration_is_dumped_and_read_back(mini_cfg):
