@@ -15,6 +15,7 @@ from morfeo_calib.modes.planes import plane_models
 from tests.conftest import MINI, mutated_yaml
 from tests.unit.config.test_validators import _set, problems_after
 
+
 def _explicit_defaults(data):
     """mini with every pupil-registration and actuator-set field written at its default."""
     for w in data["wfs"]:
