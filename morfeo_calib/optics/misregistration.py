@@ -44,6 +44,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from morfeo_calib.optics.affine import symmetric_stretch
 from morfeo_calib.optics.footprint import cone_compression
 from morfeo_calib.sensors.lenslets import LensletGrid
 
@@ -134,13 +135,7 @@ class Misregistration:
 
     def stretch(self) -> np.ndarray:
         """The symmetric part ``S`` (2×2)."""
-        g = 1.0 + self.magnification
-        return np.array(
-            [
-                [g + self.anamorphosis_0, self.anamorphosis_45],
-                [self.anamorphosis_45, g - self.anamorphosis_0],
-            ]
-        )
+        return symmetric_stretch(self.magnification, self.anamorphosis_0, self.anamorphosis_45)
 
     def dm_to_beam(self) -> AffineMap:
         """``F``: DM-plane coordinates → where they appear in the WFS beam (beam frame)."""

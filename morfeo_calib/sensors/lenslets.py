@@ -38,6 +38,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from morfeo_calib.optics.affine import symmetric_stretch
 from morfeo_calib.optics.pupil import PupilGeometry
 
 
@@ -69,13 +70,7 @@ class PupilImage:
 
     def stretch(self) -> np.ndarray:
         """The symmetric stretch ``S`` (2×2) of the image, in the lenslet axes."""
-        g = 1.0 + self.magnification
-        return np.array(
-            [
-                [g + self.anamorphosis_0, self.anamorphosis_45],
-                [self.anamorphosis_45, g - self.anamorphosis_0],
-            ]
-        )
+        return symmetric_stretch(self.magnification, self.anamorphosis_0, self.anamorphosis_45)
 
 
 @dataclass(frozen=True)
