@@ -63,12 +63,14 @@ class _Empty:
 
 
 def _float64_flops(cfg, present) -> float:
-    """The float64 part of one degraded pattern: Cholesky, λ_min, solve, POLC."""
+    """The float64 part of one degraded pattern: the POLC ``H = I − Mc_K D_DM,K``
+    (the Cholesky and solve of ``Ŝ`` run in float32 when ``κ(Ŝ)`` allows: MORFEO
+    λ_min ≈ 0.2–0.4)."""
     sizes = lgs_slope_counts(cfg)
     _, _, r, _ = lgs_sizes(cfg)
     nm = sum(s for s, ok in zip(sizes, present, strict=True) if not ok)
     k = sum(sizes) - nm
-    return nm**3 / 3 + 2 * 21 * 8 * nm**2 + 2 * r * nm**2 + 2 * r * r * k
+    return 2 * r * r * k
 
 
 def plan_figures(cfg) -> dict:

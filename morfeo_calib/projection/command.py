@@ -44,10 +44,14 @@ def command_matrix(
 ) -> np.ndarray:
     """``Π · P · R · F_TTF`` (any factor may be omitted: identity), products left to right
     from the smallest dimension: ``P R`` first, then ``Π``, then ``F_TTF`` from the right.
+
+    Computed in the dtype of ``R`` (the configuration's ``compute.dtype``): ``P`` and ``Π``
+    (float64 products) are rounded to it first, so that a float32 configuration does not
+    promote the ``n_dm × n_layer × n_slopes`` product (and ``R``) to float64.
     """
-    mc = r if p is None else p @ r
+    mc = r if p is None else np.asarray(p, dtype=r.dtype) @ r
     if pi is not None:
-        mc = pi @ mc
+        mc = np.asarray(pi, dtype=mc.dtype) @ mc
     if ttf is not None:
         mc = ttf.apply_right(mc, overwrite=mc is not r)
     return mc

@@ -44,8 +44,9 @@ from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResu
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.projection.command import command_matrix, polc_from_command
-from morfeo_calib.projection.fitting import projection_from_config
+from morfeo_calib.projection.fitting import factored_cost, factored_projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
+from morfeo_calib.projection.overlaps import ZonalPlane
 from morfeo_calib.schedule.conditions import dm_placement
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.degraded import degraded_command, update_condition_bound
@@ -106,24 +107,27 @@ def _pupil_points(cfg) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _projection(ctx: StageContext) -> StageResult:
+    """``P`` through the zonal factorisation (sparse influence samples per direction, the
+    modal bases once: :func:`~morfeo_calib.projection.fitting.factored_normal_equations`)."""
     cfg = ctx.cfg
     bases = bases_from_product(ctx.inputs["modal_bases"])
     planes = plane_models(cfg)
     pts, w = _pupil_points(cfg)
+    layers, dms = layer_names(cfg), dm_names(cfg)
 
-    def maps(theta_x: float, theta_y: float):
-        def block(names):
-            cols = []
-            for name in names:
-                pm = planes[name]
-                shifted = pts + np.array([theta_x, theta_y]) * pm.distance_m
-                f = influence_matrix(pm.positions, pm.influence, shifted)
-                cols.append(np.asarray(f @ bases[name].m2c))
-            return np.hstack(cols)
+    def zonal(name: str) -> ZonalPlane:
+        pm = planes[name]
+        return ZonalPlane(pm.positions, pm.influence, pm.distance_m)
 
-        return block(layer_names(cfg)), block(dm_names(cfg))
-
-    proj = projection_from_config(cfg, maps, pixel_weights=w)
+    proj = factored_projection_from_config(
+        cfg,
+        pts,
+        [zonal(n) for n in dms],
+        [zonal(n) for n in layers],
+        [bases[n].m2c for n in dms],
+        [bases[n].m2c for n in layers],
+        pixel_weights=w,
+    )
     return StageResult(
         {"P": Dataset(proj.p, "m/m", ("dm_mode", "layer_mode"))},
         {
@@ -132,6 +136,23 @@ def _projection(ctx: StageContext) -> StageResult:
             "directions": int(len(derived.projection_directions(cfg)[1])),
         },
     )
+
+
+def _est_projection(cfg) -> Estimate:
+    """:func:`~morfeo_calib.projection.fitting.factored_cost` of the configured planes."""
+    planes = plane_models(cfg)
+    n_pix = len(_pupil_points(cfg)[1])
+
+    def sizes(names):
+        return [(planes[n].n_actuators, planes[n].n_modes) for n in names]
+
+    mem, flops = factored_cost(
+        n_pix,
+        sizes(layer_names(cfg)),
+        sizes(dm_names(cfg)),
+        len(derived.projection_directions(cfg)[1]),
+    )
+    return Estimate(mem, flops)
 
 
 # ----------------------------------------------------------------------- command matrix
@@ -293,6 +314,7 @@ PROJECTION_STAGE = Stage(
     _projection,
     reads=("telescope", "projection"),
     inputs=("modal_bases",),
+    estimate=_est_projection,
     description="Projection of layer modes onto DM modes (Table 4).",
 )
 COMMAND_STAGE = Stage(

@@ -28,9 +28,10 @@ definite (``N ≻ D̃_Mᵀ C_M⁻¹ D̃_M``; its eigenvalues are those of ``I �
 
     Q_K^deg = Q[:, K] + (Y B̂_MK) W_K ,       Y = (Q[:, M] W_M⁻¹) Ŝ⁻¹   (r × |M|)
 
-(:func:`degraded_command`): a Cholesky of ``Ŝ`` (``|M|³/3``, float64), ``r`` right-hand
-sides (``2 r |M|²``, float64) and one ``r × |M| × |K|`` product (``2 r |M| |K|``, in
-the dtype of ``B̂``) — with ``r`` (DM modes) ≪ ``|K|``, cheaper than forming
+(:func:`degraded_command`): a Cholesky of ``Ŝ`` (``|M|³/3``), ``r`` right-hand sides
+(``2 r |M|²``) — both in the working dtype when ``κ(Ŝ)`` allows, else float64
+(:func:`_factor_s`) — and one ``r × |M| × |K|`` product (``2 r |M| |K|``, in the dtype
+of ``Q``) — with ``r`` (DM modes) ≪ ``|K|``, cheaper than forming
 ``T`` (``2 |M|² |K|``). Neither ``T`` nor the ``n × m`` degraded ``R_K`` is formed.
 
 Conditioning: ``N_K = N^{1/2} (I − E) N^{1/2}`` where ``I − E`` has the eigenvalues of
@@ -54,6 +55,8 @@ PANEL = 1024
 #: Block inverse iteration for λ_min(Ŝ): vectors and iterations.
 LAMBDA_BLOCK = 8
 LAMBDA_ITERATIONS = 20
+#: Largest ``ε κ(Ŝ)`` for which ``Ŝ`` is factored and solved in the working dtype.
+SOLVE_ACCURACY = 1e-5
 
 Blocks = Mapping[tuple[int, int], np.ndarray]
 
@@ -231,12 +234,44 @@ def _lambda_min(factor, n: int, seed: int = 0) -> float:
     that many right-hand sides (BLAS-3), then Rayleigh–Ritz; the largest Ritz value of
     ``Ŝ⁻¹`` converges to ``1/λ_min`` from below."""
     k = min(LAMBDA_BLOCK, n)
-    x = np.linalg.qr(np.random.default_rng(seed).standard_normal((n, k)))[0]
+    dt = factor[0].dtype
+    x = np.linalg.qr(np.random.default_rng(seed).standard_normal((n, k)))[0].astype(dt)
     for _ in range(LAMBDA_ITERATIONS):
         x = np.linalg.qr(sla.cho_solve(factor, x, check_finite=False))[0]
     y = sla.cho_solve(factor, x, check_finite=False)
     ritz = np.linalg.eigvalsh(0.5 * (x.T @ y + y.T @ x))
     return 1.0 / float(ritz[-1])
+
+
+def _factor_s(blocks: Blocks, miss_w: Sequence[int], mo: np.ndarray, dtype) -> tuple:
+    """Cholesky factor of ``Ŝ = I − B̂_MM`` and ``λ_min(Ŝ)``, in ``dtype`` when that is
+    accurate enough, else in float64.
+
+    A solve with ``Ŝ`` loses ``κ(Ŝ) = 1/λ_min`` in relative accuracy; in float32 that is
+    kept when ``ε₃₂ κ ≤`` :data:`SOLVE_ACCURACY` (MORFEO: ``λ_min`` ≈ 0.42 with one LGS
+    missing, ≈ 0.2 with two: ``κ ε₃₂`` ≈ 6e-7), otherwise ``Ŝ`` is rebuilt and factored
+    in float64 (the factor's dtype says which).
+    """
+    nm = int(mo[-1])
+    for dt in dict.fromkeys([np.dtype(dtype), np.dtype(np.float64)]):
+        s = np.empty((nm, nm), dtype=dt)
+        for a, i in enumerate(miss_w):
+            for b, j in enumerate(miss_w):
+                s[mo[a] : mo[a + 1], mo[b] : mo[b + 1]] = -block(blocks, i, j)
+        s[np.diag_indices(nm)] += 1.0
+        try:
+            factor = sla.cho_factor(s, lower=True, overwrite_a=True, check_finite=True)
+        except np.linalg.LinAlgError as exc:
+            if dt != np.float64:
+                continue
+            raise ValueError(
+                "I − B̂_MM is not positive definite for the missing slopes: "
+                "the nominal reconstructor does not describe this pattern"
+            ) from exc
+        lam = _lambda_min(factor, nm)
+        if dt == np.float64 or np.finfo(dt).eps / lam <= SOLVE_ACCURACY:
+            return factor, lam
+    raise AssertionError("unreachable: the float64 pass returns or raises")
 
 
 def degraded_command(
@@ -262,25 +297,13 @@ def degraded_command(
         return DegradedCommand(np.array(q, copy=True), kept, missing, 1.0, 0.0)
     mo = _offsets([sizes[i] for i in miss_w])  # offsets inside the missing set
     nm = int(mo[-1])
-    s = np.empty((nm, nm))
-    for a, i in enumerate(miss_w):
-        for b, j in enumerate(miss_w):
-            s[mo[a] : mo[a + 1], mo[b] : mo[b + 1]] = -block(blocks, i, j)
-    s[np.diag_indices(nm)] += 1.0
-    try:
-        factor = sla.cho_factor(s, lower=True, overwrite_a=True, check_finite=True)
-    except np.linalg.LinAlgError as exc:
-        raise ValueError(
-            "I − B̂_MM is not positive definite for the missing slopes: "
-            "the nominal reconstructor does not describe this pattern"
-        ) from exc
-    lam = _lambda_min(factor, nm)
-    qm = np.empty((q.shape[0], nm))
+    factor, lam = _factor_s(blocks, miss_w, mo, q.dtype)
+    qm = np.empty((q.shape[0], nm), dtype=factor[0].dtype)
     for a, i in enumerate(miss_w):
         qm[:, mo[a] : mo[a + 1]] = q[:, off[i] : off[i + 1]]
         unwhiten_cols(parts[i], qm[:, mo[a] : mo[a + 1]])
     y = sla.cho_solve(factor, qm.T, overwrite_b=True).T.astype(q.dtype)  # Y = Q̂_M Ŝ⁻¹
-    del qm, s, factor
+    del qm, factor
     out = np.empty((q.shape[0], kept.size), dtype=q.dtype)
     ko = _offsets([sizes[j] for j in keep_w])
     for c, j in enumerate(keep_w):

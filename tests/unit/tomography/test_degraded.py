@@ -185,3 +185,24 @@ def test_not_positive_definite_is_a_clear_error():
     bad[(0, 0)] = 2.0 * np.eye(SIZES[0])  # λ(I − B̂_MM) = −1
     with pytest.raises(ValueError, match="not positive definite"):
         degraded_command(left @ r, bad, noise.parts, [False, True, True, True])
+
+
+@pytest.mark.parametrize("lam, expect", [(0.3, np.float32), (1e-4, np.float64)])
+def test_s_factor_dtype_follows_its_conditioning(lam, expect):
+    """Ŝ = I − B̂_MM is factored in float32 when ε₃₂ κ(Ŝ) is small, else in float64; the
+    reported λ_min is Ŝ's smallest eigenvalue either way."""
+    from morfeo_calib.tomography.degraded import _factor_s
+
+    rng = np.random.default_rng(3)
+    n = 40
+    q, _ = np.linalg.qr(rng.standard_normal((2 * n, 2 * n)))
+    ev = np.linspace(lam, 0.9, 2 * n)  # eigenvalues of Ŝ
+    b = (q * (1.0 - ev)) @ q.T  # B̂_MM over two missing WFS of n slopes
+    blocks = {
+        (0, 0): b[:n, :n].astype(np.float32),
+        (1, 0): b[n:, :n].astype(np.float32),
+        (1, 1): b[n:, n:].astype(np.float32),
+    }
+    factor, got = _factor_s(blocks, [0, 1], np.array([0, n, 2 * n]), np.float32)
+    assert factor[0].dtype == expect
+    assert got == pytest.approx(lam, rel=1e-2, abs=2e-6)
