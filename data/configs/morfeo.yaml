@@ -133,3 +133,15 @@ compute:
   dtype: float32
   n_workers: 2
   threads_per_worker: 1
+
+# The gate at full scale (`morfeo-calib validate`): the runner at half the linear
+# sampling of mini's default fits this 24 GB machine (about 12 GiB; oversampling 2 needs
+# about 50 GB). The paired reference (the runner's own MMSE and its model ratio) needs the
+# dense LGS slope covariance over every runner layer node (38 640 slopes × ~1.4 M nodes):
+# it is mini's check, off here; so is the Ref step response (four more runs of 335 frames,
+# about 45 min at 2 s per full-scale frame). No product reads these fields: the keys do
+# not change.
+validation:
+  oversampling: 1
+  paired_reference: false
+  ref_step_check: false

@@ -38,6 +38,7 @@ OMITTED_AT_DEFAULT: dict[str, object] = {
     "actuator_selection": "centre",
     "actuator_min_influence": 0.01,
     "actuator_positions_m": None,
+    "ref_step_check": True,
 }
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -553,6 +554,9 @@ class Validation(Frozen):
     #: mini), each segment's tip-tilt on its fast sensors over the uncorrected at most this.
     lo_pattern_segment_frames: Annotated[int, Field(ge=0)] = 0
     max_lo_pattern_tip_tilt_ratio: PositiveFloat = 2.0
+    #: The Ref loop's accelerated step response (runner/ref_step.py): four short runs
+    #: (Ref loop on/off × an LGS-path astigmatism on/off) that measure its sign and gain.
+    ref_step_check: bool = True
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
@@ -573,6 +577,8 @@ class Validation(Frozen):
         out = handler(self)
         if isinstance(out, dict) and not self.true_wfs_pupil:
             out.pop("true_wfs_pupil", None)
+        if isinstance(out, dict) and self.ref_step_check:
+            out.pop("ref_step_check", None)
         return out
 
 

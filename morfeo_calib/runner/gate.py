@@ -105,6 +105,17 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    is too noisy (correct products up to 4.5 on the sweep, 3 false positives in 24 runs at
    threshold 2); the algebraic ``lo_lut_<pattern>`` checks judge every pattern's matrix.
 
+5. **Ref step** (:mod:`~morfeo_calib.runner.ref_step`, ``validation.ref_step_check``,
+   on by default): the Ref loop, accelerated to 0.03 per Ref cycle, removing a 50 nm
+   LGS-path astigmatism in closed loop (four linear runs on the same screens and noise:
+   the response to the disturbance alone); the loop gain fitted from its trajectory over
+   the configured one (``ref_step_gain_error`` = ``|log₂ ratio|`` ≤ 1). Mini at 60°, seed
+   0: correct products 0.74 (fit RMS 0.025); Ref matrices sign-flipped or ``Π P E``
+   sign-flipped: the offset grows (3.6× the disturbance, fit RMS 1.5: ``inf``); matrices
+   ×0.1: 0.074 (rejected); ×3: 1.92 and the filter ×2.5: 1.61 (not rejected here: both
+   are the algebraic checks', ``ref_lut_<pattern>_gain`` and
+   ``temporal_filters_ref_response``).
+
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
 """
@@ -166,6 +177,9 @@ class GateThresholds:
       optimum's — ``reference_model_residual_ratio``.
     * ``max_lo_pattern_tip_tilt_ratio`` / ``lo_pattern_segment_frames``: the pattern run
       (:mod:`~morfeo_calib.runner.pattern_checks`; 0 frames, the default: none).
+    * ``ref_step_check``: the Ref loop's accelerated step response
+      (:mod:`~morfeo_calib.runner.ref_step`, check ``ref_step_gain_error``: the fitted
+      loop gain within a factor 2 of the configured one).
     * ``steps`` / ``settle_frames``: run length and settling (frames at the HO rate);
       ``settle_frames=None`` is the gain-ramp length plus a quarter of the run, at most
       half of it.
@@ -185,6 +199,7 @@ class GateThresholds:
     max_reference_model_residual_ratio: float = 1.38
     max_lo_pattern_tip_tilt_ratio: float = 2.0
     lo_pattern_segment_frames: int = 0
+    ref_step_check: bool = True
     steps: int = 400
     settle_frames: int | None = None
 
@@ -203,6 +218,7 @@ class GateThresholds:
             max_reference_model_residual_ratio=float(v.max_reference_model_residual_ratio),
             max_lo_pattern_tip_tilt_ratio=float(v.max_lo_pattern_tip_tilt_ratio),
             lo_pattern_segment_frames=int(v.lo_pattern_segment_frames),
+            ref_step_check=bool(v.ref_step_check),
             steps=int(v.steps),
             settle_frames=None if v.settle_frames is None else int(v.settle_frames),
         )
@@ -620,6 +636,12 @@ def validate_products(
                                              threshold=lim)  # fmt: skip
             checks = checks + pat
             metrics["lo_patterns"] = figures
+    if th.ref_step_check and products.truth is not None and not inhibited and not result.diverged:
+        from morfeo_calib.runner.ref_step import ref_step_checks
+
+        step, figures = ref_step_checks(cfg, pm, products)
+        checks = checks + step
+        metrics["ref_step"] = figures
     report = GateReport(checks=checks, metrics=metrics, run=run, thresholds=th, products=keys)
     return report, result
 
