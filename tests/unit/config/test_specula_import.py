@@ -339,8 +339,14 @@ def test_cli_writes_a_config_that_validates(tmp_path):
     cfg = load_config(out)
     assert math.isclose(cfg.wfs[0].fov_arcsec, 16.1)
     assert _run("config", "validate", str(out)).returncode == 0
-    # the full-scale build plans (cache, memory, FLOPs) without computing anything
-    r = _run("build", "--dry-run", "--config", str(out), "--store", str(tmp_path / "store"))
+    # the full-scale build plans (cache, memory, FLOPs) without computing anything; with
+    # an explicit memory budget, so that the verdict does not follow the machine's free
+    # memory (the largest stage needs ≈ 21 GiB, more than a loaded 24 GB machine has)
+    budget = yaml.safe_load(text)
+    budget.setdefault("compute", {})["memory_limit_gib"] = 64.0
+    planned = tmp_path / "morfeo_budget.yaml"
+    planned.write_text(yaml.safe_dump(budget, sort_keys=False))
+    r = _run("build", "--dry-run", "--config", str(planned), "--store", str(tmp_path / "store"))
     assert r.returncode == 0, r.stderr
     assert "to build" in r.stdout and not (tmp_path / "store" / "products").exists()
 
