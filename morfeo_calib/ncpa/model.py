@@ -35,6 +35,9 @@ import numpy as np
 from morfeo_calib.modes.zernike import zernike_basis
 from morfeo_calib.units import ARCSEC, NM
 
+#: Relative eigenvalue cutoff of the pupil-DM fit's normal matrix (:func:`modal_images`).
+FIT_CUTOFF = 1e-12
+
 
 def basis_noll(ncpa) -> tuple[int, ...]:
     """The LUT basis: Noll 5 … ``ncpa.basis_max_noll``."""
@@ -152,17 +155,33 @@ def modal_images(cfg, basis: Sequence[int], m2c: dict[str, np.ndarray]) -> np.nd
     """``M[dm_mode, k]`` [m per m RMS]: the HO modal offset (every DM's modes stacked in
     configuration order, m RMS of each mode) that puts the pupil-plane Zernike
     ``basis[k]`` on the pupil DM — its least-squares fit over the on-axis pupil by the pupil
-    DM's modes (:func:`pupil_dm`), zero on the other DMs."""
+    DM's modes (:func:`pupil_dm`), zero on the other DMs.
+
+    The fit is solved from its normal equations in the zonal factorisation of the
+    projection (:func:`~morfeo_calib.projection.overlaps.zonal_overlaps`, one direction):
+    ``(Zᵀ S Z) x = Zᵀ Fᵀ z`` with ``S = FᵀF`` the actuator overlaps and ``F`` the sparse
+    influence samples, so no dense ``pixels × modes`` array is formed (MORFEO: 160 080 ×
+    4519, 5.8 GB, and a 20 GB SVD). Directions of the normal matrix below
+    :data:`FIT_CUTOFF` of its largest eigenvalue (modes the pupil does not see) get no
+    coefficient, as a pseudo-inverse."""
     from morfeo_calib.modes.influence import influence_matrix
     from morfeo_calib.modes.planes import plane_models
+    from morfeo_calib.projection.overlaps import ZonalPlane, zonal_overlaps
     from morfeo_calib.projection.stage import _pupil_points
 
     dm = pupil_dm(cfg)
     plane = plane_models(cfg)[dm.name]
-    pts, _ = _pupil_points(cfg)
-    f = np.asarray(influence_matrix(plane.positions, plane.influence, pts) @ m2c[dm.name])
+    pts, w = _pupil_points(cfg)
+    zp = ZonalPlane(plane.positions, plane.influence, 0.0)
+    ov = zonal_overlaps(pts, w, [zp], [], np.zeros((1, 2)), np.ones(1))
     z = zernike_basis(list(basis), pts[:, 0], pts[:, 1], 0.5 * cfg.telescope.diameter_m)
-    fit = np.linalg.lstsq(f, z, rcond=None)[0]
+    f = influence_matrix(plane.positions, plane.influence, pts)
+    zm = m2c[dm.name]
+    normal = zm.T @ ov.s_dd @ zm
+    rhs = zm.T @ np.asarray(f.T @ (w[:, None] * z))
+    lam, vec = np.linalg.eigh(normal)
+    keep = lam > FIT_CUTOFF * lam[-1]
+    fit = vec[:, keep] @ ((vec[:, keep].T @ rhs) / lam[keep, None])
     sizes = [m2c[d.name].shape[1] for d in cfg.dms]
     out = np.zeros((int(sum(sizes)), len(basis)))
     start = 0

@@ -80,10 +80,24 @@ def _lut(ctx: StageContext) -> StageResult:
 
 
 def _lut_estimate(cfg) -> Estimate:
+    """The table (coefficients and modal offsets per cell) and the pupil-DM fit of
+    :func:`~morfeo_calib.ncpa.model.modal_images`: its actuator overlaps, normal matrix
+    and eigenvectors, the Zernike samples of the pupil and the sparse influence samples
+    (about 50 actuators per pupil sample)."""
+    from morfeo_calib.modes.planes import plane_models
+    from morfeo_calib.ncpa.model import basis_noll, pupil_dm
+
     n_nodes = len(cfg.ncpa.elevation_nodes_deg) * len(cfg.ncpa.sodium_altitude_nodes_m)
     n_nodes *= round(360.0 / cfg.ncpa.derotation_step_deg)
     n_modes = sum(d.n_modes for d in cfg.dms)
-    return Estimate(memory_bytes=8.0 * n_nodes * n_modes * 2, flops=2.0 * n_nodes * n_modes * 64)
+    dm = pupil_dm(cfg)
+    n_act = plane_models(cfg)[dm.name].n_actuators
+    n_pix = cfg.telescope.pupil_samples**2
+    k = len(basis_noll(cfg.ncpa))
+    fit = 8.0 * (n_act * n_act + 3 * dm.n_modes**2 + 2 * n_pix * k) + 12.0 * 50 * n_pix
+    flops = 2.0 * n_nodes * n_modes * 64 + 2.0 * dm.n_modes * n_act * (n_act + dm.n_modes)
+    flops += 9.0 * dm.n_modes**3
+    return Estimate(memory_bytes=8.0 * n_nodes * n_modes * 2 + fit, flops=flops)
 
 
 _CELL = ("elevation", "derotation", "sodium_altitude")
