@@ -66,7 +66,7 @@ import shutil
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -607,8 +607,11 @@ def hash_dataset(
     return digest.hexdigest()
 
 
-def read_product(path: str | os.PathLike, verify: bool = True) -> Product:
-    """Read one product file.
+def read_product(
+    path: str | os.PathLike, verify: bool = True, only: Iterable[str] | None = None
+) -> Product:
+    """Read one product file (``only``: just those datasets — a product's factors at full
+    scale are several GB each; the header is checked whole either way).
 
     Refuses (ProductIntegrityError, exit code 3, message naming the file) an unknown type,
     a schema version newer than the registered one, malformed attributes, an unreadable
@@ -633,7 +636,11 @@ def read_product(path: str | os.PathLike, verify: bool = True) -> Product:
         problem = header_problem(attrs, metas)
         if problem is not None:
             raise ProductIntegrityError(f"{path}: {problem}")
-        for name in names:
+        wanted = names if only is None else [n for n in names if n in set(only)]
+        if only is not None and len(wanted) != len(set(only)):
+            missing = sorted(set(only) - set(names))
+            raise ProductIntegrityError(f"{path}: no dataset {missing[0]!r} in this product")
+        for name in wanted:
             meta = metas[name]
             try:
                 data = f[name][()]
@@ -645,7 +652,7 @@ def read_product(path: str | os.PathLike, verify: bool = True) -> Product:
                 if actual != meta["sha256"]:
                     raise _sha_error(path, name, meta["sha256"], actual)
             datasets[name] = Dataset(data, meta["units"], meta["dims"])
-    if attrs["schema_version"] == pt.schema_version:
+    if attrs["schema_version"] == pt.schema_version and only is None:
         problems = pt.problems(datasets, attrs["conditions"])
         if problems:
             raise ProductIntegrityError(f"{path}: " + "; ".join(problems))

@@ -321,8 +321,9 @@ class Store:
         e = self._load_catalog().get(key)
         return e is not None and (self.root / e.path).is_file()
 
-    def read(self, key: str, verify: bool = True) -> Product:
-        """Read the product ``key``; ``verify`` recomputes every dataset checksum.
+    def read(self, key: str, verify: bool = True, only: Iterable[str] | None = None) -> Product:
+        """Read the product ``key``; ``verify`` recomputes every dataset checksum it reads,
+        ``only`` reads just those datasets (the header and catalog checks are whole).
 
         Besides :func:`~morfeo_calib.products.hdf5io.read_product`'s checks, the file must
         be the one the catalog describes (same type and key, same dataset checksums).
@@ -335,7 +336,7 @@ class Store:
         problems = self._catalog_mismatches(e, info)
         if problems:
             raise ProductIntegrityError(f"{path}: " + "; ".join(problems))
-        return read_product(path, verify=verify)
+        return read_product(path, verify=verify, only=only)
 
     #: Fields a catalog entry shares with its file's root attributes (provenance).
     _SHARED = ("product", "key", "schema_version", "created_utc", "config_sha256")

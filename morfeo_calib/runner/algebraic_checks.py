@@ -64,7 +64,7 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -169,16 +169,16 @@ def load_product_set(cfg: SystemConfig, store, elevation_deg: float, loop_produc
     matrix: the ``command_matrix``'s recorded inputs (reconstructor, projection,
     virtual_to_physical, layer_interaction), read by product and dataset name."""
     keys = dict(loop_products.keys)
-    cm = store.read(keys["command_matrix"])
+    cm = store.read(keys["command_matrix"], only=())  # its recorded inputs: no payload
 
-    def inp(name: str):
+    def inp(name: str, only=None):
         key = cm.inputs.get(name)
         if key is None:
             raise ProductIntegrityError(
                 f"product command_matrix (key {cm.key}) records no input {name!r}"
             )
         try:
-            prod = store.read(key)
+            prod = store.read(key, only=only)
         except ProductNotFoundError as exc:
             raise ProductIntegrityError(
                 f"product command_matrix (key {cm.key}): its input {name} ({key}) is not in "
@@ -187,16 +187,18 @@ def load_product_set(cfg: SystemConfig, store, elevation_deg: float, loop_produc
         keys[name] = key
         return prod
 
-    rec, proj, v2p, li = (
-        inp(n) for n in ("reconstructor", "projection", "virtual_to_physical", "layer_interaction")
-    )
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    rec = inp("reconstructor", ("R",))
+    proj, v2p = inp("projection"), inp("virtual_to_physical")
+    # only the subaperture centroids of the LGS (the interaction itself is 5 GB at full
+    # scale, read while the runner's model is also in memory)
+    li = inp("layer_interaction", [f"wfs/{w}/centroids" for w in lgs])
     dms = [d.name for d in cfg.dms]
     meta = v2p.metadata.get("dms", {})
     if all(meta.get(d, {}).get("identity", False) for d in dms):
         pi = None
     else:
         pi = sla.block_diag(*[_array(v2p, "virtual_to_physical", f"{d}/Pi") for d in dms])
-    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     cents = {w: _array(li, "layer_interaction", f"wfs/{w}/centroids") for w in lgs}
     tf = store.read(keys["temporal_filters"])
     filters = {}
@@ -583,25 +585,55 @@ def ref_response(pm: PhysicalModel, sensors: list[str], m2c: dict, to_dm: np.nda
 # --------------------------------------------------------------------------- runner
 
 
+def factor_checks(cfg: SystemConfig, ps: ProductSet, th: AlgebraicThresholds | None = None):
+    """``mc_factors`` and ``polc_h_consistent``: ``Mc`` and ``H`` recomputed from their
+    stored factors. Needs no runner model, so the gate makes them first and drops ``R``
+    and ``P`` (7 GB at full scale) before building it. ``None`` when the factors' shapes do
+    not chain (:func:`check_shapes` then names the product)."""
+    th = th or AlgebraicThresholds()
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    n_modes, n_slopes = ps.mc.shape
+    if ps.r.shape[1:] != (n_slopes,) or ps.p.shape != (n_modes, ps.r.shape[0]):
+        return None
+    if any(w not in ps.lgs_centroids for w in lgs):
+        return None
+    u = ttf_basis([ps.lgs_centroids[w] for w in lgs])
+    if u.shape[0] != n_slopes:
+        return None
+    tol = th.max_mc_factor_error
+    if ps.r.dtype == np.float32:  # products computed in float32 (compute.dtype)
+        tol = max(tol, th.max_mc_factor_error_float32)
+    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u), tol, "<=")]
+    if ps.h is not None and ps.h.shape == (n_modes, n_modes) and ps.d_dm is not None:
+        out.append(check("polc_h_consistent", polc_h_error(ps.h, ps.mc, ps.d_dm),
+                         th.max_h_error, "<="))  # fmt: skip
+    return tuple(out)
+
+
+def without_factors(ps: ProductSet) -> ProductSet:
+    """``ps`` with ``R`` and ``P`` replaced by zero-stride stand-ins of their shape and
+    dtype (for :func:`check_shapes`), their memory released."""
+    return replace(
+        ps,
+        r=np.broadcast_to(np.zeros((), ps.r.dtype), ps.r.shape),
+        p=np.broadcast_to(np.zeros((), ps.p.dtype), ps.p.shape),
+    )
+
+
 def algebraic_checks(
     cfg: SystemConfig,
     pm: PhysicalModel,
     ps: ProductSet,
     th: AlgebraicThresholds | None = None,
+    factors: tuple[GateCheck, ...] | None = None,
 ) -> tuple[GateCheck, ...]:
     """Every algebraic check of ``ps`` on the runner ``pm`` (module docstring), in a fixed
-    order; :func:`check_shapes` first (raises on a malformed set)."""
+    order; :func:`check_shapes` first (raises on a malformed set). ``factors``: the
+    :func:`factor_checks` already made (before the runner's model was built)."""
     th = th or AlgebraicThresholds()
     check_shapes(cfg, pm, ps)
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
-    u = ttf_basis([ps.lgs_centroids[w] for w in lgs])
-    tol = th.max_mc_factor_error
-    if ps.r.dtype == np.float32:  # products computed in float32 (compute.dtype)
-        tol = max(tol, th.max_mc_factor_error_float32)
-    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u), tol, "<=")]
-    if ps.h is not None:
-        out.append(check("polc_h_consistent", polc_h_error(ps.h, ps.mc, ps.d_dm),
-                         th.max_h_error, "<="))  # fmt: skip
+    out = list(factors if factors is not None else factor_checks(cfg, ps, th) or ())
     mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm)
     out += [check(f"dm_interaction_{d}", v, th.max_dm_interaction_mismatch, "<=")
             for d, v in mis.items()]  # fmt: skip

@@ -135,7 +135,9 @@ from morfeo_calib.runner.algebraic_checks import (
     AlgebraicThresholds,
     ProductSet,
     algebraic_checks,
+    factor_checks,
     load_product_set,
+    without_factors,
 )
 from morfeo_calib.runner.checks import GateCheck  # noqa: F401
 from morfeo_calib.runner.checks import check as _check
@@ -542,17 +544,22 @@ def validate_products(
     base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     duration = max(base.duration_s, steps / rate)
     opt = replace(base, duration_s=duration)
+    alg = replace(
+        algebraic or AlgebraicThresholds(),
+        max_dm_interaction_mismatch=th.max_dm_interaction_mismatch,
+    )
+    factors = None
+    if product_set is not None:  # Mc, H from their factors first, then R, P are dropped
+        factors = factor_checks(cfg, product_set, alg)
+        if factors is not None:
+            product_set = without_factors(product_set)
     pm = PhysicalModel(
         cfg, zenith_angle_deg=zenith_from_elevation(elevation_deg), seed=seed, options=opt
     )
     for name in inhibited:
         pm.inhibit(name)
     if product_set is not None:
-        alg = replace(
-            algebraic or AlgebraicThresholds(),
-            max_dm_interaction_mismatch=th.max_dm_interaction_mismatch,
-        )
-        pre = algebraic_checks(cfg, pm, product_set, alg)
+        pre = algebraic_checks(cfg, pm, product_set, alg, factors)
         keys = dict(product_set.keys)
         product_set = None  # R and P (5 + 2 GB at full scale) are not needed any more
     elif products.d_dm is not None:
