@@ -285,3 +285,20 @@ def test_diff_reports_per_dataset_differences(tmp_path, make_product):
     write_product(nan_vs_number, tmp_path / "c.h5")
     rows = {r.name: r for r in diff(tmp_path / "a.h5", tmp_path / "c.h5")}
     assert rows["x"].max_abs == np.inf
+
+
+def test_partial_read_loads_only_the_named_datasets(tmp_path, make_product):
+    """``only``: those datasets, verified; none at all for the metadata; an unknown name
+    is an integrity error naming it."""
+    store = Store(tmp_path / "st")
+    p = make_product(key="abc", inputs={"pupil": "p1"})
+    store.write(p)
+    q = store.read("abc", only=["blocks/LGSWFS1/M4/D"])
+    assert list(q.datasets) == ["blocks/LGSWFS1/M4/D"]
+    np.testing.assert_array_equal(
+        q.datasets["blocks/LGSWFS1/M4/D"].data, p.datasets["blocks/LGSWFS1/M4/D"].data
+    )
+    meta = store.read("abc", only=())
+    assert meta.datasets == {} and meta.inputs == {"pupil": "p1"}
+    with pytest.raises(ProductIntegrityError, match="no dataset 'nope'"):
+        store.read("abc", only=["D", "nope"])

@@ -137,3 +137,15 @@ def test_product_set_loop_fields_come_together():
             partial = {k: v for k, v in group.items() if k != missing}
             with pytest.raises(ValueError, match="together"):
                 ProductSet(**base, **partial)
+
+
+def test_without_factors_keeps_shapes_and_drops_memory():
+    from morfeo_calib.runner.algebraic_checks import ProductSet, without_factors
+
+    r = np.ones((30, 40), dtype=np.float32)
+    p = np.ones((5, 30))
+    ps = ProductSet(mc=np.ones((5, 40)), h=None, d_dm=np.ones((40, 5)), r=r, p=p, pi=None,
+                    lgs_centroids={}, m2c={}, filters={})  # fmt: skip
+    light = without_factors(ps)
+    assert light.r.shape == r.shape and light.r.dtype == np.float32
+    assert light.p.shape == p.shape and light.r.strides == (0, 0) and light.p.strides == (0, 0)
