@@ -9,6 +9,7 @@ an interrupted build resumes where it stopped.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import time
@@ -199,6 +200,20 @@ def available_memory_bytes() -> int | None:
         return None
 
 
+def return_freed_memory() -> None:
+    """Give the memory of freed arrays back to the operating system (glibc
+    ``malloc_trim``; elsewhere nothing). Arrays below glibc's mmap threshold (up to 32 MiB)
+    live in its heap, and freeing them leaves the pages resident for its own reuse — not
+    for the large arrays a following stage maps — so a released input would still count
+    in the node's peak memory."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def memory_limit_bytes(cfg: SystemConfig) -> tuple[float | None, str]:
     """The build's memory budget [bytes] and where it comes from."""
     if cfg.compute.memory_limit_gib is not None:
@@ -317,8 +332,11 @@ def run_plan(
             last_use[k] = i
 
     def release(done: int) -> None:
-        for k in [k for k in made if last_use.get(k, -1) <= done]:
+        gone = [k for k in made if last_use.get(k, -1) <= done]
+        for k in gone:
             del made[k]
+        if gone:
+            return_freed_memory()
 
     for index, item in enumerate(items):
         if item.cached:
@@ -332,12 +350,20 @@ def run_plan(
         def progress(done: int, total: int, it: PlanItem = item) -> None:
             notify("progress", it, {"done": done, "total": total})
 
+        def forget(name: str, it: PlanItem = item, held: dict = inputs) -> None:
+            """ctx.release: free the input (nothing of the build holds it any more)."""
+            held.pop(name, None)
+            made.pop(it.input_keys[name], None)
+            gc.collect()  # the stage's own cycles, if any, before the pages are returned
+            return_freed_memory()
+
         ctx = StageContext(
             restricted(cfg, item.visible or item.stage.reads, f"stage {item.stage.name!r}", rec),
             item.conditions,
             inputs,
             executor.map,
             progress=progress,
+            on_release=forget,
         )
         notify("start", item, {})
         t0 = time.perf_counter()

@@ -19,8 +19,9 @@ A :class:`Stage` declares
   read-only view of the configuration restricted to ``reads`` and its inputs' reads
   (transitively: they enter its key through the input keys)
   (:class:`~morfeo_calib.pipeline.view.ConfigView`: reading any other field raises
-  :class:`~morfeo_calib.pipeline.view.UndeclaredRead`), its conditions, its inputs, and
-  ``ctx.map`` for independent blocks;
+  :class:`~morfeo_calib.pipeline.view.UndeclaredRead`), its conditions, its inputs,
+  ``ctx.map`` for independent blocks and ``ctx.release(input)`` to free an input it has
+  copied what it needs from;
 * ``estimate(cfg) -> Estimate``: memory and FLOPs, for ``build --dry-run``; a fan-out
   stage whose cost depends on the variant gives ``variant_estimate(cfg, conditions)``
   instead (the node's conditions merged with the variant's), see :meth:`Stage.cost`;
@@ -67,7 +68,7 @@ class StageContext:
 
     ``inputs`` maps an input stage name to its :class:`Product`; ``map(fn, items)``
     runs ``fn`` over independent blocks on the build's executor (dask) and returns the
-    results in order.
+    results in order; ``release(name)`` says the stage is done with an input (see there).
     """
 
     def __init__(
@@ -77,12 +78,23 @@ class StageContext:
         inputs: Mapping[str, Product],
         mapper: Callable[[Callable, list], list],
         progress: Callable[[int, int], None] | None = None,
+        on_release: Callable[[str], None] | None = None,
     ):
         self.cfg = cfg
         self.conditions = dict(conditions)
         self.inputs = dict(inputs)
         self._mapper = mapper
         self._progress = progress
+        self._on_release = on_release
+
+    def release(self, name: str) -> None:
+        """The stage no longer needs input ``name``: the context drops it and the build
+        may free its arrays (a later stage reads it again from the store). A full-scale
+        input is several GiB; a stage that has copied what it needs releases it before its
+        big allocations, so that the node's peak memory is the stage's own work."""
+        self.inputs.pop(name)
+        if self._on_release is not None:
+            self._on_release(name)
 
     def map(self, fn: Callable, items: Iterable) -> list:
         return self._mapper(fn, list(items))

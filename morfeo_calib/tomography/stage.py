@@ -126,9 +126,13 @@ def _reconstructor(ctx: StageContext) -> StageResult:
     inter = ctx.inputs["layer_interaction"]
     bases = bases_from_product(ctx.inputs["modal_bases"])
     # D̃ stacked once, in the configured dtype (Fortran order, so that R comes back
-    # C-ordered), TTF-filtered in place; R is then computed in its memory
+    # C-ordered), TTF-filtered in place; R is then computed in its memory. The layer
+    # interaction is released once stacked (at full scale it is 5 GiB, as large as D̃).
+    ttf = ttf_from_product(cfg, inter)
     d_f = stacked(inter, "layer", _lgs(cfg), _layers(cfg), dtype=cfg.compute.dtype, order="F")
-    ttf_from_product(cfg, inter).apply(d_f, overwrite=True)
+    del inter
+    ctx.release("layer_interaction")
+    ttf.apply(d_f, overwrite=True)
     cphi = layer_prior_variances(cfg, bases, z)
     cn = noise_covariance(cfg, "lgs", z)
     r, diag = mmse_reconstructor(d_f, cn, 1.0 / cphi, dtype=cfg.compute.dtype, overwrite_d=True)
@@ -223,11 +227,13 @@ def lgs_slope_counts(cfg) -> list[int]:
 
 
 def _est_r(cfg) -> Estimate:
-    """The input ``layer_interaction``, the stacked ``D̃`` (which becomes ``G``, then
-    ``R``, in place) and ``N``: ``2 m n + n²``; normal matrix ``n² m`` (lower triangle),
-    Cholesky ``n³/3``, solve ``2 n² m``."""
+    """The input ``layer_interaction`` and the stacked ``D̃`` while stacking, then (the
+    input released) ``D̃`` (which becomes ``G``, then ``R``, in place) and ``N``:
+    ``m n + max(m n, n²)``; normal matrix ``n² m`` (lower triangle), Cholesky ``n³/3``,
+    solve ``2 n² m``."""
     m, n, _, b = lgs_sizes(cfg)
-    return Estimate(float(b * (2 * m * n + n * n)), float(m * n * n + n**3 / 3 + 2 * n * n * m))
+    memory = b * (m * n + max(m * n, n * n))
+    return Estimate(float(memory), float(m * n * n + n**3 / 3 + 2 * n * n * m))
 
 
 def _est_b(cfg) -> Estimate:

@@ -330,6 +330,44 @@ def test_a_product_is_released_after_its_last_reader(mini_cfg, tmp_path):
     assert len(report.computed) == 4
 
 
+def test_a_released_input_is_freed_during_the_stage_and_read_again_by_the_next(mini_cfg, tmp_path):
+    """``ctx.release`` frees an input while its stage still runs (nothing else holds
+    it); a later reader of the same product gets it again, read from the store."""
+    import gc
+    import weakref
+
+    seen: dict[str, weakref.ref] = {}
+
+    def blocks(ctx):
+        d = float(ctx.input_array("pupil", "diameter"))
+        seen["pupil"] = weakref.ref(ctx.inputs["pupil"])
+        ctx.release("pupil")
+        gc.collect()
+        assert "pupil" not in ctx.inputs and seen["pupil"]() is None
+        return StageResult({"blocks": Dataset(np.full((1, 3), d), "1", ("block", "i"))})
+
+    def late(ctx):  # reads pupil again after its release
+        got = float(ctx.input_array("pupil", "diameter"))
+        return StageResult({"x": Dataset(np.asarray(got), "1", ())})
+
+    g = _stages()
+    graph = StageGraph(
+        [
+            g["pupil"],
+            g["lgs"],
+            Stage("blocks", "test_blocks", blocks, reads=("lgs.radius_arcsec",),
+                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
+            Stage("late", "test_lgs", late, reads=("name",), inputs=("pupil", "blocks"),
+                  conditions=("elevation_deg",)),
+        ]
+    )  # fmt: skip
+    store = Store(tmp_path)
+    items = plan(mini_cfg, graph, store, None, [{"elevation_deg": 60.0}])
+    run_plan(mini_cfg, items, store, make_executor(serial=True))
+    late_key = next(it.key for it in items if it.stage.name == "late")
+    assert float(store.read(late_key).datasets["x"].data) == mini_cfg.telescope.diameter_m
+
+
 def test_a_variant_estimate_sees_the_variant(mini_cfg, tmp_path):
     from morfeo_calib.pipeline.stage import Estimate
 

@@ -33,7 +33,8 @@ def test_reconstructor_estimate_is_normal_cholesky_and_solve(mini_cfg):
     m = sum(m_w)
     (it,) = _items(mini_cfg, "reconstructor")
     assert it.estimate.flops == m * n * n + n**3 / 3 + 2 * n * n * m
-    assert it.estimate.memory_bytes == b * (2 * m * n + n * n)  # D (input), D̃→G→R, N
+    # D (input) and D̃ while stacking; then D is released: D̃→G→R and N
+    assert it.estimate.memory_bytes == b * (m * n + max(m * n, n * n))
 
 
 def test_slope_space_estimate_is_the_lower_blocks_only(mini_cfg):
