@@ -3,7 +3,10 @@
 A synthetic split-tomography problem with the MORFEO shape at reduced size — six LGS WFS
 of ``S`` subapertures each, ``N`` layer modes, ``Q`` DM modes, elongation-like 2×2 noise
 blocks, a von Kármán-like diagonal prior, a projection-like left factor ``L`` (Q × N) —
-measured both ways in this process:
+measured both ways in this process. The sizes keep the proportions of
+``data/configs/morfeo.yaml`` (LGS slopes : layer modes : DM modes = 38 640 : 34 100 : 6 265)
+at :data:`LAYER_MODES` layer modes, so that both routes' flop counts scale as at full size
+(their ratio is scale-free; only the BLAS efficiency of the smaller blocks is not):
 
 * **direct**: the MMSE solve over the valid LGS only (normal matrix, Cholesky, solve;
   :func:`~morfeo_calib.tomography.mmse.mmse_reconstructor`), then ``L R_K`` — what the
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,9 +35,24 @@ from morfeo_calib.tomography.degraded import degraded_command, slope_index, slop
 from morfeo_calib.tomography.mmse import mmse_reconstructor, projected_reconstructor
 
 N_WFS = 6
-S = 600  # subapertures per WFS (1200 slopes)
-N = 4000  # layer modes
-Q = 1200  # DM modes
+#: Layer modes of the reduced problem (MORFEO: 34 100).
+LAYER_MODES = 6000
+
+
+def morfeo_proportions(layer_modes: int = LAYER_MODES) -> tuple[int, int, int]:
+    """(subapertures per LGS WFS, layer modes, DM modes) in the proportions of the full
+    MORFEO configuration, scaled to ``layer_modes``."""
+    from morfeo_calib.config import derived, load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "data" / "configs" / "morfeo.yaml")
+    slopes = [derived.n_slopes(cfg, w) for w in cfg.wfs if w.kind == "lgs"]
+    n_full = sum(ly.n_modes for ly in cfg.reconstruction)
+    q_full = sum(d.n_modes for d in cfg.dms)
+    k = layer_modes / n_full
+    return round(k * max(slopes) / 2), layer_modes, round(k * q_full)
+
+
+S, N, Q = morfeo_proportions()
 
 
 def problem(s: int = S, n: int = N, q: int = Q, seed: int = 0, dtype=np.float64):

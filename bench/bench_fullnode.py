@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.bench_fullset import CONFIG, gemm_rate, plan_figures
+from bench.bench_fullset import CONFIG, MEASURED_KEYS, gemm_rate, plan_figures
 from bench.common import RESULTS, write_result
 from morfeo_calib.config import load_config
 
@@ -142,11 +142,7 @@ def merge_into_fullset(node: dict) -> None:
     if not path.exists():
         return
     doc = json.loads(path.read_text())
-    for k in ("node_wall_s", "node_peak_rss_gib", "achieved_gflops", "gate_full_s"):
-        if k in node:
-            doc[k] = node[k]
-    if "gate_full_peak_gib" in node:
-        doc["gate_full_peak_gib"] = node["gate_full_peak_gib"]
+    doc.update({k: node[k] for k in MEASURED_KEYS if k in node})
     doc["node_measured"] = "fullnode.json (same build: gemm rates, load, per-stage seconds)"
     path.write_text(json.dumps(doc, indent=2) + "\n")
 

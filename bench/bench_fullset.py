@@ -24,6 +24,7 @@ data/configs/morfeo.yaml``) is not run here: about half an hour of both cores.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections import defaultdict
@@ -32,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import bench_degraded as bd
-from bench.common import peak_rss_mib, write_result
+from bench.common import RESULTS, peak_rss_mib, write_result
 from morfeo_calib.config import load_config
 from morfeo_calib.pipeline.build import elevation_nodes, plan
 from morfeo_calib.pipeline.registry import default_graph
@@ -52,9 +53,9 @@ BEFORE_GFLOP = {
     "peak_stage_gib": 15.38,
 }
 
-# reduced size for the one-pattern speedup: the MORFEO ratios slopes/modes ≈ 1.13 and
-# DM modes/slopes ≈ 0.16, 6 × 1400 slopes
-S_SMALL, N_SMALL, Q_SMALL = 700, 7400, 1360
+# reduced size for the one-pattern speedup, in the MORFEO proportions (slopes/modes ≈
+# 1.13, DM modes/slopes ≈ 0.16): 6 × 1398 slopes, 7400 layer modes, 1360 DM modes
+S_SMALL, N_SMALL, Q_SMALL = bd.morfeo_proportions(7400)
 
 
 class _Empty:
@@ -122,6 +123,29 @@ def degraded_figures() -> dict:
     }
 
 
+MEASURED_KEYS = (
+    "node_wall_s",
+    "node_peak_rss_gib",
+    "achieved_gflops",
+    "gate_full_s",
+    "gate_full_peak_gib",
+)
+
+
+def measured_node() -> dict:
+    """The measured full-node keys of ``fullnode.json`` (:mod:`bench.bench_fullnode`, an
+    hour-long build run on its own), carried into ``fullset.json`` with where they come
+    from; nothing when that file is absent."""
+    path = RESULTS / "fullnode.json"
+    if not path.exists():
+        return {}
+    node = json.loads(path.read_text())
+    out = {k: node[k] for k in MEASURED_KEYS if k in node}
+    when = node.get("machine", {}).get("date_utc")
+    out["node_measured"] = f"fullnode.json ({when}: its own load, GEMM rates and per-stage seconds)"
+    return out
+
+
 def main() -> dict:
     cfg = load_config(CONFIG)
     load_before = os.getloadavg()
@@ -141,7 +165,7 @@ def main() -> dict:
         "node_wall_s_predicted": f32 / sgemm + figs["node_gflop_float64"] / dgemm,
         "node_wall_s_predicted_all_sgemm": figs["node_gflop"] / sgemm,
         "node_wall_s_target": 1800.0,
-        "node_wall_s": None,  # the full-scale build is not run by this benchmark
+        "node_wall_s": None,  # not run here: measured_node() from fullnode.json, if any
         "before": BEFORE_GFLOP,
         "degraded_speedup": deg["one_pattern"]["1_missing"]["speedup"],
         "degraded_speedup_vs_projected_direct": deg["one_pattern"]["1_missing"][
@@ -151,6 +175,7 @@ def main() -> dict:
         "degraded": deg,
         "bench_peak_rss_mib": peak_rss_mib(),
     }
+    out.update(measured_node())
     write_result("fullset", out)
     return out
 
