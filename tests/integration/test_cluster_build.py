@@ -236,14 +236,14 @@ def test_no_worker_big_enough_is_refused_before_anything_runs(cluster, tmp_path)
 
 
 def test_cli_local_cluster_too_small_for_a_stage_is_exit_2(tmp_path):
-    # a 3 MiB budget passes the whole-build check (the reconstructor needs 2.2 MiB) but
+    # a 3 MiB budget passes the whole-build check (the reconstructor needs 2.07 MiB) but
     # two workers declare 1.5 MiB each: refused before any worker starts
     cfg = tmp_path / "mini.yaml"
     cfg.write_text(mutated_yaml(MINI, lambda d: d["compute"].update(memory_limit_gib=0.003)))
     r = run("build", "reconstructor", "--config", str(cfg), "--store", str(tmp_path / "s"),
             "--cluster", "local", "--workers", "2")  # fmt: skip
     assert r.returncode == 2, r.stderr + r.stdout
-    assert "needs ≈ 0.00219 GiB but the largest worker of the cluster declares 0.0015 GiB" in (
+    assert "needs ≈ 0.00202 GiB but the largest worker of the cluster declares 0.0015 GiB" in (
         r.stderr
     ), r.stderr
     assert "Traceback" not in r.stderr
