@@ -23,6 +23,7 @@ from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import EXIT_STAGE_FAILED, MorfeoError
 from morfeo_calib.pipeline.executors import Executor
 from morfeo_calib.pipeline.graph import StageGraph
+from morfeo_calib.pipeline.holding import HeldProducts
 from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
 from morfeo_calib.pipeline.view import restricted
@@ -315,27 +316,12 @@ def run_plan(
     Each stage sees the configuration through its declared reads; with ``trace``, its
     undeclared reads are recorded (``trace[stage]``) instead of failing the stage."""
     report = BuildReport(items)
-    made: dict[str, Product] = {}  # products of this build, kept to avoid re-reading
+    held = HeldProducts(items, store)  # each product until its last reader, what it reads
     cfg_hash = config_sha256(cfg)
     notify = listener or (lambda event, item, info: None)
 
-    def product_for(key: str) -> Product:
-        if key not in made:
-            made[key] = store.read(key)
-        return made[key]
-
-    # a product is held only until the last item that reads it (full-scale inputs are
-    # several GiB each: a node must not accumulate them)
-    last_use: dict[str, int] = {}
-    for i, it in enumerate(items):
-        for k in it.input_keys.values():
-            last_use[k] = i
-
     def release(done: int) -> None:
-        gone = [k for k in made if last_use.get(k, -1) <= done]
-        for k in gone:
-            del made[k]
-        if gone:
+        if held.after(done):
             return_freed_memory()
 
     for index, item in enumerate(items):
@@ -344,16 +330,19 @@ def run_plan(
             notify("cached", item, {})
             release(index)
             continue
-        inputs = {name: product_for(k) for name, k in item.input_keys.items()}
+        inputs = {
+            name: held.get(k, index, item.stage.input_need(name))
+            for name, k in item.input_keys.items()
+        }
         rec = None if trace is None else trace.setdefault(item.stage.name, set())
 
         def progress(done: int, total: int, it: PlanItem = item) -> None:
             notify("progress", it, {"done": done, "total": total})
 
-        def forget(name: str, it: PlanItem = item, held: dict = inputs) -> None:
+        def forget(name: str, it: PlanItem = item, given: dict = inputs) -> None:
             """ctx.release: free the input (nothing of the build holds it any more)."""
-            held.pop(name, None)
-            made.pop(it.input_keys[name], None)
+            given.pop(name, None)
+            held.forget(it.input_keys[name])
             gc.collect()  # the stage's own cycles, if any, before the pages are returned
             return_freed_memory()
 
@@ -394,8 +383,7 @@ def run_plan(
         dt = time.perf_counter() - t0
         report.computed.append(item.key)
         report.seconds[item.key] = dt
-        if last_use.get(item.key, -1) > index:
-            made[item.key] = product
+        held.keep(product, index)
         del inputs, ctx, result, product
         release(index)
         notify("done", item, {"seconds": dt})

@@ -7,7 +7,9 @@ A :class:`Stage` declares
   its datasets (names or patterns, units, dims) and schema version — the registry and
   ``schemas/products.json`` are generated from these declarations; a bare type name is
   accepted for a type registered elsewhere (tests, plugins);
-* ``inputs``: the stages whose products it consumes;
+* ``inputs``: the stages whose products it consumes; ``input_datasets``, for an input
+  of which it reads only some datasets, their name patterns (the build then holds and
+  reads only those: :mod:`~morfeo_calib.pipeline.holding`);
 * ``reads``: the configuration fields it reads, as dotted paths into the resolved
   configuration (``"telescope"``, ``"atmosphere.outer_scale_m"``, ``"wfs"``). Only these
   enter its key, so changing any other field leaves it cached;
@@ -128,10 +130,21 @@ class Stage:
     variants: Callable[[Any], list[dict[str, Any]]] | None = None
     #: the cost of one product from its conditions (variant included); overrides estimate
     variant_estimate: Callable[[SystemConfig, Mapping[str, Any]], Estimate] | None = None
+    #: input name → the dataset name patterns (fnmatch) the stage reads of it; an input
+    #: not named here is read whole (:mod:`~morfeo_calib.pipeline.holding`)
+    input_datasets: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:
             raise ValueError(f"stage {self.name!r} reads nothing: its key would be constant")
+        unknown = sorted(set(self.input_datasets) - set(self.inputs))
+        if unknown:
+            raise ValueError(f"stage {self.name!r}: input_datasets names non-inputs {unknown}")
+
+    def input_need(self, name: str) -> frozenset[str] | None:
+        """The dataset patterns the stage reads of input ``name`` (``None``: all of it)."""
+        patterns = self.input_datasets.get(name)
+        return None if patterns is None else frozenset(patterns)
 
     def cost(self, cfg: SystemConfig, conditions: Mapping[str, Any]) -> Estimate:
         """The estimate of one product of this stage at ``conditions``."""

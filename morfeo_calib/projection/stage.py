@@ -51,6 +51,7 @@ from morfeo_calib.schedule.conditions import dm_placement
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.degraded import degraded_command, update_condition_bound
 from morfeo_calib.tomography.stage import (
+    CENTROIDS,
     NOISE_READS,
     degraded_flops,
     degraded_memory,
@@ -156,6 +157,10 @@ def _est_projection(cfg) -> Estimate:
 
 
 # ----------------------------------------------------------------------- command matrix
+
+
+#: What the POLC and degraded stages read of the interaction product (``D_DM`` blocks).
+DM_BLOCKS = ("dm/*/*/modal",)
 
 
 def pi_block(cfg, product: Product) -> np.ndarray | None:
@@ -323,6 +328,7 @@ COMMAND_STAGE = Stage(
     _command,
     reads=("wfs",),
     inputs=("reconstructor", "projection", "layer_interaction", "virtual_to_physical"),
+    input_datasets={"layer_interaction": CENTROIDS},
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
@@ -333,6 +339,7 @@ POLC_STAGE = Stage(
     _polc,
     reads=("wfs", "dms", "loops.ho", "validation.max_sensitivity_peak"),
     inputs=("command_matrix", "interaction"),
+    input_datasets={"command_matrix": ("Mc",), "interaction": DM_BLOCKS},
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
 )
@@ -342,6 +349,11 @@ DEGRADED_STAGE = Stage(
     _degraded,
     reads=NOISE_READS,
     inputs=("slope_space_matrix", "command_matrix", "ttf_filter", "interaction"),
+    input_datasets={
+        "command_matrix": ("PiPR",),
+        "ttf_filter": ("basis",),
+        "interaction": DM_BLOCKS,
+    },
     conditions=("elevation_deg", "pfdm_rotation_deg", "lgs_validity"),
     variants=lgs_patterns,
     version=2,

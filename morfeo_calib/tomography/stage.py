@@ -29,7 +29,7 @@ the multirate look-up tables in :mod:`morfeo_calib.multirate.stage`.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 
@@ -83,6 +83,10 @@ def stacked(
             j += w
         i += h
     return out
+
+
+#: What :func:`ttf_from_product` reads of an interaction product.
+CENTROIDS = ("wfs/*/centroids",)
 
 
 def ttf_from_product(cfg, interaction: Product) -> TTFFilter:
@@ -176,7 +180,11 @@ def lgs_slope_sizes(cfg, inter: Product) -> list[int]:
 def _slope_space(ctx: StageContext) -> StageResult:
     """The lower WFS-pair blocks of ``B̂ = G N⁻¹ Gᵀ`` (:func:`slope_space_blocks`)."""
     cfg = ctx.cfg
+    # the layer interaction as this stage's own copy (released by the build): each WFS's
+    # blocks are dropped once stacked, so that D (5 GiB at full scale) shrinks as B̂ grows
     inter = ctx.inputs["layer_interaction"]
+    ctx.release("layer_interaction")
+    inter = replace(inter, datasets=dict(inter.datasets))
     rec = ctx.inputs["reconstructor"]
     r = rec.datasets["R"].data
     lgs, layers = _lgs(cfg), _layers(cfg)
@@ -184,7 +192,10 @@ def _slope_space(ctx: StageContext) -> StageResult:
 
     def rows(w: int) -> np.ndarray:  # D̃_w = F_w D_w of one WFS, in the dtype of R
         d = stacked(inter, "layer", [lgs[w]], layers, dtype=r.dtype)
-        return degraded_ttf(cfg, inter, [lgs[w]]).apply(d, overwrite=True)
+        ttf = degraded_ttf(cfg, inter, [lgs[w]])
+        for c in layers:
+            del inter.datasets[f"layer/{lgs[w]}/{c}/modal"]
+        return ttf.apply(d, overwrite=True)
 
     blocks, flops = slope_space_blocks(rows, r, noise.parts)
     return StageResult(
@@ -236,15 +247,26 @@ def _est_r(cfg) -> Estimate:
     return Estimate(float(memory), float(m * n * n + n**3 / 3 + 2 * n * n * m))
 
 
-def _est_b(cfg) -> Estimate:
-    """Inputs ``D`` and ``R``, the lower blocks of ``B̂``, one WFS of ``G`` and of
-    ``R W⁻¹``; flops of :func:`slope_space_blocks`."""
+def slope_space_memory(cfg) -> float:
+    """Peak bytes of :func:`_slope_space`: the input ``R`` throughout; at WFS ``w``, the
+    rows of ``D`` not yet used (those of ``w`` dropped once stacked), ``G_w``, one WFS of
+    ``R W⁻¹`` and the lower blocks of ``B̂`` done so far — the largest over ``w``."""
     m, n, _, b = lgs_sizes(cfg)
     sizes = lgs_slope_counts(cfg)
-    lower = sum(sizes[w] * sizes[v] for w in range(len(sizes)) for v in range(w + 1))
-    return Estimate(
-        float(b * (2 * m * n + lower + 2 * max(sizes) * n)), slope_space_flops(sizes, n)
-    )
+    off = np.cumsum([0, *sizes])
+    peak, done = 0, 0
+    for w, mw in enumerate(sizes):
+        stacking = (m - off[w]) * n + mw * n + done
+        done += sum(mw * sizes[v] for v in range(w + 1))
+        working = (m - off[w + 1]) * n + mw * n + max(sizes) * n + done
+        peak = max(peak, stacking, working)
+    return float(b * (m * n + peak))
+
+
+def _est_b(cfg) -> Estimate:
+    """:func:`slope_space_memory`; flops of :func:`slope_space_blocks`."""
+    _, n, _, _ = lgs_sizes(cfg)
+    return Estimate(slope_space_memory(cfg), slope_space_flops(lgs_slope_counts(cfg), n))
 
 
 def degraded_flops(cfg, present) -> float:
@@ -340,6 +362,7 @@ TTF_STAGE = Stage(
     _ttf,
     reads=("wfs",),
     inputs=("layer_interaction",),
+    input_datasets={"layer_interaction": CENTROIDS},
     conditions=("elevation_deg",),
     description="Low-rank LGS tip-tilt-focus slope filter.",
 )

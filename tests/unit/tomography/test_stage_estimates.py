@@ -46,8 +46,13 @@ def test_slope_space_estimate_is_the_lower_blocks_only(mini_cfg):
     (it,) = _items(mini_cfg, "slope_space_matrix")
     assert it.estimate.flops == n * (m * m + sum(s * s for s in m_w))
     assert it.estimate.flops < 0.6 * 2 * m * m * n
+    # R throughout; D shrinks WFS by WFS as the lower blocks of B̂ grow: the peak is
+    # above R + the blocks and below the old bound R + D + all blocks + G_w + R_v W⁻¹
     lower = sum(m_w[i] * m_w[j] for i in range(6) for j in range(i + 1))
-    assert it.estimate.memory_bytes == b * (2 * m * n + lower + 2 * max(m_w) * n)
+    mem = it.estimate.memory_bytes
+    assert b * (m * n + lower) < mem < b * (2 * m * n + lower + 2 * max(m_w) * n)
+    last = m_w[-1]  # at the last WFS: no D left but G_5; every block done
+    assert mem >= b * (m * n + last * n + max(m_w) * n + lower)
 
 
 def test_degraded_estimate_follows_each_pattern(mini_cfg):
