@@ -296,6 +296,22 @@ def test_fan_out_feeds_a_fan_out_over_the_same_variants(mini_cfg, tmp_path):
         plan(mini_cfg, StageGraph([a, other]), store)
 
 
+def _late_reader_plan(cfg, store, blocks, late, late_inputs):
+    """pupil, lgs, ``blocks`` (reads both) and ``late`` (reads ``late_inputs``), planned."""
+    g = _stages()
+    graph = StageGraph(
+        [
+            g["pupil"],
+            g["lgs"],
+            Stage("blocks", "test_blocks", blocks, reads=("lgs.radius_arcsec",),
+                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
+            Stage("late", "test_lgs", late, reads=("name",), inputs=late_inputs,
+                  conditions=("elevation_deg",)),
+        ]
+    )  # fmt: skip
+    return plan(cfg, graph, store, None, [{"elevation_deg": 60.0}])
+
+
 def test_a_product_is_released_after_its_last_reader(mini_cfg, tmp_path):
     """The build holds an input product only until the last stage that reads it."""
     import gc
@@ -312,19 +328,8 @@ def test_a_product_is_released_after_its_last_reader(mini_cfg, tmp_path):
         assert seen["pupil"]() is None
         return StageResult({"x": Dataset(np.asarray(1.0), "1", ())})
 
-    g = _stages()
-    graph = StageGraph(
-        [
-            g["pupil"],
-            g["lgs"],
-            Stage("blocks", "test_blocks", blocks, reads=("lgs.radius_arcsec",),
-                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
-            Stage("late", "test_lgs", late, reads=("name",), inputs=("lgs", "blocks"),
-                  conditions=("elevation_deg",)),
-        ]
-    )  # fmt: skip
     store = Store(tmp_path)
-    items = plan(mini_cfg, graph, store, None, [{"elevation_deg": 60.0}])
+    items = _late_reader_plan(mini_cfg, store, blocks, late, ("lgs", "blocks"))
     assert [it.stage.name for it in items][-1] == "late"
     report = run_plan(mini_cfg, items, store, make_executor(serial=True))
     assert len(report.computed) == 4
@@ -350,19 +355,8 @@ def test_a_released_input_is_freed_during_the_stage_and_read_again_by_the_next(m
         got = float(ctx.input_array("pupil", "diameter"))
         return StageResult({"x": Dataset(np.asarray(got), "1", ())})
 
-    g = _stages()
-    graph = StageGraph(
-        [
-            g["pupil"],
-            g["lgs"],
-            Stage("blocks", "test_blocks", blocks, reads=("lgs.radius_arcsec",),
-                  inputs=("pupil", "lgs"), conditions=("elevation_deg",)),
-            Stage("late", "test_lgs", late, reads=("name",), inputs=("pupil", "blocks"),
-                  conditions=("elevation_deg",)),
-        ]
-    )  # fmt: skip
     store = Store(tmp_path)
-    items = plan(mini_cfg, graph, store, None, [{"elevation_deg": 60.0}])
+    items = _late_reader_plan(mini_cfg, store, blocks, late, ("pupil", "blocks"))
     run_plan(mini_cfg, items, store, make_executor(serial=True))
     late_key = next(it.key for it in items if it.stage.name == "late")
     assert float(store.read(late_key).datasets["x"].data) == mini_cfg.telescope.diameter_m
