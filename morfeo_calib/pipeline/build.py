@@ -23,7 +23,7 @@ from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.errors import EXIT_STAGE_FAILED, MorfeoError
 from morfeo_calib.pipeline.executors import Executor
 from morfeo_calib.pipeline.graph import StageGraph
-from morfeo_calib.pipeline.holding import HeldProducts
+from morfeo_calib.pipeline.holding import HeldProducts, return_freed_memory
 from morfeo_calib.pipeline.keys import config_slice, normalise_conditions, stage_key
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext
 from morfeo_calib.pipeline.view import restricted
@@ -199,20 +199,6 @@ def available_memory_bytes() -> int | None:
         return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (OSError, ValueError, AttributeError):
         return None
-
-
-def return_freed_memory() -> None:
-    """Give the memory of freed arrays back to the operating system (glibc
-    ``malloc_trim``; elsewhere nothing). Arrays below glibc's mmap threshold (up to 32 MiB)
-    live in its heap, and freeing them leaves the pages resident for its own reuse — not
-    for the large arrays a following stage maps — so a released input would still count
-    in the node's peak memory."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 def memory_limit_bytes(cfg: SystemConfig) -> tuple[float | None, str]:

@@ -51,6 +51,20 @@ def subset(product: Product, names: Sequence[str]) -> Product:
     return dataclasses.replace(product, datasets={n: product.datasets[n] for n in names})
 
 
+def return_freed_memory() -> None:
+    """Give the memory of freed arrays back to the operating system (glibc
+    ``malloc_trim``; elsewhere nothing). Arrays below glibc's mmap threshold (up to 32 MiB)
+    live in its heap, and freeing them leaves the pages resident for its own reuse — not
+    for the large arrays a following stage maps — so a released input would still count
+    in the node's peak memory."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 class HeldProducts:
     """The products a build holds for its later readers (module docstring).
 
