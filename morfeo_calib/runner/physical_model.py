@@ -400,9 +400,21 @@ class PhysicalModel:
         r = self._through_layers(self._layer_to_science, n, t, layer_opd)
         c = self._commands(commands)
         if c.any():
-            for d, smp in zip(self.dms, self._dm_samplers, strict=True):
-                r += smp.sample(c[self.command_slices[d.name]])
+            self._add_dm_science(r, c)
         return r.reshape(len(self.directions), -1)
+
+    def _add_dm_science(self, out: np.ndarray, c: np.ndarray) -> None:
+        """``out`` (flattened science samples) += the DMs' OPD of strokes ``c``."""
+        for d, smp in zip(self.dms, self._dm_samplers, strict=True):
+            out += smp.sample(c[self.command_slices[d.name]])
+
+    def dm_science_opd(self, commands: np.ndarray) -> np.ndarray:
+        """The DMs' OPD [m] (n_directions, n_points) on the science pupil samples for
+        actuator strokes ``commands`` [m, all DMs]: :meth:`science_opd` without the
+        atmosphere (linear in the commands)."""
+        out = np.zeros(len(self.directions) * self.science_pupil.n_points)
+        self._add_dm_science(out, self._commands(commands))
+        return out.reshape(len(self.directions), -1)
 
     def source_opd(
         self,

@@ -80,12 +80,17 @@ def lgs_bias(pm: PhysicalModel, amplitude_m: float = AMPLITUDE_M) -> np.ndarray:
     )
 
 
+def science_z5_projector(pm: PhysicalModel) -> np.ndarray:
+    """The row of the least-squares fit of piston, tip, tilt and Z5 on the science pupil's
+    samples that gives the Z5 coefficient [m RMS per m of OPD]."""
+    p = pm.science_pupil
+    basis = np.column_stack([np.ones_like(p.x), p.x, p.y, z5(pm.cfg, p.x, p.y)])
+    return np.linalg.pinv(basis)[3]
+
+
 def science_z5(pm: PhysicalModel, commands: np.ndarray) -> float:
     """Z5 [m RMS] of the DM OPD of ``commands``, mean over the science directions."""
-    p = pm.science_pupil
-    d = pm.science_opd(0.0, commands) - pm.science_opd(0.0, None)
-    basis = np.column_stack([np.ones_like(p.x), p.x, p.y, z5(pm.cfg, p.x, p.y)])
-    return float(np.mean(np.linalg.lstsq(basis, d.T, rcond=None)[0][3]))
+    return float(np.mean(pm.dm_science_opd(commands) @ science_z5_projector(pm)))
 
 
 def expected_remaining(
@@ -94,17 +99,27 @@ def expected_remaining(
     """``q_exp`` after each of ``cycles`` Ref cycles: the unit step the accelerated
     configured Ref controller leaves on a unit plant with the configured delay plus
     ``extra_delay`` [Ref frames] (entry ``k − 1`` after ``k`` cycles)."""
+    return expected_remaining_many(cfg, cycles, np.array([gain_per_cycle]), extra_delay)[:, 0]
+
+
+def expected_remaining_many(
+    cfg, cycles: int, gains_per_cycle: np.ndarray, extra_delay: int = 0
+) -> np.ndarray:
+    """:func:`expected_remaining` for several gains per cycle at once, ``(cycles, n)``:
+    one channel per gain. The controller is linear, so a numerator scaled by ``k`` is the
+    unscaled controller fed ``k`` times the error."""
     loop = cfg.loops.ref
     tf = from_controller(loop.controller)
-    k = gain_per_cycle / float(loop.controller.gain)
-    ctl = MaskedController(np.asarray(tf.num) * k, np.asarray(tf.den), 1)
-    delay = DelayLine(float(loop.delay_frames) + extra_delay, 1)
-    applied = np.zeros(1)
-    out = np.empty(cycles)
+    k = np.asarray(gains_per_cycle, dtype=float).ravel() / float(loop.controller.gain)
+    ctl = MaskedController(np.asarray(tf.num), np.asarray(tf.den), k.size)
+    delay = DelayLine(float(loop.delay_frames) + extra_delay, k.size)
+    every = np.ones(k.size, dtype=bool)
+    applied = np.zeros(k.size)
+    out = np.empty((cycles, k.size))
     for i in range(cycles):
         err = 1.0 - applied  # the unit step minus the applied correction
-        applied = delay.push(ctl.step(err, np.ones(1, dtype=bool)))
-        out[i] = 1.0 - applied[0]
+        applied = delay.push(ctl.step(k * err, every))
+        out[i] = 1.0 - applied
     return out
 
 
@@ -114,15 +129,17 @@ def fitted_gain_ratio(cfg, q: np.ndarray, first: int) -> tuple[float, float]:
     ``k − 1`` after ``k`` cycles) best from cycle ``first`` on, by least squares over
     ``log₂ ρ`` in [−4, 4] (steps of 1/16) and an extra lag of 0 – :data:`MAX_EXTRA_LAG`
     Ref cycles (the HO loop's response to the offset and the Ref WFS's integration over
-    its cycle, which the unit plant leaves out; not judged), and the fit's RMS residual."""
+    its cycle, which the unit plant leaves out; not judged), and the fit's RMS residual.
+    Ties go to the smallest lag, then the smallest gain."""
     best = (math.inf, math.nan)
     sel = slice(first, q.size)
+    ratios = 2.0 ** (np.arange(-64, 65) / 16.0)
     for lag in range(MAX_EXTRA_LAG + 1):
-        for l2 in np.arange(-64, 65) / 16.0:
-            e = expected_remaining(cfg, q.size, GAIN_PER_CYCLE * 2.0**l2, lag)
-            rms = float(np.sqrt(np.mean((q[sel] - e[sel]) ** 2)))
-            if rms < best[0]:
-                best = (rms, 2.0**l2)
+        e = expected_remaining_many(cfg, q.size, GAIN_PER_CYCLE * ratios, lag)
+        rms = np.sqrt(np.mean((q[sel, None] - e[sel]) ** 2, axis=0))
+        i = int(np.argmin(rms))
+        if rms[i] < best[0]:
+            best = (float(rms[i]), float(ratios[i]))
     return best[1], best[0]
 
 
@@ -138,7 +155,8 @@ def accelerated(products: LoopProducts, cfg, gain_per_cycle: float = GAIN_PER_CY
 
 
 def _z5_series(pm: PhysicalModel, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([science_z5(pm, x - y) for x, y in zip(a, b, strict=True)])
+    row = science_z5_projector(pm)
+    return np.array([np.mean(pm.dm_science_opd(x - y) @ row) for x, y in zip(a, b, strict=True)])
 
 
 def ref_step_checks(
@@ -163,7 +181,9 @@ def ref_step_checks(
                 if (k + 1) % cycle == 0:  # the end of each Ref cycle
                     out.append(c.copy())
 
+            # Only the commands are read: one science sample (not one every 2 frames).
             r = run_loop(pm, fast, steps, settle_frames=steps // 2, truth_loop=on,
+                         science_every=steps, open_loop_every=steps,
                          lgs_slope_bias=bias if biased else None, on_frame=keep)  # fmt: skip
             diverged |= r.diverged or len(out) != CYCLES
             runs[on, biased] = np.array(out) if len(out) == CYCLES else np.zeros((CYCLES, 1))
