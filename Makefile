@@ -9,6 +9,7 @@ STAMP  := $(VENV)/.installed
 CONFIG ?= data/configs/mini.yaml
 STORE  ?= store
 PYTEST_ARGS ?=
+TEST_WORKERS ?= 2
 
 .PHONY: run test test-heavy bench bench-night schemas lint typecheck clean venv venv-specula test-specula bench-specula
 
@@ -25,9 +26,10 @@ venv: $(STAMP)
 run: $(STAMP)
 	$(BIN)/morfeo-calib run --config $(CONFIG) --store $(STORE)
 
-## The test suite (default markers: everything but full-scale runs).
+## The test suite (default markers: everything but full-scale runs), on TEST_WORKERS
+## pytest-xdist processes (a test file stays on one worker: its fixtures are built once).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not fullscale and not heavy" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -m "not fullscale and not heavy" -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 ## The heavy sweeps on mini (gate over seeds and elevations, node tolerance): ~30 min.
 test-heavy: $(STAMP)

@@ -10,11 +10,6 @@ from rich.table import Table
 from morfeo_calib.config import load_config
 from morfeo_calib.config.conditions import configured_elevation, zenith_from_elevation
 from morfeo_calib.errors import MorfeoError, ValidationFailed
-from morfeo_calib.misregistration.campaign import (  # noqa: F401 (re-exported)
-    estimate_into_store,
-    measure_from_runner,
-    store_bases,
-)
 
 from .common import MAX_SEED, check_number, console, handles_errors
 
@@ -88,6 +83,12 @@ def execute(
     save_measured: Path | None = None,
 ):
     """Estimate, write the ``misregistration`` product, exit 1 when it is invalid."""
+    from morfeo_calib.misregistration.campaign import (
+        estimate_into_store,
+        measure_from_runner,
+        store_bases,
+    )
+
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
     cfg = load_config(config)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.table import Table
@@ -11,9 +12,11 @@ from morfeo_calib.config import load_config
 from morfeo_calib.config.conditions import configured_elevation
 from morfeo_calib.errors import ValidationFailed
 from morfeo_calib.products.store import Store
-from morfeo_calib.runner.gate import GateReport, validate
 
 from .common import MAX_SEED, check_number, check_writable_file, console, handles_errors
+
+if TYPE_CHECKING:  # the runner (scipy.signal, …) is imported when a command runs
+    from morfeo_calib.runner.gate import GateReport
 
 
 def print_report(report: GateReport) -> None:
@@ -59,6 +62,7 @@ def execute(
         effective_config,
         stale_products,
     )
+    from morfeo_calib.runner.gate import validate
 
     check_number("--elevation", elevation, 10.0, 90.0, low_open=True, unit="°")
     check_number("--seed", seed, 0, MAX_SEED)
