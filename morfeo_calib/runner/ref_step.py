@@ -21,7 +21,10 @@ checks verify each Ref look-up-table matrix against the runner's own NGS interac
   noise draws (Ref loop on/off × disturbance on/off) give the closed loops' response to
   the disturbance alone: ``z_on``, ``z_off`` the science-path Z5 [m RMS, mean over the
   science directions] of the DM commands' difference after :data:`CYCLES` Ref cycles.
-  ``q = z_on / z_off`` is the fraction the Ref loop left.
+  ``q = z_on / z_off`` is the fraction the Ref loop left. Since only differences enter,
+  the four runs hold the gate's screens frozen at ``t = 0`` (the turbulence cancels
+  whatever its evolution: on mini the figures equal those of evolving screens to 5e-15,
+  at a quarter of the cost) and read one science sample each.
 * **Expected**: the same accelerated integrator (the configuration's controller, delay
   and cycle) on a unit plant, ``q_exp`` after as many cycles (the HO loop's own lag, a
   few HO frames, is not modelled: it changes ``ln q`` by a few per cent).
@@ -181,9 +184,8 @@ def ref_step_checks(
                 if (k + 1) % cycle == 0:  # the end of each Ref cycle
                     out.append(c.copy())
 
-            # Only the commands are read: one science sample (not one every 2 frames).
             r = run_loop(pm, fast, steps, settle_frames=steps // 2, truth_loop=on,
-                         science_every=steps, open_loop_every=steps,
+                         science_every=steps, open_loop_every=steps, frozen=True,
                          lgs_slope_bias=bias if biased else None, on_frame=keep)  # fmt: skip
             diverged |= r.diverged or len(out) != CYCLES
             runs[on, biased] = np.array(out) if len(out) == CYCLES else np.zeros((CYCLES, 1))

@@ -43,3 +43,28 @@ def test_ref_step_gain(mini_cfg, ngs_loop_products, scale, passes):
         assert q[-1] < 0.35 and 0.5 < fig["gain_ratio"] < 2.0
     if scale < 0:
         assert q[-1] > 1.5  # the wrong sign adds to the error
+
+
+def test_the_response_to_the_disturbance_does_not_depend_on_the_screens(
+    mini_cfg, ngs_loop_products
+):
+    """The premise of the check's frozen screens: the loops are linear, so the commands'
+    response to the LGS-path bias (biased minus unbiased run, same noise draws) is the
+    same whether the screens evolve or stay frozen at t = 0."""
+    from morfeo_calib.runner.loop import run_loop
+    from morfeo_calib.runner.ref_step import accelerated, lgs_bias
+
+    products = accelerated(config_plant(mini_cfg, ngs_loop_products), mini_cfg)
+    pm = _model(mini_cfg)
+    bias = lgs_bias(pm)
+    response = {}
+    for frozen in (False, True):
+        final = []
+        for b in (bias, None):
+            pm.reset_noise()
+            r = run_loop(pm, products, 60, settle_frames=30, frozen=frozen, lgs_slope_bias=b)
+            final.append(r.final_commands)
+        response[frozen] = final[0] - final[1]
+    scale = np.max(np.abs(response[False]))
+    assert scale > 0
+    np.testing.assert_allclose(response[True], response[False], rtol=0, atol=1e-9 * scale)
