@@ -107,8 +107,8 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
 
 5. **Ref step** (:mod:`~morfeo_calib.runner.ref_step`, ``validation.ref_step_check``,
    on by default): the Ref loop, accelerated to 0.03 per Ref cycle, removing a 50 nm
-   LGS-path astigmatism in closed loop (four linear runs on the same screens and noise:
-   the response to the disturbance alone); the loop gain fitted from its trajectory over
+   LGS-path astigmatism in closed loop (four linear runs on the same frozen screens and
+   noise: the response to the disturbance alone); the loop gain fitted from its trajectory over
    the configured one (``ref_step_gain_error`` = ``|log₂ ratio|`` ≤ 1). Mini at 60°, seed
    0: correct products 0.74 (fit RMS 0.025); Ref matrices sign-flipped or ``Π P E``
    sign-flipped: the offset grows (3.6× the disturbance, fit RMS 1.5: ``inf``); matrices
