@@ -217,7 +217,11 @@ def _normal(d, noise: _Noise, prior: _Prior, dt, overwrite_d: bool, timings: dic
     """``N`` (Fortran order; its lower triangle is valid) and ``G = W D`` or ``B = Cn⁻¹ D``."""
     m, n = d.shape
     t0 = time.perf_counter()
-    nmat = np.empty((n, n), dtype=dt, order="F")
+    # Zeroed, not empty: the Gram fills only the lower triangle, the prior adds whole
+    # blocks, and uninitialised memory above the diagonal (unread, but added to) would
+    # raise floating-point warnings that depend on what the heap held. Large arrays come
+    # zeroed from the kernel either way (no extra pass).
+    nmat = np.zeros((n, n), dtype=dt, order="F")
     if noise.can_whiten:
         g = _whitened(d, noise, dt, overwrite_d)
         timings["whiten"] = time.perf_counter() - t0
