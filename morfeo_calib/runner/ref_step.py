@@ -91,9 +91,11 @@ def science_z5_projector(pm: PhysicalModel) -> np.ndarray:
     return np.linalg.pinv(basis)[3]
 
 
-def science_z5(pm: PhysicalModel, commands: np.ndarray) -> float:
-    """Z5 [m RMS] of the DM OPD of ``commands``, mean over the science directions."""
-    return float(np.mean(pm.dm_science_opd(commands) @ science_z5_projector(pm)))
+def science_z5(pm: PhysicalModel, commands: np.ndarray, row: np.ndarray | None = None) -> float:
+    """Z5 [m RMS] of the DM OPD of ``commands``, mean over the science directions
+    (``row``: :func:`science_z5_projector`, computed when not given)."""
+    row = science_z5_projector(pm) if row is None else row
+    return float(np.mean(pm.dm_science_opd(commands) @ row))
 
 
 def expected_remaining(
@@ -159,7 +161,7 @@ def accelerated(products: LoopProducts, cfg, gain_per_cycle: float = GAIN_PER_CY
 
 def _z5_series(pm: PhysicalModel, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     row = science_z5_projector(pm)
-    return np.array([np.mean(pm.dm_science_opd(x - y) @ row) for x, y in zip(a, b, strict=True)])
+    return np.array([science_z5(pm, x - y, row) for x, y in zip(a, b, strict=True)])
 
 
 def ref_step_checks(
