@@ -547,8 +547,13 @@ class Validation(Frozen):
     paired_reference: bool = True
     max_reference_residual_ratio: PositiveFloat = 1.5
     #: The products' static reconstructor against the runner's MMSE optimum in the same
-    #: modes, by their expected field residual under the runner's statistics.
-    max_reference_model_residual_ratio: PositiveFloat = 1.38
+    #: modes, by their expected field residual under the runner's statistics. The correct
+    #: products' ratio depends on the configuration's reconstruction model and the
+    #: elevation, not the seed (bench/results/gate_model_ratio.json: mini 1.256 – 1.330
+    #: from 30° to 85°); a threshold between its maximum and 1.1 × its minimum rejects
+    #: every product 10 % worse at every elevation. Recalibrate it for a new configuration
+    #: with ``python -m bench.run gate_model_ratio``.
+    max_reference_model_residual_ratio: PositiveFloat = 1.355
     #: The pattern run (runner/pattern_checks.py), opt-in: every LO validity pattern forced
     #: for this many HO frames (0, the default: no pattern run; 30 exercises all seven on
     #: mini), each segment's tip-tilt on its fast sensors over the uncorrected at most this.

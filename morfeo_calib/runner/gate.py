@@ -77,13 +77,21 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
 
    * ``reference_model_residual_ratio``: the expected tip-tilt-removed field residual of
      the products' static reconstructor ``M2C·Mc`` under the runner's statistics over the
-     optimum's — deterministic (no seed spread). Correct mini products: 1.256 (30°),
-     1.330 (45°), 1.299 (60°), 1.273 (85°) → threshold 1.38. At 60°, rebuilt consistently
-     from a mutated configuration: two reconstruction layers instead of three 1.414, the
-     Cn² fractions reversed 1.402 (both rejected); a projection for the small science field
-     1.318 and a Cn² profile of 85 % ground layer 1.262 (better than the configured
-     profile's own products on mini) are not; at 30° none of the four is (1.260, 1.287,
-     1.275, 1.203 against 1.256 for the correct products).
+     optimum's — deterministic (no seed spread), so the correct products' ratio is a
+     curve of elevation: on mini 1.256 (30°), 1.321 (40°), 1.330 (45°, the maximum),
+     1.299 (60°), 1.273 (85°) (bench/results/gate_model_ratio.json, every 5°) →
+     threshold 1.355, above the maximum (margin ≥ 1.9 %) and below 1.1 × the minimum
+     (1.382): **a product whose model residual is 10 % above the correct one's fails at
+     every elevation** (≥ 7.9 % at 30°, ≥ 1.9 % at 45°; tests/integration/
+     test_gate_model_ratio.py: gain errors of either sign, a random perturbation, one LGS
+     ignored). At 60°, rebuilt consistently from a mutated configuration: two
+     reconstruction layers instead of three 1.414 (+8.9 % on the correct products' 1.299),
+     the Cn² fractions reversed 1.402 (+7.9 %), projection Tikhonov ×100 1.451, half the
+     layer modes 1.453 — all rejected; a projection for the small science field 1.318
+     (+1.5 %) and a Cn² profile of 85 % ground layer 1.262 (−2.8 %: better than the
+     configured profile's own products) are not degradations of the static reconstructor
+     and pass. At 30° two layers and reversed Cn² cost only +0.3 % and +2.5 % (the
+     high layer's range doubles and meets the 16 km reconstruction plane) and pass.
    * ``reference_residual_ratio``: the products' closed-loop field residual over that of
      the MMSE closed on the same seed, screens, noise and disturbances (POLC, the
      configuration's controller, the products' LO loop). Correct products: 1.00 – 1.34
@@ -94,16 +102,9 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
      reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
      1.00 / 1.08: none above 1.5 on both seeds.
 
-   The correct mini products are themselves 26 – 33 % above the runner's optimum in the
-   model and 0 – 34 % in closed loop, by an amount that changes with the elevation and the
-   seed more than the mutations above change it: no fixed ratio threshold passes the
-   correct products everywhere and rejects a 10 % degradation everywhere.
-4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`), opt-in
-   (``validation.lo_pattern_segment_frames`` > 0; default 0): every LO validity pattern
-   forced for a segment of a second closed loop on the same model, each judged on its own
-   (``lo_pattern_<pattern>_tip_tilt_ratio``). Not on by default: its per-segment figure
-   is too noisy (correct products up to 4.5 on the sweep, 3 false positives in 24 runs at
-   threshold 2); the algebraic ``lo_lut_<pattern>`` checks judge every pattern's matrix.
+   The closed-loop ratio of correct products spreads with the seed (0 – 34 % above the
+   reference over 0.8 s runs) more than the mutations above move it; the model ratio
+   carries the 10 % criterion, the closed-loop one the gross errors.
 
 5. **Ref step** (:mod:`~morfeo_calib.runner.ref_step`, ``validation.ref_step_check``,
    on by default): the Ref loop, accelerated to 0.03 per Ref cycle, removing a 50 nm
@@ -198,7 +199,7 @@ class GateThresholds:
     max_dm_interaction_mismatch: float = 0.06
     max_field_tip_tilt_ratio: float = 1.0
     max_reference_residual_ratio: float = 1.5
-    max_reference_model_residual_ratio: float = 1.38
+    max_reference_model_residual_ratio: float = 1.355
     max_lo_pattern_tip_tilt_ratio: float = 2.0
     lo_pattern_segment_frames: int = 0
     ref_step_check: bool = True

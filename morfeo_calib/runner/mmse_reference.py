@@ -213,8 +213,8 @@ def runner_statistics(
     low_order: bool = True,
 ) -> RunnerStatistics:
     """The statistics of the module docstring for the model ``pm`` (its elevation, its
-    true DM placement, its noise); ``noise_gain`` scales the noise covariance (the HO
-    loop's noise-variance gain, :func:`loop_noise_gain`, for the closed loop's estimate)."""
+    true DM placement, its noise); ``noise_gain`` scales the noise covariance (e.g. a
+    closed loop's noise-variance gain; the gate uses 1, the static estimate)."""
     cfg = pm.cfg
     lgs = [s for s in pm.wfs if s.kind == "lgs"]
     if node_pitch_m is None:
