@@ -21,10 +21,13 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 * ``polc_h_consistent``: ``‖H − (I − Mc D_DM)‖_F / ‖Mc D_DM‖_F`` — ≤ 1e-6 (with this
   ``H`` the POLC residual is ``−Mc (s − D_DM m) − m``, exactly the pseudo-open loop).
 * ``dm_interaction_<DM>``: the products' ``D_DM`` against the runner's own noise-free
-  measurement of the same DM modes (:func:`dm_interaction_mismatch`) — ≤ 0.06.
+  measurement of the same DM modes (:func:`dm_interaction_mismatch`), extrapolated to
+  zero pixel size from the runner's sampling and a twice finer one
+  (:func:`runner_dm_mode_response`) — ≤ 0.06.
 * ``dm_interaction_modes_<DM>``: the same, mode by mode, the largest — ≤ 0.15 (correct
-  mini products: 0.057 on M4's last mode, 0.018 / 0.009 on DM2 / DM1 at 30°–85°; M4's
-  tip and tilt columns of M2C swapped: 1.41, while the whole-DM ratio stays at 0.03).
+  mini products: 0.0073 on M4's worst mode, 0.0034 / 0.0017 on DM2 / DM1 at 30°–85°,
+  0.057 / 0.018 / 0.009 before the extrapolation; M4's tip and tilt columns of M2C
+  swapped: 1.41, while the whole-DM ratio stays small).
 * ``mc_ttf_blind_<LGS>``: the largest of ``‖Mc a‖ / (‖Mc‖₂ ‖a‖)`` over the runner's own
   slope signatures ``a`` of tip, tilt and focus at that LGS WFS (the sampled gradient of
   ``x``, ``y``, ``r²/2`` through its SH model; uplink jitter and sodium altitude are
@@ -379,24 +382,61 @@ def ttf_leak(mc: np.ndarray, signatures: np.ndarray, norm: float | None = None) 
     return max(float(np.linalg.norm(mc @ a) / (n2 * np.linalg.norm(a))) for a in signatures.T)
 
 
+def runner_dm_mode_response(cfg: SystemConfig, pm: PhysicalModel, m2c: dict) -> dict:
+    """Per DM: the runner's LGS slopes [rad] per unit of each of the products' DM modes
+    (their M2C), extrapolated to zero pixel size.
+
+    The runner samples each subaperture on its pupil pixel ``h``; the slope of a smooth
+    influence function then carries an error of first order in ``h`` (on mini, against
+    the products: 0.068 / 0.034 / 0.017 of M4's response at oversampling 1 / 2 / 4). The
+    response is measured on ``pm`` and on a calibration model of the same sensors and DMs
+    at twice its oversampling (``RunnerOptions(atmosphere=False)``: no layers), and
+    combined as ``2 T(h/2) − T(h)`` (Richardson): the first-order term cancels (mini,
+    M4: 0.014 from oversampling 1 and 2, 0.0045 from 2 and 4). The finer model is built
+    block by block — one WFS × DM at a time, never its dense interaction."""
+    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
+    rows = _rows(pm, lgs)
+    fine = PhysicalModel(
+        cfg,
+        zenith_angle_deg=pm.zenith_angle_deg,
+        options=replace(pm.options, oversampling=2 * pm.options.oversampling, atmosphere=False),
+    )
+    out = {}
+    for dm in cfg.dms:
+        m = m2c[dm.name]
+        cols = pm.command_slices[dm.name]
+        coarse = pm.dm_to_slopes[np.ix_(rows, np.arange(cols.start, cols.stop))] @ m
+        finer = np.vstack([fine.dm_block(w, dm.name) @ m for w in lgs])
+        out[dm.name] = 2.0 * finer - coarse
+    return out
+
+
 def dm_interaction_mismatch(
-    cfg: SystemConfig, pm: PhysicalModel, m2c: dict, d_dm, *, per_mode: bool = False
+    cfg: SystemConfig,
+    pm: PhysicalModel,
+    m2c: dict,
+    d_dm,
+    *,
+    per_mode: bool = False,
+    response: dict | None = None,
 ) -> dict:
     """Per DM: ‖D_product − D_runner‖_F / ‖D_runner‖_F over the LGS slopes.
 
     ``D_runner`` is the runner's own linear, noise-free response of the products' DM modes
-    (their M2C) on its independent DM and SH models — a calibration check: a product
-    built for the wrong geometry (elevation node, mis-registration) disagrees with what
-    the telescope-side model measures. ``per_mode``: the largest of the same ratio
-    taken mode by mode (column by column), which a low-order error cannot hide in (the
-    slopes of a unit-RMS tip are small beside a high-order mode's).
+    (their M2C) on its independent DM and SH models, extrapolated to zero pixel size
+    (:func:`runner_dm_mode_response`; ``response`` when already computed) — a
+    calibration check: a product built for the wrong geometry (elevation node,
+    mis-registration) disagrees with what the telescope-side model measures.
+    ``per_mode``: the largest of the same ratio taken mode by mode (column by column),
+    which a low-order error cannot hide in (the slopes of a unit-RMS tip are small
+    beside a high-order mode's).
     """
-    rows = _rows(pm, [w.name for w in cfg.wfs if w.kind == "lgs"])
+    if response is None:
+        response = runner_dm_mode_response(cfg, pm, m2c)
     out, col = {}, 0
     for dm in cfg.dms:
         m = m2c[dm.name]
-        cols = pm.command_slices[dm.name]
-        theirs = pm.dm_to_slopes[np.ix_(rows, np.arange(cols.start, cols.stop))] @ m
+        theirs = response[dm.name]
         ours = d_dm[:, col : col + m.shape[1]]
         col += m.shape[1]
         if per_mode:
@@ -634,10 +674,12 @@ def algebraic_checks(
     check_shapes(cfg, pm, ps)
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     out = list(factors if factors is not None else factor_checks(cfg, ps, th) or ())
-    mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm)
+    response = runner_dm_mode_response(cfg, pm, ps.m2c)
+    mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, response=response)
     out += [check(f"dm_interaction_{d}", v, th.max_dm_interaction_mismatch, "<=")
             for d, v in mis.items()]  # fmt: skip
-    mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, per_mode=True)
+    mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, per_mode=True, response=response)
+    del response
     out += [check(f"dm_interaction_modes_{d}", v, th.max_dm_mode_mismatch, "<=")
             for d, v in mis.items()]  # fmt: skip
     rows = _rows(pm, lgs)

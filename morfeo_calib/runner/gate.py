@@ -46,12 +46,12 @@ still pass; tests/integration/test_gate_mutations.py). The closed-loop figures
 alone do *not* separate products of the wrong elevation node (30° products used at 60°:
 residual ratio +5.5 – 10.4 % on the same seed, inside the seed spread) nor a true
 half-pitch (0.4 m) M4 shift (+0 – 18 %, runner tip-tilt loop); the per-DM interaction
-check does (see :class:`GateThresholds`: 0.091 / 0.161 on DM2 / DM1 for the wrong node,
-0.77 on M4 for the stale mis-registration, against ≤ 0.034 for correct products). With the
+check does (see :class:`GateThresholds`: 0.093 / 0.163 on DM2 / DM1 for the wrong node,
+0.80 on M4 for the stale mis-registration, against ≤ 0.0045 for correct products). With the
 LO and Ref loops of the products closed, the half-pitch M4 shift also fails the
 closed-loop checks (``make run``'s settings, seed 0: residual ratio 5.6, command growth
-8.1, dm_interaction_M4 0.79); after ``misreg estimate --from-runner`` and a rebuild: 0.50,
-0.96 and 0.035, a pass.
+8.1, dm_interaction_M4 0.79 before the check's extrapolation to zero pixel size); after
+``misreg estimate --from-runner`` and a rebuild: 0.50, 0.96 and 0.035 (the same), a pass.
 
 Since issue 18 (a campaign of mutated products, 23 of 45 passed the loop-only gate) the
 gate is a list of named checks in three groups, each a :class:`GateCheck` with its
@@ -163,10 +163,12 @@ class GateThresholds:
     * ``max_dm_interaction_mismatch``: per DM, relative Frobenius difference between the
       products' ``D_DM`` (LGS slopes × DM modes) and the runner's own noise-free
       measurement of the same modes on its independent model at this elevation, with its
-      true mis-registration — ≤ 0.06. Correct mini products: 0.034 (M4), 0.010 (DM2),
-      0.005 (DM1), the runner's first-order sampling error; products of the 30° node at
-      60°: 0.036 / 0.091 / 0.161; an M4 really shifted by half a pitch: 0.77, by a tenth
-      of a pitch: 0.16.
+      true mis-registration, extrapolated to zero pixel size (the runner's sampling and a
+      twice finer one) — ≤ 0.06. Correct mini products: 0.0045 (M4), 0.0023 (DM2),
+      0.0011 (DM1) at 30° – 85° (0.034 / 0.010 / 0.005 before the extrapolation: the
+      runner's first-order sampling error, 0.104 on the full-scale M4 at oversampling 1,
+      which failed correct products); products of the 30° node at 60°: 0.015 / 0.093 /
+      0.163; an M4 really shifted by half a pitch: 0.80, by a tenth of a pitch: 0.16.
     * ``max_field_tip_tilt_ratio``: the tip-tilt part of the closed-loop WFE (the
       quadrature difference of total and tip-tilt-removed), RMS over the field, over the
       open loop's — ≤ 1.0 (the NGS loops, checked on their own: they must reduce the
@@ -336,28 +338,11 @@ def field_residual_ratio(result: LoopResult) -> float:
 
 
 def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, products: LoopProducts) -> dict:
-    """Per DM: ‖D_product − D_runner‖_F / ‖D_runner‖_F over the LGS slopes.
-
-    ``D_runner`` is the runner's own push-pull-free (linear, noise-free) response of the
-    products' DM modes (their M2C) on its independent DM and SH models — a calibration
-    check: a product built for the wrong geometry (elevation node, mis-registration)
-    disagrees with what the telescope-side model measures.
-    """
+    """Per DM: ‖D_product − D_runner‖_F / ‖D_runner‖_F over the LGS slopes, for loop
+    products (:func:`~morfeo_calib.runner.algebraic_checks.dm_interaction_mismatch`)."""
     if products.d_dm is None:
         raise ValueError("the loop products carry no D_DM (loaded for an LGS validity pattern)")
-    lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
-    rows = np.concatenate(
-        [np.arange(pm.slope_slices[w].start, pm.slope_slices[w].stop) for w in lgs]
-    )
-    out = {}
-    col = 0
-    for dm in cfg.dms:
-        m2c = products.m2c[dm.name]
-        theirs = pm.dm_to_slopes[rows][:, pm.command_slices[dm.name]] @ m2c
-        ours = products.d_dm[:, col : col + m2c.shape[1]]
-        col += m2c.shape[1]
-        out[dm.name] = float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
-    return out
+    return _dm_mismatch(cfg, pm, products.m2c, products.d_dm)
 
 
 def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateCheck, ...]:

@@ -75,6 +75,9 @@ class RunnerOptions:
     the intrinsic spot FWHM of named WFSs. ``wfs_pupil`` is the true pupil image on the
     lenslets of named WFSs (:class:`~morfeo_calib.runner.sh_model.TruePupilImage`); a WFS
     not named takes ``validation.true_wfs_pupil``, else its configured registration.
+    ``atmosphere=False`` builds the sensors and DMs only (no layers, no screens, and the
+    dense DM interaction only when read): a calibration model, e.g. the finer sampling of
+    the gate's DM interaction check, at a fraction of a loop model's memory.
     """
 
     oversampling: int = 2
@@ -89,6 +92,7 @@ class RunnerOptions:
     dm_misregistration: dict[str, Misregistration] = field(default_factory=dict)
     wfs_dm_misregistration: dict[tuple[str, str], Misregistration] = field(default_factory=dict)
     wfs_pupil: dict[str, TruePupilImage] = field(default_factory=dict)
+    atmosphere: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,6 +224,8 @@ class PhysicalModel:
         self._layer_to_science: list[sp.csr_matrix] = []
         lam_ref = reference_wavelength_m(cfg)
         planes = []
+        if not opt.atmosphere:
+            self.layers = []
         for layer in self.layers:
             wfs_pts = [self._wfs_plane_points(i, layer.distance_m) for i in range(len(self.wfs))]
             sci_pts = self._science_plane_points(layer.distance_m)
@@ -256,19 +262,33 @@ class PhysicalModel:
             self.command_slices[d.name] = slice(start, start + d.n_actuators)
             start += d.n_actuators
         self.n_commands = start
-        self._dm_to_slopes = np.zeros((self.n_slopes, self.n_commands))
-        self._dm_samplers: list[DMGridSampler] = []
+        self._dm_to_slopes: np.ndarray | None = None
+        if opt.atmosphere:
+            self._dm_to_slopes = self._dense_dm_to_slopes()
+        self._dm_samplers: list[DMGridSampler] = [
+            DMGridSampler(d, *self._science_plane_points(d.distance_m), self.pixel_m)
+            for d in self.dms
+        ]
+
+    def dm_block(self, wfs_name: str, dm_name: str) -> np.ndarray:
+        """The slopes [rad] of ``wfs_name`` per metre of stroke of each actuator of
+        ``dm_name`` (n_slopes of the WFS, n_actuators of the DM), computed afresh: the
+        DM with its true placement as that WFS sees it, sampled at the WFS's points on the
+        DM's plane through the SH model."""
+        i = next(k for k, s in enumerate(self.wfs) if s.name == wfs_name)
+        d = next(x for x in self.dms if x.name == dm_name)
+        px, py = self._wfs_plane_points(i, d.distance_m)
+        return _slopes_of_influence(
+            self.wfs[i].sampling.gradient, self.dm_seen_by(wfs_name, dm_name), px, py
+        )
+
+    def _dense_dm_to_slopes(self) -> np.ndarray:
+        out = np.zeros((self.n_slopes, self.n_commands))
         for d in self.dms:
             cols = self.command_slices[d.name]
-            for i, s in enumerate(self.wfs):
-                seen = self.dm_seen_by(s.name, d.name)
-                px, py = self._wfs_plane_points(i, d.distance_m)
-                self._dm_to_slopes[self.slope_slices[s.name], cols] = _slopes_of_influence(
-                    s.sampling.gradient, seen, px, py
-                )
-            self._dm_samplers.append(
-                DMGridSampler(d, *self._science_plane_points(d.distance_m), self.pixel_m)
-            )
+            for s in self.wfs:
+                out[self.slope_slices[s.name], cols] = self.dm_block(s.name, d.name)
+        return out
 
     # ------------------------------------------------------------------ geometry
 
@@ -341,6 +361,8 @@ class PhysicalModel:
     def dm_to_slopes(self) -> np.ndarray:
         """The model's own DM interaction [rad per m of stroke] (slope, actuator), read-only:
         the DMs sampled on the runner's grid through its SH model, noise-free."""
+        if self._dm_to_slopes is None:  # a calibration model (atmosphere=False)
+            self._dm_to_slopes = self._dense_dm_to_slopes()
         v = self._dm_to_slopes.view()
         v.setflags(write=False)
         return v
@@ -365,7 +387,7 @@ class PhysicalModel:
         s = self._through_layers(self._layer_to_slopes, self.n_slopes, t, layer_opd)
         c = self._commands(commands)
         if c.any():
-            s += self._dm_to_slopes @ c
+            s += self.dm_to_slopes @ c
         return s
 
     def read(self, geometric: np.ndarray, wfs_names: list[str] | None = None) -> np.ndarray:

@@ -119,3 +119,13 @@ def test_dm_to_slopes_built_by_sample_blocks_is_the_same(mini_cfg, model, monkey
     monkeypatch.setattr(pmod, "INFLUENCE_BLOCK_BYTES", 8 * 100 * 37)  # ~37 samples a block
     blocked = PhysicalModel(mini_cfg, seed=5, options=RunnerOptions(duration_s=0.05))
     np.testing.assert_allclose(blocked.dm_to_slopes, model.dm_to_slopes, rtol=0, atol=1e-9)
+
+
+def test_a_calibration_model_has_the_loop_models_sensors_and_dms(mini_cfg, model):
+    cal = PhysicalModel(mini_cfg, seed=5, options=RunnerOptions(atmosphere=False))
+    assert cal.screens == [] and cal.layers == []
+    assert cal._dm_to_slopes is None  # the dense interaction only when read
+    for w, d in (("LGSWFS2", "M4"), ("LGSWFS5", "DM1"), ("LOWFS3", "DM2")):
+        want = model.dm_to_slopes[model.slope_slices[w]][:, model.command_slices[d]]
+        np.testing.assert_array_equal(cal.dm_block(w, d), want)
+    np.testing.assert_array_equal(cal.dm_to_slopes, model.dm_to_slopes)
