@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,7 +82,7 @@ def main() -> dict:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="gate_ratio_") as tmp:
         store = Store(Path(tmp) / "store")
-        nodes = [{"elevation_deg": e} for e in ELEVATIONS]
+        nodes: list[Mapping[str, Any]] = [{"elevation_deg": e} for e in ELEVATIONS]
         run_plan(cfg, plan(cfg, default_graph(), store, HO_STAGES, nodes), store,
                  make_executor(workers=2))  # fmt: skip
         build_s = time.perf_counter() - t0
