@@ -77,3 +77,21 @@ def full_build(mini_cfg, tmp_path_factory):
     items = plan(mini_cfg, default_graph(), store, nodes=elevation_nodes(mini_cfg), trace=trace)
     report = run_plan(mini_cfg, items, store, make_executor(workers=2), trace=trace)
     return store, items, report, trace
+
+
+def gate_store_with(cfg, gate_store, directory: Path, elevations) -> object:
+    """A copy of the session's ``gate_store`` in ``directory`` with the gate's products
+    (``GATE_STAGES``) added at the elevation nodes ``elevations`` [deg]."""
+    import shutil
+
+    from morfeo_calib.pipeline.build import plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+    from morfeo_calib.runner.loop import GATE_STAGES
+
+    store = Store(shutil.copytree(gate_store.root, directory / "s"))
+    nodes = [{"elevation_deg": float(e)} for e in elevations]
+    run_plan(cfg, plan(cfg, default_graph(), store, GATE_STAGES, nodes), store,
+             make_executor(workers=2))  # fmt: skip
+    return store

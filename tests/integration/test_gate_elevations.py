@@ -10,16 +10,10 @@ acceptance — eight seeds at each elevation — is ``heavy`` (``make test-heavy
 
 from __future__ import annotations
 
-import shutil
-
 import pytest
 
-from morfeo_calib.pipeline.build import plan, run_plan
-from morfeo_calib.pipeline.executors import make_executor
-from morfeo_calib.pipeline.registry import default_graph
-from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import validate
-from morfeo_calib.runner.loop import GATE_STAGES
+from tests.conftest import gate_store_with
 
 ELEVATIONS = (30.0, 45.0, 60.0, 85.0)
 
@@ -27,11 +21,7 @@ ELEVATIONS = (30.0, 45.0, 60.0, 85.0)
 @pytest.fixture(scope="module")
 def store(mini_cfg, gate_store, tmp_path_factory):
     """The session's gate store (60°) with the other elevation nodes added."""
-    st = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("elev") / "s"))
-    nodes = [{"elevation_deg": e} for e in ELEVATIONS]
-    run_plan(mini_cfg, plan(mini_cfg, default_graph(), st, GATE_STAGES, nodes), st,
-             make_executor(workers=2))  # fmt: skip
-    return st
+    return gate_store_with(mini_cfg, gate_store, tmp_path_factory.mktemp("elev"), ELEVATIONS)
 
 
 def _passes(cfg, store, elevation, seed):
@@ -45,10 +35,7 @@ def _passes(cfg, store, elevation, seed):
 @pytest.fixture(scope="module")
 def store_30(mini_cfg, gate_store, tmp_path_factory):
     """The session's gate store (60°) with the 30° node added."""
-    st = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("elev30") / "s"))
-    run_plan(mini_cfg, plan(mini_cfg, default_graph(), st, GATE_STAGES, [{"elevation_deg": 30.0}]),
-             st, make_executor(workers=2))  # fmt: skip
-    return st
+    return gate_store_with(mini_cfg, gate_store, tmp_path_factory.mktemp("elev30"), [30.0])
 
 
 def test_correct_products_pass_at_30_degrees(mini_cfg, store_30):

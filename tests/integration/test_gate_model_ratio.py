@@ -17,25 +17,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 
 import numpy as np
 import pytest
 
 from morfeo_calib.config.conditions import zenith_from_elevation
-from morfeo_calib.pipeline.build import plan, run_plan
-from morfeo_calib.pipeline.executors import make_executor
-from morfeo_calib.pipeline.registry import default_graph
-from morfeo_calib.products.store import Store
 from morfeo_calib.runner.gate import (
     GateThresholds,
     reference_model_ratio,
     runner_options,
     validate_products,
 )
-from morfeo_calib.runner.loop import GATE_STAGES, load_products
+from morfeo_calib.runner.loop import load_products
 from morfeo_calib.runner.mmse_reference import expected_residual, runner_statistics
 from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+from tests.conftest import gate_store_with
 
 ELEVATIONS = (30.0, 45.0, 60.0, 85.0)
 DEGRADATION = 1.10
@@ -43,12 +39,8 @@ DEGRADATION = 1.10
 
 @pytest.fixture(scope="module")
 def store(mini_cfg, gate_store, tmp_path_factory):
-    """The session's gate store with the HO chain added at the other elevations."""
-    st = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("ratio") / "s"))
-    nodes = [{"elevation_deg": e} for e in ELEVATIONS]
-    run_plan(mini_cfg, plan(mini_cfg, default_graph(), st, GATE_STAGES, nodes), st,
-             make_executor(workers=2))  # fmt: skip
-    return st
+    """The session's gate store with the gate's products added at the other elevations."""
+    return gate_store_with(mini_cfg, gate_store, tmp_path_factory.mktemp("ratio"), ELEVATIONS)
 
 
 def _statistics(cfg, elevation):
