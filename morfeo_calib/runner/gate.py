@@ -94,9 +94,9 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
      high layer's range doubles and meets the 16 km reconstruction plane) and pass.
    * ``reference_residual_ratio``: the products' closed-loop field residual over that of
      the MMSE closed on the same seed, screens, noise and disturbances (POLC, the
-     configuration's controller, the products' LO loop). Correct products: 1.00 – 1.34
-     over seeds 0 – 1 at 30° – 85° (bench/results/gate_margins.json for the sweep; 60°:
-     1.02 and 1.10, 45° seed 1: 1.34) → threshold 1.5, a gross-error detector. Seeds 0
+     configuration's controller, the products' LO loop). Correct products: 0.79 – 1.28
+     over 8 seeds at 30°, 45°, 60°, 85° (bench/results/gate_margins.json; an earlier
+     sweep of seeds 0 – 1 reached 1.34) → threshold 1.5, a gross-error detector. Seeds 0
      and 1 at 60°: HO gain ten times too low 1.21 / 1.69 (rejected by
      ``temporal_filters_ho_response``), two reconstruction layers 1.17 / 1.46, Cn²
      reversed 1.10 / 1.21, small-field projection 1.07 / 1.14, 85 % ground layer
