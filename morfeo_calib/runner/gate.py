@@ -106,6 +106,13 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    reference over 0.8 s runs) more than the mutations above move it; the model ratio
    carries the 10 % criterion, the closed-loop one the gross errors.
 
+4. **Pattern run** (:mod:`~morfeo_calib.runner.pattern_checks`), opt-in
+   (``validation.lo_pattern_segment_frames`` > 0; default 0): every LO validity pattern
+   forced for a segment of a second closed loop on the same model, each judged on its own
+   (``lo_pattern_<pattern>_tip_tilt_ratio``). Not on by default: its per-segment figure
+   is too noisy (correct products up to 4.5 on the sweep, 3 false positives in 24 runs at
+   threshold 2); the algebraic ``lo_lut_<pattern>`` checks judge every pattern's matrix.
+
 5. **Ref step** (:mod:`~morfeo_calib.runner.ref_step`, ``validation.ref_step_check``,
    on by default): the Ref loop, accelerated to 0.03 per Ref cycle, removing a 50 nm
    LGS-path astigmatism in closed loop (four linear runs on the same frozen screens and
