@@ -103,32 +103,45 @@ def gate_figures(text: str, wall: float, peak: float | None, rc: int, report: Pa
     }
 
 
-def main() -> dict:
-    cfg = load_config(CONFIG)
+def build_and_validate(config: Path, root: Path, *, validate: bool = True) -> dict:
+    """Build ``config`` into a fresh ``root/store`` and (``validate``) run the gate on it,
+    each in a child process under ``/usr/bin/time -v``; SGEMM/DGEMM rates measured just
+    before, in the same run. Returns the figures (module docstring)."""
+    cfg = load_config(config)
     exe = str(Path(sys.executable).with_name("morfeo-calib"))
-    keep = os.environ.get("MORFEO_FULLNODE_STORE")
-    root = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="fullnode_"))
     store = root / "store"
     if store.exists():
         shutil.rmtree(store)
     load_before = os.getloadavg()
     sgemm, dgemm = gemm_rate(np.float32), gemm_rate(np.float64)
-    cmd = [exe, "build", "--config", str(CONFIG), "--store", str(store)]
+    cmd = [exe, "build", "--config", str(config), "--store", str(store)]
     rc, wall, peak, text = _timed(cmd, root / "build.log")
     out: dict = {
-        "config": "data/configs/morfeo.yaml",
         "load_average_before_1_5_15min": list(load_before),
         "gemm_gflops": sgemm,
         "dgemm_gflops": dgemm,
         "build_exit": rc,
         **figures(text, wall, peak, cfg),
     }
-    if rc == 0 and os.environ.get("MORFEO_FULLNODE_VALIDATE", "1") != "0":
+    if rc != 0:
+        out["build_tail"] = text[-4000:]
+    if rc == 0 and validate:
         report = root / "gate.json"
-        vcmd = [exe, "validate", "--config", str(CONFIG), "--store", str(store)]
+        vcmd = [exe, "validate", "--config", str(config), "--store", str(store)]
         vrc, vwall, vpeak, vtext = _timed([*vcmd, "--report", str(report)], root / "gate.log")
         out.update(gate_figures(vtext, vwall, vpeak, vrc, report))
     out["load_average_after_1_5_15min"] = list(os.getloadavg())
+    return out
+
+
+def main() -> dict:
+    keep = os.environ.get("MORFEO_FULLNODE_STORE")
+    root = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="fullnode_"))
+    validate = os.environ.get("MORFEO_FULLNODE_VALIDATE", "1") != "0"
+    out = {
+        "config": "data/configs/morfeo.yaml",
+        **build_and_validate(CONFIG, root, validate=validate),
+    }
     write_result("fullnode", out)
     merge_into_fullset(out)
     if not keep:

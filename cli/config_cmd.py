@@ -138,6 +138,12 @@ def import_specula_cmd(
     files: list[Path] = typer.Argument(..., help="SPECULA PARAMS.yml, then CALIB/override files."),
     out: Path = typer.Option(..., "--out", help="Configuration file to write (YAML)."),
     name: str = typer.Option(None, "--name", help="Configuration name (default: file stem)."),
+    precision: int = typer.Option(
+        1,
+        "--precision",
+        help="SPECULA's global precision (its run option): 0 double (compute.dtype "
+        "float64), 1 single (float32, SPECULA's default).",
+    ),
 ) -> None:
     """Map SPECULA parameter files onto a configuration; list what is not mapped, and why.
 
@@ -150,7 +156,7 @@ def import_specula_cmd(
     from morfeo_calib.config.specula_import import import_specula, summarize
     from morfeo_calib.errors import ConfigError
 
-    result = import_specula(files, name=name)
+    result = import_specula(files, name=name, precision=precision)
     lines = summarize(result.unmapped)
     header = [f"# imported from SPECULA: {', '.join(p.name for p in files)}", "#"]
     header += ["# not mapped (path: reason):"] + [f"#   {ln}" for ln in lines]

@@ -38,7 +38,10 @@ What maps where (units converted once, here):
   tag is ``int<g>_…`` an integrator of gain ``g``; ``delay`` + 2 frames (the DM's
   ``:-1`` feedback lag and the detector integration) → ``delay_frames``;
 * reconstruction layers: SPECULA files describe none (they live in its ``recmat``):
-  one layer per DM (its conjugation, modes and pitch) is used, and said in ``notes``.
+  one layer per DM (its conjugation, modes and pitch) is used, and said in ``notes``;
+* precision: SPECULA's global precision is a run option (``specula --precision``, 0
+  double, 1 single — the default), not a file field: ``precision`` (default 1) sets
+  ``compute.dtype`` (float32 / float64), and said in ``notes``.
 
 Bad input raises :class:`SpeculaImportError` (exit 2) naming the YAML path: an unknown
 ``class``, a reference to an object that is not there, a value that does not convert.
@@ -738,10 +741,39 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
         cfg["loops"] = loops
 
 
+#: SPECULA's run option ``--precision`` (``specula.init``): 0 double, 1 single. It is not
+#: in the parameter files; ``specula`` (the command) runs with 1 unless told otherwise.
+SPECULA_DEFAULT_PRECISION = 1
+_PRECISION_DTYPE = {0: "float64", 1: "float32"}
+
+
+def _compute(m: _Mapper, cfg: dict, precision: int) -> None:
+    """``compute.dtype`` from SPECULA's global precision (a run option, not a file field)."""
+    if precision not in _PRECISION_DTYPE:
+        raise SpeculaImportError(
+            "--precision", f"{precision!r} is not a SPECULA precision (0: double, 1: single)"
+        )
+    dtype = _PRECISION_DTYPE[precision]
+    cfg["compute"] = {"dtype": dtype}
+    m.notes.append(
+        f"compute.dtype: {dtype} (SPECULA's global precision {precision}, its run option "
+        f"--precision: not in the parameter files; specula runs single precision unless "
+        f"told otherwise)"
+    )
+
+
 def map_specula(
-    params: dict, *, name: str = "specula", skipped: Mapping[str, str] | None = None
+    params: dict,
+    *,
+    name: str = "specula",
+    skipped: Mapping[str, str] | None = None,
+    precision: int = SPECULA_DEFAULT_PRECISION,
 ) -> ImportResult:
-    """Our configuration document from combined SPECULA ``params`` (pure; see module doc)."""
+    """Our configuration document from combined SPECULA ``params`` (pure; see module doc).
+
+    ``precision`` is SPECULA's global precision (0: double, 1: single — its run option
+    ``--precision``, default 1), which sets ``compute.dtype``.
+    """
     _check_graph(params)
     m = _Mapper(params)
     cfg: dict = {"name": name, "description": "imported from a SPECULA parameter file"}
@@ -761,6 +793,7 @@ def map_specula(
         '160, or the guide-star field + 10"); polar_coordinates angles taken as our position '
         "angles (x = array axis 1, towards y)"
     )
+    _compute(m, cfg, precision)
     unmapped = dict(skipped or {})
     for obj, keys in m.used.items():
         cls = params[obj].get("class")
@@ -821,7 +854,14 @@ def _fold(idx: tuple[str, ...]) -> str:
     return "{" + ",".join(idx) + "}" if len(idx) > 1 else idx[0]
 
 
-def import_specula(files: Sequence[str | Path], *, name: str | None = None) -> ImportResult:
+def import_specula(
+    files: Sequence[str | Path],
+    *,
+    name: str | None = None,
+    precision: int = SPECULA_DEFAULT_PRECISION,
+) -> ImportResult:
     """Read and combine SPECULA parameter ``files`` and map them (:func:`map_specula`)."""
     params, skipped = load_specula_params(files)
-    return map_specula(params, name=name or Path(files[0]).stem, skipped=skipped)
+    return map_specula(
+        params, name=name or Path(files[0]).stem, skipped=skipped, precision=precision
+    )
