@@ -56,7 +56,15 @@ def loop_matrix(
     law: str, mc: np.ndarray, d_dm: np.ndarray, h: np.ndarray | None = None
 ) -> np.ndarray:
     """The loop matrix ``M`` of the module docstring for ``law`` (``integrator``/``polc``)."""
+    if law not in ("integrator", "polc"):
+        raise ValueError(f"unknown control law {law!r}")
     md = np.asarray(mc, dtype=np.float64) @ np.asarray(d_dm, dtype=np.float64)
+    return loop_matrix_from(law, md, h)
+
+
+def loop_matrix_from(law: str, md: np.ndarray, h: np.ndarray | None = None) -> np.ndarray:
+    """:func:`loop_matrix` from ``Mc D_DM`` already formed (float64; not copied for the
+    integrator law)."""
     if law == "integrator":
         return md
     if law == "polc":
@@ -64,6 +72,26 @@ def loop_matrix(
             raise ValueError(f"the POLC law needs H of shape {md.shape}")
         return md + np.asarray(h, dtype=np.float64)
     raise ValueError(f"unknown control law {law!r}")
+
+
+def scalar_identity(m: np.ndarray) -> complex | None:
+    """``c`` when ``m`` is ``c I`` to within the eigenvalue merge tolerance, else ``None``.
+
+    With ``c = tr(m)/n`` and ``E = m − c I``, every eigenvalue of ``m`` lies within
+    ``‖E‖₂ ≤ ‖E‖_F`` of ``c`` (Bauer–Fike: ``c I`` is normal); when ``‖E‖_F ≤``
+    :data:`EIGENVALUE_MERGE_TOL` ``· max(1, |c|)`` every mode would be analysed as one
+    loop gain anyway, so the ``O(n³)`` eigendecomposition is not needed. The POLC loop
+    matrix with ``H = I − Mc D_DM`` is such a matrix (``c = 1``, ``‖E‖`` at rounding).
+    """
+    n = m.shape[0]
+    if n == 0:
+        return None
+    c = complex(np.trace(m)) / n
+    e = np.array(m, dtype=complex if np.iscomplexobj(m) else np.float64, copy=True)
+    e[np.diag_indices(n)] -= c if np.iscomplexobj(m) else c.real
+    if float(np.linalg.norm(e)) <= EIGENVALUE_MERGE_TOL * max(1.0, abs(c)):
+        return c
+    return None
 
 
 def _char(a: np.ndarray, b: np.ndarray, lam: complex) -> np.ndarray:
@@ -206,10 +234,17 @@ def analyze_loop_matrix(
     *,
     s_max: float = ESO_SENSITIVITY_LIMIT,
 ) -> ModalLoopAnalysis:
-    """Diagonalise the loop matrix ``m`` and analyse every mode (module docstring)."""
+    """Diagonalise the loop matrix ``m`` and analyse every mode (module docstring); a
+    scalar multiple of the identity to the merge tolerance (:func:`scalar_identity`) is
+    analysed as that one loop gain without an eigendecomposition."""
     m = np.asarray(m, dtype=np.float64)
     if m.ndim != 2 or m.shape[0] != m.shape[1]:
         raise ValueError(f"the loop matrix must be square, got {m.shape}")
+    c = scalar_identity(m)
+    if c is not None:  # m = c I to the merge tolerance: one loop gain, normal (cond 1)
+        return analyze_modes(
+            controller, delay_frames, np.full(m.shape[0], c), s_max=s_max, eigenvector_condition=1.0
+        )
     lam, v = np.linalg.eig(m)
     with np.errstate(all="ignore"):
         cond = float(np.linalg.cond(v)) if m.size else 1.0

@@ -21,7 +21,7 @@ import numpy as np
 
 from morfeo_calib.control.adapters import analyze_config, configured_loops, from_controller
 from morfeo_calib.control.filters import gain_ramp
-from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix
+from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix, loop_matrix_from
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
@@ -80,24 +80,30 @@ STAGE = Stage(
 )
 
 
-def ho_loop_analysis(cfg, mc: np.ndarray, d_dm: np.ndarray, h: np.ndarray | None):
+def ho_loop_analysis(
+    cfg, mc: np.ndarray, d_dm: np.ndarray, h: np.ndarray | None, *, md: np.ndarray | None = None
+):
     """The multivariable analysis of the HO loop ``cfg.loops.ho`` closes with these
-    products (:func:`~morfeo_calib.control.multivariable.loop_matrix` of its law)."""
+    products (:func:`~morfeo_calib.control.multivariable.loop_matrix` of its law);
+    ``md``: ``Mc D_DM`` (float64) when already formed."""
     ho = cfg.loops.ho
+    m = loop_matrix(ho.law, mc, d_dm, h) if md is None else loop_matrix_from(ho.law, md, h)
     return analyze_loop_matrix(
         from_controller(ho.controller),
         ho.delay_frames,
-        loop_matrix(ho.law, mc, d_dm, h),
+        m,
         s_max=cfg.validation.max_sensitivity_peak,
     )
 
 
 def polc_result(cfg, mc: np.ndarray, d_dm: np.ndarray) -> StageResult:
-    """The ``polc`` product: ``H = I − Mc D_DM``, ``D_DM`` and the HO loop analysis."""
+    """The ``polc`` product: ``H = I − Mc D_DM``, ``D_DM`` and the HO loop analysis
+    (``Mc D_DM`` formed once, float64, for all three)."""
     from morfeo_calib.projection.command import polc_from_command
 
-    h = polc_from_command(mc, d_dm)
-    ev = np.linalg.eigvals(np.eye(h.shape[0]) - h)  # eigenvalues of Mc D_DM
+    md = np.asarray(mc, dtype=np.float64) @ np.asarray(d_dm, dtype=np.float64)
+    h = polc_from_command(mc, d_dm, md=md)
+    ev = np.linalg.eigvals(md)  # eigenvalues of Mc D_DM
     return StageResult(
         {
             "H": Dataset(h, "1", ("dm_mode", "dm_mode")),
@@ -109,7 +115,7 @@ def polc_result(cfg, mc: np.ndarray, d_dm: np.ndarray) -> StageResult:
             "mc_d_eigenvalue_min_real": float(np.min(ev.real)),
             "loop_analysis": {
                 "law": cfg.loops.ho.law,
-                **ho_loop_analysis(cfg, mc, d_dm, h).to_dict(),
+                **ho_loop_analysis(cfg, mc, d_dm, h, md=md).to_dict(),
             },
         },
     )

@@ -57,14 +57,19 @@ def command_matrix(
     return mc
 
 
-def polc_from_command(mc: np.ndarray, d_dm: np.ndarray) -> np.ndarray:
+def polc_from_command(
+    mc: np.ndarray, d_dm: np.ndarray, *, md: np.ndarray | None = None
+) -> np.ndarray:
     """``H = I − Mc D_DM`` (n_dm × n_dm), float64: the POLC matrix consistent with ``Mc``
-    (module docstring), so that ``−Mc s − H m = −Mc (s − D_DM m) − m`` exactly."""
-    mc = np.asarray(mc, dtype=np.float64)
-    d_dm = np.asarray(d_dm, dtype=np.float64)
+    (module docstring), so that ``−Mc s − H m = −Mc (s − D_DM m) − m`` exactly.
+    ``md``: the float64 product ``Mc D_DM`` when the caller has already formed it."""
     if mc.shape[1] != d_dm.shape[0] or mc.shape[0] != d_dm.shape[1]:
         raise ValueError(f"Mc {mc.shape} and D_DM {d_dm.shape} do not close a loop")
-    return np.eye(mc.shape[0]) - mc @ d_dm
+    if md is None:
+        md = np.asarray(mc, dtype=np.float64) @ np.asarray(d_dm, dtype=np.float64)
+    elif md.shape != (mc.shape[0], mc.shape[0]):
+        raise ValueError(f"Mc D_DM has shape {md.shape}, expected {(mc.shape[0],) * 2}")
+    return np.eye(mc.shape[0]) - md
 
 
 def command_and_polc(

@@ -172,6 +172,19 @@ def test_scao_maps_every_number():
     assert "main.total_time" in r.unmapped and "detector.bandw" in r.unmapped
 
 
+def test_precision_maps_the_working_dtype():
+    # SPECULA's global precision is its run option (`specula --precision`, default 1:
+    # single), not a file field: the import takes it as an argument
+    single = map_specula(_scao(), name="scao")
+    assert single.config["compute"] == {"dtype": "float32"}
+    assert any(n.startswith("compute.dtype: float32") for n in single.notes)
+    double = map_specula(_scao(), name="scao", precision=0)
+    assert double.config["compute"] == {"dtype": "float64"}
+    assert parse_config(yaml.safe_dump(double.config)).compute.dtype == "float64"
+    with pytest.raises(SpeculaImportError, match=r"--precision: 2 is not a SPECULA precision"):
+        map_specula(_scao(), name="scao", precision=2)
+
+
 def test_lgs_asterism_and_polc_loop():
     p = _scao()
     p["lgs1"] = {
@@ -338,10 +351,11 @@ def test_cli_writes_a_config_that_validates(tmp_path):
     assert "# not mapped (path: reason):" in text and "main.{display_server,root_dir" in text
     cfg = load_config(out)
     assert math.isclose(cfg.wfs[0].fov_arcsec, 16.1)
+    assert cfg.compute.dtype == "float32"  # SPECULA's default precision
     assert _run("config", "validate", str(out)).returncode == 0
     # the full-scale build plans (cache, memory, FLOPs) without computing anything; with
     # an explicit memory budget, so that the verdict does not follow the machine's free
-    # memory (the largest stage needs ≈ 21 GiB, more than a loaded 24 GB machine has)
+    # memory (the largest stage needs ≈ 13 GiB in float32, more than a loaded machine has)
     budget = yaml.safe_load(text)
     budget.setdefault("compute", {})["memory_limit_gib"] = 64.0
     planned = tmp_path / "morfeo_budget.yaml"
@@ -349,6 +363,20 @@ def test_cli_writes_a_config_that_validates(tmp_path):
     r = _run("build", "--dry-run", "--config", str(planned), "--store", str(tmp_path / "store"))
     assert r.returncode == 0, r.stderr
     assert "to build" in r.stdout and not (tmp_path / "store" / "products").exists()
+
+
+def test_cli_precision_option(tmp_path):
+    out = tmp_path / "double.yaml"
+    full = str(DATA / "params_morfeo_full.yml")
+    r = _run("config", "import-specula", full, "--out", str(out), "--precision", "0")
+    assert r.returncode == 0, r.stderr
+    assert load_config(out).compute.dtype == "float64"
+    assert "compute.dtype: float64 (SPECULA's global precision 0" in out.read_text()
+    bad = _run(
+        "config", "import-specula", full, "--out", str(tmp_path / "x.yaml"), "--precision", "7"
+    )
+    assert bad.returncode == 2 and "--precision: 7 is not a SPECULA precision" in bad.stderr
+    assert "Traceback" not in bad.stderr and not (tmp_path / "x.yaml").exists()
 
 
 def test_cli_bad_input_exits_2_with_the_path(tmp_path):

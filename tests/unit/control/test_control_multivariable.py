@@ -21,6 +21,7 @@ from morfeo_calib.control.multivariable import (
     analyze_modes,
     loop_matrix,
     mode_sensitivity_peak,
+    scalar_identity,
 )
 from morfeo_calib.control.transfer import (
     complementary_equivalent,
@@ -51,6 +52,36 @@ def test_unit_loop_matrix_is_the_scalar_analysis():
     assert a.worst_sensitivity_peak == pytest.approx(1.8383, abs=1e-4)
     assert a.worst_sensitivity_peak == a.scalar_sensitivity_peak
     assert a.n_unstable == 0 and a.eigenvector_condition == pytest.approx(1.0)
+
+
+def test_scalar_identity_within_the_merge_tolerance_only():
+    rng = np.random.default_rng(3)
+    e = rng.standard_normal((30, 30))
+    assert scalar_identity(0.7 * np.eye(30)) == pytest.approx(0.7)
+    assert scalar_identity(np.eye(30) + 1e-12 * e / np.linalg.norm(e)) == pytest.approx(1.0)
+    assert scalar_identity(np.eye(30) + 1e-6 * e / np.linalg.norm(e)) is None
+    assert scalar_identity(np.diag(np.linspace(0.9, 1.1, 30))) is None
+    assert scalar_identity(np.zeros((0, 0))) is None
+
+
+def test_polc_loop_matrix_skips_the_eigendecomposition_and_agrees_with_it(monkeypatch):
+    """H = I − Mc D makes the POLC loop matrix the identity to rounding: analysed as one
+    loop gain (Bauer–Fike), with the figures of the eigendecomposition route."""
+    rng = np.random.default_rng(4)
+    mc, d = rng.standard_normal((25, 60)), rng.standard_normal((60, 25))
+    m = loop_matrix("polc", mc, d, np.eye(25) - mc @ d)
+    ctrl = integrator(0.3)
+    via_eig = analyze_modes(ctrl, 2, np.linalg.eigvals(m))
+
+    def no_eig(*_a, **_k):
+        raise AssertionError("eigendecomposition of a scalar loop matrix")
+
+    monkeypatch.setattr(np.linalg, "eig", no_eig)
+    a = analyze_loop_matrix(ctrl, 2, m)
+    assert a.loop_gains.size == 25 and a.eigenvector_condition == 1.0
+    assert a.worst_sensitivity_peak == pytest.approx(via_eig.worst_sensitivity_peak, rel=1e-9)
+    assert a.worst_sensitivity_peak == pytest.approx(a.scalar_sensitivity_peak, rel=1e-9)
+    assert a.n_unstable == via_eig.n_unstable == 0
 
 
 def test_complex_loop_gain_stability_matches_a_time_domain_run():
