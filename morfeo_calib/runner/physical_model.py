@@ -151,6 +151,39 @@ def check_screen_memory(cfg: SystemConfig, layers, windows) -> None:
         )
 
 
+def csr_bytes(m: sp.csr_matrix) -> int:
+    """Bytes held by a CSR matrix (values, column indices, row pointers)."""
+    return int(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes)
+
+
+def bilinear_bytes_bound(m: sp.csr_matrix) -> int:
+    """Bytes of a bilinear-interpolation CSR matrix of ``m``'s rows and dtypes with all
+    four weights of every row stored (points on the pixel nodes store fewer)."""
+    return int(m.shape[0] * 4 * (m.data.itemsize + m.indices.itemsize) + m.indptr.nbytes)
+
+
+def check_model_memory(cfg: SystemConfig, oversampling: int, parts: dict[str, float]) -> None:
+    """Refuse (MorfeoError, exit 2) a model whose remaining operators ``parts`` (name →
+    bytes still to allocate) exceed the memory budget (``compute.memory_limit_gib``,
+    default the machine's available memory *now*, with the products already read),
+    before they are built: a clear error naming ``validation.oversampling`` rather than
+    the operating system killing the process. The layer operators grow as the square of
+    the oversampling (samples per subaperture)."""
+    from morfeo_calib.errors import MorfeoError
+    from morfeo_calib.pipeline.build import memory_limit_bytes
+
+    limit, source = memory_limit_bytes(cfg)
+    need = float(sum(parts.values()))
+    if limit is None or need <= limit:
+        return
+    listed = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in parts.items())
+    raise MorfeoError(
+        f"the runner's model needs ≈ {need / 2**30:.3g} GiB more ({listed}) at "
+        f"oversampling {oversampling}, more than the memory budget of "
+        f"{limit / 2**30:.3g} GiB ({source}); use a coarser validation.oversampling"
+    )
+
+
 class PhysicalModel:
     """Independent closed-loop truth model of a configuration (module docstring)."""
 
@@ -217,6 +250,20 @@ class PhysicalModel:
         self.directions: ScienceDirections = science_directions(cfg, opt.field_step_arcsec)
         self.science_pupil = SciencePupil(cfg, opt.science_samples)
 
+        # ---------------------------------------------------------------- DMs
+        # (their placement and command slices; the dense interaction after the layers)
+        self.dms: list[GaussianDM] = config_dms(cfg, opt.dm_misregistration)
+        names = {d.name for d in self.dms}
+        for wname, dname in opt.wfs_dm_misregistration:
+            if wname not in self.slope_slices or dname not in names:
+                raise ValueError(f"misregistration for unknown pair ({wname!r}, {dname!r})")
+        self.command_slices: dict[str, slice] = {}
+        start = 0
+        for d in self.dms:
+            self.command_slices[d.name] = slice(start, start + d.n_actuators)
+            start += d.n_actuators
+        self.n_commands = start
+
         # ---------------------------------------------------------------- layers
         gradient = sp.block_diag([s.sampling.gradient for s in self.wfs], format="csr")
         self.screens: list[FrozenFlowScreen] = []
@@ -249,19 +296,24 @@ class PhysicalModel:
             interp = sp.vstack([window.bilinear(px, py) for px, py in wfs_pts], format="csr")
             self._layer_to_slopes.append((gradient @ interp).tocsr())
             self._layer_to_science.append(window.bilinear(*sci_pts))
+            del interp
+            if k == 0:  # the first layer's operators size the others (same sample sets)
+                per_layer = csr_bytes(self._layer_to_slopes[0]) + bilinear_bytes_bound(
+                    self._layer_to_science[0]
+                )
+                screens, _ = screen_memory_bytes(self.layers[1:], [w for _, _, w in planes[1:]])
+                check_model_memory(
+                    cfg,
+                    opt.oversampling,
+                    {
+                        f"{len(self.layers) - 1} more layer operators": per_layer
+                        * (len(self.layers) - 1),
+                        "their phase screens": screens,
+                        "the DM interaction": 8.0 * self.n_slopes * self.n_commands,
+                    },
+                )
 
         # ---------------------------------------------------------------- DMs
-        self.dms: list[GaussianDM] = config_dms(cfg, opt.dm_misregistration)
-        names = {d.name for d in self.dms}
-        for wname, dname in opt.wfs_dm_misregistration:
-            if wname not in self.slope_slices or dname not in names:
-                raise ValueError(f"misregistration for unknown pair ({wname!r}, {dname!r})")
-        self.command_slices: dict[str, slice] = {}
-        start = 0
-        for d in self.dms:
-            self.command_slices[d.name] = slice(start, start + d.n_actuators)
-            start += d.n_actuators
-        self.n_commands = start
         self._dm_to_slopes: np.ndarray | None = None
         if opt.atmosphere:
             self._dm_to_slopes = self._dense_dm_to_slopes()

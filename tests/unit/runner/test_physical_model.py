@@ -129,3 +129,47 @@ def test_a_calibration_model_has_the_loop_models_sensors_and_dms(mini_cfg, model
         want = model.dm_to_slopes[model.slope_slices[w]][:, model.command_slices[d]]
         np.testing.assert_array_equal(cal.dm_block(w, d), want)
     np.testing.assert_array_equal(cal.dm_to_slopes, model.dm_to_slopes)
+
+
+def _with_budget(cfg, gib: float):
+    return cfg.model_copy(
+        update={"compute": cfg.compute.model_copy(update={"memory_limit_gib": gib})}
+    )
+
+
+def test_a_model_over_the_memory_budget_is_refused_before_its_operators(mini_cfg, monkeypatch):
+    """The layer operators (sized from the first layer, the science interpolation at its
+    four-weight bound), the screens and the dense DM interaction are checked against the
+    budget before they are built: a clear error naming validation.oversampling, not the
+    operating system killing the gate."""
+    from morfeo_calib.errors import MorfeoError
+    from morfeo_calib.runner import physical_model as pm
+
+    seen: dict = {}
+    spy = pm.check_model_memory
+
+    def record(cfg, oversampling, parts):
+        seen.update(parts)
+        spy(cfg, oversampling, parts)
+
+    monkeypatch.setattr(pm, "check_model_memory", record)
+    ok = PhysicalModel(mini_cfg, options=RunnerOptions(duration_s=0.05, oversampling=2))
+    built = sum(
+        pm.csr_bytes(a) + pm.csr_bytes(b)
+        for a, b in zip(ok._layer_to_slopes[1:], ok._layer_to_science[1:], strict=True)
+    )
+    layer_key = next(k for k in seen if "layer operators" in k)
+    assert built <= seen[layer_key] <= 1.5 * built  # a bound, and a close one
+    assert seen["the DM interaction"] == ok.dm_to_slopes.nbytes
+    need_gib = sum(seen.values()) / 2**30
+    # a budget below the whole model (the screens' own check, which comes first, set aside)
+    monkeypatch.setattr(pm, "check_screen_memory", lambda *a, **k: None)
+    with pytest.raises(MorfeoError, match=r"validation\.oversampling") as err:
+        PhysicalModel(
+            _with_budget(mini_cfg, 0.5 * need_gib),
+            options=RunnerOptions(duration_s=0.05, oversampling=2),
+        )
+    assert "layer operators" in str(err.value) and "oversampling 2" in str(err.value)
+    PhysicalModel(  # the same model within a budget that holds it
+        _with_budget(mini_cfg, 2 * need_gib), options=RunnerOptions(duration_s=0.05, oversampling=2)
+    )
