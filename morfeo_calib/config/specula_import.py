@@ -35,8 +35,9 @@ What maps where (units converted once, here):
   ``integrator``), by a ``Modalrec`` of LO slopes the LO tip-tilt loop, the focus
   integrator (fed through a slicer) the LO focus controller, the one of Ref slopes the
   Ref loop; ``Integrator.int_gain`` (one gain: the largest), an ``IirFilter`` whose data
-  tag is ``int<g>_…`` an integrator of gain ``g``; ``delay`` + 2 frames (the DM's
-  ``:-1`` feedback lag and the detector integration) → ``delay_frames``;
+  tag is ``int<g>_…`` an integrator of gain ``g``; ``delay`` + 1 frame (the DM's
+  ``:-1`` feedback lag; SPECULA's CCD adds none at ``dt = time_step``) →
+  ``delay_frames``, the plant ``z^−delay_frames`` of our loop;
 * reconstruction layers: SPECULA files describe none (they live in its ``recmat``):
   one layer per DM (its conjugation, modes and pitch) is used, and said in ``notes``;
 * precision: SPECULA's global precision is a run option (``specula --precision``, 0
@@ -693,7 +694,9 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
         ]
         for f in filters + via:
             ctl = _controller(m, f)
-            delay = _num(f, "delay", m.p[f].get("delay", 0.0)) + 2.0
+            # SPECULA's loop delay: the filter's ``delay`` plus the DM's ``:-1`` feedback
+            # step; its CCD with dt = time_step outputs the step it integrates (no more)
+            delay = _num(f, "delay", m.p[f].get("delay", 0.0)) + SPECULA_DM_FEEDBACK_FRAMES
             rate = rate_of[slopec_wfs[feeds[0]]]
             if kind == "lgs":
                 loops["ho"] = {
@@ -740,6 +743,11 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
         )
         cfg["loops"] = loops
 
+
+#: Frames SPECULA's loop adds to a filter's ``delay``: the DM's ``out_layer:-1`` input
+#: (the command of step k shapes the phase of step k + 1). Its CCD with ``dt`` equal to
+#: the time step outputs, at step k, the intensity of step k (``CCD.trigger_code``).
+SPECULA_DM_FEEDBACK_FRAMES = 1.0
 
 #: SPECULA's run option ``--precision`` (``specula.init``): 0 double, 1 single. It is not
 #: in the parameter files; ``specula`` (the command) runs with 1 unless told otherwise.

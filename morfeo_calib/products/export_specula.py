@@ -45,8 +45,9 @@ Conventions mapped (docs/specula.md has the derivation):
 * **IIR filters**: our ``num``/``den`` are in increasing powers of z⁻¹ (``den[0] = 1``),
   SPECULA's in increasing powers of z: both are padded to one length ``N + 1`` and
   reversed. The gain ramp and the delay (``ho/delay_frames``) are not part of SPECULA's
-  ``IirFilterData``: they go to the header (``MC_DELAY``, ``MC_RAMP``) and into the
-  ``IirFilter`` (``delay``) of a SPECULA parameter file.
+  ``IirFilterData``: they go to the header (``MC_RAMP``; ``MC_DELAY`` the loop delay,
+  ``MC_IIRDL = MC_DELAY − 1`` the ``IirFilter`` ``delay`` of a SPECULA parameter file,
+  whose DM adds the other frame).
 
 The maths (permutations, scalings, filter coefficients) are pure functions
 (:func:`specula_slope_order`, :func:`intmat_to_specula`, :func:`recmat_to_specula`,
@@ -70,6 +71,7 @@ from pathlib import Path
 import numpy as np
 
 from morfeo_calib import CONVENTIONS_VERSION, __version__
+from morfeo_calib.config.specula_import import SPECULA_DM_FEEDBACK_FRAMES
 from morfeo_calib.errors import MorfeoError
 from morfeo_calib.products.product import Product
 
@@ -468,9 +470,12 @@ def _export_filters(w: _Writer, prod: Product, n_modes: Mapping[str, int]) -> No
         n = int(n_modes.get(loop, 1))
         extra: dict[str, tuple[float, str]] = {"MC_NMODE": (n, "identical filters, one per mode")}
         if f"{loop}/delay_frames" in prod.datasets:
-            extra["MC_DELAY"] = (
-                float(prod.datasets[f"{loop}/delay_frames"].data),
-                "loop delay [frames]: IirFilter 'delay'",
+            total = float(prod.datasets[f"{loop}/delay_frames"].data)
+            extra["MC_DELAY"] = (total, "loop delay [frames]: plant z^-MC_DELAY")
+            # SPECULA's DM adds one frame (out_layer:-1) to its IirFilter's 'delay'
+            extra["MC_IIRDL"] = (
+                max(0.0, total - SPECULA_DM_FEEDBACK_FRAMES),
+                "IirFilter 'delay' [frames] (its DM adds 1)",
             )
         if f"{loop}/rate_hz" in prod.datasets:
             extra["MC_RATE"] = (float(prod.datasets[f"{loop}/rate_hz"].data), "loop rate [Hz]")

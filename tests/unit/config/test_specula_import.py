@@ -226,7 +226,8 @@ def test_lgs_asterism_and_polc_loop():
     assert kinds["sh_lgs1"] == ("lgs", "LGS1", "Na") and kinds["sh_lgs2"][1] == "LGS2"
     ho = c["loops"]["ho"]
     assert ho["law"] == "polc" and ho["controller"] == {"kind": "integrator", "gain": 0.3}
-    assert ho["delay_frames"] == 3.0 and ho["rate_hz"] == pytest.approx(500.0)
+    # the filter's delay 1 + the DM's out_layer:-1 step: the plant z^-2 of SPECULA's loop
+    assert ho["delay_frames"] == 2.0 and ho["rate_hz"] == pytest.approx(500.0)
     assert c["loops"]["lo"]["controller"]["gain"] == 0.4
     assert any("int0.3_50" in n for n in r.notes)
     parse_config(yaml.safe_dump(c))  # the result is a valid configuration

@@ -252,7 +252,8 @@ def test_export_writes_speculas_layouts_with_provenance_and_checksums(tiny_store
     with fits.open(out / "filter/iir_tf000001_ho.fits") as hdul:
         assert [h.name for h in hdul[1:]] == ["ORDNUM", "ORDDEN", "NUM", "DEN"]
         assert hdul[3].data.shape == (3, 2)  # the HO loop: one filter per DM mode of H/Mc
-        assert hdul[0].header["MC_DELAY"] == 3.0
+        assert hdul[0].header["MC_DELAY"] == 3.0  # the plant z^-3 …
+        assert hdul[0].header["MC_IIRDL"] == 2.0  # … = IirFilter delay 2 + its DM's :-1
     doc = json.loads((out / "manifest.json").read_text())
     assert {f["path"] for f in doc["files"]} == paths
     assert not [p for p in out.iterdir() if p.name.startswith(".specula-export")]
