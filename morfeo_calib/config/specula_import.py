@@ -60,6 +60,7 @@ from typing import Any
 import yaml
 
 from morfeo_calib.errors import MorfeoError
+from morfeo_calib.products.export_specula import SPECULA_DM_FEEDBACK_FRAMES
 
 #: SPECULA 1.1.0's processing and data object classes (``specula/processing_objects``,
 #: ``specula/data_objects``, ``specula/display``): a ``class`` outside is refused.
@@ -743,11 +744,6 @@ def _loops(m: _Mapper, cfg: dict, sensors: list[_Wfs], dt: float) -> None:
         )
         cfg["loops"] = loops
 
-
-#: Frames SPECULA's loop adds to a filter's ``delay``: the DM's ``out_layer:-1`` input
-#: (the command of step k shapes the phase of step k + 1). Its CCD with ``dt`` equal to
-#: the time step outputs, at step k, the intensity of step k (``CCD.trigger_code``).
-SPECULA_DM_FEEDBACK_FRAMES = 1.0
 
 #: SPECULA's run option ``--precision`` (``specula.init``): 0 double, 1 single. It is not
 #: in the parameter files; ``specula`` (the command) runs with 1 unless told otherwise.

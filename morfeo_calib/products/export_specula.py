@@ -71,7 +71,6 @@ from pathlib import Path
 import numpy as np
 
 from morfeo_calib import CONVENTIONS_VERSION, __version__
-from morfeo_calib.config.specula_import import SPECULA_DM_FEEDBACK_FRAMES
 from morfeo_calib.errors import MorfeoError
 from morfeo_calib.products.product import Product
 
@@ -96,6 +95,12 @@ class ExportError(MorfeoError):
 
 
 # ------------------------------------------------------------------- pure mapping maths
+
+
+#: Frames SPECULA's loop adds to a filter's ``delay``: the DM's ``out_layer:-1`` input
+#: (the command of step k shapes the phase of step k + 1). Its CCD with ``dt`` equal to
+#: the time step outputs, at step k, the intensity of step k (``CCD.trigger_code``).
+SPECULA_DM_FEEDBACK_FRAMES = 1.0
 
 
 @dataclass(frozen=True)
