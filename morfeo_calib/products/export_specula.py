@@ -432,11 +432,12 @@ def _export_polc(w: _Writer, store, prod: Product) -> None:
         f"im/polc_intmat_{tag}.fits", prod, "D_DM", intmat_to_specula(d, geo), _slope_header(geo)
     )
     w.recmat(f"rec/polc_hmat_{tag}.fits", prod, "H", h, "1 (DM modes per DM mode)")
-    rk, pk = prod.inputs.get("reconstructor"), prod.inputs.get("projection")
+    factors = _polc_factor_keys(store, prod)
+    rk, pk = factors.get("reconstructor"), factors.get("projection")
     if rk and pk and store.has(rk) and store.has(pk):
         r = np.asarray(store.read(rk).datasets["R"].data, dtype=float)
         p = np.asarray(store.read(pk).datasets["P"].data, dtype=float)
-        vk = prod.inputs.get("virtual_to_physical")
+        vk = factors.get("virtual_to_physical")
         if vk and store.has(vk):
             p = _pi_blockdiag(store.read(vk), prod) @ p
         w.recmat(
@@ -448,6 +449,18 @@ def _export_polc(w: _Writer, store, prod: Product) -> None:
             _slope_header(geo),
         )
         w.recmat(f"rec/polc_projmat_{tag}.fits", prod, f"Pi*P of {pk[:12]}", p, "1 (nm per nm)")
+
+
+def _polc_factor_keys(store, prod: Product) -> dict[str, str]:
+    """The keys of ``R``, ``P`` and ``Π`` behind a ``polc`` product: its own inputs, or
+    those of the command matrix it is built from (``H = I − Mc D_DM``)."""
+    names = ("reconstructor", "projection", "virtual_to_physical")
+    keys = {n: prod.inputs[n] for n in names if n in prod.inputs}
+    ck = prod.inputs.get("command_matrix")
+    if ck and store.has(ck):
+        cm = store.entry(ck).inputs
+        keys.update({n: cm[n] for n in names if n in cm and n not in keys})
+    return keys
 
 
 def _pi_blockdiag(v2p: Product, prod: Product) -> np.ndarray:

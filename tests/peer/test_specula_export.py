@@ -59,7 +59,8 @@ def exported(gate_store, tmp_path_factory):
     for t in ("interaction", "command_matrix", "polc", "temporal_filters", "projection"):
         e = [x for x in st.entries(t) if "lgs_validity" not in x.conditions]
         keys[t] = e[0].key
-    rec_key = st.read(keys["polc"]).inputs["reconstructor"]
+    # R is an input of the command matrix (polc is built from the stored Mc)
+    rec_key = st.read(keys["command_matrix"]).inputs["reconstructor"]
     keys["reconstructor"] = rec_key
     out = tmp_path_factory.mktemp("specula_export")
     files = export_specula(st, list(keys.values()), out)
@@ -121,19 +122,24 @@ def _recmat_truth(st, p, rel):
     if rel.startswith("rec/recmat_"):
         r = p.datasets["R"].data
         return recmat_to_specula(r, slope_geometry(st, p, r.shape[1]))
-    if rel.startswith("rec/polc_recmat_"):
-        r = st.read(p.inputs["reconstructor"]).datasets["R"].data
+    behind = st.read(p.inputs["command_matrix"]).inputs if p.product == "polc" else {}
+    if rel.startswith("rec/polc_recmat_"):  # polc is built from Mc: R, P, Π are Mc's inputs
+        r = st.read(behind["reconstructor"]).datasets["R"].data
         return recmat_to_specula(r, slope_geometry(st, p, r.shape[1]))
     if rel.startswith("rec/polc_projmat_"):
-        pp = st.read(p.inputs["projection"]).datasets["P"].data
-        pi = st.read(p.inputs["virtual_to_physical"])
+        pp = st.read(behind["projection"]).datasets["P"].data
+        pi = st.read(behind["virtual_to_physical"])
         from morfeo_calib.products.export_specula import _pi_blockdiag
 
         return _pi_blockdiag(pi, p) @ pp
     raise AssertionError(rel)
 
 
-def test_speculas_implicit_polc_computes_our_h(exported):
+def test_speculas_implicit_polc_computes_the_seeds_h(exported):
+    """From R, Π·P and D_DM SPECULA forms C = Π P R and H = I − C D_DM: the seed's H, with
+    no F_TTF (SPECULA filters slopes in its slope computers) — checked against our stored
+    Π P R (``PiPR``). Our polc product's H = I − Mc D_DM has F_TTF in Mc: it differs by
+    Π P R (I − F_TTF) D_DM, so driving SPECULA with our H takes the Mc route (below)."""
     st, keys, out, _ = exported
     tag = keys["polc"][:12]
     rec = ModalrecImplicitPolc(
@@ -142,8 +148,15 @@ def test_speculas_implicit_polc_computes_our_h(exported):
         intmat=Intmat.restore(str(out / f"im/polc_intmat_{tag}.fits"), target_device_idx=CPU),
         target_device_idx=CPU,
     )
-    h = st.read(keys["polc"]).datasets["H"].data
-    np.testing.assert_allclose(np.asarray(rec.h_mat.recmat), h, rtol=0, atol=1e-9)
+    polc, cm = st.read(keys["polc"]), st.read(keys["command_matrix"])
+    d = np.asarray(polc.datasets["D_DM"].data, dtype=float)
+    pipr = np.asarray(cm.datasets["PiPR"].data, dtype=float)
+    seed_h = np.eye(d.shape[1]) - pipr @ d
+    got = np.asarray(rec.h_mat.recmat)
+    np.testing.assert_allclose(got, seed_h, rtol=0, atol=1e-9)
+    ttf_part = np.asarray(polc.datasets["H"].data) - seed_h  # Π P R (I − F_TTF) D_DM
+    mc = np.asarray(cm.datasets["Mc"].data, dtype=float)
+    np.testing.assert_allclose(ttf_part, (pipr - mc) @ d, rtol=0, atol=1e-9)
 
 
 def test_speculas_polc_and_iir_give_the_runners_command(exported):
