@@ -183,14 +183,15 @@ def tiny_store(tmp_path):
         "polc0001",
         {"D_DM": (d, "rad/m", ("slope", "dm_mode")), "H": (h, "1", ("dm_mode", "dm_mode"))},
         {"wfs": wfs, "dms": dms},
-        {"interaction": "inter0001", "reconstructor": "rec00001", "projection": "proj0001"},
+        # as the stage builds it: from the stored Mc (R and P are the command matrix's)
+        {"interaction": "inter0001", "command_matrix": "cm000001"},
     )
     mc = _prod(
         "command_matrix",
         "cm000001",
         {"Mc": (p @ r, "m/rad", ("dm_mode", "slope"))},
         {"wfs": wfs},
-        {"layer_interaction": "inter0001"},
+        {"reconstructor": "rec00001", "projection": "proj0001"},
         {"wfs": ["W1", "W2"]},
     )
     tf = _prod(
@@ -205,7 +206,7 @@ def tiny_store(tmp_path):
         },
         {},
     )
-    for prod in (inter, rec, proj, polc, mc, tf):
+    for prod in (inter, rec, proj, mc, polc, tf):
         st.write(prod)
     return st, {"d": d, "r": r, "p": p, "h": h}
 
@@ -246,7 +247,9 @@ def test_export_writes_speculas_layouts_with_provenance_and_checksums(tiny_store
         assert len(hdul) == 2 and hdul[1].name == "INTMAT"  # no SLOPEMM/SLOPERMS
         assert np.allclose(hdul[1].data, intmat_to_specula(m["d"], geo), rtol=1e-14, atol=0)
         assert hdul[0].header["MC_KEY"] == "polc0001"
-        assert json.loads(hdul[0].header["MC_INPUT"])["projection"] == "proj0001"
+        assert json.loads(hdul[0].header["MC_INPUT"])["command_matrix"] == "cm000001"
+    with fits.open(out / "rec/polc_projmat_polc0001.fits") as hdul:  # found through Mc
+        assert np.allclose(hdul[1].data, m["p"], rtol=1e-14, atol=0)
     with fits.open(out / "rec/polc_hmat_polc0001.fits") as hdul:
         assert np.array_equal(hdul[1].data, m["h"])
     with fits.open(out / "filter/iir_tf000001_ho.fits") as hdul:
