@@ -40,6 +40,9 @@ What maps where (units converted once, here):
   ``delay_frames``, the plant ``z^−delay_frames`` of our loop;
 * reconstruction layers: SPECULA files describe none (they live in its ``recmat``):
   one layer per DM (its conjugation, modes and pitch) is used, and said in ``notes``;
+  with LGS, from Noll 5 on the lowest and Noll 7 above (:func:`reconstruction_layers`:
+  the LO, focus and plate-scale modes SPECULA's ``LinearCombination`` takes from the LO
+  loops are neither reconstructed from the LGS nor Ref modes);
 * precision: SPECULA's global precision is a run option (``specula --precision``, 0
   double, 1 single — the default), not a file field: ``precision`` (default 1) sets
   ``compute.dtype`` (float32 / float64), and said in ``notes``.
@@ -629,19 +632,59 @@ def _dms(m: _Mapper, cfg: dict, pixel_pitch: float) -> None:
     if not out:
         raise SpeculaImportError("<root>", "no DM object")
     cfg["dms"] = out
-    cfg["reconstruction"] = [
-        {
-            "distance_m": d["conjugation_m"],
-            "n_modes": d["n_modes"],
-            "first_mode": max(d["first_mode"], 2),
-            "pitch_m": d["pitch_m"],
-        }
-        for d in out
-    ]
+    lgs_ho = any(w["kind"] == "lgs" for w in cfg.get("wfs", []))
+    cfg["reconstruction"] = reconstruction_layers(out, lgs_ho)
     m.notes.append(
         "reconstruction: the SPECULA file describes no reconstruction layers (they live in its "
         "recmat); one layer per DM (conjugation, modes, pitch) is used"
+        + (
+            f", from Noll {LGS_LAYER_FIRST_NOLL[0]} on the lowest and Noll "
+            f"{LGS_LAYER_FIRST_NOLL[1]} above (the same last mode): with LGS the HO loop has "
+            "no authority on tip-tilt, focus and plate scale (SPECULA's LinearCombination "
+            "overwrites them with the LO and focus loops), so neither the tomography nor the "
+            "Ref loop reconstructs them"
+            if lgs_ho
+            else ""
+        )
     )
+
+
+#: First Noll index of the reconstruction layers of an LGS system: the lowest layer after
+#: tip-tilt and focus, the higher ones after the quadratics (focus and plate scale) — the
+#: modes the LO and focus loops control (seed Sec. truth sensing: the Ref loop starts at
+#: astigmatism); our default configurations' convention.
+LGS_LAYER_FIRST_NOLL = (5, 7)
+
+
+def reconstruction_layers(dms: list[dict], lgs_ho: bool) -> list[dict]:
+    """One reconstruction layer per imported DM (its conjugation, pitch and last mode).
+
+    With LGS (``lgs_ho``) a layer starts at :data:`LGS_LAYER_FIRST_NOLL` when its DM
+    starts lower, keeping the DM's last mode: the DM still carries tip-tilt, focus and
+    plate scale, commanded by the LO loops, but the LGS loop's layers (and the Ref modes
+    taken from them) do not. Without LGS (an NGS SCAO file) the DM's modes are used.
+    """
+    order = sorted(range(len(dms)), key=lambda i: dms[i]["conjugation_m"])
+    layers = []
+    for i, d in enumerate(dms):
+        first, last = max(d["first_mode"], 2), d["first_mode"] + d["n_modes"] - 1
+        if lgs_ho:
+            first = max(first, LGS_LAYER_FIRST_NOLL[0 if i == order[0] else 1])
+        if last < first:
+            raise SpeculaImportError(
+                f"{d['name']}.nmodes",
+                f"{d['n_modes']} modes from Noll {d['first_mode']} leave no reconstruction "
+                f"mode from Noll {first}",
+            )
+        layers.append(
+            {
+                "distance_m": d["conjugation_m"],
+                "n_modes": last - first + 1,
+                "first_mode": first,
+                "pitch_m": d["pitch_m"],
+            }
+        )
+    return layers
 
 
 def _controller(m: _Mapper, f: str) -> dict | None:

@@ -230,6 +230,13 @@ def test_lgs_asterism_and_polc_loop():
     assert ho["delay_frames"] == 2.0 and ho["rate_hz"] == pytest.approx(500.0)
     assert c["loops"]["lo"]["controller"]["gain"] == 0.4
     assert any("int0.3_50" in n for n in r.notes)
+    # with LGS the single (ground) layer starts after tip-tilt and focus: those are the LO
+    # loop's; the DM keeps them (the SCAO case keeps the DM's modes, test above)
+    (dm,) = c["dms"]
+    assert dm["first_mode"] == 2 and dm["n_modes"] == 50
+    assert c["reconstruction"] == [
+        {"distance_m": 0.0, "n_modes": 47, "first_mode": 5, "pitch_m": dm["pitch_m"]}
+    ]
     parse_config(yaml.safe_dump(c))  # the result is a valid configuration
 
 
@@ -325,6 +332,15 @@ def test_morfeo_files_import_valid_with_a_short_explained_list(files):
     assert len(cfg.atmosphere.heights_m) == 35 and cfg.atmosphere.seeing_arcsec == 0.65
     assert cfg.lgs.radius_arcsec == 45.0 and cfg.loops.ho.law == "polc"
     assert cfg.loops.ho.controller.gain == 0.25
+    # SPECULA's LinearCombination gives tip-tilt, focus (M4's first three modes) and the
+    # plate scale (dm3's first three) to the LO loops: the LGS loop's reconstruction
+    # layers (and the Ref modes, taken from them) start after them, at the DMs' last mode
+    assert [d.first_mode for d in cfg.dms] == [2, 7, 4]
+    assert [ly.first_mode for ly in cfg.reconstruction] == [5, 7, 7]
+    assert [ly.first_mode + ly.n_modes for ly in cfg.reconstruction] == [
+        d.first_mode + d.n_modes for d in cfg.dms
+    ]
+    assert [ly.distance_m for ly in cfg.reconstruction] == [600, 6500, 17500]
     lines = summarize(r.unmapped)
     assert len(lines) <= 30 and all(": " in ln for ln in lines)
     assert all(reason for reason in r.unmapped.values())
@@ -387,3 +403,21 @@ def test_cli_bad_input_exits_2_with_the_path(tmp_path):
     assert r.returncode == 2
     assert "sh.class: unknown SPECULA class 'Shack'" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "x.yaml").exists()
+
+
+def test_reconstruction_layers_of_an_lgs_system():
+    from morfeo_calib.config.specula_import import reconstruction_layers
+
+    dms = [
+        {"name": "dm3", "conjugation_m": 17500.0, "pitch_m": 1.4, "n_modes": 100, "first_mode": 4},
+        {"name": "dm1", "conjugation_m": 600.0, "pitch_m": 0.5, "n_modes": 400, "first_mode": 2},
+    ]
+    # the lowest DM (whatever its place in the file) gives the layer from Noll 5, the others
+    # from Noll 7; the last modes are the DMs' (103 and 401)
+    layers = reconstruction_layers(dms, lgs_ho=True)
+    assert [(ly["first_mode"], ly["n_modes"]) for ly in layers] == [(7, 97), (5, 397)]
+    # without LGS the DMs' own modes
+    assert [ly["first_mode"] for ly in reconstruction_layers(dms, lgs_ho=False)] == [4, 2]
+    few = [{**dms[1], "n_modes": 3}]
+    with pytest.raises(SpeculaImportError, match=r"dm1\.nmodes: 3 modes from Noll 2"):
+        reconstruction_layers(few, lgs_ho=True)
