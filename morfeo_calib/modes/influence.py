@@ -88,7 +88,9 @@ class GaussianInfluence:
     def values(self, d: np.ndarray, actuator: np.ndarray | None = None) -> np.ndarray:
         """``g(d)`` at displacements ``d`` (…, 2) [m] (``actuator`` unused: shift-invariant)."""
         d = np.asarray(d, dtype=float)
-        return np.exp(-self.alpha * np.einsum("...i,...i->...", d, d))
+        r2 = d[..., 0] * d[..., 0]
+        r2 += d[..., 1] * d[..., 1]
+        return np.exp(-self.alpha * r2)
 
     def segment_integrals(
         self, w: np.ndarray, e: np.ndarray, actuator: np.ndarray | None = None

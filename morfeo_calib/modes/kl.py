@@ -35,8 +35,10 @@ last ones, near the DM's cut-off frequency (measured for c = 0.3).
    vectors, so the basis does not depend on LAPACK's rounding (BLAS thread count).
 
 Cost: the FFT convolutions (n_act · N log N) and three dense ``n_act³`` steps (Cholesky,
-triangular solves, one symmetric eigen-decomposition): M4 (4600 actuators) or the ground
-layer (5700) take tens of seconds on two cores, about 1 GB of memory.
+triangular solves, one symmetric eigen-decomposition; the complement of the fixed modes is
+deflated in place, :func:`complement_deflated`, not projected on an explicit basis): M4
+(4600 actuators) or the ground layer (5700) take tens of seconds on two cores, about 1 GB
+of memory.
 """
 
 from __future__ import annotations
@@ -49,7 +51,12 @@ import scipy.linalg as sla
 from scipy import sparse
 
 from morfeo_calib.atmosphere.vonkarman import opd_factor, phase_covariance
-from morfeo_calib.modes.canonical import canonical_eigenvectors, reference_vectors
+from morfeo_calib.modes.canonical import (
+    CLUSTER_RTOL,
+    canonical_eigenvectors,
+    clusters,
+    reference_vectors,
+)
 from morfeo_calib.modes.influence import Influence, influence_matrix
 from morfeo_calib.modes.low_order import default_spacing, plane_grid_samples
 from morfeo_calib.modes.zernike import zernike_basis
@@ -111,6 +118,42 @@ def sampled_covariance(
     return 0.5 * (out + out.T)
 
 
+def cluster_end(values: np.ndarray, n: int) -> int:
+    """The number of leading ``values`` (sorted, decreasing) to keep so that the first
+    ``n`` do not end inside a degenerate cluster (:func:`~morfeo_calib.modes.canonical.
+    clusters` with the KL tolerances): ``n``, or the end of the cluster holding value
+    ``n − 1``. Within a cluster the eigenvectors are any rotation of each other; only the
+    whole cluster has a canonical basis, whose leading vectors are then kept."""
+    if n <= 0:
+        return 0
+    for sl in clusters(values, CLUSTER_RTOL, KL_CLUSTER_ATOL):
+        if sl.start < n <= sl.stop:
+            return int(sl.stop)
+    return n
+
+
+def complement_deflated(c: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``P c P − σ q qᵀ`` with ``P = I − q qᵀ`` (``q`` orthonormal columns, n × k) and
+    ``σ = trace(c)`` (above every eigenvalue of the PSD ``c`` of rank > 1, and of its scale,
+    so that the eigen-solver's absolute accuracy ``ε ‖·‖`` stays that of ``c``; 1 for a
+    zero ``c``), symmetrised.
+
+    Its eigenvectors of eigenvalue ``≥ 0`` are those of ``c`` restricted to the orthogonal
+    complement of ``q`` (the same spectrum as ``Q⊥ᵀ c Q⊥`` for an orthonormal basis ``Q⊥``
+    of that complement), and its ``k`` others, of eigenvalue ``−σ``, span ``q``: the
+    complement's eigen-decomposition in the full space, with O(n² k) work instead of the
+    ``6 n³`` of forming ``Q⊥``, ``Q⊥ᵀ c Q⊥`` and mapping its eigenvectors back.
+    """
+    cq = c @ q
+    qcq = q.T @ cq
+    tr = float(np.trace(c))
+    sigma = tr if tr > 0 else 1.0
+    out = c - cq @ q.T
+    out -= q @ cq.T
+    out += q @ (qcq - sigma * np.eye(q.shape[1])) @ q.T
+    return 0.5 * (out + out.T)
+
+
 def kl_basis(
     positions: np.ndarray,
     influence: Influence,
@@ -148,11 +191,8 @@ def kl_basis(
     # Fixed leading modes: piston + Z2 … Z_{n_zernike+1}, in whitened coordinates.
     z = zernike_basis(range(1, n_zernike + 2), pts[:, 0], pts[:, 1], 0.5 * diameter)
     xz = sla.solve_triangular(chol, np.asarray(fw.T @ z) / wsum, lower=True)
-    q_full, r = np.linalg.qr(xz, mode="complete")
-    k = n_zernike + 1
-    q_fixed = q_full[:, :k] * np.sign(np.diag(r))[None, :]
-    q_perp = q_full[:, k:]
-    del q_full
+    q_fixed, r = np.linalg.qr(xz, mode="reduced")
+    q_fixed *= np.sign(np.diag(r))[None, :]
 
     c = sampled_covariance(fw, index, n_side, h, r0, L0)
     c *= opd_factor(wavelength) / wsum**2
@@ -162,24 +202,28 @@ def kl_basis(
 
     n_fixed = min(n_zernike, total)
     n_kl = total - n_fixed
-    cp = q_perp.T @ c @ q_perp
+    cp = complement_deflated(c, q_fixed)
     # scipy's divide-and-conquer driver: several times faster here than numpy.linalg.eigh.
-    lam, vec = sla.eigh(0.5 * (cp + cp.T), driver="evd", check_finite=False)
+    lam, vec = sla.eigh(cp, driver="evd", overwrite_a=True, check_finite=False)
     del cp
-    order = np.argsort(lam)[::-1][:n_kl]
-    lam, vec = lam[order], vec[:, order]
+    order = np.argsort(lam)[::-1]
+    # the complement's spectrum is the first n_act − k (the fixed directions sit at −σ)
+    n_ext = cluster_end(lam[order[: n_act - q_fixed.shape[1]]], n_kl)
+    lam, vec = lam[order[:n_ext]], vec[:, order[:n_ext]]
     fixed = q_fixed[:, 1 : 1 + n_fixed]
-    w = np.concatenate([fixed, q_perp @ vec], axis=1)
+    w = np.concatenate([fixed, vec], axis=1)
     var_fixed = np.einsum("ij,ij->j", fixed, c @ fixed)
     m2c = sla.solve_triangular(chol.T, w, lower=False)
     # Canonical signs and degenerate subspaces (modes.canonical): the same basis whatever
     # LAPACK's rounding (thread count, machine); the fixed Zernikes are signed by the QR.
+    # A degenerate cluster cut by the mode count is made canonical whole, then cut.
     m2c[:, n_fixed:] = canonical_eigenvectors(
         lam,
         m2c[:, n_fixed:],
         atol=KL_CLUSTER_ATOL,
-        reference=reference_vectors(n_act, range(n_fixed, total)),
+        reference=reference_vectors(n_act, range(n_fixed, n_fixed + n_ext)),
     )
+    m2c, lam = m2c[:, :total], lam[:n_kl]
     return KLBasis(
         m2c=m2c,
         variances=np.concatenate([var_fixed, np.maximum(lam, 0.0)]),

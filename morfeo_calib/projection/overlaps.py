@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from morfeo_calib.modes.influence import DEFAULT_TOL, Influence
+from morfeo_calib.modes.influence import DEFAULT_TOL, GaussianInfluence, Influence
 
 #: Side of a square pupil tile, in pupil samples.
 TILE_SAMPLES = 32
@@ -71,11 +71,17 @@ def _block(plane: ZonalPlane, pts: np.ndarray, cand: np.ndarray, tol: float) -> 
     """Influence samples (n_pts × n_cand) of the candidate actuators at ``pts`` [m]."""
     radius = plane.influence.support_radius(tol)
     pos = plane.positions[cand]
-    d = np.empty((len(pts), len(cand), 2))
-    np.subtract(pts[:, 0, None], pos[None, :, 0], out=d[..., 0])
-    np.subtract(pts[:, 1, None], pos[None, :, 1], out=d[..., 1])
-    vals = plane.influence.values(d, np.broadcast_to(cand, d.shape[:2]))
-    vals[(np.einsum("ijk,ijk->ij", d, d) > radius * radius) | (np.abs(vals) <= tol)] = 0.0
+    dx = np.subtract(pts[:, 0, None], pos[None, :, 0])
+    dy = np.subtract(pts[:, 1, None], pos[None, :, 1])
+    r2 = dx * dx
+    r2 += dy * dy
+    if isinstance(plane.influence, GaussianInfluence):
+        # GaussianInfluence.values is exp(−α |d|²): the same numbers from r2, without
+        # the (n_pts, n_cand, 2) displacement array
+        vals = np.exp(-plane.influence.alpha * r2)
+    else:
+        vals = plane.influence.values(np.stack([dx, dy], axis=-1), np.broadcast_to(cand, r2.shape))
+    vals[(r2 > radius * radius) | (np.abs(vals) <= tol)] = 0.0
     return vals
 
 
@@ -133,11 +139,22 @@ def zonal_overlaps(
             bl, il = _stack(layers, cands[nd:], t, pts, theta, ol, tol)
             wt = wp[idx]
             bdw = bd * (wd * wt)[:, None]
-            s_dd[np.ix_(id_, id_)] += bdw.T @ bd
-            s_dl[np.ix_(id_, il)] += bdw.T @ bl
+            add_block(s_dd, id_, id_, bdw.T @ bd)
+            add_block(s_dl, id_, il, bdw.T @ bl)
             u[id_, k] += bd.T @ wt
             v[il, k] += bl.T @ wt
     return Overlaps(s_dd, s_dl, u, v, sums)
+
+
+def add_block(s: np.ndarray, rows: np.ndarray, cols: np.ndarray, x: np.ndarray) -> None:
+    """``s[rows × cols] += x`` in place, for distinct ``rows`` and ``cols`` and a
+    C-contiguous ``s``: one flat fancy index (about ten times faster than ``np.ix_``
+    indexing of the 2-D array for the tiles' blocks of a few hundred × a few thousand)."""
+    flat = s.reshape(-1)
+    if not np.shares_memory(flat, s):
+        raise ValueError("the overlap matrix must be C-contiguous")
+    index = rows[:, None] * s.shape[1] + cols[None, :]
+    flat[index.ravel()] += x.ravel()
 
 
 def _stack(planes, cands, t, pts, theta, offsets, tol):

@@ -127,3 +127,49 @@ def _with_basis(pm, basis):
     from dataclasses import replace
 
     return replace(pm, basis=basis)
+
+
+def test_complement_deflation_is_the_explicit_complement():
+    # the eigen-decomposition of c on the complement of q, done in the full space, agrees
+    # with the one on an explicit orthonormal basis of the complement, at the scale of c
+    # (OPD covariances are ~1e-13 m²: the shift must not set the solver's accuracy)
+    from morfeo_calib.modes.kl import complement_deflated
+
+    rng = np.random.default_rng(3)
+    n, k = 40, 4
+    a = rng.standard_normal((n, n))
+    c = 1e-13 * (a @ a.T) / n
+    full, _ = np.linalg.qr(rng.standard_normal((n, k)), mode="complete")
+    q, perp = full[:, :k], full[:, k:]
+    explicit = np.sort(np.linalg.eigvalsh(perp.T @ c @ perp))[::-1]
+    lam, vec = np.linalg.eigh(complement_deflated(c, q))
+    order = np.argsort(lam)[::-1]
+    lam, vec = lam[order], vec[:, order]
+    assert np.allclose(lam[: n - k], explicit, rtol=1e-9, atol=1e-12 * explicit[0])
+    assert np.allclose(lam[n - k :], -np.trace(c))  # the fixed directions, below all
+    assert np.abs(q.T @ vec[:, : n - k]).max() < 1e-10  # eigenvectors in the complement
+
+
+def test_cluster_end_completes_a_degenerate_cluster():
+    from morfeo_calib.modes.kl import cluster_end
+
+    v = np.array([5.0, 4.0, 3.0, 3.0, 3.0, 2.0, 1.0])
+    assert cluster_end(v, 2) == 2 and cluster_end(v, 6) == 6
+    assert cluster_end(v, 3) == cluster_end(v, 4) == cluster_end(v, 5) == 5
+    assert cluster_end(v, 0) == 0
+
+
+def test_mode_count_cutting_a_degenerate_pair_keeps_a_canonical_prefix(setup):
+    # a square grid's KL pairs of odd azimuthal order are degenerate: a mode count that
+    # ends inside a pair must return the canonical pair's first vector, i.e. the same
+    # columns as a count that keeps the whole pair (not whatever rotation LAPACK gives)
+    pos, g, kl, _, _, _, _ = setup
+    v = kl.variances[kl.n_zernike :]
+    rel = np.abs(np.diff(v)) / v[1:]
+    cut = 3 + int(np.argmax(rel[3:] < 1e-9))  # mode `cut` (0-based) pairs with `cut + 1`
+    assert rel[cut] < 1e-9
+    n = kl.n_zernike + cut + 1  # ends between the two modes of the pair
+    short = kl_basis(pos, g, D, R0, L0, inner_diameter=DIN, n_zernike=3, n_modes=n)
+    long = kl_basis(pos, g, D, R0, L0, inner_diameter=DIN, n_zernike=3, n_modes=n + 1)
+    assert short.m2c.shape[1] == n
+    assert np.allclose(short.m2c, long.m2c[:, :n], rtol=0, atol=1e-9 * np.abs(long.m2c).max())

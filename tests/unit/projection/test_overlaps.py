@@ -149,3 +149,18 @@ def test_factored_cost_grows_with_pixels_not_with_dense_maps():
     dense_flops = 2 * 160_080 * 17 * 6265 * (6265 + sum(modes))
     assert flops < dense_flops / 50
     assert mem < 8 * 2**30 < 160_080 * sum(modes) * 8
+
+
+def test_add_block_is_the_outer_indexed_sum():
+    from morfeo_calib.projection.overlaps import add_block
+
+    rng = np.random.default_rng(5)
+    s = rng.standard_normal((7, 11))
+    rows, cols = np.array([0, 3, 4, 6]), np.array([1, 2, 5, 9, 10])
+    x = rng.standard_normal((4, 5))
+    expected = s.copy()
+    expected[np.ix_(rows, cols)] += x
+    add_block(s, rows, cols, x)
+    assert np.array_equal(s, expected)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        add_block(np.asfortranarray(s), rows, cols, x)
