@@ -260,7 +260,10 @@ def _factor_s(blocks: Blocks, miss_w: Sequence[int], mo: np.ndarray, dtype) -> t
                 s[mo[a] : mo[a + 1], mo[b] : mo[b + 1]] = -block(blocks, i, j)
         s[np.diag_indices(nm)] += 1.0
         try:
-            factor = sla.cho_factor(s, lower=True, overwrite_a=True, check_finite=True)
+            # Ŝ is symmetric: its C-ordered array read as Fortran order (the transpose
+            # view) is Ŝ itself, factored in its upper triangle with no copy (lower=True
+            # on the C array makes scipy copy it to Fortran order first)
+            factor = sla.cho_factor(s.T, lower=False, overwrite_a=True, check_finite=True)
         except np.linalg.LinAlgError as exc:
             if dt != np.float64:
                 continue
