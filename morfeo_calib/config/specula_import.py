@@ -62,6 +62,7 @@ from typing import Any
 
 import yaml
 
+from morfeo_calib.config.validators import LGS_LAYER_FIRST_NOLL
 from morfeo_calib.errors import MorfeoError
 from morfeo_calib.products.export_specula import SPECULA_DM_FEEDBACK_FRAMES
 
@@ -647,13 +648,6 @@ def _dms(m: _Mapper, cfg: dict, pixel_pitch: float) -> None:
             else ""
         )
     )
-
-
-#: First Noll index of the reconstruction layers of an LGS system: the lowest layer after
-#: tip-tilt and focus, the higher ones after the quadratics (focus and plate scale) — the
-#: modes the LO and focus loops control (seed Sec. truth sensing: the Ref loop starts at
-#: astigmatism); our default configurations' convention.
-LGS_LAYER_FIRST_NOLL = (5, 7)
 
 
 def reconstruction_layers(dms: list[dict], lgs_ho: bool) -> list[dict]:

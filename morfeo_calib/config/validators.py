@@ -287,6 +287,34 @@ def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     dists = [ly.distance_m for ly in cfg.reconstruction]
     if len(set(dists)) != len(dists):
         yield ConfigProblem(("reconstruction",), "two layers at the same distance", dists)
+    yield from _lgs_layer_low_orders(cfg)
+
+
+#: First Noll index of an LGS system's reconstruction layers: the lowest after tip-tilt and
+#: focus (Noll 2–4), the others after the quadratics (focus and the plate scale, Noll 4–6).
+LGS_LAYER_FIRST_NOLL = (5, 7)
+
+
+def _lgs_layer_low_orders(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    """With LGS WFS the HO loop reconstructs from tip-tilt-focus-filtered slopes and the
+    LO loops control tip-tilt, focus and the plate scale (seed: the Ref loop starts at
+    astigmatism, tip-tilt and focus being the LO loop's); layer modes below
+    :data:`LGS_LAYER_FIRST_NOLL` would be estimated from the LGS prior alone and taken as
+    Ref modes, fighting the LO loops (measured on mini with the ground layer from Noll 2:
+    field tip-tilt 392 nm against 236 nm, the gate's model ratio 1.40 > 1.355)."""
+    if not any(w.kind == "lgs" for w in cfg.wfs) or not cfg.reconstruction:
+        return
+    lowest = min(range(len(cfg.reconstruction)), key=lambda i: cfg.reconstruction[i].distance_m)
+    for i, layer in enumerate(cfg.reconstruction):
+        first = LGS_LAYER_FIRST_NOLL[0 if i == lowest else 1]
+        if layer.first_mode < first:
+            what = "tip-tilt and focus" if i == lowest else "tip-tilt, focus and plate scale"
+            yield ConfigProblem(
+                ("reconstruction", i, "first_mode"),
+                f"must be ≥ {first} on the {'lowest' if i == lowest else 'higher'} layer of an "
+                f"LGS system: {what} (Noll {2}…{first - 1}) are the LO loops' modes",
+                layer.first_mode,
+            )
 
 
 def _projection(cfg: SystemConfig) -> Iterator[ConfigProblem]:

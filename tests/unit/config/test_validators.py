@@ -81,6 +81,16 @@ CASES = [
     (_set("dms", 1, "name", "M4"), "dms[1].name", "duplicate"),
     (_set("reconstruction", 1, "n_modes", 400), "reconstruction[1].n_modes", "can carry"),
     (_set("reconstruction", 1, "distance_m", 0), "reconstruction", "same distance"),
+    (
+        _set("reconstruction", 0, "first_mode", 2),
+        "reconstruction[0].first_mode",
+        "≥ 5 on the lowest layer of an LGS system: tip-tilt and focus",
+    ),
+    (
+        _set("reconstruction", 2, "first_mode", 4),
+        "reconstruction[2].first_mode",
+        "≥ 7 on the higher layer",
+    ),
     (_set("projection", "field", "custom"), "projection.rings", "needs rings"),
     (
         _set(
