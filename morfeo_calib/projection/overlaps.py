@@ -150,9 +150,9 @@ def add_block(s: np.ndarray, rows: np.ndarray, cols: np.ndarray, x: np.ndarray) 
     """``s[rows × cols] += x`` in place, for distinct ``rows`` and ``cols`` and a
     C-contiguous ``s``: one flat fancy index (about ten times faster than ``np.ix_``
     indexing of the 2-D array for the tiles' blocks of a few hundred × a few thousand)."""
-    flat = s.reshape(-1)
-    if not np.shares_memory(flat, s):
+    if not s.flags.c_contiguous:
         raise ValueError("the overlap matrix must be C-contiguous")
+    flat = s.reshape(-1)  # a view
     index = rows[:, None] * s.shape[1] + cols[None, :]
     flat[index.ravel()] += x.ravel()
 

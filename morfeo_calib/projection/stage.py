@@ -230,10 +230,16 @@ def _degraded(ctx: StageContext) -> StageResult:
         uw = u[off[w] : off[w + 1], 3 * w : 3 * w + 3].astype(blk.dtype, copy=False)
         blk -= (blk @ uw) @ uw.T
         at += sizes[w]
-    d_keep = stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg))
+    # D_DM,K stacked straight into float64, the dtype of H's product
+    d_keep = stacked(ctx.inputs["interaction"], "dm", keep, dm_names(cfg), dtype=np.float64)
     h = polc_from_command(mc_valid, d_keep)
+    del d_keep
     mc = np.zeros((mc_valid.shape[0], int(off[-1])), dtype=mc_valid.dtype)
-    mc[:, upd.kept] = mc_valid
+    at = 0
+    for w, ok in enumerate(present):  # the kept slopes are whole WFS blocks: slice copies
+        if ok:
+            mc[:, off[w] : off[w + 1]] = mc_valid[:, at : at + sizes[w]]
+            at += sizes[w]
     bound = update_condition_bound(space.metadata["nominal_condition_estimate"], upd.lambda_min)
     return StageResult(
         {

@@ -164,3 +164,11 @@ def test_add_block_is_the_outer_indexed_sum():
     assert np.array_equal(s, expected)
     with pytest.raises(ValueError, match="C-contiguous"):
         add_block(np.asfortranarray(s), rows, cols, x)
+
+
+def test_add_block_into_an_empty_overlap():
+    from morfeo_calib.projection.overlaps import add_block
+
+    s = np.zeros((3, 0))  # e.g. S_DL with no layer
+    add_block(s, np.array([0, 2]), np.zeros(0, dtype=np.int64), np.zeros((2, 0)))
+    assert s.shape == (3, 0)
