@@ -168,21 +168,22 @@ def slope_space_blocks(
         if g.shape != (sizes[w], n):
             raise ValueError(f"rows of WFS {w}: shape {g.shape}, expected {(sizes[w], n)}")
         g = whiten_rows(pw, g.astype(dt, copy=False))
-        for v in range(w + 1):
-            x = unwhiten_cols(parts[v], np.array(r[:, off[v] : off[v + 1]], dtype=dt))
-            if v < w:
-                blocks[(w, v)] = g @ x
-                flops += 2.0 * sizes[w] * sizes[v] * n
-            else:
-                blk = np.empty((sizes[w], sizes[w]), dtype=dt)
-                for j in range(0, sizes[w], panel):
-                    jb = min(panel, sizes[w] - j)
-                    blk[j:, j : j + jb] = g[j:] @ x[:, j : j + jb]
-                    flops += 2.0 * (sizes[w] - j) * jb * n
-                _mirror_lower_(blk)
-                blocks[(w, w)] = blk
-            del x
-        del g
+        for v in range(w):
+            # (G_w R_v) W_v⁻¹: the column block of R read in place and the small result
+            # unwhitened, rather than a whitened copy of R_v (n × m_v) per pair
+            blocks[(w, v)] = unwhiten_cols(parts[v], g @ r[:, off[v] : off[v + 1]])
+            flops += 2.0 * sizes[w] * sizes[v] * n
+        # the diagonal block on its lower triangle by column panels: the panels mix the x
+        # and y columns of a subaperture, so R_w is whitened first (one copy per WFS)
+        x = unwhiten_cols(pw, np.array(r[:, off[w] : off[w + 1]], dtype=dt))
+        blk = np.empty((sizes[w], sizes[w]), dtype=dt)
+        for j in range(0, sizes[w], panel):
+            jb = min(panel, sizes[w] - j)
+            blk[j:, j : j + jb] = g[j:] @ x[:, j : j + jb]
+            flops += 2.0 * (sizes[w] - j) * jb * n
+        _mirror_lower_(blk)
+        blocks[(w, w)] = blk
+        del x, g
     return blocks, flops
 
 
