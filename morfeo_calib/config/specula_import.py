@@ -62,7 +62,7 @@ from typing import Any
 
 import yaml
 
-from morfeo_calib.config.validators import LGS_LAYER_FIRST_NOLL
+from morfeo_calib.config.validators import LGS_LAYER_FIRST_NOLL, lgs_layer_first_nolls
 from morfeo_calib.errors import MorfeoError
 from morfeo_calib.products.export_specula import SPECULA_DM_FEEDBACK_FRAMES
 
@@ -658,12 +658,11 @@ def reconstruction_layers(dms: list[dict], lgs_ho: bool) -> list[dict]:
     plate scale, commanded by the LO loops, but the LGS loop's layers (and the Ref modes
     taken from them) do not. Without LGS (an NGS SCAO file) the DM's modes are used.
     """
-    order = sorted(range(len(dms)), key=lambda i: dms[i]["conjugation_m"])
+    floor = lgs_layer_first_nolls(d["conjugation_m"] for d in dms) if lgs_ho else [2] * len(dms)
     layers = []
-    for i, d in enumerate(dms):
-        first, last = max(d["first_mode"], 2), d["first_mode"] + d["n_modes"] - 1
-        if lgs_ho:
-            first = max(first, LGS_LAYER_FIRST_NOLL[0 if i == order[0] else 1])
+    for d, lowest_noll in zip(dms, floor, strict=True):
+        first = max(d["first_mode"], 2, lowest_noll)
+        last = d["first_mode"] + d["n_modes"] - 1
         if last < first:
             raise SpeculaImportError(
                 f"{d['name']}.nmodes",

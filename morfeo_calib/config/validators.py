@@ -295,6 +295,15 @@ def _modes(cfg: SystemConfig) -> Iterator[ConfigProblem]:
 LGS_LAYER_FIRST_NOLL = (5, 7)
 
 
+def lgs_layer_first_nolls(distances_m) -> list[int]:
+    """The smallest first Noll index of each reconstruction layer of an LGS system, from the
+    layers' distances [m]: :data:`LGS_LAYER_FIRST_NOLL` ``[0]`` for the lowest, ``[1]`` for
+    the others."""
+    d = list(distances_m)
+    lowest = min(range(len(d)), key=d.__getitem__) if d else -1
+    return [LGS_LAYER_FIRST_NOLL[0 if i == lowest else 1] for i in range(len(d))]
+
+
 def _lgs_layer_low_orders(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     """With LGS WFS the HO loop reconstructs from tip-tilt-focus-filtered slopes and the
     LO loops control tip-tilt, focus and the plate scale (seed: the Ref loop starts at
@@ -304,14 +313,14 @@ def _lgs_layer_low_orders(cfg: SystemConfig) -> Iterator[ConfigProblem]:
     field tip-tilt 392 nm against 236 nm, the gate's model ratio 1.40 > 1.355)."""
     if not any(w.kind == "lgs" for w in cfg.wfs) or not cfg.reconstruction:
         return
-    lowest = min(range(len(cfg.reconstruction)), key=lambda i: cfg.reconstruction[i].distance_m)
-    for i, layer in enumerate(cfg.reconstruction):
-        first = LGS_LAYER_FIRST_NOLL[0 if i == lowest else 1]
+    firsts = lgs_layer_first_nolls(ly.distance_m for ly in cfg.reconstruction)
+    for i, (layer, first) in enumerate(zip(cfg.reconstruction, firsts, strict=True)):
+        lowest = first == LGS_LAYER_FIRST_NOLL[0]
         if layer.first_mode < first:
-            what = "tip-tilt and focus" if i == lowest else "tip-tilt, focus and plate scale"
+            what = "tip-tilt and focus" if lowest else "tip-tilt, focus and plate scale"
             yield ConfigProblem(
                 ("reconstruction", i, "first_mode"),
-                f"must be ≥ {first} on the {'lowest' if i == lowest else 'higher'} layer of an "
+                f"must be ≥ {first} on the {'lowest' if lowest else 'higher'} layer of an "
                 f"LGS system: {what} (Noll {2}…{first - 1}) are the LO loops' modes",
                 layer.first_mode,
             )
