@@ -46,7 +46,7 @@ from morfeo_calib.config.conditions import zenith_from_elevation
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.products import registry
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import ProductType
+from morfeo_calib.products.registry import GateCoverage, ProductType
 
 
 @dataclass(frozen=True)
@@ -133,6 +133,9 @@ class Stage:
     #: input name → the dataset name patterns (fnmatch) the stage reads of it; an input
     #: not named here is read whole (:mod:`~morfeo_calib.pipeline.holding`)
     input_datasets: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: how the validation gate judges this stage's products (every stage declares it:
+    #: tests/unit/runner/test_gate_coverage.py)
+    gate: GateCoverage | None = None
 
     def __post_init__(self) -> None:
         if not self.reads and not self.inputs:

@@ -79,6 +79,54 @@ class DatasetSpec:
         }
 
 
+#: The ways the validation gate judges a product (:class:`GateCoverage`).
+GATE_KINDS = ("algebraic", "closed_loop", "not_read_by_rtc")
+
+
+@dataclass(frozen=True)
+class GateCoverage:
+    """How the validation gate (:mod:`morfeo_calib.runner.gate`) judges the products of
+    a stage (or of a product type that no stage writes).
+
+    ``kinds``: one or both of ``"algebraic"`` (checked against its factors or the
+    runner's own model before any loop) and ``"closed_loop"`` (run in the runner's loop
+    and judged by its outcome), or ``("not_read_by_rtc",)`` alone for an intermediate the
+    real-time computer never loads. ``checks``: :mod:`fnmatch` patterns of the names of
+    the gate checks that read it (each such check lists the product's store key in
+    :attr:`~morfeo_calib.runner.checks.GateCheck.products`). ``reason``: one sentence —
+    against what it is judged, or why the RTC does not read it.
+    """
+
+    kinds: tuple[str, ...]
+    checks: tuple[str, ...] = ()
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        kinds = tuple(self.kinds)
+        object.__setattr__(self, "kinds", kinds)
+        object.__setattr__(self, "checks", tuple(self.checks))
+        unknown = [k for k in kinds if k not in GATE_KINDS]
+        if not kinds or unknown:
+            raise ValueError(f"GateCoverage.kinds must be taken from {GATE_KINDS}, got {kinds}")
+        if "not_read_by_rtc" in kinds and len(kinds) > 1:
+            raise ValueError("GateCoverage: 'not_read_by_rtc' excludes the other kinds")
+        if not self.reason.strip():
+            raise ValueError("GateCoverage.reason must say how, or why not, the gate judges it")
+        if self.read_by_rtc and not self.checks:
+            raise ValueError("GateCoverage of a product the RTC reads must name its checks")
+
+    @property
+    def read_by_rtc(self) -> bool:
+        return self.kinds != ("not_read_by_rtc",)
+
+    def judged_by(self, check_name: str) -> bool:
+        """Whether a check of this name is one of the declared ones."""
+        return any(fnmatch.fnmatchcase(check_name, pat) for pat in self.checks)
+
+    def to_json(self) -> dict:
+        return {"kinds": list(self.kinds), "checks": list(self.checks), "reason": self.reason}
+
+
 @dataclass(frozen=True)
 class ProductType:
     """A kind of product the pipeline writes (see module docstring for the patterns)."""
@@ -90,6 +138,9 @@ class ProductType:
     required_conditions: tuple[str, ...] = ()
     datasets: tuple[DatasetSpec, ...] = field(default=())
     closed: bool = True
+    #: how the gate judges products of this type that no stage writes (a stage's products
+    #: are covered by :attr:`~morfeo_calib.pipeline.stage.Stage.gate`)
+    gate: GateCoverage | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.schema_version, int) or isinstance(self.schema_version, bool):

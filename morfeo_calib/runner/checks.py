@@ -9,6 +9,7 @@ it) is a :class:`GateCheck`; its *margin* says how far the value sits from the t
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 
@@ -22,6 +23,9 @@ class GateCheck:
     comparison: str
     passed: bool
     unit: str = "1"
+    #: store keys of the products whose data this check read (the gate's coverage report:
+    #: :class:`~morfeo_calib.products.registry.GateCoverage`)
+    products: tuple[str, ...] = ()
 
     @property
     def margin(self) -> float:
@@ -51,8 +55,16 @@ def fmt(x: float) -> str:
     return f"{x:.4g}" if math.isfinite(x) else str(x)
 
 
-def check(name: str, value: float, threshold: float, comparison: str, unit: str = "1"):
-    """A :class:`GateCheck`; a NaN value fails, ±inf compares as a number."""
+def check(
+    name: str,
+    value: float,
+    threshold: float,
+    comparison: str,
+    unit: str = "1",
+    products: Iterable[str | None] = (),
+):
+    """A :class:`GateCheck`; a NaN value fails, ±inf compares as a number. ``products``:
+    the store keys of the products the check read (``None`` entries are dropped)."""
     v = float(value)
     if math.isnan(v):
         ok = False
@@ -62,4 +74,5 @@ def check(name: str, value: float, threshold: float, comparison: str, unit: str 
         ok = v >= threshold
     else:
         raise ValueError(f"unknown comparison {comparison!r}")
-    return GateCheck(name, v, float(threshold), comparison, bool(ok), unit)
+    keys = tuple(dict.fromkeys(k for k in products if k))
+    return GateCheck(name, v, float(threshold), comparison, bool(ok), unit, keys)
