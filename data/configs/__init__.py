@@ -1,0 +1,1 @@
+"""The configurations shipped with morfeo_calib (data only; see morfeo_calib.config.shipped)."""
