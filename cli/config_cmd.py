@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from morfeo_calib.config import derived, load_config
+from morfeo_calib.config.field_docs import field_rows
 from morfeo_calib.config.schema import write_schemas
 from morfeo_calib.errors import EXIT_USAGE
 
@@ -38,6 +39,12 @@ def show(
         None, "--zenith", help="Zenith angle [deg] for the derived geometry."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    fields: bool = typer.Option(
+        False,
+        "--fields",
+        help="List every field: the value in use, its default, whether the file sets it, "
+        "and its description.",
+    ),
 ) -> None:
     """Print the resolved configuration (defaults included) and its derived geometry."""
     check_number("--zenith", zenith_angle_deg, 0.0, 80.0, high_open=True, unit="°")
@@ -45,7 +52,12 @@ def show(
     geo = derived.summary(cfg, zenith_angle_deg)
     if as_json:
         doc = {"config": cfg.model_dump(mode="json"), "derived": geo}
+        if fields:
+            doc["fields"] = field_rows(cfg)
         typer.echo(json.dumps(doc, indent=2, ensure_ascii=False))
+        return
+    if fields:
+        _print_fields(cfg)
         return
     console.print(f"[bold]{cfg.name}[/] — {cfg.description}")
     console.print(
@@ -183,3 +195,19 @@ def import_specula_cmd(
         exc.source = str(out)
         raise
     console.print(f"[green]ok[/] {escape(str(out))}: configuration '{escape(cfg.name)}' is valid")
+
+
+def _print_fields(cfg) -> None:
+    t = Table(title=f"Fields of {cfg.name} (set: given in the file; otherwise its default)")
+    for col in ("field", "value", "default", "", "description"):
+        t.add_column(col)
+    for r in field_rows(cfg):
+        default = "required" if r["required"] else json.dumps(r["default"], ensure_ascii=False)
+        t.add_row(
+            escape(r["path"]),
+            escape(json.dumps(r["value"], ensure_ascii=False)),
+            escape(default),
+            "set" if r["set"] else "",
+            escape(r["description"]),
+        )
+    console.print(t)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from morfeo_calib.config.field_docs import annotate_schema
 from morfeo_calib.config.models import SystemConfig
 
 
 def config_schema() -> dict:
-    """JSON Schema of a system configuration file."""
-    schema = SystemConfig.model_json_schema(mode="validation")
+    """JSON Schema of a system configuration file, every property described
+    (:mod:`morfeo_calib.config.field_docs`)."""
+    schema = annotate_schema(SystemConfig.model_json_schema(mode="validation"))
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["$id"] = "morfeo_calib/config.schema.json"
     return schema
