@@ -21,15 +21,17 @@ app = typer.Typer(
 )
 
 
-def _target(values: tuple[float, float]):
+def _target(values: tuple[str, str]):
     from morfeo_calib.schedule.geometry import Target
 
-    ra, dec = values
-    if not (math.isfinite(ra) and 0.0 <= ra < 360.0):
-        raise MorfeoError(f"--target RA must be in [0, 360) degrees (got {ra:g})")
-    if not (math.isfinite(dec) and -90.0 <= dec <= 90.0):
-        raise MorfeoError(f"--target DEC must be in [-90, 90] degrees (got {dec:g})")
-    return Target.from_degrees(ra, dec)
+    try:
+        return Target.parse(*values)
+    except ValueError as e:
+        raise MorfeoError(f"--target {e}") from None
+
+
+def _target_doc(tgt) -> dict:
+    return {"ra_deg": math.degrees(tgt.ra), "dec_deg": math.degrees(tgt.dec)}
 
 
 def _setup(config: Path, store_dir: Path):
@@ -50,7 +52,7 @@ def _setup(config: Path, store_dir: Path):
 def _iso(t0, seconds: float) -> str:
     import astropy.units as u
 
-    return (t0 + seconds * u.s).isot[:19] if math.isfinite(seconds) else "—"
+    return (t0 + seconds * u.s).isot[:19] + "Z" if math.isfinite(seconds) else "—"
 
 
 _SHORT = {"elevation_deg": "el", "pfdm_rotation_deg": "pfdm", "field_rotation_deg": "ρ"}
@@ -60,12 +62,26 @@ def _cond(c: dict) -> str:
     return " ".join(f"{_SHORT.get(k, k)} {v:g}°" for k, v in c.items())
 
 
-def _write_json(path: Path, doc: dict) -> None:
+def _quiet(*args, **kwargs) -> None:
+    """``--json``: nothing but the document on stdout."""
+
+
+def _emit(doc: dict, as_json: bool, out: Path | None) -> None:
+    """``--json``: the document on stdout (nothing else printed); ``--out FILE``: written
+    to FILE (atomically)."""
+    if as_json:
+        typer.echo(json.dumps(doc, indent=1, default=float))
+    if out is not None:
+        _write_json(out, doc, quiet=as_json)
+
+
+def _write_json(path: Path, doc: dict, quiet: bool = False) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1, default=float))
     tmp.replace(path)
-    console.print(f"wrote {path}")
+    if not quiet:
+        console.print(f"wrote {path}")
 
 
 def _grids_line(grids) -> str:
@@ -81,34 +97,41 @@ def register(parent: typer.Typer) -> None:
     parent.add_typer(app, name="schedule")
 
 
-TARGET_HELP = "Target ICRS right ascension and declination [deg]."
+TARGET_HELP = (
+    "Target ICRS right ascension and declination: decimal degrees (150.25 -30.5) or "
+    "sexagesimal, RA in hours (10:01:00 -30:30:00, 10h01m00s -30d30m00s)."
+)
+JSON_HELP = "Print the result as JSON on stdout instead of tables."
+OUT_HELP = "Also write the result as JSON to this file."
 
 
 @app.command("plan")
 @handles_errors
 def plan_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    target: tuple[str, str] = typer.Option(..., "--target", help=TARGET_HELP),
     night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
     start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    json_out: Path = typer.Option(None, "--json", help="Write the timeline as JSON."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+    out: Path = typer.Option(None, "--out", help=OUT_HELP),
 ) -> None:
     """The night's timeline: each HO node (elevation, PFDM angle) and LO/Ref node (field
     rotation), when it is needed, its product keys and whether the store has them."""
     from morfeo_calib.schedule.timeline import LOOPS, night_plan
 
     tgt = _target(target)
+    say = _quiet if as_json else console.print
     cfg, _, catalog = _setup(config, store)
     p = night_plan(cfg, tgt, night, start, end)
     t0 = p.t0
-    console.print(
-        f"target RA {target[0]:g}° Dec {target[1]:g}°, night {night}: dark "
+    say(
+        f"target RA {math.degrees(tgt.ra):g}° Dec {math.degrees(tgt.dec):g}°, night {night}: dark "
         f"{_iso(t0, p.dark_s[0])} – {_iso(t0, p.dark_s[1])} UTC; observed "
         + ", ".join(f"{_iso(t0, a)} – {_iso(t0, b)}" for a, b in p.spans_s)
     )
-    console.print(_grids_line(p.grids))
+    say(_grids_line(p.grids))
     rows = []
     table = Table(title="Update timeline (UTC)")
     for col in ("loop", "node", "needed", "until", "products", "store"):
@@ -129,52 +152,54 @@ def plan_cmd(
         table.add_row(
             s.loop,
             _cond(s.conditions),
-            rows[-1]["needed"][11:],
-            rows[-1]["until"][11:],
+            rows[-1]["needed"][11:19],
+            rows[-1]["until"][11:19],
             str(info["n_products"]),
             "[green]in store[/]" if not n_miss else f"[yellow]{n_miss} missing[/]",
         )
-    console.print(table)
+    say(table)
     counts = {loop: len(p.nodes(loop)) for loop in LOOPS}
     switches = {loop: sum(s.loop == loop for s in p.segments) for loop in LOOPS}
     missing_ho = sum(not catalog.summary("ho", n)["in_store"] for n in p.nodes("ho"))
-    console.print(
+    say(
         "distinct nodes: "
         + ", ".join(f"{k.upper()} {counts[k]} ({switches[k]} in use)" for k in LOOPS)
         + f"; HO nodes missing from the store: {missing_ho}"
     )
-    if json_out is not None:
-        _write_json(
-            json_out,
-            {
-                "target": {"ra_deg": target[0], "dec_deg": target[1]},
-                "night": night,
-                "dark": [_iso(t0, x) for x in p.dark_s],
-                "observed": [[_iso(t0, a), _iso(t0, b)] for a, b in p.spans_s],
-                "grids": asdict(p.grids),
-                "nodes": counts,
-                "switches": switches,
-                "timeline": rows,
-            },
-        )
+    _emit(
+        {
+            "target": _target_doc(tgt),
+            "night": night,
+            "dark": [_iso(t0, x) for x in p.dark_s],
+            "observed": [[_iso(t0, a), _iso(t0, b)] for a, b in p.spans_s],
+            "grids": asdict(p.grids),
+            "nodes": counts,
+            "switches": switches,
+            "timeline": rows,
+        },
+        as_json,
+        out,
+    )
 
 
 @app.command("next")
 @handles_errors
 def next_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    target: tuple[str, str] = typer.Option(..., "--target", help=TARGET_HELP),
     time: str = typer.Option(..., "--time", help="UTC ISO time, e.g. 2026-12-18T02:00:00."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    json_out: Path = typer.Option(None, "--json", help="Write the product set as JSON."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+    out: Path = typer.Option(None, "--out", help=OUT_HELP),
 ) -> None:
     """The product set valid at TIME (one node per loop) and when it expires."""
     from morfeo_calib.schedule.timeline import current_nodes
 
     tgt = _target(target)
+    say = _quiet if as_json else console.print
     cfg, _, catalog = _setup(config, store)
     t, segs = current_nodes(cfg, tgt, time)
-    doc = {"time": t.isot[:19], "loops": {}}
+    doc = {"target": _target_doc(tgt), "time": t.isot[:19] + "Z", "loops": {}}
     for s in segs:
         info = catalog.summary(s.loop, s.conditions)
         doc["loops"][s.loop] = {
@@ -184,12 +209,12 @@ def next_cmd(
             **info,
         }
         state = "in store" if info["in_store"] else f"{len(info['missing'])} missing"
-        console.print(
+        say(
             f"{s.loop.upper():3s} {_cond(s.conditions)}: valid until {_iso(t, s.end_s)} UTC "
             f"({s.end_s:.0f} s), {info['n_products']} products, {state}"
         )
         for stage, keys in info["keys"].items():
-            console.print(
+            say(
                 f"    {stage:24s} "
                 + " ".join(k[:12] for k in keys[:8])
                 + (f" … ({len(keys)})" if len(keys) > 8 else "")
@@ -197,16 +222,15 @@ def next_cmd(
     first = min(s.end_s for s in segs)
     doc["expires"] = _iso(t, first)
     doc["expires_in_s"] = first
-    console.print(f"the product set expires at {_iso(t, first)} UTC (in {first:.0f} s)")
-    if json_out is not None:
-        _write_json(json_out, doc)
+    say(f"the product set expires at {_iso(t, first)} UTC (in {first:.0f} s)")
+    _emit(doc, as_json, out)
 
 
 @app.command("build")
 @handles_errors
 def build_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
+    target: tuple[str, str] = typer.Option(..., "--target", help=TARGET_HELP),
     night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
     start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),

@@ -41,7 +41,8 @@ def _resolve(path_or_key: str, store: Path) -> Path:
 
 
 def _created(iso: str) -> str:
-    return iso[:19].replace("T", " ") + (" UTC" if iso.endswith("+00:00") else "")
+    utc = iso.endswith(("Z", "+00:00"))
+    return iso[:19] + "Z" if utc else iso[:19]
 
 
 def _fmt(x) -> str:

@@ -53,27 +53,22 @@ FIELD_DOCS: dict[str, str] = {
     "LGSAsterism.radius_arcsec": "Radius of the LGS asterism [arcsec].",
     "LGSAsterism.position_angles_deg": "Position angle of each LGS [deg]; LGS k is LGS{k+1}.",
     "LGSAsterism.sodium_altitude_m": "Mean altitude of the sodium layer above the site [m].",
-    "LGSAsterism.sodium_thickness_m": "FWHM thickness of the sodium layer [m] (spot "
-    "elongation).",
+    "LGSAsterism.sodium_thickness_m": "FWHM thickness of the sodium layer [m] (spot elongation).",
     "LGSAsterism.wavelength_nm": "Laser wavelength [nm].",
     "LGSAsterism.launch_radius_m": "Radius of the launch positions in the pupil [m].",
     "LGSAsterism.launch_position_angles_deg": "Position angle of each launch telescope "
     "[deg]; default the beacons' own (side launch).",
-    "LGSAsterism.photons_per_m2_per_s": "LGS return flux at the telescope "
-    "[photons m⁻² s⁻¹].",
+    "LGSAsterism.photons_per_m2_per_s": "LGS return flux at the telescope [photons m⁻² s⁻¹].",
     "NaturalGuideStar.name": "Name of the NGS (a WFS's source refers to it).",
     "NaturalGuideStar.radius_arcsec": "Distance of the NGS from the field centre [arcsec].",
     "NaturalGuideStar.position_angle_deg": "Position angle of the NGS [deg].",
     "NaturalGuideStar.magnitudes": "Magnitude per photometric band (V, R, I, J, H, K).",
     # ---------------------------------------------------------------------- sensors
-    "PupilRegistration.shift_x_subap": "Pupil-image shift along the lenslet u axis "
-    "[subapertures].",
-    "PupilRegistration.shift_y_subap": "Pupil-image shift along the lenslet v axis "
-    "[subapertures].",
+    "PupilRegistration.shift_x_subap": "Pupil-image shift along the lenslet u axis [subapertures].",
+    "PupilRegistration.shift_y_subap": "Pupil-image shift along the lenslet v axis [subapertures].",
     "PupilRegistration.magnification": "Pupil-image magnification error (0: nominal).",
     "PupilRegistration.anamorphosis_0": "Pupil-image anamorphosis along the lenslet axes.",
-    "PupilRegistration.anamorphosis_45": "Pupil-image anamorphosis at 45° to the lenslet "
-    "axes.",
+    "PupilRegistration.anamorphosis_45": "Pupil-image anamorphosis at 45° to the lenslet axes.",
     "WavefrontSensor.name": "Name of the WFS (products and telemetry refer to it).",
     "WavefrontSensor.kind": "lgs (HO, on a laser), lo (NGS tip-tilt/focus) or ref "
     "(NGS truth sensor).",
@@ -85,8 +80,7 @@ FIELD_DOCS: dict[str, str] = {
     "WavefrontSensor.wavelength_nm": "Sensing wavelength [nm].",
     "WavefrontSensor.band": "Photometric band of the NGS magnitude used for the flux.",
     "WavefrontSensor.frame_rate_hz": "Frame rate of the WFS [Hz].",
-    "WavefrontSensor.lenslet_rotation_deg": "Rotation of the lenslet array on the pupil "
-    "[deg].",
+    "WavefrontSensor.lenslet_rotation_deg": "Rotation of the lenslet array on the pupil [deg].",
     "WavefrontSensor.illumination_threshold": "Smallest illuminated fraction of a valid "
     "subaperture.",
     "WavefrontSensor.read_noise_e": "Detector read noise [e⁻ RMS per pixel].",
@@ -108,13 +102,11 @@ FIELD_DOCS: dict[str, str] = {
     "DeformableMirror.pitch_m": "Actuator pitch projected on the conjugate plane [m].",
     "DeformableMirror.influence": "Actuator influence function.",
     "DeformableMirror.n_modes": "Number of controlled modes of the DM.",
-    "DeformableMirror.first_mode": "Index (Noll-like, 1-based) of the first controlled "
-    "mode.",
+    "DeformableMirror.first_mode": "Index (Noll-like, 1-based) of the first controlled mode.",
     "DeformableMirror.modal_basis": "Modal basis of the DM: kl, zonal or zernike.",
     "DeformableMirror.misregistration": "Known mis-registration of the DM (a SPRINT "
     "estimate supersedes it).",
-    "DeformableMirror.actuator_selection": "Which grid actuators are kept: centre or "
-    "influence.",
+    "DeformableMirror.actuator_selection": "Which grid actuators are kept: centre or influence.",
     "DeformableMirror.actuator_min_influence": "Influence threshold of the influence "
     "selection (fraction of the peak).",
     "DeformableMirror.actuator_positions_m": "Explicit actuator centres (x, y) [m] on the "
@@ -169,11 +161,9 @@ FIELD_DOCS: dict[str, str] = {
     "Compute.slurm": "SLURM allocation of build --cluster slurm.",
     # ------------------------------------------------------------ mis-registration
     "MisregistrationEstimation.parameters": "Mis-registration parameters SPRINT fits.",
-    "MisregistrationEstimation.probe_modes": "Probe modes per DM name (1-based modal "
-    "indices).",
+    "MisregistrationEstimation.probe_modes": "Probe modes per DM name (1-based modal indices).",
     "MisregistrationEstimation.max_iterations": "Gauss-Newton iterations per estimate.",
-    "MisregistrationEstimation.max_recentrings": "Model recentrings on the current "
-    "estimate.",
+    "MisregistrationEstimation.max_recentrings": "Model recentrings on the current estimate.",
     "MisregistrationEstimation.recentre_beyond_pitch": "Recentre the model beyond this "
     "displacement [actuator pitch].",
     "MisregistrationEstimation.convergence_pitch": "Converged when a step moves less "
@@ -234,17 +224,14 @@ FIELD_DOCS: dict[str, str] = {
     # -------------------------------------------------------------------- schedule
     "Schedule.ho_threshold_pitch": "HO node valid while the edge moves less [pitch].",
     "Schedule.lo_tilt_error": "LO node spacing as tip-tilt cross-coupling sin(Δρ).",
-    "Schedule.ref_threshold_subap": "Ref node spacing: pupil-edge motion [Ref "
-    "subapertures].",
-    "Schedule.post_focal_dms": "DMs rotating with the Nasmyth platform (none: all but "
-    "the first).",
+    "Schedule.ref_threshold_subap": "Ref node spacing: pupil-edge motion [Ref subapertures].",
+    "Schedule.post_focal_dms": "DMs rotating with the Nasmyth platform (none: all but the first).",
     "Schedule.pfdm_reference_elevation_deg": "Elevation where post-focal DMs sit as "
     "configured [deg].",
     "Schedule.nasmyth_sign": "Sign of the post-focal DM rotation with elevation.",
     "Schedule.min_elevation_deg": "Lowest elevation observed [deg].",
     "Schedule.sun_elevation_deg": "Sun elevation below which it is night [deg].",
-    "Schedule.ho_node_step_deg": "HO node spacing in elevation [deg] (none: largest "
-    "allowed).",
+    "Schedule.ho_node_step_deg": "HO node spacing in elevation [deg] (none: largest allowed).",
     "Schedule.lo_node_step_deg": "LO node spacing in field rotation [deg].",
     "Schedule.ref_node_step_deg": "Ref node spacing in field rotation [deg].",
     "Schedule.time_step_s": "Timeline sampling [s].",
@@ -269,8 +256,7 @@ FIELD_DOCS: dict[str, str] = {
     "NCPAUpdate.min_change_nm": "No update below this largest change [nm RMS].",
     "RefGainTable.r_magnitudes": "R magnitudes of the Ref gain table.",
     "RefGainTable.frame_rates_hz": "Ref WFS frame rates of the table [Hz].",
-    "RefGainTable.tiqsa_rms_nm": "Low-frequency turbulence residual on the Ref WFS "
-    "[nm RMS].",
+    "RefGainTable.tiqsa_rms_nm": "Low-frequency turbulence residual on the Ref WFS [nm RMS].",
     "RefGainTable.tiqsa_corner_hz": "Corner frequency of that residual [Hz].",
     "RefGainTable.ncpa_drift_nm_per_s": "NCPA drift rate the loop tracks [nm/s].",
     "RefGainTable.max_tiqsa_leak_nm": "Largest turbulence leak into the offsets [nm RMS].",
@@ -286,8 +272,7 @@ FIELD_DOCS: dict[str, str] = {
     "NCPA.elevation_nodes_deg": "Elevation nodes of the LGS NCPA LUT [deg].",
     "NCPA.derotation_step_deg": "Derotation step of the LUT [deg] (periodic over 360°).",
     "NCPA.sodium_altitude_nodes_m": "Sodium altitude nodes of the LUT [m].",
-    "NCPA.elevation_margin_deg": "Presets beyond the elevation nodes by more are "
-    "refused [deg].",
+    "NCPA.elevation_margin_deg": "Presets beyond the elevation nodes by more are refused [deg].",
     "NCPA.sodium_margin_m": "Presets beyond the sodium nodes by more are refused [m].",
     "NCPA.basis_max_noll": "Highest Noll index of the LUT basis (from 5).",
     "NCPA.lgs_terms": "Model of the LGS-path NCPA, one term per mode.",

@@ -241,7 +241,9 @@ def fsync_path(path: str | os.PathLike) -> None:
 
 
 def _utc_now() -> str:
-    return datetime.now(UTC).isoformat(timespec="microseconds")
+    """ISO 8601 UTC time with a ``Z`` designator, microseconds (``2026-12-25T12:00:00.000000Z``;
+    sorts as text in time order)."""
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 # Temporary paths being written by this process: two threads staging the same final

@@ -30,6 +30,7 @@ Angles are radians and times seconds in every function below; UTC instants are a
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,45 @@ class Target:
     @classmethod
     def from_degrees(cls, ra_deg: float, dec_deg: float) -> Target:
         return cls(math.radians(ra_deg), math.radians(dec_deg))
+
+    @classmethod
+    def parse(cls, ra: str | float, dec: str | float) -> Target:
+        """A target from decimal degrees (``"150.25"``) or sexagesimal text: right
+        ascension in hours (``"10:01:00.5"``, ``"10h01m00.5s"``), declination in degrees
+        (``"-30:00:00"``, ``"-30d00m00s"``). ``ValueError`` naming the coordinate for an
+        unreadable value or one outside RA [0°, 360°), Dec [−90°, 90°]."""
+        ra_deg = _angle_deg(ra, "RA", hours=True)
+        dec_deg = _angle_deg(dec, "Dec", hours=False)
+        if not 0.0 <= ra_deg < 360.0:
+            raise ValueError(f"RA must be in [0, 360) degrees (got {ra!s})")
+        if not -90.0 <= dec_deg <= 90.0:
+            raise ValueError(f"Dec must be in [-90, 90] degrees (got {dec!s})")
+        return cls.from_degrees(ra_deg, dec_deg)
+
+
+def _angle_deg(value: str | float, what: str, hours: bool) -> float:
+    """Degrees of a decimal-degree number or a sexagesimal string (hours for RA)."""
+    text = str(value).strip()
+    try:
+        deg = float(text)
+    except ValueError:
+        deg = math.nan
+        if any(c in text for c in ":hdms° '\""):
+            from astropy.coordinates import Angle
+            from astropy.units import UnitsError, hourangle
+            from astropy.units import deg as u_deg
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # astropy warns on 24 h or 60 min: refuse
+                try:
+                    angle = Angle(text, unit=hourangle if hours else u_deg)
+                    deg = float(angle.to_value(u_deg))
+                except (ValueError, UnitsError, Warning):
+                    deg = math.nan
+    if not math.isfinite(deg):
+        form = "10:30:00 or 10h30m00s (hours)" if hours else "-30:00:00 or -30d00m00s"
+        raise ValueError(f"{what} must be decimal degrees or sexagesimal ({form}) (got {text!r})")
+    return deg
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ def test_plan_of_a_night_at_dec_minus_30(tmp_path):
     out = tmp_path / "plan.json"
     code, text = invoke(
         "schedule", "plan", "--config", MINI, "--target", 60, -30, "--night", NIGHT,
-        "--store", tmp_path / "store", "--json", out,
+        "--store", tmp_path / "store", "--out", out,
     )  # fmt: skip
     assert code == 0, text
     assert "Update timeline" in text and "distinct nodes" in text
@@ -53,7 +53,7 @@ def test_next_gives_one_node_per_loop_and_its_expiry(tmp_path):
     out = tmp_path / "next.json"
     code, text = invoke(
         "schedule", "next", "--config", MINI, "--target", 60, -30,
-        "--time", "2026-12-18T03:00:00", "--store", tmp_path / "s", "--json", out,
+        "--time", "2026-12-18T03:00:00", "--store", tmp_path / "s", "--out", out,
     )  # fmt: skip
     assert code == 0, text
     doc = json.loads(out.read_text())
@@ -61,6 +61,35 @@ def test_next_gives_one_node_per_loop_and_its_expiry(tmp_path):
     assert doc["expires_in_s"] == min(v["expires_in_s"] for v in doc["loops"].values())
     assert 0 < doc["expires_in_s"] < 3600
     assert "expires at" in text
+
+
+def test_json_prints_the_document_alone_and_sexagesimal_targets_equal_degrees(tmp_path):
+    """``--json`` means one thing across commands: the document on stdout, nothing else;
+    ``--target`` reads decimal degrees or sexagesimal (RA in hours), times carry ``Z``."""
+    base = ("schedule", "next", "--config", MINI, "--time", "2026-12-18T03:00:00Z",
+            "--store", tmp_path / "s", "--json")  # fmt: skip
+    code, text = invoke(*base, "--target", 60, -30)
+    assert code == 0, text
+    doc = json.loads(text)  # stdout is the JSON document alone
+    assert doc["time"] == "2026-12-18T03:00:00Z"
+    assert all(v["expires"].endswith("Z") for v in doc["loops"].values())
+    code, text2 = invoke(*base, "--target", "04:00:00", "-30:00:00")
+    assert code == 0, text2
+    sexa = json.loads(text2)
+    assert sexa["target"]["ra_deg"] == pytest.approx(60.0, abs=1e-9)
+    assert sexa["target"]["dec_deg"] == pytest.approx(-30.0, abs=1e-9)
+    assert sexa["loops"] == doc["loops"]
+    code, text3 = invoke(*base, "--target", "4h00m00s", "-30d00m00s")
+    assert code == 0 and json.loads(text3)["loops"] == doc["loops"]
+
+
+@pytest.mark.parametrize("target", [("24:00:00", "0"), ("10:61:00", "0"), ("abc", "0"),
+                                    ("nan", "0"), ("1", "-90:00:01")])  # fmt: skip
+def test_unreadable_or_out_of_range_targets_are_refused(tmp_path, target):
+    code, text = invoke("schedule", "next", "--config", MINI, "--time", "2026-12-18T03:00:00",
+                        "--store", tmp_path / "s", "--target", *target)  # fmt: skip
+    assert code == 2, text
+    assert "error:" in text and "--target" in text and "Traceback" not in text
 
 
 @pytest.mark.parametrize(
@@ -126,7 +155,7 @@ def test_build_makes_the_missing_ho_nodes_once(tmp_path):
     out = tmp_path / "plan.json"
     code, text = invoke(
         "schedule", "plan", "--config", MINI, "--target", 60, -30, "--night", NIGHT,
-        "--store", store, "--json", out, *window,
+        "--store", store, "--out", out, *window,
     )  # fmt: skip
     rows = json.loads(out.read_text())["timeline"]
     assert all(r["in_store"] for r in rows if r["loop"] == "ho")

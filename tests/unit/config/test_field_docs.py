@@ -51,7 +51,8 @@ def test_a_description_states_the_unit_of_its_field_name(key):
     for suffix, unit in UNIT_OF_SUFFIX.items():
         # the longest matching suffix decides (``_per_s`` fields state their own unit)
         if field_name.endswith(suffix) and "_per_" not in field_name and "_m_s" not in field_name:
-            assert unit.lower() in FIELD_DOCS[key].lower(), f"{key}: description must state {unit!r}"
+            text = FIELD_DOCS[key].lower()
+            assert unit.lower() in text, f"{key}: description must state {unit!r}"
             break
 
 

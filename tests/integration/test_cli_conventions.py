@@ -1,0 +1,47 @@
+"""Conventions every command shares (docs/cli.md): ``-h``, one meaning of ``--json``,
+shell completion. Commands are found by walking the application, so a new command is
+held to them from its first day."""
+
+from __future__ import annotations
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from cli.app import app
+
+
+def _commands(group, path=()):
+    yield path, group
+    if hasattr(group, "commands"):  # a group (typer may bring its own click)
+        for name, sub in sorted(group.commands.items()):
+            yield from _commands(sub, (*path, name))
+
+
+ROOT = typer.main.get_command(app)
+COMMANDS = list(_commands(ROOT))
+
+
+@pytest.mark.parametrize("path", [p for p, _ in COMMANDS], ids=lambda p: " ".join(p) or "root")
+def test_every_command_takes_dash_h(path):
+    res = CliRunner().invoke(app, [*path, "-h"])
+    assert res.exit_code == 0, res.output
+    assert res.output.startswith("Usage:")
+
+
+def test_json_is_a_flag_printing_to_stdout_on_every_command():
+    with_json = []
+    for path, cmd in COMMANDS:
+        for p in cmd.params:
+            if "--json" in getattr(p, "opts", ()):
+                with_json.append(" ".join(path))
+                assert getattr(p, "is_flag", False), (
+                    f"{' '.join(path)}: --json must be a flag (write files with --out)"
+                )
+    assert len(with_json) >= 4  # config show, control analyze, store list, schedule …
+
+
+def test_shell_completion_script_is_offered():
+    res = CliRunner().invoke(app, ["--show-completion", "bash"])
+    assert res.exit_code == 0
+    assert "complete" in res.output
