@@ -66,9 +66,24 @@ def _plot(loops: Loops, png: Path, lo_multirate: bool) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = loop_figure(loops, lo_multirate)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def loop_figure(loops: Loops, lo_multirate: bool):
+    """|S| and |N| of every configured loop versus frequency, on the useful band."""
+    import matplotlib.pyplot as plt
+
     fig, (ax_s, ax_n) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-    for key, (tf, d, rate) in loop_transfers(loops, lo_multirate=lo_multirate).items():
-        f = np.logspace(math.log10(rate * 1e-6), math.log10(rate / 2), 2000)
+    transfers = loop_transfers(loops, lo_multirate=lo_multirate)
+    # the useful band: from a thousandth of the slowest loop's rate (well below every
+    # loop's bandwidth, where |S| has reached its integrator slope) to the fastest Nyquist
+    rates = [rate for _, _, rate in transfers.values()]
+    f_lo, f_hi = min(rates) / 1000.0, max(rates) / 2.0
+    for key, (tf, d, rate) in transfers.items():
+        f = np.logspace(math.log10(f_lo), math.log10(rate / 2), 2000)
         r = frequency_responses(tf, d, rate, f)
         label = f"{LABELS[key]} ({rate:g} Hz, d={d:g})"
         for name, ax in (("rejection", ax_s), ("noise", ax_n)):
@@ -79,12 +94,11 @@ def _plot(loops: Loops, png: Path, lo_multirate: bool) -> None:
         ax.set_ylabel("magnitude [dB]")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
+        ax.set_xlim(f_lo, f_hi)
     ax_s.set_ylim(bottom=-80)
     ax_n.set_ylim(bottom=-60)
     ax_s.legend(fontsize=8)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def _products_analysis(cfg, store: Path, elevation: float | None) -> dict:

@@ -90,3 +90,18 @@ def test_store_without_products_is_a_clear_error(tmp_path):
     (tmp_path / "empty").mkdir()
     r = runner.invoke(app, ["analyze", "--config", str(MINI), "--store", str(tmp_path / "empty")])
     assert r.exit_code != 0 and "Traceback" not in r.output
+
+
+def test_analysis_figure_spans_the_useful_band():
+    """From a thousandth of the slowest loop's rate to the fastest loop's Nyquist — not
+    micro-hertz, where every loop is an integrator slope."""
+    pytest.importorskip("matplotlib")
+    from morfeo_calib.cli.control_cmd import loop_figure
+    from morfeo_calib.config import load_config
+
+    cfg = load_config(MORFEO)
+    fig = loop_figure(cfg.loops, lo_multirate=False)
+    rates = [cfg.loops.ho.rate_hz, cfg.loops.lo.rate_hz, cfg.loops.ref.rate_hz]
+    for ax in fig.axes:
+        lo, hi = ax.get_xlim()
+        assert lo == pytest.approx(min(rates) / 1000) and hi == pytest.approx(max(rates) / 2)
