@@ -31,7 +31,7 @@ def _target(values: tuple[str, str]):
 
 
 def _target_doc(tgt) -> dict:
-    return {"ra_deg": math.degrees(tgt.ra), "dec_deg": math.degrees(tgt.dec)}
+    return {"ra_deg": round(math.degrees(tgt.ra), 10), "dec_deg": round(math.degrees(tgt.dec), 10)}
 
 
 def _setup(config: Path, store_dir: Path):
@@ -84,6 +84,27 @@ def _write_json(path: Path, doc: dict, quiet: bool = False) -> None:
         console.print(f"wrote {path}")
 
 
+def _write_png(path: Path, plan: dict, quiet: bool) -> None:
+    if path.suffix.lower() != ".png":
+        raise MorfeoError(f"--png must name a .png file (got {str(path)!r})")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise MorfeoError("--png needs matplotlib: pip install 'morfeo-calib[plot]'") from None
+    import matplotlib.pyplot as plt
+
+    from morfeo_calib.schedule.figure import timeline_figure
+
+    fig = timeline_figure(plan)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
+    if not quiet:
+        console.print(f"wrote {path}")
+
+
 def _grids_line(grids) -> str:
     ref = "—" if grids.ref_step_deg is None else f"{grids.ref_step_deg:g}°"
     return (
@@ -116,6 +137,7 @@ def plan_cmd(
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     out: Path = typer.Option(None, "--out", help=OUT_HELP),
+    png: Path = typer.Option(None, "--png", help="Write the timeline figure (PNG) here."),
 ) -> None:
     """The night's timeline: each HO node (elevation, PFDM angle) and LO/Ref node (field
     rotation), when it is needed, its product keys and whether the store has them."""
@@ -166,20 +188,19 @@ def plan_cmd(
         + ", ".join(f"{k.upper()} {counts[k]} ({switches[k]} in use)" for k in LOOPS)
         + f"; HO nodes missing from the store: {missing_ho}"
     )
-    _emit(
-        {
-            "target": _target_doc(tgt),
-            "night": night,
-            "dark": [_iso(t0, x) for x in p.dark_s],
-            "observed": [[_iso(t0, a), _iso(t0, b)] for a, b in p.spans_s],
-            "grids": asdict(p.grids),
-            "nodes": counts,
-            "switches": switches,
-            "timeline": rows,
-        },
-        as_json,
-        out,
-    )
+    doc = {
+        "target": _target_doc(tgt),
+        "night": night,
+        "dark": [_iso(t0, x) for x in p.dark_s],
+        "observed": [[_iso(t0, a), _iso(t0, b)] for a, b in p.spans_s],
+        "grids": asdict(p.grids),
+        "nodes": counts,
+        "switches": switches,
+        "timeline": rows,
+    }
+    _emit(doc, as_json, out)
+    if png is not None:
+        _write_png(png, doc, quiet=as_json)
 
 
 @app.command("next")

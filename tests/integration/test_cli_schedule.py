@@ -174,3 +174,17 @@ def test_next_refuses_a_target_below_the_horizon_limit(tmp_path):
         "--time", "2026-12-18T16:00:00", "--store", tmp_path,
     )  # fmt: skip
     assert code == 2 and "below the horizon limit" in text, text
+
+
+def test_plan_png_draws_the_timeline_and_refuses_other_extensions(tmp_path):
+    pytest.importorskip("matplotlib")
+    args = ("schedule", "plan", "--config", MINI, "--target", 60, -30, "--night", NIGHT,
+            "--store", tmp_path / "s")  # fmt: skip
+    png = tmp_path / "fig" / "timeline.png"
+    code, text = invoke(*args, "--png", png)
+    assert code == 0, text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(png.parent.glob("*.tmp*"))
+    code, text = invoke(*args, "--png", tmp_path / "timeline.jpg")
+    assert code == 2 and "error:" in text and "--png" in text
+    assert not (tmp_path / "timeline.jpg").exists()
