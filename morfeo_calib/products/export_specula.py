@@ -264,8 +264,31 @@ def _provenance_header(prod: Product, dataset: str, units: str) -> dict:
     return hdr
 
 
+#: FITS ``BUNIT`` (the FITS standard's unit string, which ``astropy.units`` parses with
+#: ``format="fits"``) of each units text of the export: SPECULA's slopes are fractions of
+#: the subaperture's half field of view, hence dimensionless; ``""`` is dimensionless.
+FITS_UNITS = {
+    "half-FoV slope per nm": "nm-1",
+    "nm per half-FoV slope": "nm",
+    "1 (nm per nm)": "",
+    "1 (DM modes per DM mode)": "",
+    "1 (coefficients in powers of z)": "",
+}
+
+
+def fits_unit(units: str) -> str:
+    """The ``BUNIT`` of an export units text (:data:`FITS_UNITS`); ``ValueError`` for a
+    text without one (a new export must declare its FITS unit)."""
+    try:
+        return FITS_UNITS[units]
+    except KeyError:
+        raise ValueError(f"no FITS unit declared for the export units {units!r}") from None
+
+
 def _write_fits(path: Path, primary: Mapping, images: Sequence[tuple[str, np.ndarray]]) -> None:
     fits = _fits()
+    units = primary.get("MC_UNITS")
+    bunit = fits_unit(units[0] if isinstance(units, tuple) else str(units))
     hdu = fits.PrimaryHDU()
     for k, v in primary.items():
         if isinstance(v, tuple) and len(str(v[0])) + len(v[1]) > 62:
@@ -273,7 +296,9 @@ def _write_fits(path: Path, primary: Mapping, images: Sequence[tuple[str, np.nda
         hdu.header[k] = v
     hdul = fits.HDUList([hdu])
     for name, data in images:
-        hdul.append(fits.ImageHDU(data=np.ascontiguousarray(data), name=name))
+        image = fits.ImageHDU(data=np.ascontiguousarray(data), name=name)
+        image.header["BUNIT"] = (bunit, "physical unit of the array (FITS standard)")
+        hdul.append(image)
     path.parent.mkdir(parents=True, exist_ok=True)
     hdul.writeto(path, checksum=True)
 

@@ -17,9 +17,11 @@ import pytest
 
 from morfeo_calib.products.export_specula import (
     ARCSEC,
+    FITS_UNITS,
     ExportError,
     WfsSlopes,
     export_specula,
+    fits_unit,
     iir_to_specula,
     intmat_to_specula,
     recmat_to_specula,
@@ -32,6 +34,7 @@ from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.store import Store
 
 fits = pytest.importorskip("astropy.io.fits")
+u = pytest.importorskip("astropy.units")
 
 # a 3x3 lenslet grid without its corners; our row-major numbering of the valid ones:
 #   . 0 .      column-major (SPECULA) visits column 0: 1; column 1: 0, 2, 4; column 2: 3
@@ -235,6 +238,12 @@ def test_export_writes_speculas_layouts_with_provenance_and_checksums(tiny_store
                 assert "CHECKSUM" in h.header and "DATASUM" in h.header
             hdr = hdul[0].header
             assert hdr["VERSION"] == 1 and hdr["MC_CFGSH"] == "c" * 64
+            # every array states its unit in the FITS standard's BUNIT, which astropy
+            # parses, and it is the unit the provenance header spells out
+            for h in hdul[1:]:
+                unit = u.Unit(h.header["BUNIT"], format="fits")
+                assert h.header["BUNIT"] == FITS_UNITS[hdr["MC_UNITS"]]
+                assert unit.physical_type in ("dimensionless", "length", "wavenumber")
             assert hdr["MC_PROD"] in (
                 "interaction",
                 "reconstructor",
@@ -260,6 +269,21 @@ def test_export_writes_speculas_layouts_with_provenance_and_checksums(tiny_store
     doc = json.loads((out / "manifest.json").read_text())
     assert {f["path"] for f in doc["files"]} == paths
     assert not [p for p in out.iterdir() if p.name.startswith(".specula-export")]
+
+
+def test_intmat_bunit_is_per_nm_and_recmat_is_nm(tiny_store, tmp_path):
+    st, _ = tiny_store
+    out = tmp_path / "out"
+    export_specula(st, ["inter", "rec0"], out)
+    with fits.open(out / "im/intmat_inter0001_W1_DM.fits") as hdul:
+        assert u.Unit(hdul[1].header["BUNIT"], format="fits") == 1 / u.nm
+    with fits.open(out / "rec/recmat_rec00001.fits") as hdul:
+        assert u.Unit(hdul[1].header["BUNIT"], format="fits") == u.nm
+
+
+def test_a_units_text_without_a_fits_unit_is_refused():
+    with pytest.raises(ValueError, match="no FITS unit"):
+        fits_unit("furlongs per fortnight")
 
 
 def test_failed_export_leaves_nothing(tiny_store, tmp_path):
