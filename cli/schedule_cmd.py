@@ -52,7 +52,10 @@ def _setup(config: Path, store_dir: Path):
 def _iso(t0, seconds: float) -> str:
     import astropy.units as u
 
-    return (t0 + seconds * u.s).isot[:19] + "Z" if math.isfinite(seconds) else "—"
+    if not math.isfinite(seconds):
+        return "—"
+    t = t0 + seconds * u.s  # rounded to the nearest second, not truncated
+    return (t + (round(t.unix) - t.unix) * u.s).isot[:19] + "Z"
 
 
 _SHORT = {"elevation_deg": "el", "pfdm_rotation_deg": "pfdm", "field_rotation_deg": "ρ"}

@@ -2,11 +2,26 @@
 
 Nodes sit on fixed grids, the same for every target and night so that their products are
 reused: HO nodes on elevation, ``h_k = 90° − k·Δh`` (with ``pfdm_rotation_deg`` following
-from ``h_k``); LO and Ref nodes on the field rotation (the parallactic angle, unwrapped
-over the night), ``ρ_k = k·Δρ``, stored wrapped into (−180°, 180°]. At each instant the
-nearest node is in use, so the geometry is never more than half a spacing from its node;
-the spacings are those of :mod:`morfeo_calib.schedule.intervals` (floored to 0.001°) or
-the configured ``schedule.*_node_step_deg``, which may not be coarser.
+from ``h_k``); LO and Ref nodes on the field rotation (the parallactic angle),
+``ρ_k = k·Δρ`` with ``Δρ = 360°/N``: the grid closes on the circle, node ``k`` is node
+``k mod N`` (its index in ``[0, N)``), stored wrapped into (−180°, 180°] — so a node is
+named by the angle alone, whichever turn the unwrapped angle of a night is on (a target
+transiting north of the zenith swings through 180°; a plan started before and one started
+after transit name the same nodes). At each instant the nearest node is in use, so the
+geometry is never more than half a spacing from its node; the spacings are those of
+:mod:`morfeo_calib.schedule.intervals` (HO floored to 0.001°; LO/Ref the largest 360°/N
+not above the allowed one) or the configured ``schedule.*_node_step_deg``, which may not
+be coarser (and, for LO/Ref, must divide 360°).
+
+Near the zenith the field rotation rate grows without bound. The time sampling
+(``schedule.time_step_s``) is refined by halving wherever the field rotation moves by more
+than half a node spacing between samples, down to :data:`MIN_REFINED_STEP_S`, so that
+every node the rotation passes is listed with its interpolated switch times (the
+half-spacing promise kept). Where even that sampling moves by more than half a spacing
+(within a few arcminutes of the zenith) the plan lists the interval in
+``NightPlan.unresolved_s``: a degraded mode in which the nodes are switched as fast as
+listed, possibly faster than the RTC can load them — a person decides (the ELT's own
+zenith-avoidance limit applies there). Plan times are rounded to the nearest second.
 
 The night of ``DATE`` runs from local noon (mean solar time at the site's longitude) on
 ``DATE`` to local noon the next day; it is dark while the Sun is below
@@ -34,6 +49,8 @@ SUN_SAMPLE_S = 120.0
 #: How far ahead ``next_switch`` looks for the end of the current node [s].
 LOOKAHEAD_S = 12 * 3600.0
 NODE_DECIMALS = 6
+#: Finest time step of the refined sampling near the zenith [s].
+MIN_REFINED_STEP_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -48,6 +65,13 @@ class NodeGrids:
     ho_allowed_deg: float
     lo_allowed_deg: float
     ref_allowed_deg: float | None
+
+    def nodes_per_turn(self, loop: str) -> int:
+        """``N`` of a field-rotation grid (``Δρ = 360°/N``)."""
+        step = self.lo_step_deg if loop == "lo" else self.ref_step_deg
+        if loop == "ho" or step is None:
+            raise ValueError(f"loop {loop!r} has no field-rotation grid")
+        return int(round(360.0 / step))
 
 
 def _floor3(x: float) -> float:
@@ -65,6 +89,23 @@ def _pick(configured: float | None, allowed: float, field_name: str, why: str) -
     return float(configured)
 
 
+def _pick_turn(configured: float | None, allowed: float, field_name: str, why: str) -> float:
+    """A field-rotation spacing closing on 360°: the largest ``360°/N`` not above
+    ``allowed``, or the configured one (refused when coarser or when 360° is not a whole
+    number of it)."""
+    if configured is None:
+        return 360.0 / math.ceil(360.0 / allowed - 1e-9)
+    step = _pick(configured, allowed, field_name, why)
+    n = round(360.0 / step)
+    if n < 1 or abs(n * step - 360.0) > 1e-6:
+        fine = 360.0 / math.ceil(360.0 / step - 1e-9)
+        raise MorfeoError(
+            f"schedule.{field_name} = {step:g}° does not divide 360°: the field-rotation "
+            f"grid must close on the circle (e.g. {fine:.6g}° = 360°/{round(360 / fine)})"
+        )
+    return 360.0 / n
+
+
 def node_grids(cfg: SystemConfig) -> NodeGrids:
     """The node spacings, checked against the thresholds (a coarser grid is refused)."""
     sch = cfg.schedule
@@ -78,12 +119,12 @@ def node_grids(cfg: SystemConfig) -> NodeGrids:
     )
     return NodeGrids(
         ho_step_deg=_pick(sch.ho_node_step_deg, ho_deg, "ho_node_step_deg", ho_why),
-        lo_step_deg=_pick(
+        lo_step_deg=_pick_turn(
             sch.lo_node_step_deg, lo_deg, "lo_node_step_deg", f"{sch.lo_tilt_error:g} tip-tilt"
         ),
         ref_step_deg=None
         if ref_deg is None
-        else _pick(
+        else _pick_turn(
             sch.ref_node_step_deg,
             ref_deg,
             "ref_node_step_deg",
@@ -120,7 +161,13 @@ def node_conditions(cfg: SystemConfig, grids: NodeGrids, loop: str, index: int) 
     step = grids.lo_step_deg if loop == "lo" else grids.ref_step_deg
     if step is None:
         raise ValueError(f"loop {loop!r} has no nodes: the configuration has no Ref WFS")
-    return {FIELD_ROTATION: round(_wrap_deg(index * step), NODE_DECIMALS)}
+    k = canonical_index(grids, loop, index)
+    return {FIELD_ROTATION: round(_wrap_deg(k * step), NODE_DECIMALS)}
+
+
+def canonical_index(grids: NodeGrids, loop: str, index: int) -> int:
+    """A node's name: HO ``index`` itself; LO/Ref ``index mod N`` (the closed grid)."""
+    return index if loop == "ho" else index % grids.nodes_per_turn(loop)
 
 
 def node_coordinate(track: g.Track, grids: NodeGrids, loop: str) -> np.ndarray:
@@ -162,6 +209,37 @@ def segments(seconds: np.ndarray, x: np.ndarray) -> list[tuple[int, float, float
     return out
 
 
+def refined_seconds(angle, seconds: np.ndarray, period: float, max_step: float = 0.5):
+    """``(seconds, x, unresolved)``: a periodic node coordinate sampled finely enough.
+
+    ``angle(seconds)`` gives the coordinate modulo ``period`` (a field rotation in node
+    spacings, ``period`` the nodes per turn); ``x`` is it unwrapped over the merged
+    sampling, which is refined by halving wherever ``x`` moves by more than ``max_step``
+    between neighbours, down to :data:`MIN_REFINED_STEP_S`. ``unresolved``: the merged
+    ``(start, end)`` intervals that still move faster."""
+    sec = np.asarray(seconds, float)
+    raw = np.asarray(angle(sec), float)
+    x = np.unwrap(raw, period=period)
+    while True:
+        d = np.diff(sec)
+        fast = (np.abs(np.diff(x)) > max_step) & (d > 2 * MIN_REFINED_STEP_S)
+        if not fast.any():
+            break
+        mids = 0.5 * (sec[:-1][fast] + sec[1:][fast])
+        order = np.argsort(np.concatenate([sec, mids]), kind="stable")
+        sec = np.concatenate([sec, mids])[order]
+        raw = np.concatenate([raw, np.asarray(angle(mids), float)])[order]
+        x = np.unwrap(raw, period=period)
+    unresolved: list[tuple[float, float]] = []
+    for i in np.flatnonzero(np.abs(np.diff(x)) > max_step):
+        a, b = float(sec[i]), float(sec[i + 1])
+        if unresolved and a <= unresolved[-1][1]:
+            unresolved[-1] = (unresolved[-1][0], b)
+        else:
+            unresolved.append((a, b))
+    return sec, x, unresolved
+
+
 @dataclass
 class NightPlan:
     target: g.Target
@@ -171,6 +249,8 @@ class NightPlan:
     grids: NodeGrids
     spans_s: list[tuple[float, float]]
     segments: list[Segment] = field(default_factory=list)
+    #: intervals where the field rotation outruns even the refined sampling (zenith)
+    unresolved_s: list[tuple[float, float]] = field(default_factory=list)
 
     def nodes(self, loop: str) -> list[dict[str, Any]]:
         """The distinct nodes of ``loop`` in order of first use."""
@@ -289,11 +369,34 @@ def night_plan(
         for loop in LOOPS:
             if loop == "ref" and grids.ref_step_deg is None:
                 continue
-            x = node_coordinate(part, grids, loop)
-            for k, a, b in segments(part.seconds, x):
-                out.segments.append(Segment(loop, k, node_conditions(cfg, grids, loop, k), a, b))
+            seconds, x, fast = _loop_coordinate(cfg, target, site, t0, part, grids, loop)
+            out.unresolved_s += fast
+            for k, a, b in segments(seconds, x):
+                out.segments.append(_segment(cfg, grids, loop, k, a, b))
     out.segments.sort(key=lambda s: (s.start_s, LOOPS.index(s.loop)))
+    out.unresolved_s = sorted(set(out.unresolved_s))
     return out
+
+
+def _segment(cfg, grids: NodeGrids, loop: str, k: int, a: float, b: float) -> Segment:
+    k = canonical_index(grids, loop, k)
+    return Segment(loop, k, node_conditions(cfg, grids, loop, k), a, b)
+
+
+def _loop_coordinate(cfg, target, site, t0, part: g.Track, grids: NodeGrids, loop: str):
+    """``(seconds, x, unresolved)`` of ``loop``'s node coordinate over the track ``part``
+    (LO/Ref: sampling refined near the zenith, :func:`refined_seconds`)."""
+    if loop == "ho":
+        return part.seconds, node_coordinate(part, grids, loop), []
+    step = grids.lo_step_deg if loop == "lo" else grids.ref_step_deg
+    n = grids.nodes_per_turn(loop)
+
+    def angle(sec: np.ndarray) -> np.ndarray:
+        tr = g.track(target, site, t0, sec, cfg.schedule.nasmyth_sign)
+        return np.degrees(tr.parallactic) / step
+
+    sec, x, fast = refined_seconds(angle, part.seconds, float(n))
+    return sec, x, fast
 
 
 def _sec():
@@ -304,7 +407,8 @@ def _sec():
 
 def current_nodes(cfg: SystemConfig, target: g.Target, when: str) -> tuple[Any, list[Segment]]:
     """The node of each loop in use at ``when`` (UTC ISO) and when each stops being the
-    nearest one (``end_s``, seconds from ``when``; ``inf`` if not within 12 h)."""
+    nearest one (``end_s``, seconds from ``when``; ``inf`` if not within 12 h). Refused
+    (``MorfeoError``) when the target is below the horizon limit or it is not dark."""
     grids = node_grids(cfg)
     site = g.SiteLocation.from_config(cfg.site)
     t = _parse_time(when, "--time")
@@ -316,11 +420,18 @@ def current_nodes(cfg: SystemConfig, target: g.Target, when: str) -> tuple[Any, 
             f"at {when} the target is at {el0:.2f}° elevation, below the horizon limit "
             f"{cfg.schedule.min_elevation_deg:g}° (schedule.min_elevation_deg)"
         )
+    sun = math.degrees(float(g.sun_elevation(site, t, np.zeros(1))[0]))
+    if sun >= cfg.schedule.sun_elevation_deg:
+        raise MorfeoError(
+            f"at {when} it is not dark: the Sun is at {sun:.1f}° elevation, above "
+            f"{cfg.schedule.sun_elevation_deg:g}° (schedule.sun_elevation_deg)"
+        )
     out = []
     for loop in LOOPS:
         if loop == "ref" and grids.ref_step_deg is None:
             continue
-        k, a, b = segments(sec, node_coordinate(tr, grids, loop))[0]
-        b = math.inf if b >= sec[-1] else b
-        out.append(Segment(loop, k, node_conditions(cfg, grids, loop, k), a, b))
+        seconds, x, _ = _loop_coordinate(cfg, target, site, t, tr, grids, loop)
+        k, a, b = segments(seconds, x)[0]
+        b = math.inf if b >= seconds[-1] else b
+        out.append(_segment(cfg, grids, loop, k, a, b))
     return t, out
