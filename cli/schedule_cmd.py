@@ -191,6 +191,12 @@ def plan_cmd(
         + ", ".join(f"{k.upper()} {counts[k]} ({switches[k]} in use)" for k in LOOPS)
         + f"; HO nodes missing from the store: {missing_ho}"
     )
+    for a, b in p.unresolved_s:
+        say(
+            f"[yellow]warning[/]: {_iso(t0, a)} – {_iso(t0, b)}: the field rotation outruns the "
+            "node grid even at the finest sampling (zenith passage): the LO/Ref nodes switch "
+            "as fast as listed there"
+        )
     doc = {
         "target": _target_doc(tgt),
         "night": night,
@@ -200,6 +206,7 @@ def plan_cmd(
         "nodes": counts,
         "switches": switches,
         "timeline": rows,
+        "unresolved": [[_iso(t0, a), _iso(t0, b)] for a, b in p.unresolved_s],
     }
     _emit(doc, as_json, out)
     if png is not None:
