@@ -85,28 +85,41 @@ class _LoopPolys:
     B: np.ndarray
     gain: float
 
-    def char_poly(self, k: float) -> np.ndarray:
+    def char_poly(self, k: complex) -> np.ndarray:
+        """A + k·B (z⁻¹ coefficients; complex for a complex loop gain ``k``)."""
+        if isinstance(k, complex) or np.iscomplexobj(k):
+            out = np.zeros(max(self.A.size, self.B.size), dtype=complex)
+            out[: self.A.size] += self.A
+            out[: self.B.size] += k * self.B
+            return out
         return padded_sum(self.A, k * self.B)
 
     def ab(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = np.exp(1j * np.asarray(w, dtype=float))
         return polyval_zinv(self.A, z), polyval_zinv(self.B, z)
 
-    def poles(self, k: float) -> np.ndarray:
+    def poles(self, k: complex) -> np.ndarray:
         c = self.char_poly(k)
         if abs(c[0]) < 1e-14 * max(1.0, float(np.max(np.abs(c)))):
             raise ValueError(f"ill-posed loop at gain scale {k:g}: 1 + k·b₀ = 0 (algebraic loop)")
         return np.roots(c).astype(complex)
 
-    def stable(self, k: float) -> bool:
+    def radius(self, k: complex) -> float:
+        """Largest closed-loop pole modulus; +∞ for an ill-posed (algebraic) loop."""
         try:
             p = self.poles(k)
         except ValueError:
-            return False
-        return bool(p.size == 0 or np.max(np.abs(p)) < 1.0 - STABILITY_TOL)
+            return math.inf
+        return float(np.max(np.abs(p))) if p.size else 0.0
+
+    def stable(self, k: complex) -> bool:
+        return self.radius(k) < 1.0 - STABILITY_TOL
 
 
 def _polys(controller: TransferFunction, delay_frames: float) -> _LoopPolys:
+    """The loop polynomials of C·z⁻ᵈ: the one place a plant delay enters a closed loop
+    (the taps of :func:`~morfeo_calib.control.transfer.delay_taps`, fractional delays
+    interpolated, never rounded)."""
     plant = delay(delay_frames)
     return _LoopPolys(
         np.asarray(controller.den), np.convolve(controller.num, plant.num), controller.gain
@@ -131,13 +144,25 @@ def noise_transfer(controller: TransferFunction, delay_frames: float) -> Transfe
 
 
 def closed_loop_poles(
-    controller: TransferFunction, delay_frames: float, gain_scale: float = 1.0
+    controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0
 ) -> np.ndarray:
-    """Roots (in z) of the characteristic polynomial A + k·B, k = ``gain_scale``."""
+    """Roots (in z) of the characteristic polynomial A + k·B, k = ``gain_scale`` (complex
+    for a mode of complex loop gain, :mod:`~morfeo_calib.control.multivariable`); a
+    ``ValueError`` for an ill-posed (algebraic) loop."""
     return _polys(controller, delay_frames).poles(gain_scale)
 
 
-def is_stable(controller: TransferFunction, delay_frames: float, gain_scale: float = 1.0) -> bool:
+def closed_loop_radius(
+    controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0
+) -> float:
+    """Spectral radius of the closed loop (largest |pole| of :func:`closed_loop_poles`),
+    +∞ for an ill-posed (algebraic) loop: < 1 − ``STABILITY_TOL`` is stable. The one
+    stability figure of every check (the gate's ``temporal_filters_<loop>_stability``,
+    the per-mode analysis, :func:`is_stable`)."""
+    return _polys(controller, delay_frames).radius(gain_scale)
+
+
+def is_stable(controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0) -> bool:
     """True when every closed-loop pole lies strictly inside the unit circle."""
     return _polys(controller, delay_frames).stable(gain_scale)
 

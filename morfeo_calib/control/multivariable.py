@@ -42,11 +42,12 @@ import numpy as np
 
 from morfeo_calib.control.analysis import (
     ESO_SENSITIVITY_LIMIT,
-    STABILITY_TOL,
     _omega_grid,
+    _polys,
     _zoom_max,
+    closed_loop_poles,
 )
-from morfeo_calib.control.transfer import TransferFunction, delay, polyval_zinv
+from morfeo_calib.control.transfer import TransferFunction, polyval_zinv
 
 #: Eigenvalues closer than this (relative to max(1, |λ|)) are analysed once.
 EIGENVALUE_MERGE_TOL = 1e-9
@@ -94,36 +95,26 @@ def scalar_identity(m: np.ndarray) -> complex | None:
     return None
 
 
-def _char(a: np.ndarray, b: np.ndarray, lam: complex) -> np.ndarray:
-    n = max(a.size, b.size)
-    c = np.zeros(n, dtype=complex)
-    c[: a.size] += a
-    c[: b.size] += lam * b
-    return c
-
-
-def _polys(controller: TransferFunction, delay_frames: float) -> tuple[np.ndarray, np.ndarray]:
-    return np.asarray(controller.den), np.convolve(controller.num, delay(delay_frames).num)
-
-
 def mode_poles(controller: TransferFunction, delay_frames: float, lam: complex) -> np.ndarray:
-    """Closed-loop poles (z-plane) of the mode of loop gain ``lam``."""
-    a, b = _polys(controller, delay_frames)
-    c = _char(a, b, lam)
-    if abs(c[0]) < 1e-14 * max(1.0, float(np.max(np.abs(c)))):
-        return np.array([np.inf + 0j])  # algebraic loop: ill-posed
-    return np.roots(c).astype(complex)
+    """Closed-loop poles (z-plane) of the mode of loop gain ``lam``: those of the scalar
+    analysis at the complex gain scale ``lam``
+    (:func:`~morfeo_calib.control.analysis.closed_loop_poles`, the one delay rule);
+    ``[∞]`` for an ill-posed (algebraic) loop."""
+    try:
+        return closed_loop_poles(controller, delay_frames, complex(lam))
+    except ValueError:
+        return np.array([np.inf + 0j])
 
 
 def mode_sensitivity_peak(
     controller: TransferFunction, delay_frames: float, lam: complex
 ) -> tuple[float, bool]:
     """(‖S‖∞, stable) of the mode of loop gain ``lam`` (module docstring)."""
-    a, b = _polys(controller, delay_frames)
-    poles = mode_poles(controller, delay_frames, lam)
-    stable = bool(poles.size == 0 or np.max(np.abs(poles)) < 1.0 - STABILITY_TOL)
-    if not stable:
+    lp = _polys(controller, delay_frames)
+    a, b = lp.A, lp.B
+    if not lp.stable(complex(lam)):  # the scalar analysis' rule at a complex gain
         return math.inf, False
+    poles = lp.poles(complex(lam))
 
     def mag(w: np.ndarray) -> np.ndarray:
         z = np.exp(1j * w)

@@ -45,8 +45,9 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 * ``temporal_filters_<loop>_ramp``: the gain ramp must rise from ≥ 0 to 1 and stay
   within [0, 1]: the largest deviation from that — ≤ 1e-9.
 * ``temporal_filters_<loop>_stability``: spectral radius of the loop closed on the
-  *configuration's* plant ``z^−d`` (``d`` the configured delay rounded to whole frames,
-  ≥ 1, as the runner applies it), unit plant gain — < 1 (≤ 1 − 1e-9).
+  *configuration's* plant ``z^−d`` (``d`` the configured delay, a fractional one
+  interpolated as the runner's delay line and the analysis apply it:
+  :func:`closed_loop_radius`), unit plant gain — < 1 (≤ 1 − 1e-9).
 * ``lo_lut_<pattern>`` (one per LO validity pattern, the all-valid one is the
   ``lo_reconstructor``): with ``G = R_p D_lo``, ``D_lo`` the runner's own noise-free LO
   WFS response to the products' combiner columns (slopes of the pattern's sensors, zero
@@ -74,6 +75,8 @@ import scipy.linalg as sla
 
 from morfeo_calib.config.models import Integrator, SystemConfig
 from morfeo_calib.control.adapters import configured_loops
+from morfeo_calib.control.analysis import closed_loop_radius as analysis_radius
+from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.runner.checks import GateCheck, check
 from morfeo_calib.runner.physical_model import PhysicalModel
@@ -485,18 +488,14 @@ def response_error(f: Filter, controller, n: int = 64) -> float:
 
 
 def closed_loop_radius(num, den, delay_frames: float) -> float:
-    """Spectral radius of ``C/(1 + C z^−d)`` for ``C = num/den`` (in z⁻¹) on the unit
-    plant ``z^−d``, ``d = max(round(delay), 1)``: the largest |root| of
-    ``den(q) + q^d num(q)`` as a polynomial in ``z = 1/q``."""
-    d = max(int(round(delay_frames)), 1)
-    num, den = np.asarray(num, float), np.asarray(den, float)
-    c = np.zeros(max(den.size, d + num.size))
-    c[: den.size] += den
-    c[d : d + num.size] += num
-    c = np.trim_zeros(c, "b")
-    if c.size <= 1:
-        return 0.0
-    return float(np.max(np.abs(np.roots(c))))
+    """Spectral radius of the loop ``C = num/den`` (z⁻¹ coefficients) closed on the unit
+    plant ``z^−d`` of the configuration's delay ``d``, fractional delays by the one rule
+    :func:`~morfeo_calib.control.transfer.delay_taps` (``(1 − f) z^−n + f z^−(n+1)``, as
+    the runner's delay line applies it): the largest |pole| of
+    :func:`~morfeo_calib.control.analysis.closed_loop_radius`, the analysis' own — +∞ for
+    an ill-posed (algebraic) loop."""
+    return analysis_radius(TransferFunction(np.asarray(num, float), np.asarray(den, float)),
+                           float(delay_frames))  # fmt: skip
 
 
 def ramp_error(ramp: np.ndarray) -> float:

@@ -39,8 +39,11 @@ def test_closed_loop_radius_of_an_integrator_matches_the_analytic_roots():
     g_max = 2 * math.sin(math.pi / 10)
     assert closed_loop_radius([0.99 * g_max], [1.0, -1.0], 3.0) < 1.0
     assert closed_loop_radius([1.01 * g_max], [1.0, -1.0], 3.0) > 1.0
-    # a fractional delay is rounded as the runner rounds it (≥ 1 frame)
-    assert closed_loop_radius([0.5], [1.0, -1.0], 0.0) == pytest.approx(0.5)
+    # a fractional delay is interpolated as the runner's delay line applies it, never
+    # rounded: z^−1.5 = (z⁻¹ + z⁻²)/2 → z² − (1 − g/2) z + g/2 = 0
+    for g in (0.5, 1.2):
+        want = max(abs(np.roots([1.0, g / 2 - 1.0, g / 2])))
+        assert closed_loop_radius([g], [1.0, -1.0], 1.5) == pytest.approx(want)
 
 
 @pytest.mark.parametrize(
