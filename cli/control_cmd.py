@@ -48,6 +48,11 @@ def _fmt(x: float, spec: str = ".4g") -> str:
     return format(x, spec)
 
 
+def _bandwidth(a) -> str:
+    """The −3 dB bandwidth cell: none for an unstable closed loop (it rejects nothing)."""
+    return _fmt(a.rejection_bandwidth_hz, ".4g") if a.stable else "— (unstable)"
+
+
 def _interval(lo: float, hi: float) -> str:
     if math.isnan(lo):
         return "—"
@@ -158,10 +163,11 @@ def analyze(
         ("rate [Hz]", lambda a: f"{a.rate_hz:g}"),
         ("delay [frames]", lambda a: f"{a.delay_frames:g}"),
         ("gain", lambda a: f"{a.gain:g}"),
+        ("closed loop", lambda a: "stable" if a.stable else "UNSTABLE"),
         ("‖S‖∞", lambda a: _fmt(a.sensitivity_peak, ".3f")),
         ("gain margin [dB]", lambda a: _fmt(a.gain_margin_db, ".2f")),
         ("phase margin [deg]", lambda a: _fmt(a.phase_margin_deg, ".1f")),
-        ("−3 dB bandwidth [Hz]", lambda a: _fmt(a.rejection_bandwidth_hz, ".4g")),
+        ("−3 dB bandwidth [Hz]", _bandwidth),
         ("noise variance gain", lambda a: _fmt(a.noise_variance_gain, ".4g")),
         ("max stable gain", lambda a: _fmt(a.max_stable_gain)),
         ("stable gains", lambda a: _interval(a.min_stable_gain, a.max_stable_gain)),
@@ -171,6 +177,13 @@ def analyze(
     for label, cell in rows:
         t.add_row(escape(label), *(cell(a) for a in res.values()))
     console.print(t)
+    unstable = [LABELS[k] for k, a in res.items() if not a.stable]
+    if unstable:
+        console.print(
+            f"unstable closed loop: {', '.join(unstable)} (no −3 dB bandwidth: an unstable "
+            "loop rejects no disturbance)",
+            soft_wrap=True,
+        )
     if _lo_multirate(cfg):
         console.print(
             f"LO tip-tilt: inside the complementary filter, g_track = "

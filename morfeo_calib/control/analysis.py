@@ -33,7 +33,9 @@ Definitions
 * Phase margin: 180° + ∠L(e^{jω_c}) wrapped to (−180°, 180°], the smallest over all
   gain crossovers |L(e^{jω_c})| = 1 (+∞ when |L| never reaches 1).
 * −3 dB rejection bandwidth: the lowest frequency at which |S| reaches 1/√2 (−3 dB),
-  rising from |S(0)|; 0 when |S(0)| ≥ 1/√2 already (e.g. a very leaky integrator).
+  rising from |S(0)|; 0 when |S(0)| ≥ 1/√2 already (e.g. a very leaky integrator). None
+  (NaN) for an unstable closed loop: S(e^{jω}) is then no steady-state response, and no
+  disturbance is rejected at any frequency.
 * Robust gains (ESO requirement ‖S‖∞ < 2): ‖S‖∞ < s_max ⟺ the Nyquist curve k·L₁ stays
   outside the disc of radius 1/s_max centred on −1. For each ω this excludes one closed
   interval of k (a quadratic inequality); the robust gains are the complement of the
@@ -455,6 +457,9 @@ def _phase_margin(lp: _LoopPolys, k: float) -> tuple[float, float]:
 
 
 def _bandwidth(lp: _LoopPolys, k: float) -> float:
+    """ω of the −3 dB rejection bandwidth (module docstring); NaN if unstable."""
+    if not lp.stable(k):
+        return math.nan
     target = 1.0 / math.sqrt(2.0)
 
     def f(w: np.ndarray) -> np.ndarray:
@@ -475,7 +480,7 @@ def _bandwidth(lp: _LoopPolys, k: float) -> float:
 def rejection_bandwidth_hz(
     controller: TransferFunction, delay_frames: float, rate_hz: float
 ) -> float:
-    """The −3 dB rejection bandwidth (module docstring) in Hz."""
+    """The −3 dB rejection bandwidth (module docstring) in Hz; NaN for an unstable loop."""
     w = _bandwidth(_polys(controller, delay_frames), 1.0)
     return w * rate_hz / (2.0 * np.pi)
 

@@ -209,3 +209,19 @@ def test_default_loops():
     assert res["lo_focus"].max_stable_gain == pytest.approx(1.0, rel=1e-12)
     for a in res.values():
         assert a.stable and a.sensitivity_peak < 2
+
+
+def test_no_rejection_bandwidth_for_an_unstable_loop():
+    """Issue 30: the −3 dB bandwidth of an unstable closed loop is NaN (None in JSON); just
+    below the stability limit (g_max = 2 sin(π/10) on z⁻³) it is a finite frequency."""
+    import math
+
+    from morfeo_calib.control.analysis import analyze, rejection_bandwidth_hz
+    from morfeo_calib.control.transfer import integrator
+
+    g_max = 2 * math.sin(math.pi / 10)
+    assert math.isnan(rejection_bandwidth_hz(integrator(1.01 * g_max), 3, 500.0))
+    a = analyze(integrator(1.01 * g_max), 3, 500.0)
+    assert not a.stable and a.to_dict()["rejection_bandwidth_hz"] is None
+    bw = rejection_bandwidth_hz(integrator(0.99 * g_max), 3, 500.0)
+    assert 0 < bw < 250.0

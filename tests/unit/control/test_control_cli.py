@@ -90,3 +90,32 @@ def test_store_without_products_is_a_clear_error(tmp_path):
     (tmp_path / "empty").mkdir()
     r = runner.invoke(app, ["analyze", "--config", str(MINI), "--store", str(tmp_path / "empty")])
     assert r.exit_code != 0 and "Traceback" not in r.output
+
+
+def test_an_unstable_loop_reports_no_bandwidth(tmp_path):
+    """Issue 30: g = 1.5 on the HO plant z⁻³ is unstable (z³ − z² + 1.5 has a root outside
+    the unit circle; the limit is 0.618): no −3 dB bandwidth (JSON null, the table says
+    unstable), the stable loops keep theirs."""
+    import numpy as np
+
+    assert max(abs(np.roots([1.0, -1.0, 0.0, 1.5]))) > 1.0
+
+    def mutate(d):
+        d["loops"]["ho"]["controller"]["gain"] = 1.5
+        d["loops"]["allow_sensitivity_violation"] = True
+
+    cfg = tmp_path / "unstable.yaml"
+    cfg.write_text(mutated_yaml(MORFEO, mutate))
+    r = runner.invoke(app, ["analyze", "--config", str(cfg), "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    assert doc["ho"]["stable"] is False
+    assert doc["ho"]["rejection_bandwidth_hz"] is None
+    assert doc["ho"]["sensitivity_peak"] is None  # ‖S‖∞ = ∞
+    for key in ("lo_tip_tilt", "lo_focus", "ref"):
+        assert doc[key]["stable"] is True
+        assert doc[key]["rejection_bandwidth_hz"] > 0
+    t = runner.invoke(app, ["analyze", "--config", str(cfg)])
+    assert t.exit_code == 0, t.output
+    assert "UNSTABLE" in t.output and "— (unstable)" in t.output
+    assert "unstable closed loop: HO" in t.output
