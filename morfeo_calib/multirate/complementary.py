@@ -6,9 +6,11 @@ One fast sensor (index 0, period T_f = one frame) and N slow sensors i = 1…N w
 periods N_i·T_f. Every sensor measures the tracking error e of the common modes plus
 its own static bias (NCPA, anisoplanatism): y_f[k] = e[k] + b_f, and slow sensor i
 delivers, at the last frame of each exposure of N_i frames, the exposure mean of e plus
-b_i. ``weights`` = (W_f, W_1, …, W_N) are the normalised DC weights of the barycentric
-estimate of the tracking error (seed Eq. (e ≈ …)): positive, summing to 1 (e.g. 1/3
-each for a uniform NGS triplet).
+b_i. N_i need not be an integer (6 ms against 4 ms: 1.5); it must be a ratio p/q
+(:func:`period_ratio`): an exposure then ends inside a fast frame and is delivered at the
+end of that frame, the beat period is lcm(p_i) fast frames. ``weights`` = (W_f, W_1, …,
+W_N) are the normalised DC weights of the barycentric estimate of the tracking error
+(seed Eq. (e ≈ …)): positive, summing to 1 (e.g. 1/3 each for a uniform NGS triplet).
 
 Complementary filter (seed App. B)
 ----------------------------------
@@ -31,9 +33,9 @@ arrivals. It under-weights each slow sensor by roughly 1/N_i.
 
 Differential tracking error
 ---------------------------
-Let P = lcm(N_i) be the beat period (every window of P consecutive frames holds P/N_i
-deliveries of sensor i). The differential tracking error is the barycentric estimate of
-the tracking error averaged over one beat period,
+Let P = lcm(N_i) (lcm(p_i) for N_i = p_i/q_i) be the beat period (every window of P
+consecutive frames holds P/N_i deliveries of sensor i). The differential tracking error
+is the barycentric estimate of the tracking error averaged over one beat period,
 
     Δ = W_f·⟨y_f⟩_P + Σᵢ W_i·⟨y_i⟩_P,
 
@@ -50,14 +52,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 
-from morfeo_calib.control.filters import DiscreteFilter
+from morfeo_calib.control.filters import DelayLine, DiscreteFilter
 from morfeo_calib.control.transfer import TransferFunction
 
 #: Tolerance on Σ weights = 1.
 WEIGHT_SUM_TOL = 1e-6
+#: Slow periods are fractions p/q of fast frames with q ≤ this (a beat period exists) …
+MAX_PERIOD_DENOMINATOR = 1000
+#: … within this relative tolerance (83.333… Hz against 500 Hz: 6.000000000000002).
+PERIOD_RATIO_TOL = 1e-9
 
 
 def _check(
@@ -70,8 +77,8 @@ def _check(
             raise ValueError(f"slow periods must be positive integers of frames, got {periods!r}")
     else:
         per = tuple(float(n) for n in periods)
-        if any(not (math.isfinite(n) and n >= 1 - 1e-12) for n in per):
-            raise ValueError(f"slow periods must be ≥ 1 fast frame, got {periods!r}")
+        for n in per:
+            period_ratio(n)  # ≥ 1 fast frame, and a ratio p/q: a beat period exists
     w = np.asarray(weights, dtype=float)
     if w.shape != (len(per) + 1,):
         raise ValueError(f"need {len(per) + 1} weights (fast first), got {w.shape}")
@@ -185,23 +192,71 @@ class MultirateRun:
     slow: np.ndarray
 
 
+def period_ratio(n: float) -> Fraction:
+    """A slow sensor's period in fast frames as an exact fraction ``p/q`` (≥ 1): the
+    delivery pattern repeats after ``p`` fast frames (``q`` slow frames). A ratio that
+    is no fraction with a denominator ≤ ``MAX_PERIOD_DENOMINATOR`` (within
+    ``PERIOD_RATIO_TOL``) is refused: its deliveries never repeat."""
+    x = float(n)
+    if not (math.isfinite(x) and x >= 1 - 1e-12):
+        raise ValueError(f"slow period must be ≥ 1 fast frame, got {n!r}")
+    r = Fraction(x).limit_denominator(MAX_PERIOD_DENOMINATOR)
+    if abs(float(r) - x) > PERIOD_RATIO_TOL * x or r < 1:
+        raise ValueError(
+            f"slow period {n!r} fast frames is not a ratio p/q with q ≤ "
+            f"{MAX_PERIOD_DENOMINATOR}: the sensors share no beat period"
+        )
+    return r
+
+
+class _SlowExposure:
+    """The exposures of one slow sensor on the fast clock (:func:`simulate_multirate`).
+
+    Fast frame k spans [k, k + 1) (fast-frame units) with a constant residual e[k];
+    exposure j spans [j·N, (j + 1)·N), N = ``period`` (a fraction ≥ 1), and its frame is
+    the time-weighted mean of e over it. It is delivered to the fusion step of the fast
+    frame in which it ends (the first fusion step after its arrival; for an integer N
+    the frame k with (k + 1) mod N = 0).
+    """
+
+    def __init__(self, period: Fraction, n_modes: int) -> None:
+        self.period = period
+        self.end = period  # end of the current exposure
+        self.acc = np.zeros(n_modes)  # ∫ e dt over the current exposure so far
+
+    def add(self, k: int, e: np.ndarray) -> np.ndarray | None:
+        """Frame ``k``'s residual ``e``; the mean of the exposure ending in it, or None."""
+        if self.end > k + 1:
+            self.acc = self.acc + e
+            return None
+        head = float(self.end - k)  # part of frame k inside the ending exposure
+        mean = (self.acc + head * e) / float(self.period)
+        self.acc = (1.0 - head) * e
+        self.end += self.period
+        return mean
+
+
 def simulate_multirate(
     scheme: ComplementaryFilter | NaiveMultirate,
     disturbance: np.ndarray,
     biases: np.ndarray,
-    delay_frames: int,
+    delay_frames: float,
     n_frames: int,
 ) -> MultirateRun:
-    """Close ``scheme`` on a pure delay of ``delay_frames`` (integer ≥ 1) frames.
+    """Close ``scheme`` on the plant z⁻ᵈ, ``d = delay_frames`` fast frames (≥ 1; a
+    fractional delay by the one rule of :func:`~morfeo_calib.control.transfer.delay_taps`,
+    through the runner's :class:`~morfeo_calib.control.filters.DelayLine`).
 
     ``disturbance`` is the disturbance per mode (static, shape ``(n_modes,)``) or per
     frame ``[frame, mode]``; ``biases[sensor, mode]`` the static sensor biases, fast
-    sensor first. Residual e[k] = x[k] − u[k−d]; sensors as in the module docstring
-    (slow sensor i delivers at frames k with (k + 1) mod N_i = 0).
+    sensor first. Residual e[k] = x[k] − (z⁻ᵈ u)[k]; the fast sensor measures e[k] + b_f;
+    slow sensor i the mean of e over each exposure of N_i fast frames plus b_i, delivered
+    to the fusion step of the frame in which the exposure ends (:class:`_SlowExposure`:
+    for an integer N_i at frames k with (k + 1) mod N_i = 0; a rational N_i = p/q, as the
+    complementary filter allows, weights the frames an exposure covers by their overlap —
+    the fast clock's view of a runner whose slow exposures end between fast frames).
     """
-    if int(delay_frames) != delay_frames or delay_frames < 1:
-        raise ValueError("delay_frames must be an integer ≥ 1")
-    d = int(delay_frames)
+    line = DelayLine(float(delay_frames), scheme.n_modes)  # refuses d < 1
     nm = scheme.n_modes
     per = scheme.slow_periods_frames
     x = np.asarray(disturbance, dtype=float)
@@ -210,41 +265,42 @@ def simulate_multirate(
         raise ValueError(f"disturbance must be ({nm},) or ({n_frames}, {nm})")
     b = np.asarray(biases, dtype=float).reshape(len(per) + 1, -1)
     b = np.broadcast_to(b, (len(per) + 1, nm))
-    u_hist = np.zeros((d, nm))  # u[k−d] … u[k−1], oldest first
-    acc = np.zeros((len(per), nm))
+    slow = [_SlowExposure(period_ratio(n), nm) for n in per]
     e_out = np.empty((n_frames, nm))
     u_out = np.empty((n_frames, nm))
     yf_out = np.empty((n_frames, nm))
     ys_out = np.full((n_frames, len(per), nm), np.nan)
+    acting = np.zeros(nm)  # (z⁻ᵈ u)[k]: what the delay line applies during frame k
     for k in range(n_frames):
-        e = x[k] - u_hist[0]
-        acc += e
+        e = x[k] - acting
         y_f = e + b[0]
         y_s: list[np.ndarray | None] = []
-        for i, n in enumerate(per):
-            if (k + 1) % n == 0:
-                y = acc[i] / n + b[i + 1]
-                acc[i] = 0.0
+        for i, sensor in enumerate(slow):
+            mean = sensor.add(k, e)
+            y = None if mean is None else mean + b[i + 1]
+            if y is not None:
                 ys_out[k, i] = y
-                y_s.append(y)
-            else:
-                y_s.append(None)
+            y_s.append(y)
         u = scheme.step(y_f, y_s)
-        u_hist = np.concatenate([u_hist[1:], u[None, :]])
+        acting = line.push(u)
         e_out[k], u_out[k], yf_out[k] = e, u, y_f
     return MultirateRun(e_out, u_out, yf_out, ys_out)
 
 
-def beat_period_frames(slow_periods_frames: Sequence[int]) -> int:
-    """P = lcm(N_i), the period of the delivery pattern."""
-    return math.lcm(*(int(n) for n in slow_periods_frames)) if slow_periods_frames else 1
+def beat_period_frames(slow_periods_frames: Sequence[float]) -> int:
+    """P [fast frames], the period of the delivery pattern: lcm(N_i) for integers; for
+    rational N_i = p_i/q_i (:func:`period_ratio`, reduced) lcm(p_i), the shortest whole
+    number of fast frames holding a whole number (P/N_i) of exposures of every sensor."""
+    ratios = [period_ratio(n) for n in slow_periods_frames]
+    return math.lcm(*(r.numerator for r in ratios)) if ratios else 1
 
 
 def differential_tracking_error(
-    run: MultirateRun, weights: Sequence[float], slow_periods_frames: Sequence[int]
+    run: MultirateRun, weights: Sequence[float], slow_periods_frames: Sequence[float]
 ) -> np.ndarray:
-    """Δ per mode over the last beat period of ``run`` (module docstring)."""
-    per, w = _check(slow_periods_frames, weights)
+    """Δ per mode over the last beat period of ``run`` (module docstring; rational
+    periods as :func:`beat_period_frames`: the window holds P/N_i deliveries of sensor i)."""
+    per, w = _check(slow_periods_frames, weights, integer=False)
     p = beat_period_frames(per)
     if run.fast.shape[0] < p:
         raise ValueError(f"the run is shorter than one beat period ({p} frames)")

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import math
+from fractions import Fraction
+
 import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.control.transfer import integrator
 from morfeo_calib.multirate.complementary import (
     ComplementaryFilter,
     NaiveMultirate,
     beat_period_frames,
     differential_tracking_error,
+    period_ratio,
     simulate_multirate,
 )
 
@@ -156,8 +161,93 @@ def test_step_and_simulation_checks():
         comp.step(np.zeros(1), [None, None])
     with pytest.raises(ValueError):
         ComplementaryFilter(integrator(0.3), (3,), (0.5, 0.5), 0.0)
-    with pytest.raises(ValueError, match="integer"):
-        simulate_multirate(comp, np.zeros(1), np.zeros(2), 1.5, 10)
+    with pytest.raises(ValueError, match="below one frame"):
+        simulate_multirate(comp, np.zeros(1), np.zeros(2), 0.5, 10)
     run = simulate_multirate(comp, np.zeros(1), np.zeros(2), 1, 2)
     with pytest.raises(ValueError, match="beat period"):
         differential_tracking_error(run, (0.5, 0.5), (3,))
+
+
+def base_clock_run(periods, weights, biases, x, delay, n_fast, g_fast=0.3, g_track=0.05):
+    """The runner's view (lo_loop.py) of one mode: a base clock of q ticks per fast frame
+    (q the common denominator of the periods), the command changing only at fast-frame
+    ends (through the delay line, in fast frames), slow sensor i exposing p_i = N_i·q
+    ticks and its frame waiting for the next fusion step. Returns the residual per fast
+    frame and the slow frames fused."""
+    ratios = [Fraction(n).limit_denominator(1000) for n in periods]
+    q = math.lcm(*(r.denominator for r in ratios))
+    ticks = [int(r * q) for r in ratios]
+    comp = ComplementaryFilter(integrator(g_fast), periods, weights, g_track)
+    line = DelayLine(delay, 1)
+    acting = np.zeros(1)
+    acc = [0.0] * len(ticks)
+    count = [0] * len(ticks)
+    fresh: list = [None] * len(ticks)
+    e_out, fused = [], []
+    for tick in range(n_fast * q):
+        e = x - acting[0]
+        for i, p in enumerate(ticks):
+            acc[i] += e
+            count[i] += 1
+            if (tick + 1) % p == 0:  # exposure ends
+                fresh[i] = acc[i] / count[i] + biases[i + 1]
+                acc[i], count[i] = 0.0, 0
+        if (tick + 1) % q == 0:  # end of the fast frame: fast frame, fusion step
+            ys = [None if f is None else np.array([f]) for f in fresh]
+            fused.append([np.nan if f is None else f for f in fresh])
+            acting = line.push(comp.step(np.array([e + biases[0]]), ys))
+            fresh = [None] * len(ticks)
+            e_out.append(e)
+    return np.array(e_out), np.array(fused)
+
+
+@pytest.mark.parametrize(
+    ("periods", "weights", "delay"),
+    [
+        ((1.5,), (0.5, 0.5), 1),  # the issue's case: 6 ms against 4 ms
+        ((1.5,), (0.6, 0.4), 2.5),  # fractional plant delay too
+        ((2.5, 4 / 3), (0.5, 0.3, 0.2), 2),
+        ((3, 5), WEIGHTS, DELAY),  # integer periods: unchanged
+    ],
+)
+def test_rational_slow_periods_are_the_base_clock_runner(periods, weights, delay):
+    """Issue 30: simulate_multirate with N = p/q is, frame by frame, the loop run on a
+    base clock q times faster (the runner's multirate model); the steady state then has
+    the mean residual −Σ W_i b_i that Δ = 0 (seed App. B) requires."""
+    biases = np.array([0.3, -0.5, 0.2][: len(periods) + 1])
+    x, n = 1.0, 3000
+    comp = ComplementaryFilter(integrator(0.3), periods, weights, 0.05)
+    run = simulate_multirate(comp, np.array([x]), biases, delay, n)
+    want_e, want_slow = base_clock_run(periods, weights, biases, x, delay, n)
+    np.testing.assert_allclose(run.residual[:, 0], want_e, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.slow[:, :, 0], want_slow, rtol=0, atol=1e-12)
+    p = beat_period_frames(periods)
+    assert all(p % period_ratio(n_i).numerator == 0 for n_i in periods)
+    mean_e = float(np.mean(run.residual[-p:, 0]))
+    assert mean_e == pytest.approx(-float(np.dot(weights, biases)), abs=1e-9)
+    assert np.max(np.abs(differential_tracking_error(run, weights, periods))) <= 1e-9
+
+
+def test_the_issue_case_n_1_5_mean_residual():
+    """N = 1.5, W = (0.5, 0.5), biases (0.3, 0.5): Δ = 0 ⇒ ⟨e⟩ = −(0.15 + 0.25) = −0.400
+    (the simulation that delivered every 3 frames a 3-frame sum divided by 1.5 settled
+    at −0.275)."""
+    comp = ComplementaryFilter(integrator(0.3), (1.5,), (0.5, 0.5), 0.05)
+    run = simulate_multirate(comp, np.array([1.0]), np.array([0.3, 0.5]), 2, 4000)
+    assert beat_period_frames((1.5,)) == 3
+    assert np.mean(run.residual[-3:, 0]) == pytest.approx(-0.4, abs=1e-9)
+    assert np.sum(~np.isnan(run.slow[-3:, 0, 0])) == 2  # two 6 ms frames per 12 ms
+
+
+@pytest.mark.parametrize("period", [0.5, math.pi, 1 + 1e-7, float("nan")])
+def test_slow_periods_without_a_beat_period_are_refused(period):
+    with pytest.raises(ValueError, match="slow period"):
+        ComplementaryFilter(integrator(0.3), (period,), (0.5, 0.5), 0.05)
+    with pytest.raises(ValueError):
+        beat_period_frames((period,))
+
+
+def test_period_ratio_of_configured_rates():
+    assert period_ratio(500 / 83.33333333333333) == 6
+    assert period_ratio(1.5) == Fraction(3, 2)
+    assert beat_period_frames((1.5, 2.5)) == 15
