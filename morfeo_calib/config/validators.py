@@ -165,12 +165,12 @@ def _wfs(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 f"sub-multiple of the HO cycle ({cycle * 1e3:g} ms)",
                 w.frame_rate_hz,
             )
-        elif w.kind != "lgs" and w.frame_rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
+        elif w.kind == "ref" and w.frame_rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
             yield ConfigProblem(
                 loc + ("frame_rate_hz",),
                 f"integration time {t * 1e3:g} ms is shorter than the HO cycle "
-                f"({cycle * 1e3:g} ms): NGS frames are read on the HO cycle, use a whole "
-                "number of HO cycles",
+                f"({cycle * 1e3:g} ms): Ref frames are read on the HO cycle, use a whole "
+                "number of HO cycles (a LO WFS may also use a sub-multiple)",
                 w.frame_rate_hz,
             )
         if w.kind == "lgs" and abs(w.frame_rate_hz - cfg.loops.ho.rate_hz) > 1e-9:
@@ -412,11 +412,11 @@ def _loops(cfg: SystemConfig) -> Iterator[ConfigProblem]:
                 f"({cycle * 1e3:g} ms)",
                 loop.rate_hz,
             )
-        elif loop.rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
+        elif name == "ref" and loop.rate_hz > cfg.loops.ho.rate_hz * (1 + RATE_RATIO_TOL):
             yield ConfigProblem(
                 ("loops", name, "rate_hz"),
-                f"faster than the HO loop: the NGS loops run on the HO cycle "
-                f"({cycle * 1e3:g} ms), so their period must be a whole number of HO cycles",
+                f"faster than the HO loop: the Ref loop runs on the HO cycle "
+                f"({cycle * 1e3:g} ms), so its period must be a whole number of HO cycles",
                 loop.rate_hz,
             )
     for name in ("ho", "lo", "ref"):

@@ -42,6 +42,12 @@ A sensor inhibited (its NGS lost) is dropped from the patterns; when the set of 
 sensors changes the tip/tilt filter is rebuilt for the new groups, continuing from the
 command it had reached.
 
+A LO loop faster than the HO loop (seed: 1 ms LO frames for bright NGSs beside the 2 ms
+HO cycle) steps ``ticks_per_frame`` times per HO frame
+(:func:`~morfeo_calib.runner.ngs_sensors.ticks_per_ho_frame`): the runner feeds it the
+geometric slopes of each tick (:class:`~morfeo_calib.runner.loop.ClosedLoop`), sensor
+periods and LO cycles counted in ticks.
+
 ``forced_patterns`` (``[(first HO frame, pattern), ...]``) forces a validity pattern for
 segments of the run (:meth:`~morfeo_calib.runner.ngs_sensors.NGSSensorBank.force`: the
 sensors it marks False are treated as lost), so that each look-up-table pattern can be
@@ -97,13 +103,18 @@ class LOLoop:
         products: LOProducts,
         ho_rate_hz: float,
         forced_patterns=None,
+        ticks_per_frame: int = 1,
     ) -> None:
         self.pm = pm
         self.p = products
-        self.bank = NGSSensorBank(pm, list(products.sensors), ho_rate_hz)
+        self.ticks = int(ticks_per_frame)
+        if self.ticks < 1:
+            raise ValueError(f"ticks_per_frame must be ≥ 1, got {ticks_per_frame!r}")
+        clock_hz = ho_rate_hz * self.ticks
+        self.bank = NGSSensorBank(pm, list(products.sensors), clock_hz)
         fp = forced_patterns
         self.forced = fp if isinstance(fp, PatternSchedule) or fp is None else PatternSchedule(fp)
-        self.cycle = cycle_period(products.tip_tilt.rate_hz, ho_rate_hz)
+        self.cycle = cycle_period(products.tip_tilt.rate_hz, clock_hz)
         n = products.n_modes
         self.combiner = np.zeros((pm.n_commands, n))
         for dm, c in products.combiner.items():
@@ -155,11 +166,14 @@ class LOLoop:
 
     # ------------------------------------------------------------------ one HO frame
     def step(self, geometric: np.ndarray) -> np.ndarray:
-        """Feed HO frame ``k``'s geometric slopes [rad]; returns the LO actuator strokes [m]
-        to apply from the next frame on (through the delay line, in LO frames)."""
-        if self.forced is not None:
-            self.bank.force(self.forced.at(self.bank.frame))
-            self.forced.observe(self.bank.frame, self.bank, geometric)
+        """Feed tick ``k``'s geometric slopes [rad] (one HO frame, or one of its
+        ``ticks_per_frame`` ticks); returns the LO actuator strokes [m] to apply from the
+        next tick on (through the delay line, in LO frames). Forced patterns are scheduled
+        and observed per HO frame (at its first tick)."""
+        if self.forced is not None and self.bank.frame % self.ticks == 0:
+            frame = self.bank.frame // self.ticks
+            self.bank.force(self.forced.at(frame))
+            self.forced.observe(frame, self.bank, geometric)
         self.bank.integrate(geometric)
         k = self.bank.frame - 1
         if (k + 1) % self.cycle == 0:

@@ -53,6 +53,11 @@ Tip-tilt and focus are filtered out of the LGS slopes by ``Mc``. The NGS loops, 
   reconstructor for each cycle's validity pattern, the ``lo_tip_tilt`` IIR through the
   multirate complementary filter for tip/tilt, ``lo_focus`` for focus and plate scale,
   the products' combiner to the DMs;
+  a LO loop or LO WFS faster than the HO loop (1 ms frames beside the 2 ms HO cycle, the
+  seed's bright-NGS setting) makes the runner tick several times per HO frame
+  (:func:`~morfeo_calib.runner.ngs_sensors.ticks_per_ho_frame`): each tick has its own
+  atmosphere and LO strokes and steps the LO loop; the HO commands are held over the HO
+  frame and the LGS slopes are the mean over its ticks;
 * otherwise (or with ``lo_loop=False``) the legacy tip-tilt loop of the runner's own: the
   LO WFS slopes → M4 tip/tilt (the first two M4 modes of ``modal_basis``) by the
   least-squares inverse of the LO response to those two modes *in the physical model* (a
@@ -103,6 +108,7 @@ from morfeo_calib.runner.loop_products import (  # noqa: F401  (the loop's produ
     planned_keys,
 )
 from morfeo_calib.runner.masked_controller import MaskedController
+from morfeo_calib.runner.ngs_sensors import ticks_per_ho_frame
 from morfeo_calib.runner.physical_model import PhysicalModel
 from morfeo_calib.runner.science import ScienceResult, marechal_strehl
 from morfeo_calib.runner.truth_loop import TruthLoop
@@ -440,11 +446,14 @@ class ClosedLoop:
 
         ngs = opt.ngs_tip_tilt
         self.lo_on = bool(ngs and opt.lo_loop and products.lo is not None)
-        self.lo = (
-            LOLoop(pm, products.lo, rate, opt.lo_patterns)
-            if products.lo is not None and self.lo_on
-            else None
-        )
+        self.lo = None
+        self.ticks = 1  # runner ticks per HO frame (> 1: a LO loop faster than the HO loop)
+        if products.lo is not None and self.lo_on:
+            lo_rates = [products.lo.tip_tilt.rate_hz]
+            lo_rates += [pm.wfs_by_name(n).config.frame_rate_hz for n in products.lo.sensors]
+            self.ticks = ticks_per_ho_frame(lo_rates, rate)
+            self.lo = LOLoop(pm, products.lo, rate, opt.lo_patterns, self.ticks)
+        self.lo_out = np.zeros(pm.n_commands)  # the LO strokes acting (ticks > 1)
         self.tt_on = bool(ngs and not self.lo_on and products.lo_tip_tilt is not None and cfg.dms)
         truth_on = bool(opt.truth_loop and products.truth is not None)
         if truth_on and not polc and products.d_dm is None:
@@ -526,6 +535,24 @@ class ClosedLoop:
                 e += self.r_off + self.preset
         return e
 
+    def _lo_ticks(self, t: float, on_dm: np.ndarray, opd) -> np.ndarray:
+        """HO frame ``k``'s geometric slopes when the LO loop runs ``ticks`` times per HO
+        frame: tick ``j`` (at ``t + j·dt/ticks``) sees the atmosphere of its time and the
+        commands held over the HO frame plus the LO strokes of that tick, and steps the LO
+        loop (whose output acts from the next tick on); the LGS WFSs integrate over the HO
+        frame, so the frame's slopes are the mean over its ticks."""
+        pm, lo, bias = self.pm, self.lo, self.injections.geometric_bias
+        assert lo is not None
+        held = on_dm - self.lo_out
+        acc = np.zeros(pm.n_slopes)
+        for j in range(self.ticks):
+            tj = t if self.options.frozen else t + j * self.dt / self.ticks
+            oj = opd if j == 0 or self._opd_frozen is not None else pm.layer_opd(tj)
+            g = pm.geometric_slopes(tj, held + self.lo_out, oj)
+            acc += g
+            self.lo_out = lo.step(g if bias is None else g + bias)
+        return acc / self.ticks
+
     def step(self) -> bool:
         """Run frame ``k`` (then ``k + 1``); False once the loop has diverged."""
         if self.diverged:
@@ -537,7 +564,10 @@ class ClosedLoop:
         t = 0.0 if opt.frozen else k * self.dt
         opd = self._opd_frozen if self._opd_frozen is not None else pm.layer_opd(t)
         on_dm = self.applied if inj.probe is None else self.applied + inj.probe(k)
-        geo = pm.geometric_slopes(t, on_dm, opd)
+        if self.ticks > 1:
+            geo = self._lo_ticks(t, on_dm, opd)
+        else:
+            geo = pm.geometric_slopes(t, on_dm, opd)
         if inj.geometric_bias is not None:
             geo = geo + inj.geometric_bias
         extra = None if inj.lgs_disturbance is None else inj.lgs_disturbance(k)
@@ -561,7 +591,7 @@ class ClosedLoop:
                 self.tt_ctl.step(-(self.r_tt @ lo_s))
             )
         if self.lo is not None:
-            nxt = nxt + self.lo.step(geo)
+            nxt = nxt + (self.lo.step(geo) if self.ticks == 1 else self.lo_out)
         if self.truth is not None:
             self.r_off = self.truth.step(geo)
         self.k = k + 1

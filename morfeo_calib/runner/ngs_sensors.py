@@ -1,10 +1,12 @@
 """Multirate NGS WFS bank of the runner: each sensor integrates over its own frame period.
 
-The runner steps at the HO rate ``f_HO`` (frame ``k`` at ``t_k = k / f_HO``). An NGS WFS of
-frame rate ``f_i`` integrates over ``N_i = f_HO / f_i`` HO frames (an integer: the seed's
-rule that NGS integration times are multiples of the HO cycle; LOWFS1/2 of mini: 1,
-LOWFS3: 2, REFWFS1/2/3: 5, 6, 12) and *delivers* at the end of frame ``k`` when
-``(k + 1) mod N_i = 0``: its frame is the mean of the geometric slopes [rad, lenslet
+The bank steps at its clock rate ``f_c``: the HO rate ``f_HO`` (frame ``k`` at
+``t_k = k / f_HO``), or for a LO loop with sensors faster than the HO loop a multiple of
+it (:func:`ticks_per_ho_frame`: the runner then ticks several times per HO frame). An NGS
+WFS of frame rate ``f_i`` integrates over ``N_i = f_c / f_i`` ticks (an integer: the
+seed's rule that NGS integration times are multiples or sub-multiples of the HO cycle;
+LOWFS1/2 of mini: 1, LOWFS3: 2, REFWFS1/2/3: 5, 6, 12) and *delivers* at the end of
+tick ``k`` when ``(k + 1) mod N_i = 0``: its frame is the mean of the geometric slopes [rad, lenslet
 axes] of those ``N_i`` frames, read once through
 :meth:`~morfeo_calib.runner.physical_model.PhysicalModel.read` (noise drawn at the
 sensor's own integration time ``1/f_i``). An inhibited sensor (NGS lost) delivers
@@ -101,6 +103,26 @@ class NGSSensorBank:
         s = np.where(np.repeat(pattern, [r.stop - r.start for r in self.rows]), self._latest, 0.0)
         self._fresh = [False] * len(self.names)
         return pattern, s
+
+
+def ticks_per_ho_frame(rates_hz, ho_rate_hz: float) -> int:
+    """Runner ticks per HO frame for NGS rates up to integer multiples of the HO rate: the
+    lcm of ``f_i / f_HO`` over the rates above ``f_HO`` (1 when none is: the runner ticks
+    at the HO rate). A LO WFS or loop at 1 kHz beside a 500 Hz HO loop (seed Sec.
+    "Integration Time Optimization": 1 ms for bright NGSs, integration times that are
+    multiples *or sub-multiples* of the HO cycle) needs 2 ticks per HO frame."""
+    m = 1
+    for r in rates_hz:
+        n = float(r) / ho_rate_hz
+        if n <= 1 + 1e-6:
+            continue
+        if abs(n - round(n)) > 1e-6 * n:
+            raise ValueError(
+                f"NGS rate {float(r):g} Hz is faster than the HO rate {ho_rate_hz:g} Hz but "
+                "not an integer multiple of it"
+            )
+        m = math.lcm(m, int(round(n)))
+    return m
 
 
 def cycle_period(loop_rate_hz: float, ho_rate_hz: float) -> int:

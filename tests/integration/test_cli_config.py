@@ -98,16 +98,14 @@ def test_version():
     assert r.returncode == 0 and "morfeo-calib" in r.stdout
 
 
-def test_lo_at_1_khz_is_refused_by_config_validate_in_one_line_each(tmp_path):
-    """Issue 15: the seed's 1 kHz LO (d = 3) is refused here with its reason, exit 2,
-    instead of passing and crashing ``validate`` in the runner."""
+def test_lo_at_1_khz_passes_config_validate(tmp_path):
+    """Issue 30 (was refused since issue 15, when the runner could not run it): the seed's
+    1 kHz LO (1 ms frames, d = 3) beside the 500 Hz HO loop is a valid configuration."""
     from tests.conftest import mutated_yaml
     from tests.unit.config.test_validators import _lo_at_1khz
 
-    bad = tmp_path / "lo1k.yaml"
-    bad.write_text(mutated_yaml(MINI, _lo_at_1khz))
-    r = run("config", "validate", str(bad))
-    assert r.returncode == 2, r.stdout + r.stderr
+    cfg = tmp_path / "lo1k.yaml"
+    cfg.write_text(mutated_yaml(MINI, _lo_at_1khz))
+    r = run("config", "validate", str(cfg))
+    assert r.returncode == 0, r.stdout + r.stderr
     assert "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if "loops.lo.rate_hz" in ln]
-    assert len(lines) == 1 and "faster than the HO loop" in lines[0], r.stderr

@@ -163,3 +163,70 @@ def test_every_lo_pattern_forced_for_a_segment_and_judged_on_its_own(mini_cfg, n
     failed = {c.name for c in checks if not c.passed}
     assert "lo_pattern_001_tip_tilt_ratio" in failed
     assert {c.name: c.value for c in checks}["lo_pattern_001_tip_tilt_ratio"] > 3.0
+
+
+def test_lo_loop_at_1_khz_ticks_twice_per_ho_frame(mini_cfg, ngs_loop_products):
+    """Issue 30: 1 ms LO frames (seed Table 2, bright NGSs) beside the 2 ms HO cycle: the
+    LO loop steps twice per HO frame; LOWFS1/2 (1 kHz) deliver every tick, LOWFS3
+    (500 Hz) every second; forced patterns stay scheduled in HO frames."""
+    from morfeo_calib.runner.lo_loop import LOLoop
+    from morfeo_calib.runner.ngs_sensors import PatternSchedule
+
+    cfg = _lo_rates_cfg(mini_cfg, (1, 1, 2), 1000.0)
+    pm = PhysicalModel(cfg, seed=0, options=RunnerOptions(duration_s=0.2))
+    sched = PatternSchedule([(10, (True, False, True))], record=True)
+    lo = LOLoop(pm, _lo_products_at(ngs_loop_products, 1000.0).lo, 500.0, sched, 2)
+    assert lo.bank.periods == [1, 1, 2] and lo.cycle == 1
+    geo = np.zeros(sum(s.stop - s.start for s in pm.slope_slices.values()))
+    for _ in range(48):  # 24 HO frames
+        lo.step(geo)
+    assert lo.cycles == 48
+    assert sched.frames == list(range(24))  # observed once per HO frame
+    # HO frames 0-9 (ticks 0-19) free; from HO frame 10 on (tick 20) LOWFS2 is masked
+    assert lo.pattern_counts == {(True, True, False): 10, (True, True, True): 10,
+                                 (True, False, False): 14, (True, False, True): 14}  # fmt: skip
+
+
+@pytest.mark.slow
+def test_lo_patterns_at_1_khz_pass_and_reject_more(mini_cfg, ngs_loop_products):
+    """The gate's pattern run (runner/pattern_checks.py) on the 1 kHz LO loop: every
+    pattern passes, with twice the LO cycles of the 500 Hz loop. The same filters (gains
+    and delays in LO frames) at twice the rate have |S_1k(f)| = |S_500(f/2)| (the
+    analysis: twice the rejection bandwidth in Hz), so a single fast sensor's pattern
+    (the lo_tip_tilt filter alone) leaves less of the tip-tilt it sees. Noise-free:
+    measured 100: 0.043 → 0.018, 010: 0.033 → 0.016 (with noise 1 ms frames of these
+    H ≈ 16 stars are noisier: the seed keeps 1 ms for H ≤ 15)."""
+    from morfeo_calib.control.analysis import rejection_bandwidth_hz
+    from morfeo_calib.control.transfer import TransferFunction
+    from morfeo_calib.runner.pattern_checks import lo_pattern_checks
+
+    settle, seg = 80, 30
+    steps = settle + 7 * seg
+    out = {}
+    for periods, rate in (((2, 2, 4), 500.0), ((1, 1, 2), 1000.0)):
+        cfg = _lo_rates_cfg(mini_cfg, periods, rate)
+        opts = RunnerOptions(duration_s=steps / 500.0, noise=False)
+        pm = PhysicalModel(cfg, seed=0, options=opts)
+        out[rate] = lo_pattern_checks(pm, _lo_products_at(ngs_loop_products, rate),
+                                      settle=settle, segment=seg, threshold=2.0)  # fmt: skip
+    checks, fig = out[1000.0]
+    assert len(checks) == 7 and all(c.passed for c in checks), [c.describe() for c in checks]
+    assert fig["cycles"] == {k: 2 * n for k, n in out[500.0][1]["cycles"].items()}
+    tt = ngs_loop_products.lo.tip_tilt
+    tf = TransferFunction(np.asarray(tt.num), np.asarray(tt.den))
+    bw = [rejection_bandwidth_hz(tf, tt.delay_frames, r) for r in (500.0, 1000.0)]
+    assert bw[1] == pytest.approx(2 * bw[0])
+    ratio = {r: {c.name: c.value for c in out[r][0]} for r in out}
+    for p in ("100", "010"):
+        name = f"lo_pattern_{p}_tip_tilt_ratio"
+        assert ratio[1000.0][name] < 0.7 * ratio[500.0][name], (p, ratio)
+
+
+def test_ticks_per_ho_frame():
+    from morfeo_calib.runner.ngs_sensors import ticks_per_ho_frame
+
+    assert ticks_per_ho_frame([500.0, 250.0, 100.0], 500.0) == 1
+    assert ticks_per_ho_frame([1000.0, 500.0], 500.0) == 2
+    assert ticks_per_ho_frame([1000.0, 1500.0], 500.0) == 6
+    with pytest.raises(ValueError, match="integer multiple"):
+        ticks_per_ho_frame([1200.0], 500.0)

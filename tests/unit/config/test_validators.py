@@ -324,18 +324,53 @@ def _lo_at_1khz(d):
     }
 
 
-def test_lo_at_1_khz_is_refused_with_the_reason():
-    """Issue 15 finding 4: it used to pass here and crash ``validate`` in the runner."""
-    probs = problems_after(_lo_at_1khz)
-    by_path = {p.path: p.message for p in probs}
-    assert (
-        "loops.lo.rate_hz" in by_path and "faster than the HO loop" in by_path["loops.lo.rate_hz"]
-    )
-    lo_wfs = [
-        p for p in probs if p.path.startswith("wfs[") and "shorter than the HO cycle" in p.message
-    ]
-    assert len(lo_wfs) == 3
-    assert all("\n" not in p.message for p in probs)
+def test_lo_at_1_khz_is_accepted():
+    """Issue 30: the seed's bright-NGS setting — 1 ms LO frames (Table 2: H ≤ 15), a
+    sub-multiple of the 2 ms HO cycle, the LO loop at f_max = 1 kHz — is valid (the runner
+    ticks twice per HO frame, runner/ngs_sensors.ticks_per_ho_frame)."""
+    cfg = parse_config(mutated_yaml(MINI, _lo_at_1khz), "mini.yaml")
+    assert cfg.loops.lo.rate_hz == 1000.0
+    assert {w.frame_rate_hz for w in cfg.wfs if w.kind == "lo"} == {1000.0}
+
+
+@pytest.mark.parametrize(
+    ("rate_hz", "ok"),
+    [(1000.0, True), (1500.0, True), (2000.0, True), (1200.0, False), (750.0, False)],
+)
+def test_lo_rates_are_the_ho_rate_times_or_over_an_integer(rate_hz, ok):
+    """LO WFS and loop periods must be integer multiples or sub-multiples of the HO cycle
+    (seed Sec. "Integration Time Optimization"): 1, 0.667 and 0.5 ms pass, 0.833 and
+    1.333 ms do not."""
+
+    def mutate(d):
+        _lo_at_1khz(d)
+        for w in d["wfs"]:
+            if w["kind"] == "lo":
+                w["frame_rate_hz"] = rate_hz
+        d["loops"]["lo"]["rate_hz"] = rate_hz
+
+    if ok:
+        parse_config(mutated_yaml(MINI, mutate), "mini.yaml")
+        return
+    paths = {p.path for p in problems_after(mutate)}
+    assert "loops.lo.rate_hz" in paths and "wfs[6].frame_rate_hz" in paths
+
+
+def test_ref_faster_than_the_ho_loop_is_refused():
+    """The Ref loop and WFSs stay on whole HO cycles (seed: 10-100 Hz)."""
+
+    def mutate(d):
+        ref = [w for w in d["wfs"] if w["kind"] == "ref"]
+        ref[0]["frame_rate_hz"] = 1000.0
+        d.setdefault("loops", {})["ref"] = {
+            "rate_hz": 1000,
+            "delay_frames": 2,
+            "controller": {"kind": "integrator", "gain": 6e-4},
+        }
+
+    by_path = {p.path: p.message for p in problems_after(mutate)}
+    assert "faster than the HO loop" in by_path["loops.ref.rate_hz"]
+    assert any("shorter than the HO cycle" in m for k, m in by_path.items() if k.startswith("wfs["))
 
 
 @pytest.mark.parametrize("loop", ["ho", "lo", "ref"])
@@ -355,7 +390,7 @@ def test_delay_below_one_frame_is_refused(loop):
 
 def test_seed_lo_and_ref_integration_times_are_accepted():
     """Tables 2-3 with the 2 ms HO cycle: 2, 4, 6, 8 ms LO (incommensurate sets run, the
-    fusion takes rational period ratios) and 10-72 ms Ref frames are valid; 1 ms is not."""
+    fusion takes rational period ratios) and 10-72 ms Ref frames are valid."""
 
     def mutate(d):
         lo = [w for w in d["wfs"] if w["kind"] == "lo"]
