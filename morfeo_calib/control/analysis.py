@@ -33,7 +33,9 @@ Definitions
 * Phase margin: 180° + ∠L(e^{jω_c}) wrapped to (−180°, 180°], the smallest over all
   gain crossovers |L(e^{jω_c})| = 1 (+∞ when |L| never reaches 1).
 * −3 dB rejection bandwidth: the lowest frequency at which |S| reaches 1/√2 (−3 dB),
-  rising from |S(0)|; 0 when |S(0)| ≥ 1/√2 already (e.g. a very leaky integrator).
+  rising from |S(0)|; 0 when |S(0)| ≥ 1/√2 already (e.g. a very leaky integrator). None
+  (NaN) for an unstable closed loop: S(e^{jω}) is then no steady-state response, and no
+  disturbance is rejected at any frequency.
 * Robust gains (ESO requirement ‖S‖∞ < 2): ‖S‖∞ < s_max ⟺ the Nyquist curve k·L₁ stays
   outside the disc of radius 1/s_max centred on −1. For each ω this excludes one closed
   interval of k (a quadratic inequality); the robust gains are the complement of the
@@ -85,28 +87,41 @@ class _LoopPolys:
     B: np.ndarray
     gain: float
 
-    def char_poly(self, k: float) -> np.ndarray:
+    def char_poly(self, k: complex) -> np.ndarray:
+        """A + k·B (z⁻¹ coefficients; complex for a complex loop gain ``k``)."""
+        if isinstance(k, complex) or np.iscomplexobj(k):
+            out = np.zeros(max(self.A.size, self.B.size), dtype=complex)
+            out[: self.A.size] += self.A
+            out[: self.B.size] += k * self.B
+            return out
         return padded_sum(self.A, k * self.B)
 
     def ab(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = np.exp(1j * np.asarray(w, dtype=float))
         return polyval_zinv(self.A, z), polyval_zinv(self.B, z)
 
-    def poles(self, k: float) -> np.ndarray:
+    def poles(self, k: complex) -> np.ndarray:
         c = self.char_poly(k)
         if abs(c[0]) < 1e-14 * max(1.0, float(np.max(np.abs(c)))):
             raise ValueError(f"ill-posed loop at gain scale {k:g}: 1 + k·b₀ = 0 (algebraic loop)")
         return np.roots(c).astype(complex)
 
-    def stable(self, k: float) -> bool:
+    def radius(self, k: complex) -> float:
+        """Largest closed-loop pole modulus; +∞ for an ill-posed (algebraic) loop."""
         try:
             p = self.poles(k)
         except ValueError:
-            return False
-        return bool(p.size == 0 or np.max(np.abs(p)) < 1.0 - STABILITY_TOL)
+            return math.inf
+        return float(np.max(np.abs(p))) if p.size else 0.0
+
+    def stable(self, k: complex) -> bool:
+        return self.radius(k) < 1.0 - STABILITY_TOL
 
 
 def _polys(controller: TransferFunction, delay_frames: float) -> _LoopPolys:
+    """The loop polynomials of C·z⁻ᵈ: the one place a plant delay enters a closed loop
+    (the taps of :func:`~morfeo_calib.control.transfer.delay_taps`, fractional delays
+    interpolated, never rounded)."""
     plant = delay(delay_frames)
     return _LoopPolys(
         np.asarray(controller.den), np.convolve(controller.num, plant.num), controller.gain
@@ -131,13 +146,25 @@ def noise_transfer(controller: TransferFunction, delay_frames: float) -> Transfe
 
 
 def closed_loop_poles(
-    controller: TransferFunction, delay_frames: float, gain_scale: float = 1.0
+    controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0
 ) -> np.ndarray:
-    """Roots (in z) of the characteristic polynomial A + k·B, k = ``gain_scale``."""
+    """Roots (in z) of the characteristic polynomial A + k·B, k = ``gain_scale`` (complex
+    for a mode of complex loop gain, :mod:`~morfeo_calib.control.multivariable`); a
+    ``ValueError`` for an ill-posed (algebraic) loop."""
     return _polys(controller, delay_frames).poles(gain_scale)
 
 
-def is_stable(controller: TransferFunction, delay_frames: float, gain_scale: float = 1.0) -> bool:
+def closed_loop_radius(
+    controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0
+) -> float:
+    """Spectral radius of the closed loop (largest |pole| of :func:`closed_loop_poles`),
+    +∞ for an ill-posed (algebraic) loop: < 1 − ``STABILITY_TOL`` is stable. The one
+    stability figure of every check (the gate's ``temporal_filters_<loop>_stability``,
+    the per-mode analysis, :func:`is_stable`)."""
+    return _polys(controller, delay_frames).radius(gain_scale)
+
+
+def is_stable(controller: TransferFunction, delay_frames: float, gain_scale: complex = 1.0) -> bool:
     """True when every closed-loop pole lies strictly inside the unit circle."""
     return _polys(controller, delay_frames).stable(gain_scale)
 
@@ -430,6 +457,9 @@ def _phase_margin(lp: _LoopPolys, k: float) -> tuple[float, float]:
 
 
 def _bandwidth(lp: _LoopPolys, k: float) -> float:
+    """ω of the −3 dB rejection bandwidth (module docstring); NaN if unstable."""
+    if not lp.stable(k):
+        return math.nan
     target = 1.0 / math.sqrt(2.0)
 
     def f(w: np.ndarray) -> np.ndarray:
@@ -450,7 +480,7 @@ def _bandwidth(lp: _LoopPolys, k: float) -> float:
 def rejection_bandwidth_hz(
     controller: TransferFunction, delay_frames: float, rate_hz: float
 ) -> float:
-    """The −3 dB rejection bandwidth (module docstring) in Hz."""
+    """The −3 dB rejection bandwidth (module docstring) in Hz; NaN for an unstable loop."""
     w = _bandwidth(_polys(controller, delay_frames), 1.0)
     return w * rate_hz / (2.0 * np.pi)
 
