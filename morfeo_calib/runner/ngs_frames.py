@@ -57,6 +57,8 @@ class NGSFrameModel:
     seeing_arcsec: float  # line of sight, at 500 nm
     sky_mag_arcsec2: float
     subaperture_jitter_arcsec: float = 0.05
+    #: side of the PSF grid in detector pixels (≥ 2× the window: no wrap-around)
+    grid_pixels: int = GRID_PIXELS
     _otf: np.ndarray = field(init=False, repr=False, compare=False)
     _fx: np.ndarray = field(init=False, repr=False, compare=False)
     _weights: np.ndarray = field(init=False, repr=False, compare=False)
@@ -64,7 +66,11 @@ class NGSFrameModel:
     def __post_init__(self) -> None:
         if self.seeing_arcsec <= 0 or self.integration_time_s <= 0:
             raise ValueError("seeing and integration time must be positive")
-        n = GRID_PIXELS * OVERSAMPLING
+        if self.grid_pixels < 2 * self.pixels_per_subap:
+            raise ValueError(
+                f"grid_pixels {self.grid_pixels} < 2 × the window {self.pixels_per_subap}"
+            )
+        n = self.grid_pixels * OVERSAMPLING
         dtheta = self.pixel_scale_arcsec * ARCSEC / OVERSAMPLING
         f = np.fft.fftfreq(n, d=dtheta)  # cycles per radian
         fx, fy = np.meshgrid(f, f, indexing="xy")
@@ -118,7 +124,7 @@ class NGSFrameModel:
         """Σ_k w_k · PSF shifted by ``shifts_arcsec[k]`` [arcsec], binned to pixels and
         cut to the subaperture window (its total over the whole plane is Σ w_k)."""
         fx, fy = self._fx
-        n, o, p = GRID_PIXELS, OVERSAMPLING, self.pixels_per_subap
+        n, o, p = self.grid_pixels, OVERSAMPLING, self.pixels_per_subap
         lo = (n - p) // 2
         # angle of the window's centre on the fine grid (fine sample n·o/2 is angle 0):
         # shift by it so that a star at 0 sits at the window's centre (p − 1)/2
@@ -167,7 +173,7 @@ class NGSFrameModel:
 
 
 def frame_model(cfg, wfs_name: str, *, seeing_arcsec: float, sky_mag_arcsec2: float,
-                integration_time_s: float = 1.0) -> NGSFrameModel:  # fmt: skip
+                integration_time_s: float = 1.0, **kwargs) -> NGSFrameModel:  # fmt: skip
     """The :class:`NGSFrameModel` of a configured NGS WFS."""
     w = next((w for w in cfg.wfs if w.name == wfs_name), None)
     if w is None or w.kind == "lgs":
@@ -187,4 +193,5 @@ def frame_model(cfg, wfs_name: str, *, seeing_arcsec: float, sky_mag_arcsec2: fl
         integration_time_s=integration_time_s,
         seeing_arcsec=seeing_arcsec,
         sky_mag_arcsec2=sky_mag_arcsec2,
+        **kwargs,
     )
