@@ -144,9 +144,10 @@ class SpotTracker:
         fit = fit_spot(sub, self.expected_fwhm_px, self.read_noise_e / math.sqrt(n))
         snr = float(fit.flux_snr or 0.0)
         good = fit.valid and fit.x is not None and fit.y is not None
-        x = y = None
-        if good:
-            x, y = float(fit.x) + ox, float(fit.y) + oy
+        x: float | None = None
+        y: float | None = None
+        if good and fit.x is not None and fit.y is not None:
+            x, y = fit.x + ox, fit.y + oy
             ref = float(np.median(self._fluxes)) if self._fluxes else None
             # below the reference flux it is not the star as acquired (a cloud): neither
             # tracked nor re-acquired until the flux returns

@@ -24,12 +24,13 @@ def model():
                        integration_time_s=1.0 / RATE, grid_pixels=64)  # fmt: skip
 
 
-def _run(model, seconds, position, flux_factor, seed, settings=TrackerSettings()):
+def _run(model, seconds, position, flux_factor, seed, settings=None):
     """Push ``seconds`` of frames; ``position(t)`` [arcsec], ``flux_factor(t)``."""
     rng = np.random.default_rng(seed)
     fwhm_px = 0.98 * model.wavelength_nm * 1e-9 / model.r0_m / (math.pi / 180 / 3600)
     fwhm_px /= model.pixel_scale_arcsec
-    tr = SpotTracker(RATE, fwhm_px, math.sqrt(model.valid.sum()) * model.read_noise_e, settings)
+    read = math.sqrt(model.valid.sum()) * model.read_noise_e
+    tr = SpotTracker(RATE, fwhm_px, read, settings or TrackerSettings())
     for k in range(int(seconds * RATE)):
         t = k / RATE
         jitter = rng.normal(0.0, 0.02, 2)  # closed-loop residual tip-tilt per frame
