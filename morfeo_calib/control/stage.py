@@ -4,7 +4,10 @@ Convention (see :mod:`morfeo_calib.control.transfer`): polynomials in z⁻¹ in 
 powers, ``den[0] = 1``; the controller maps the measured residual e[k] to the command
 c[k] (difference equation c[k] = Σ bᵢ e[k−i] − Σ_{j≥1} aⱼ c[k−j]); the plant is a delay
 of ``delay_frames`` frames. For each loop the product also holds the closure gain ramp
-(the factor multiplying the controller input, frame by frame) and, in its metadata, the
+(the factor multiplying the controller input, frame by frame), designed so that the
+ramped step transient does not exceed the abrupt one
+(:func:`~morfeo_calib.control.ramp.design_ramp`, at most ``closure_ramp_frames`` long;
+metadata ``ramps``: shape, length, both peaks) and, in its metadata, the
 loop analysis (‖S‖∞, margins, bandwidth, maximum stable gain, robust gain interval,
 noise variance gain) of the loops *as the runner closes them* (the LO tip-tilt filter
 inside the multirate complementary filter when the LO WFSs run at different rates;
@@ -19,9 +22,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from morfeo_calib.control.adapters import analyze_config, configured_loops, from_controller
-from morfeo_calib.control.filters import gain_ramp
+from morfeo_calib.control.adapters import (
+    analyze_config,
+    configured_loops,
+    from_controller,
+    lo_multirate,
+    lo_tip_tilt_transfer,
+)
 from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix, loop_matrix_from
+from morfeo_calib.control.ramp import design_ramp
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
@@ -33,12 +42,18 @@ def compute(ctx: StageContext) -> StageResult:
     datasets["lo_tip_tilt/tracking_gain"] = Dataset(
         np.asarray(ctx.cfg.loops.lo.tracking_gain), "1", ()
     )
+    ramps = {}
+    multirate = lo_multirate(ctx.cfg)
     for name, (loop, controller) in configured_loops(ctx.cfg).items():
         tf = from_controller(controller)
         num = np.asarray(tf.num, dtype=float)  # the gain is already in num
         den = np.asarray(tf.den, dtype=float)
-        n = loop.closure_ramp_frames
-        ramp = gain_ramp(1.0, n, n + 1)
+        closed = tf
+        if name == "lo_tip_tilt":  # as the runner closes it (complementary filter)
+            closed = lo_tip_tilt_transfer(tf, ctx.cfg.loops.lo.tracking_gain, multirate)
+        design = design_ramp(closed, loop.delay_frames, loop.closure_ramp_frames)
+        ramps[name] = design.to_json()
+        ramp = design.ramp
         datasets[f"{name}/num"] = Dataset(num, "1", ("z_inverse_power",))
         datasets[f"{name}/den"] = Dataset(den, "1", ("z_inverse_power",))
         datasets[f"{name}/gain_ramp"] = Dataset(ramp, "1", ("frame",))
@@ -50,6 +65,7 @@ def compute(ctx: StageContext) -> StageResult:
             "convention": "H(z) = sum(num[i] z^-i) / sum(den[j] z^-j), den[0] = 1; "
             "residual -> command; plant z^-delay_frames",
             "analysis": analysis,
+            "ramps": ramps,
         },
     )
 
@@ -76,6 +92,7 @@ STAGE = Stage(
     compute=compute,
     reads=("loops", "wfs", "validation.max_sensitivity_peak"),
     description="Controllers of the HO, LO and Ref loops, with their closure ramps.",
+    version=2,  # 2: closure ramps designed (raised cosine / linear, peak ≤ abrupt)
     estimate=lambda cfg: Estimate(memory_bytes=1e5, flops=1e6),
 )
 

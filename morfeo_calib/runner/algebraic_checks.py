@@ -48,6 +48,11 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
   *configuration's* plant ``z^−d`` (``d`` the configured delay, a fractional one
   interpolated as the runner's delay line and the analysis apply it:
   :func:`closed_loop_radius`), unit plant gain — < 1 (≤ 1 − 1e-9).
+* ``temporal_filters_<loop>_ramp_peak``: the stored closure ramp must not worsen the
+  closure transient: the peak correction of a unit step disturbance present at closure,
+  ramped over abrupt, minus 1 (:func:`ramp_peak_excess`, the loop closed by the runner's
+  own filter and delay line as the runner closes it) — ≤ 1e-9. A linear 100-frame ramp
+  on the LO tip-tilt IIR gives +2.5 % (1.333 over 1.300) and fails.
 * ``lo_lut_<pattern>`` (one per LO validity pattern, the all-valid one is the
   ``lo_reconstructor``): with ``G = R_p D_lo``, ``D_lo`` the runner's own noise-free LO
   WFS response to the products' combiner columns (slopes of the pattern's sensors, zero
@@ -74,8 +79,9 @@ import numpy as np
 import scipy.linalg as sla
 
 from morfeo_calib.config.models import Integrator, SystemConfig
-from morfeo_calib.control.adapters import configured_loops
+from morfeo_calib.control.adapters import configured_loops, lo_multirate, lo_tip_tilt_transfer
 from morfeo_calib.control.analysis import closed_loop_radius as analysis_radius
+from morfeo_calib.control.ramp import step_peaks
 from morfeo_calib.control.transfer import TransferFunction
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.runner.checks import GateCheck, check
@@ -101,6 +107,7 @@ class AlgebraicThresholds:
     max_plant_claim_error: float = 1e-9
     max_filter_response_error: float = 1e-6
     max_ramp_error: float = 1e-9
+    max_ramp_peak_excess: float = 1e-9
     max_closed_loop_radius: float = 1.0 - 1e-9
     max_lo_closure_error: float = 0.25
     max_ref_gain_error: float = 0.25
@@ -523,8 +530,24 @@ def filter_checks(cfg: SystemConfig, filters: dict, th: AlgebraicThresholds) -> 
             check(f"{name}_ramp", ramp_error(f.gain_ramp), th.max_ramp_error, "<="),
             check(f"{name}_stability", closed_loop_radius(f.num, f.den, spec.delay_frames),
                   th.max_closed_loop_radius, "<="),
+            check(f"{name}_ramp_peak", ramp_peak_excess(cfg, loop, f, spec.delay_frames),
+                  th.max_ramp_peak_excess, "<="),
         ]  # fmt: skip
     return out
+
+
+def ramp_peak_excess(cfg: SystemConfig, loop: str, f, delay_frames: float) -> float:
+    """How much the stored closure ramp raises the peak correction of a unit step
+    disturbance present at closure over the abrupt closure's, relative — the loop closed
+    as the runner closes it (the LO tip-tilt filter inside the complementary filter when
+    the LO WFSs run at different rates) on the configured delay; ``inf`` if unstable."""
+    tf = TransferFunction(np.asarray(f.num, float), np.asarray(f.den, float))
+    if loop == "lo_tip_tilt":
+        tf = lo_tip_tilt_transfer(tf, cfg.loops.lo.tracking_gain, lo_multirate(cfg))
+    abrupt, ramped = step_peaks(tf, delay_frames, [np.ones(1), f.gain_ramp])
+    if not (math.isfinite(abrupt) and math.isfinite(ramped)):
+        return math.inf
+    return float(ramped / abrupt - 1.0)
 
 
 # --------------------------------------------------------------------------- NGS loops

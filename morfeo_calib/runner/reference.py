@@ -75,7 +75,8 @@ def reference_reconstructor(
 
 
 def config_controller(cfg: SystemConfig) -> ControllerSpec:
-    """The configuration's HO controller as the loop runs it (integrators and IIRs)."""
+    """The configuration's HO controller as the loop runs it (integrators and IIRs), with
+    the designed closure ramp."""
     loop = cfg.loops.ho
     c = loop.controller
     if isinstance(c, Integrator):
@@ -84,8 +85,12 @@ def config_controller(cfg: SystemConfig) -> ControllerSpec:
         n_extra = len(c.poles) - len(c.zeros)
         num = c.gain * np.concatenate([np.zeros(n_extra), np.atleast_1d(np.poly(c.zeros))])
         den = np.atleast_1d(np.poly(c.poles))
-    n = loop.closure_ramp_frames
-    ramp = np.minimum(np.arange(n + 1) / max(n, 1), 1.0) if n else np.ones(1)
+    # the closure ramp the products' temporal_filters carry (control.ramp.design_ramp)
+    from morfeo_calib.control.ramp import design_ramp
+    from morfeo_calib.control.transfer import TransferFunction
+
+    tf = TransferFunction(np.real(num).astype(float), np.real(den).astype(float))
+    ramp = design_ramp(tf, float(loop.delay_frames), loop.closure_ramp_frames).ramp
     return ControllerSpec(
         num=np.real(num).astype(float),
         den=np.real(den).astype(float),
