@@ -17,6 +17,7 @@ import yaml
 from pydantic import ValidationError
 
 from morfeo_calib.config.models import SystemConfig
+from morfeo_calib.config.paths import resolve_paths
 from morfeo_calib.config.validators import physical_problems
 from morfeo_calib.errors import ConfigError, ConfigProblem
 from morfeo_calib.products.canonical import canonical_json
@@ -214,7 +215,8 @@ def parse_config(text: str, source: str = "<string>") -> SystemConfig:
 
 
 def load_config(path: str | Path) -> SystemConfig:
-    """Read and validate a YAML configuration file; raises :class:`ConfigError`."""
+    """Read and validate a YAML configuration file; raises :class:`ConfigError`. Relative
+    file paths in it are resolved against the file's folder (:mod:`.paths`)."""
     p = Path(path)
     try:
         with open(p, "rb") as fh:  # bounded: /dev/zero or a huge file is not read whole
@@ -237,7 +239,7 @@ def load_config(path: str | Path) -> SystemConfig:
         raise ConfigError(
             [ConfigProblem((), f"cannot read the file: {exc}", has_value=False)], str(p)
         ) from None
-    return parse_config(text, str(p))
+    return resolve_paths(parse_config(text, str(p)), p.parent)
 
 
 def config_sha256(cfg: SystemConfig) -> str:

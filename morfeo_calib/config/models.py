@@ -23,6 +23,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
+from morfeo_calib.config.paths import ConfigFile
+
 #: Fields left out of configuration dumps at their default (``name: default as JSON``),
 #: so that configurations that do not use them keep their product keys and hashes; a
 #: stage that declares one of them reads the default (:mod:`morfeo_calib.pipeline.keys`).
@@ -224,7 +226,7 @@ class InfluenceFunction(Frozen):
 
     kind: Literal["gaussian", "file"] = "gaussian"
     coupling: Annotated[float, Field(gt=0, lt=1)] = 0.3
-    path: str | None = None
+    path: ConfigFile | None = None  # relative: to the configuration file's folder
 
     @model_validator(mode="after")
     def _file_needs_path(self) -> InfluenceFunction:
@@ -747,7 +749,7 @@ class NCPA(Frozen):
     sodium_margin_m: NonNegFloat = 2000.0
     basis_max_noll: Annotated[int, Field(ge=5, le=231)] = 21
     lgs_terms: tuple[LGSNCPATerm, ...] = ()
-    lgs_table_path: str | None = None
+    lgs_table_path: ConfigFile | None = None  # relative: to the configuration file's folder
     lgs_table_sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = None
     ref_terms: tuple[RefNCPATerm, ...] = ()
     max_preset_rms_nm: PositiveFloat = 300.0
