@@ -22,7 +22,7 @@ from . import (
     store_cmd,
     validate_cmd,
 )
-from .common import console, handles_errors
+from .common import ErrorLineGroup, console, handles_errors
 
 EXIT_CODES = (
     "Exit codes: 0 ok; 1 a validation ran and failed; 2 usage or configuration error; "
@@ -31,6 +31,7 @@ EXIT_CODES = (
 )
 
 app = typer.Typer(
+    cls=ErrorLineGroup,
     name="morfeo-calib",
     help="Regenerate, version and validate the MORFEO control matrices.",
     epilog=EXIT_CODES,

@@ -37,7 +37,7 @@ from morfeo_calib.pipeline.executors import make_executor
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.store import Store
 
-from .common import console, err_console, handles_errors
+from .common import check_writable_store, console, err_console, handles_errors
 
 
 def _cond(item: PlanItem) -> str:
@@ -92,6 +92,8 @@ def execute(
     cfg = load_config(config)
     scheduler = scheduler or cfg.compute.scheduler_address
     check_cluster_options(cfg, scheduler, cluster, workers)
+    if not dry_run:  # refused before any work, the store untouched
+        check_writable_store("--store", store_dir)
     graph = default_graph()
     nodes = elevation_nodes(cfg, elevation, elevations)
     # A dry run never creates the store; a missing store simply holds nothing yet.

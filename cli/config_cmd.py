@@ -11,9 +11,10 @@ from rich.table import Table
 
 from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.schema import write_schemas
-from morfeo_calib.errors import EXIT_USAGE
+from morfeo_calib.errors import EXIT_OS
 
 from .common import check_number, console, fail, handles_errors
+from .params import number, output_dir, output_file
 
 app = typer.Typer(
     help="Validate and inspect system configurations.",
@@ -125,7 +126,9 @@ def show(
 @app.command("schema")
 @handles_errors
 def schema(
-    out: Path = typer.Option(Path("schemas"), "--out", help="Directory for the JSON Schemas."),
+    out: Path = typer.Option(
+        Path("schemas"), "--out", help="Directory for the JSON Schemas.", callback=output_dir
+    ),
 ) -> None:
     """Write the JSON Schemas generated from the models into OUT."""
     for p in write_schemas(out):
@@ -136,13 +139,16 @@ def schema(
 @handles_errors
 def import_specula_cmd(
     files: list[Path] = typer.Argument(..., help="SPECULA PARAMS.yml, then CALIB/override files."),
-    out: Path = typer.Option(..., "--out", help="Configuration file to write (YAML)."),
+    out: Path = typer.Option(
+        ..., "--out", help="Configuration file to write (YAML).", callback=output_file
+    ),
     name: str = typer.Option(None, "--name", help="Configuration name (default: file stem)."),
     precision: int = typer.Option(
         1,
         "--precision",
         help="SPECULA's global precision (its run option): 0 double (compute.dtype "
         "float64), 1 single (float32, SPECULA's default).",
+        callback=number(0, 1),
     ),
 ) -> None:
     """Map SPECULA parameter files onto a configuration; list what is not mapped, and why.
@@ -169,7 +175,7 @@ def import_specula_cmd(
     except OSError as exc:
         if tmp.parent.is_dir():
             tmp.unlink(missing_ok=True)
-        fail(f"--out {out}: cannot write ({exc.strerror})", EXIT_USAGE)
+        fail(f"--out {out}: cannot write ({exc.strerror})", EXIT_OS)
     n = len(result.unmapped)
     console.print(f"wrote {escape(str(out))}: {n} SPECULA field{'s' * (n != 1)} not mapped")
     for ln in lines:

@@ -21,6 +21,7 @@ from morfeo_calib.control.analysis import frequency_responses
 from morfeo_calib.errors import EXIT_USAGE
 
 from .common import console, fail, handles_errors
+from .params import ELEVATION, figure_file
 
 app = typer.Typer(
     help="Analyse the temporal control loops.",
@@ -125,14 +126,20 @@ def analyze(
     config: Annotated[Path, typer.Option("--config", "-c", help="YAML configuration file.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
     png: Annotated[
-        Path | None, typer.Option("--png", help="Write |S| and |N| versus frequency here.")
+        Path | None,
+        typer.Option(
+            "--png",
+            help="Write |S| and |N| versus frequency here (.png, .pdf, .svg, …).",
+            callback=figure_file,
+        ),
     ] = None,
     store: Annotated[
         Path | None,
         typer.Option("--store", help="Also analyse the loops this store's products close."),
     ] = None,
     elevation: Annotated[
-        float | None, typer.Option("--elevation", help="Products' elevation [deg].")
+        float | None,
+        typer.Option("--elevation", help="Products' elevation [deg].", callback=ELEVATION),
     ] = None,
 ) -> None:
     """‖S‖∞, margins, −3 dB bandwidth, noise variance gain and gain limits of the HO, LO

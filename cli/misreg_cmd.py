@@ -12,6 +12,7 @@ from morfeo_calib.config.conditions import configured_elevation, zenith_from_ele
 from morfeo_calib.errors import MorfeoError, ValidationFailed
 
 from .common import MAX_SEED, check_number, console, handles_errors
+from .params import AMPLITUDE_NM, ELEVATION, SEED, output_file, positive_int, writable_store
 
 app = typer.Typer(
     help="Mis-registration (SPRINT) estimation.",
@@ -134,24 +135,36 @@ def execute(
 @handles_errors
 def estimate_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
     measured: Path = typer.Option(
         None, "--measured", help="Measured interaction matrices (HDF5 or FITS) or telemetry."
     ),
     from_runner: bool = typer.Option(
         False, "--from-runner", help="Measure by push-pull on the runner's independent model."
     ),
-    elevation: float = typer.Option(None, "--elevation", help="Elevation [deg] (runner)."),
-    seed: int = typer.Option(0, "--seed", help="Runner noise seed."),
+    elevation: float = typer.Option(
+        None, "--elevation", help="Elevation [deg] (runner).", callback=ELEVATION
+    ),
+    seed: int = typer.Option(0, "--seed", help="Runner noise seed.", callback=SEED),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Runner WFS noise."),
-    repeats: int = typer.Option(2, "--repeats", min=1, help="Push-pull pairs per probe."),
+    repeats: int = typer.Option(
+        2, "--repeats", help="Push-pull pairs per probe.", callback=positive_int
+    ),
     amplitude_nm: float = typer.Option(
-        500.0, "--amplitude-nm", min=1e-3, help="Push-pull amplitude [nm RMS of mode]."
+        500.0,
+        "--amplitude-nm",
+        help="Push-pull amplitude [nm RMS of mode].",
+        callback=AMPLITUDE_NM,
     ),
     wfs: list[str] = typer.Option(None, "--wfs", help="LGS WFS to measure (default: all)."),
     dm: list[str] = typer.Option(None, "--dm", help="DMs to measure (default: all)."),
     save_measured: Path = typer.Option(
-        None, "--save-measured", help="Also write the runner's measured matrices (HDF5)."
+        None,
+        "--save-measured",
+        help="Also write the runner's measured matrices (HDF5).",
+        callback=output_file,
     ),
 ) -> None:
     """Estimate DM/WFS mis-registrations (SPRINT) and store a ``misregistration`` product.

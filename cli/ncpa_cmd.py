@@ -10,6 +10,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.products.store import Store
 
 from .common import console, handles_errors
+from .params import ALTITUDE_M, ANGLE, ELEVATION, MAGNITUDE, RATE_HZ, output_file, writable_store
 
 app = typer.Typer(help="NCPA look-up tables, presets and the Ref gain table.", no_args_is_help=True)
 
@@ -75,17 +76,28 @@ def command_matrix_for(cfg, store: Store, elevation_deg: float):
 @handles_errors
 def preset_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    elevation: float = typer.Option(..., "--elevation", help="Elevation [deg]."),
-    derotation: float = typer.Option(..., "--derotation", help="Derotation angle [deg]."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
+    elevation: float = typer.Option(
+        ..., "--elevation", help="Elevation [deg], in (0, 90].", callback=ELEVATION
+    ),
+    derotation: float = typer.Option(
+        ..., "--derotation", help="Derotation angle [deg].", callback=ANGLE
+    ),
     sodium_altitude: float = typer.Option(
-        ..., "--sodium-altitude", help="Sodium layer mean altitude [m]."
+        ..., "--sodium-altitude", help="Sodium layer mean altitude [m].", callback=ALTITUDE_M
     ),
     asterism_rotation: float = typer.Option(
-        0.0, "--asterism-rotation", help="Rotation of the NGS asterism in the relay frame [deg]."
+        0.0,
+        "--asterism-rotation",
+        help="Rotation of the NGS asterism in the relay frame [deg].",
+        callback=ANGLE,
     ),
     lut: str = typer.Option(None, "--lut", help="LUT key (default: its newest version)."),
-    out: Path = typer.Option(None, "--out", help="Also write the preset to this HDF5 file."),
+    out: Path = typer.Option(
+        None, "--out", help="Also write the preset to this HDF5 file.", callback=output_file
+    ),
 ) -> None:
     """Write the ``ncpa_preset`` for one condition: LGS modal and slope offsets from the
     LUT, Ref slope offsets from the field model. Exit 2 outside the table (beyond its
@@ -130,7 +142,9 @@ def preset_cmd(
 @handles_errors
 def update_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
     telemetry: list[Path] = typer.Option(..., "--telemetry", help="Ref telemetry files (HDF5)."),
     lut: str = typer.Option(None, "--lut", help="Parent LUT key (default: the newest)."),
 ) -> None:
@@ -175,8 +189,10 @@ def update_cmd(
 def ref_gain_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    r_mag: float = typer.Option(..., "--r-mag", help="NGS R-band magnitude."),
-    rate: float = typer.Option(..., "--rate", help="Ref frame rate [Hz] (a table node)."),
+    r_mag: float = typer.Option(..., "--r-mag", help="NGS R-band magnitude.", callback=MAGNITUDE),
+    rate: float = typer.Option(
+        ..., "--rate", help="Ref frame rate [Hz] (a table node).", callback=RATE_HZ
+    ),
 ) -> None:
     """The Ref integrator gain of the ``ref_gain_lut`` for one star and frame rate."""
     from morfeo_calib.ncpa.gain import lookup_gain

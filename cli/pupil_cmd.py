@@ -11,6 +11,7 @@ from morfeo_calib.config import load_config
 from morfeo_calib.errors import MorfeoError, ValidationFailed
 
 from .common import MAX_SEED, check_number, console, handles_errors
+from .params import SEED, output_file, positive_int, writable_store
 
 app = typer.Typer(
     help="WFS pupil-image registration (flux maps).",
@@ -121,19 +122,26 @@ def execute(
 @handles_errors
 def estimate_cmd(
     config: Path = typer.Option(..., "--config", "-c", help="YAML configuration file."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
     measured: Path = typer.Option(None, "--measured", help="Measured flux maps (HDF5)."),
     from_runner: bool = typer.Option(
         False, "--from-runner", help="Flux maps of the runner's true pupil images."
     ),
-    seed: int = typer.Option(0, "--seed", help="Runner noise seed."),
+    seed: int = typer.Option(0, "--seed", help="Runner noise seed.", callback=SEED),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Runner photon/read noise."),
-    frames: int = typer.Option(100, "--frames", help="Frames averaged per runner map."),
+    frames: int = typer.Option(
+        100, "--frames", help="Frames averaged per runner map.", callback=positive_int
+    ),
     wfs: list[str] = typer.Option(
         None, "--wfs", help="WFS to fit (default: all in the file; the LGS WFSs from the runner)."
     ),
     save_measured: Path = typer.Option(
-        None, "--save-measured", help="Also write the runner's flux maps (HDF5)."
+        None,
+        "--save-measured",
+        help="Also write the runner's flux maps (HDF5).",
+        callback=output_file,
     ),
 ) -> None:
     """Fit each WFS's pupil registration (shift, magnification, anamorphosis) from its

@@ -14,6 +14,7 @@ from rich.table import Table
 from morfeo_calib.errors import MorfeoError
 
 from .common import console, handles_errors
+from .params import output_file, writable_store
 
 app = typer.Typer(
     help="Elevation- and time-indexed matrix updates: the night's nodes and their products.",
@@ -93,7 +94,9 @@ def plan_cmd(
     start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    json_out: Path = typer.Option(None, "--json", help="Write the timeline as JSON."),
+    json_out: Path = typer.Option(
+        None, "--json", help="Write the timeline as JSON.", callback=output_file
+    ),
 ) -> None:
     """The night's timeline: each HO node (elevation, PFDM angle) and LO/Ref node (field
     rotation), when it is needed, its product keys and whether the store has them."""
@@ -166,7 +169,9 @@ def next_cmd(
     target: tuple[float, float] = typer.Option(..., "--target", help=TARGET_HELP),
     time: str = typer.Option(..., "--time", help="UTC ISO time, e.g. 2026-12-18T02:00:00."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
-    json_out: Path = typer.Option(None, "--json", help="Write the product set as JSON."),
+    json_out: Path = typer.Option(
+        None, "--json", help="Write the product set as JSON.", callback=output_file
+    ),
 ) -> None:
     """The product set valid at TIME (one node per loop) and when it expires."""
     from morfeo_calib.schedule.timeline import current_nodes
@@ -210,7 +215,9 @@ def build_cmd(
     night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
     start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
     with_ngs: bool = typer.Option(
         False, "--with-ngs", help="Also build the LO and Ref nodes (cheap; else on demand)."
     ),

@@ -20,6 +20,7 @@ from morfeo_calib.products.hdf5io import inspect_file, verify_file
 from morfeo_calib.products.store import Store, diff
 
 from .common import console, err_console, fail, handles_errors
+from .params import output_dir
 
 app = typer.Typer(
     help="List, inspect, verify and compare stored products.",
@@ -208,7 +209,7 @@ def diff_cmd(
 @handles_errors
 def export_cmd(
     keys: Annotated[list[str], typer.Argument(help="Product keys (or unique prefixes).")],
-    out: Annotated[Path, typer.Option("--out", help="Output directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory.", callback=output_dir)],
     store: StoreOpt = _DEFAULT_STORE,
     fmt: Annotated[str, typer.Option("--format", help="Output format: specula.")] = "specula",
     n_modes: Annotated[

@@ -9,6 +9,8 @@ Interpolation: multilinear (trilinear), with the derotation axis wrapped (the ce
 between the last node and 360° joins the first node). Outside the elevation or sodium
 nodes a value is refused unless it lies within the axis margin, where the edge node is
 used (constant extrapolation; reported as ``clamped``) — never a silent extrapolation.
+A condition that is not physical is refused whatever the margin: an elevation outside
+(0°, 90°] (91.5° is not "90° plus a margin"), a sodium altitude that is not positive.
 
 Error estimate of linear interpolation: on a cell of width ``h`` the error of a
 function with second derivative ``f''`` is at most ``h²/8·|f''|``; ``h²·f''`` is
@@ -89,11 +91,20 @@ class LUTAxes:
     def inside(self, elevation_deg: float, sodium_m: float) -> bool:
         """Whether a condition is within the table plus its margins."""
         try:
+            _physical(elevation_deg, sodium_m)
             _bounded(self.elevation_deg, elevation_deg, self.elevation_margin_deg, "e", "")
             _bounded(self.sodium_altitude_m, sodium_m, self.sodium_margin_m, "s", "")
         except AxisOutOfRange:
             return False
         return True
+
+
+def _physical(elevation_deg: float, sodium_m: float) -> None:
+    """Refuse a condition that is not physical, whatever the table's margins."""
+    if not (math.isfinite(elevation_deg) and 0.0 < elevation_deg <= 90.0):
+        raise AxisOutOfRange(f"elevation {elevation_deg:g}° is not a finite elevation in (0°, 90°]")
+    if not (math.isfinite(sodium_m) and sodium_m > 0.0):
+        raise AxisOutOfRange(f"sodium altitude {sodium_m:g} m is not a finite positive altitude")
 
 
 def _bounded(nodes: np.ndarray, x: float, margin: float, name: str, unit: str):
@@ -135,6 +146,7 @@ class Weights:
 
 def weights(axes: LUTAxes, elevation_deg: float, derotation_deg: float, sodium_m: float) -> Weights:
     """Trilinear weights of a condition (module docstring); raises :class:`AxisOutOfRange`."""
+    _physical(elevation_deg, sodium_m)
     i, wi, ci = _bounded(
         axes.elevation_deg, float(elevation_deg), axes.elevation_margin_deg, "elevation", "°"
     )

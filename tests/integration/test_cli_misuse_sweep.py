@@ -248,8 +248,8 @@ def _cases_for(path: tuple[str, ...], param) -> list[Case]:
         for k in STORE_KINDS:
             if k == "readonly" and path not in WRITERS:
                 continue  # reading a read-only store is valid
-            if k == "missing" and path in CREATE_STORE:
-                continue
+            if k in ("missing", "empty_dir") and path in CREATE_STORE:
+                continue  # a new store
             codes = (5,) if k == "readonly" else (2, 3)
             out.append(Case(path, name, "store", k, codes))
     elif kind == "path" and (path, name) in OUTPUT_DIRS:

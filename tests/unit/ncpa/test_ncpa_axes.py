@@ -66,10 +66,28 @@ def test_outside_the_margin_is_refused_inside_it_clamped():
         weights(ax, 60.0, 0.0, 83e3)
     with pytest.raises(AxisOutOfRange, match="finite"):
         weights(ax, math.nan, 0.0, 90e3)
-    w = weights(ax, 91.5, 0.0, 84.5e3)
+    w = weights(ax, 28.5, 0.0, 84.5e3)
     assert w.clamped == ("elevation", "sodium_altitude")
-    assert interpolate(t, w)[0] == pytest.approx(90.0)  # the edge value, not extrapolated
-    assert ax.inside(91.9, 90e3) and not ax.inside(92.1, 90e3)
+    assert interpolate(t, w)[0] == pytest.approx(30.0)  # the edge value, not extrapolated
+    assert ax.inside(28.1, 90e3) and not ax.inside(27.9, 90e3)
+
+
+@pytest.mark.parametrize("elevation", [91.5, 90.0 + 1e-9, 0.0, -0.5, math.inf])
+def test_an_elevation_beyond_the_zenith_or_horizon_is_refused_not_clamped(elevation):
+    """Issue 30: 91.5° lay within the 90° node's 2° margin and was clamped to 90°; an
+    elevation is in (0°, 90°] whatever the table's margin."""
+    ax = _axes()
+    with pytest.raises(AxisOutOfRange, match="not a finite elevation in"):
+        weights(ax, elevation, 0.0, 90e3)
+    assert not ax.inside(elevation, 90e3)
+    assert weights(ax, 90.0, 0.0, 90e3).clamped == ()  # the zenith itself is a node
+
+
+@pytest.mark.parametrize("sodium", [0.0, -5e3, math.nan])
+def test_a_non_positive_sodium_altitude_is_refused(sodium):
+    ax = _axes(margin_na=1e9)  # a margin that would otherwise take any altitude
+    with pytest.raises(AxisOutOfRange, match="sodium altitude"):
+        weights(ax, 50.0, 0.0, sodium)
 
 
 def test_error_bound_holds_and_is_tight_for_a_smooth_table():
