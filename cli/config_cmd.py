@@ -14,7 +14,7 @@ from morfeo_calib.config.schema import write_schemas
 from morfeo_calib.errors import EXIT_OS
 
 from .common import check_number, console, fail, handles_errors
-from .params import number, output_dir, output_file
+from .params import output_dir, output_file
 
 app = typer.Typer(
     help="Validate and inspect system configurations.",
@@ -148,7 +148,6 @@ def import_specula_cmd(
         "--precision",
         help="SPECULA's global precision (its run option): 0 double (compute.dtype "
         "float64), 1 single (float32, SPECULA's default).",
-        callback=number(0, 1),
     ),
 ) -> None:
     """Map SPECULA parameter files onto a configuration; list what is not mapped, and why.

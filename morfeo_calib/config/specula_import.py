@@ -165,17 +165,81 @@ class ImportResult:
 
 
 def _read_yaml(path: Path) -> dict:
+    """One SPECULA parameter file as SPECULA reads it (plain YAML, the last duplicate key
+    wins), refused (exit 2, naming the file) when it is not readable UTF-8 text within
+    the configuration loader's bounds (size, YAML nodes with aliases followed), not YAML,
+    or not a mapping of objects (each a mapping with string keys)."""
+    from morfeo_calib.config.loader import MAX_CONFIG_BYTES, MAX_YAML_NODES, _expanded_size
+
     try:
-        doc = yaml.safe_load(path.read_text())  # as SPECULA reads them (last duplicate wins)
+        with open(path, "rb") as fh:  # bounded: a huge file or a device is not read whole
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise SpeculaImportError(str(path), f"cannot read the file ({exc.strerror})") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise SpeculaImportError(str(path), f"larger than {MAX_CONFIG_BYTES} bytes: not YAML")
+    if b"\0" in raw:
+        raise SpeculaImportError(str(path), "a binary file (NUL bytes), not YAML text")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SpeculaImportError(
+            str(path), f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})"
+        ) from None
+    try:
+        size = _expanded_size(yaml.compose(text, Loader=yaml.SafeLoader))
+        if size > MAX_YAML_NODES:
+            raise SpeculaImportError(
+                str(path), f"expands to {size:.3g} YAML nodes, more than {MAX_YAML_NODES}"
+            )
+        doc = yaml.safe_load(text)
+    except RecursionError:
+        raise SpeculaImportError(str(path), "nested too deeply") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" at line {mark.line + 1}" if mark is not None else ""
         raise SpeculaImportError(str(path), f"invalid YAML{line}") from None
     if not isinstance(doc, dict):
-        raise SpeculaImportError(str(path), "a SPECULA parameter file is a mapping of objects")
+        raise SpeculaImportError(
+            str(path),
+            f"a SPECULA parameter file is a mapping of objects, not {_kind(doc)}",
+        )
+    for name, obj in doc.items():
+        if str(name) == "remove":
+            continue  # an override file's list of objects to remove (combine_params)
+        if not isinstance(obj, dict):
+            raise SpeculaImportError(
+                str(name), f"an object is a mapping of its parameters, not {_kind(obj)}", str(path)
+            )
+        bad = [k for k in obj if not isinstance(k, str)]
+        if bad:
+            raise SpeculaImportError(
+                f"{name}.{bad[0]!r}", "a parameter name must be a string", str(path)
+            )
+        if "class" in obj and not isinstance(obj["class"], str):
+            raise SpeculaImportError(
+                f"{name}.class",
+                f"expected a SPECULA class name, not {_kind(obj['class'])}",
+                str(path),
+            )
+        for key in ("inputs", "outputs"):
+            if obj.get(key) is not None and not isinstance(obj[key], dict | list):
+                raise SpeculaImportError(
+                    f"{name}.{key}",
+                    f"expected a mapping or a list, not {_kind(obj[key])}",
+                    str(path),
+                )
     return doc
+
+
+def _kind(value: Any) -> str:
+    """``a list``, ``an integer (42)``, ``nothing (an empty file)``: what was found."""
+    if value is None:
+        return "nothing (an empty document)"
+    names = {list: "a list", int: "an integer", float: "a number", str: "a string",
+             bool: "a boolean"}  # fmt: skip
+    text = repr(value)
+    return f"{names.get(type(value), type(value).__name__)} ({text[:40]})"
 
 
 def combine_params(
@@ -231,7 +295,9 @@ def _num(obj: str, key: str, value: Any, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise SpeculaImportError(f"{obj}.{key}", f"expected a number, got {value!r}")
     x = float(value)
-    if math.isnan(x) or (positive and not x > 0):
+    if not math.isfinite(x):
+        raise SpeculaImportError(f"{obj}.{key}", f"expected a finite number, got {value!r}")
+    if positive and not x > 0:
         raise SpeculaImportError(f"{obj}.{key}", f"expected a positive number, got {value!r}")
     return x
 
@@ -287,7 +353,7 @@ def _check_graph(params: dict) -> None:
         cls = obj.get("class")
         if cls is None:
             raise SpeculaImportError(f"{name}.class", "missing")
-        if cls not in SPECULA_CLASSES:
+        if not isinstance(cls, str) or cls not in SPECULA_CLASSES:
             raise SpeculaImportError(f"{name}.class", f"unknown SPECULA class {cls!r}")
         for path, target in _refs(params, name):
             if target not in params:

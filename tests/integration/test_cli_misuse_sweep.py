@@ -34,7 +34,7 @@ from typer.testing import CliRunner
 from morfeo_calib.cli.app import app
 from tests.conftest import MINI, ROOT
 
-SPECULA = ROOT / "tests" / "data" / "specula" / "params_morfeo_small.yml"
+SPECULA = ROOT / "tests" / "data" / "specula"
 NIGHT = "2026-12-17"
 TIME = "2026-12-18T03:00:00"
 
@@ -90,7 +90,11 @@ BASELINES: dict[tuple[str, ...], dict[str, list[str]]] = {
     ("config", "validate"): {"file": ["{MINI}"]},
     ("config", "show"): {"file": ["{MINI}"]},
     ("config", "schema"): {"--out": ["{TMP}/schemas"]},
-    ("config", "import-specula"): {"files": ["{SPECULA}"], "--out": ["{TMP}/imported.yaml"]},
+    ("config", "import-specula"): {
+        "files": ["{SPECULA}/params_morfeo_focus_ref.yml",
+                  "{SPECULA}/override_morfeo_focus_ref_2gpus.yml"],
+        "--out": ["{TMP}/imported.yaml"],
+    },  # fmt: skip
     ("control", "analyze"): {"--config": ["{MINI}"]},
     ("store", "list"): {"--store": ["{STORE}"]},
     ("store", "inspect"): {"path_or_key": ["{KEY}"], "--store": ["{STORE}"]},
