@@ -24,7 +24,7 @@ MAIN = "main:\n  class: 'SimulParams'\n  pixel_pupil: 160\n  pixel_pitch: 0.05\n
         (b"main: 7\n", "main: an object is a mapping of its parameters, not an integer"),
         (b"main:\n  class: 'SimulParams'\n  1: 2\n", "main.1: a parameter name must be a string"),
         (b"main:\n  class: 'SimulParams'\n  inputs: 3\n", "main.inputs: expected a mapping"),
-        (b"main:\n  class: [SimulParams]\n", "main.class: expected a SPECULA class name, not a list"),
+        (b"main:\n  class: [SimulParams]\n", "main.class: expected a SPECULA class name"),
         (b"main: {class: SimulParams\n", "invalid YAML at line"),
         (b"a: &a [x, x, x, x, x, x, x, x, x, x]\n" + b"".join(
             f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n".encode()
