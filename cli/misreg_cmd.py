@@ -92,6 +92,18 @@ def execute(
 
     if (measured is None) == (not from_runner):
         raise MorfeoError("give exactly one of --measured FILE or --from-runner")
+    if measured is not None:  # options of the runner's measurement, not of a file's
+        given = [
+            opt
+            for opt, v in (("--wfs", wfs), ("--dm", dm), ("--elevation", elevation),
+                           ("--save-measured", save_measured))
+            if v
+        ]  # fmt: skip
+        if given:
+            raise MorfeoError(
+                f"{', '.join(given)}: only with --from-runner (--measured {measured.name} "
+                "gives its own pairs and elevation)"
+            )
     cfg = load_config(config)
     bases = store_bases(cfg, store_dir)
     if from_runner:

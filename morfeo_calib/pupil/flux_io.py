@@ -51,7 +51,11 @@ def read_flux(path: str | Path) -> list[FluxMap]:
     if head != HDF5_MAGIC:
         raise BadFlux(f"{p}: not an HDF5 file")
     out = []
-    with h5py.File(p, "r") as f:
+    try:
+        fh = h5py.File(p, "r")
+    except OSError as exc:  # truncated or corrupt: the file's fault, not the OS's
+        raise BadFlux(f"{p}: not a readable HDF5 file ({exc})") from None
+    with fh as f:
         fmt = f.attrs.get("format")
         if fmt is None or _str(fmt) != FORMAT:
             raise BadFlux(f"{p}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")

@@ -162,7 +162,13 @@ WRITERS = {
     ("schedule", "build"),
 }
 #: Writers that create a store that does not exist yet (a missing store is valid there).
-CREATE_STORE = {("build",), ("run",), ("pupil", "estimate"), ("schedule", "build")}
+CREATE_STORE = {
+    ("build",),
+    ("run",),
+    ("misreg", "estimate"),
+    ("pupil", "estimate"),
+    ("schedule", "build"),
+}
 
 # ----------------------------------------------------------------------- the roles
 
