@@ -364,13 +364,11 @@ def _check_writable(measurements: Sequence[MeasuredInteraction], p: Path) -> Non
 
 
 def _read_fits(p: Path) -> list[MeasuredInteraction]:
+    from morfeo_calib.fitsread import open_fits
+
     fits = _astropy_fits()
     out: list[MeasuredInteraction] = []
-    try:
-        hdul = fits.open(p, memmap=False)
-    except OSError as exc:
-        raise BadMeasurement(f"{p}: cannot open as FITS ({exc})") from exc
-    with hdul:
+    with open_fits(p, BadMeasurement) as hdul:
         for i, hdu in enumerate(hdul):
             if not isinstance(hdu, fits.PrimaryHDU | fits.ImageHDU):
                 continue

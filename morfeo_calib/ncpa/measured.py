@@ -123,12 +123,10 @@ def _read_hdf5(p: Path, where: str) -> dict[str, np.ndarray]:
 def _read_fits(p: Path, where: str) -> dict[str, np.ndarray]:
     from astropy.io import fits
 
+    from morfeo_calib.fitsread import open_fits
+
     out = {}
-    try:
-        hdul = fits.open(p, memmap=False)
-    except OSError as exc:
-        raise MeasuredTableError(f"{where}: cannot open as FITS ({exc})") from None
-    with hdul:
+    with open_fits(p, MeasuredTableError, where) as hdul:
         hdus: dict[str, tuple[int, Any]] = {}
         for i, hdu in enumerate(hdul):
             name = str(hdu.header.get("EXTNAME", "")).strip().upper()

@@ -91,8 +91,10 @@ BASELINES: dict[tuple[str, ...], dict[str, list[str]]] = {
     ("config", "show"): {"file": ["{MINI}"]},
     ("config", "schema"): {"--out": ["{TMP}/schemas"]},
     ("config", "import-specula"): {
-        "files": ["{SPECULA}/params_morfeo_focus_ref.yml",
-                  "{SPECULA}/override_morfeo_focus_ref_2gpus.yml"],
+        "files": [
+            "{SPECULA}/params_morfeo_focus_ref.yml",
+            "{SPECULA}/override_morfeo_focus_ref_2gpus.yml",
+        ],
         "--out": ["{TMP}/imported.yaml"],
     },  # fmt: skip
     ("control", "analyze"): {"--config": ["{MINI}"]},
