@@ -214,6 +214,12 @@ NOT_SWEPT = {
 #: (command, parameter, value kind) cases where the "bad" value is a valid input.
 VALID = {
     (("store", "list"), "--product", "no_such_type"),  # lists nothing
+    (("store", "list"), "--store", "empty_dir"),  # an empty store: nothing to list
+    (("store", "verify"), "--store", "empty_dir"),  # ... nothing to verify
+    (("schedule", "plan"), "--store", "missing"),  # the timeline says what is missing
+    (("schedule", "plan"), "--store", "empty_dir"),
+    (("schedule", "next"), "--store", "missing"),
+    (("schedule", "next"), "--store", "empty_dir"),
 }
 
 FILE_KINDS = (
