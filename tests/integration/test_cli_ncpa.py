@@ -84,7 +84,8 @@ def test_preset_of_an_off_node_condition(store, tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (("--elevation", "93.0"), "elevation 93° is outside the table"),
+        (("--elevation", "25.0"), "elevation 25° is outside the table"),
+        (("--elevation", "91.5"), "--elevation 91.5° is outside (0°, 90°]"),  # not clamped
         (("--sodium-altitude", "70000"), "sodium altitude 70000 m is outside"),
     ],
 )
