@@ -14,7 +14,7 @@ from morfeo_calib.config.schema import write_schemas
 from morfeo_calib.errors import EXIT_OS
 
 from .common import check_number, console, fail, handles_errors
-from .params import output_dir, output_file
+from .params import output_dir, output_file, printable
 
 app = typer.Typer(
     help="Validate and inspect system configurations.",
@@ -28,7 +28,7 @@ app = typer.Typer(
 def validate(file: Path = typer.Argument(..., help="YAML configuration file.")) -> None:
     """Validate FILE; exit 0 when valid, 2 with one line per problem otherwise."""
     cfg = load_config(file)
-    console.print(f"[green]ok[/] {file}: configuration '{cfg.name}' is valid")
+    console.print(f"[green]ok[/] {escape(str(file))}: configuration '{escape(cfg.name)}' is valid")
 
 
 @app.command("show")
@@ -142,7 +142,9 @@ def import_specula_cmd(
     out: Path = typer.Option(
         ..., "--out", help="Configuration file to write (YAML).", callback=output_file
     ),
-    name: str = typer.Option(None, "--name", help="Configuration name (default: file stem)."),
+    name: str = typer.Option(
+        None, "--name", help="Configuration name (default: file stem).", callback=printable
+    ),
     precision: int = typer.Option(
         1,
         "--precision",

@@ -124,3 +124,12 @@ def writable_store(param: typer.CallbackParam, value: Path | None) -> Path | Non
 SEED = number(0, MAX_SEED)
 #: A count of at least one (frames, repeats, workers, steps), at most ten million.
 positive_int = number(1, 10**7)
+
+
+def printable(param: typer.CallbackParam, value: str | None) -> str | None:
+    """Callback of a name option: printable text, no control characters (NUL, newline…)."""
+    if value is not None and (not value.strip() or not value.isprintable()):
+        raise MorfeoError(
+            f"{option_name(param)} {value!r}: give a non-empty name of printable characters"
+        )
+    return value

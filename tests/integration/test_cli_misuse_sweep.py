@@ -204,7 +204,7 @@ BAD_STR = {
     "path_or_key": ["ffffffffffff"],
     "a": ["ffffffffffff"],
     "b": ["ffffffffffff"],
-    "--name": ["a/b\x00"],
+    "--name": ["a\x00b", "two\nlines", " "],
 }
 GENERIC_STR = ["\x01no such thing"]
 #: Parameters not swept, and why.
@@ -488,17 +488,18 @@ def _bad_tokens(case: Case, sweep: dict, tmp: Path) -> list[str]:
         return [str({"a_file": d / "a_file", "missing": tmp / "no_store",
                      "empty_dir": d / "empty_dir"}[case.value])]  # fmt: skip
     if case.kind in ("out_file", "out_dir"):
+        ext = EXTENSIONS.get(case.param, "") if case.kind == "out_file" else ""
         if case.value == "readonly":
             if sweep["ro"] is None:
                 pytest.skip("no read-only directory available")
-            return [str(sweep["ro"] / "out")]
+            return [str(sweep["ro"] / f"out{ext}")]
         if case.value == "directory":
-            (tmp / "a_directory").mkdir()
-            return [str(tmp / "a_directory")]
+            (tmp / f"a_directory{ext}").mkdir()
+            return [str(tmp / f"a_directory{ext}")]
         if case.value == "a_file":
             return [str(d / "a_file")]
         if case.value == "under_a_file":
-            return [str(d / "a_file" / "out")]
+            return [str(d / "a_file" / f"out{ext}")]
         if case.value == "bad_extension":
             return [str(tmp / "plot.xyz")]
     return [case.value]
