@@ -12,9 +12,10 @@ from rich.table import Table
 from morfeo_calib.config import derived, load_config
 from morfeo_calib.config.field_docs import field_rows
 from morfeo_calib.config.schema import write_schemas
-from morfeo_calib.errors import EXIT_USAGE
+from morfeo_calib.errors import EXIT_OS
 
 from .common import check_number, console, fail, handles_errors
+from .params import output_dir, output_file, printable
 
 app = typer.Typer(
     help="Validate and inspect system configurations.",
@@ -28,7 +29,7 @@ app = typer.Typer(
 def validate(file: Path = typer.Argument(..., help="YAML configuration file.")) -> None:
     """Validate FILE; exit 0 when valid, 2 with one line per problem otherwise."""
     cfg = load_config(file)
-    console.print(f"[green]ok[/] {file}: configuration '{cfg.name}' is valid")
+    console.print(f"[green]ok[/] {escape(str(file))}: configuration '{escape(cfg.name)}' is valid")
 
 
 @app.command("show")
@@ -137,7 +138,9 @@ def show(
 @app.command("schema")
 @handles_errors
 def schema(
-    out: Path = typer.Option(Path("schemas"), "--out", help="Directory for the JSON Schemas."),
+    out: Path = typer.Option(
+        Path("schemas"), "--out", help="Directory for the JSON Schemas.", callback=output_dir
+    ),
 ) -> None:
     """Write the JSON Schemas generated from the models into OUT."""
     for p in write_schemas(out):
@@ -148,8 +151,12 @@ def schema(
 @handles_errors
 def import_specula_cmd(
     files: list[Path] = typer.Argument(..., help="SPECULA PARAMS.yml, then CALIB/override files."),
-    out: Path = typer.Option(..., "--out", help="Configuration file to write (YAML)."),
-    name: str = typer.Option(None, "--name", help="Configuration name (default: file stem)."),
+    out: Path = typer.Option(
+        ..., "--out", help="Configuration file to write (YAML).", callback=output_file
+    ),
+    name: str = typer.Option(
+        None, "--name", help="Configuration name (default: file stem).", callback=printable
+    ),
     precision: int = typer.Option(
         1,
         "--precision",
@@ -181,7 +188,7 @@ def import_specula_cmd(
     except OSError as exc:
         if tmp.parent.is_dir():
             tmp.unlink(missing_ok=True)
-        fail(f"--out {out}: cannot write ({exc.strerror})", EXIT_USAGE)
+        fail(f"--out {out}: cannot write ({exc.strerror})", EXIT_OS)
     n = len(result.unmapped)
     console.print(f"wrote {escape(str(out))}: {n} SPECULA field{'s' * (n != 1)} not mapped")
     for ln in lines:

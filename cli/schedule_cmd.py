@@ -14,6 +14,7 @@ from rich.table import Table
 from morfeo_calib.errors import MorfeoError
 
 from .common import console, handles_errors
+from .params import figure_file, output_file, writable_store
 
 app = typer.Typer(
     help="Elevation- and time-indexed matrix updates: the night's nodes and their products.",
@@ -88,8 +89,7 @@ def _write_json(path: Path, doc: dict, quiet: bool = False) -> None:
 
 
 def _write_png(path: Path, plan: dict, quiet: bool) -> None:
-    if path.suffix.lower() != ".png":
-        raise MorfeoError(f"--png must name a .png file (got {str(path)!r})")
+    """The timeline figure, written atomically (``--png``'s format checked when parsed)."""
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -100,7 +100,7 @@ def _write_png(path: Path, plan: dict, quiet: bool) -> None:
 
     fig = timeline_figure(plan)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     tmp.replace(path)
@@ -139,8 +139,10 @@ def plan_cmd(
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
-    out: Path = typer.Option(None, "--out", help=OUT_HELP),
-    png: Path = typer.Option(None, "--png", help="Write the timeline figure (PNG) here."),
+    out: Path = typer.Option(None, "--out", help=OUT_HELP, callback=output_file),
+    png: Path = typer.Option(
+        None, "--png", help="Write the timeline figure (PNG) here.", callback=figure_file
+    ),
 ) -> None:
     """The night's timeline: each HO node (elevation, PFDM angle) and LO/Ref node (field
     rotation), when it is needed, its product keys and whether the store has them."""
@@ -221,7 +223,7 @@ def next_cmd(
     time: str = typer.Option(..., "--time", help="UTC ISO time, e.g. 2026-12-18T02:00:00."),
     store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
-    out: Path = typer.Option(None, "--out", help=OUT_HELP),
+    out: Path = typer.Option(None, "--out", help=OUT_HELP, callback=output_file),
 ) -> None:
     """The product set valid at TIME (one node per loop) and when it expires."""
     from morfeo_calib.schedule.timeline import current_nodes
@@ -265,7 +267,9 @@ def build_cmd(
     night: str = typer.Option(..., "--night", help="Date YYYY-MM-DD of the night's evening."),
     start: str = typer.Option(None, "--start", help="Start (UTC ISO time) within the night."),
     end: str = typer.Option(None, "--end", help="End (UTC ISO time) within the night."),
-    store: Path = typer.Option(Path("store"), "--store", help="Product store directory."),
+    store: Path = typer.Option(
+        Path("store"), "--store", help="Product store directory.", callback=writable_store
+    ),
     with_ngs: bool = typer.Option(
         False, "--with-ngs", help="Also build the LO and Ref nodes (cheap; else on demand)."
     ),
