@@ -59,7 +59,8 @@ def _annotation(param) -> object:
 
 
 def kind_of(param) -> str:
-    """``path``, ``float``, ``int``, ``str``, ``float2`` (a pair) or ``flag``."""
+    """``path``, ``float``, ``int``, ``str``, ``float2`` (a pair of numbers), ``sky2`` (a
+    pair of sky coordinates: degrees or sexagesimal) or ``flag``."""
     if getattr(param, "is_flag", False):
         return "flag"
     ann = _annotation(param)
@@ -67,7 +68,9 @@ def kind_of(param) -> str:
     if origin is list:
         ann = args[0]
     elif origin is tuple:
-        return "float2" if args == (float, float) else "tuple"
+        if args == (float, float):
+            return "float2"
+        return "sky2" if args == (str, str) else "tuple"
     elif args:  # Optional[...]
         ann = next(a for a in args if a is not type(None))
     return {Path: "path", float: "float", int: "int", str: "str", bool: "flag"}.get(ann, "?")
@@ -292,6 +295,15 @@ def _cases_for(path: tuple[str, ...], param) -> list[Case]:
     elif kind == "float2":  # --target RA DEC
         for slot in (0, 1):
             bad = list(NONFINITE) + (["-50", "360"] if slot == 0 else ["-90.5", "91"])
+            out += [Case(path, name, "value", v, (2,), slot) for v in bad]
+    elif kind == "sky2":  # --target RA DEC: decimal degrees or sexagesimal
+        for slot in (0, 1):
+            bad = list(NONFINITE) + ["abc", ""]
+            bad += (
+                ["-50", "360", "24:00:00", "10:61:00"]
+                if slot == 0
+                else ["-90.5", "91", "-90:00:01"]
+            )
             out += [Case(path, name, "value", v, (2,), slot) for v in bad]
     elif kind == "int":
         bad = ["-1", "1.5", "nan", str(10**30)] + (["0"] if name in AT_LEAST_ONE else [])
