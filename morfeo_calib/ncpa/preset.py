@@ -68,6 +68,28 @@ def lgs_modal_images(cfg, lut: NCPALut, command_matrix: Product) -> np.ndarray:
     return mc @ g
 
 
+def lgs_offsets(
+    cfg,
+    lut: NCPALut,
+    elevation_deg: float,
+    derotation_deg: float,
+    sodium_altitude_m: float,
+    command_matrix: Product | None = None,
+):
+    """The LGS part of a preset (module docstring), as :func:`make_preset` writes it and
+    the gate's ``ncpa_lut_*`` checks read it: (Zernike coefficients [m] interpolated from
+    the LUT, slope offsets [rad] per LGS WFS, HO modal offsets [m], their source, the
+    interpolation-error bound [m], the clamped axes); raises outside the table."""
+    c, err, clamped = lut.coefficients_at(elevation_deg, derotation_deg, sodium_altitude_m)
+    slopes = {name: g @ c for name, g in lut.slope_images.items()}
+    if command_matrix is not None:
+        modal = lgs_modal_images(cfg, lut, command_matrix) @ c
+        source = f"command_matrix {command_matrix.key}"
+    else:
+        modal, source = lut.modal_images @ c, "pupil_dm_fit"
+    return c, slopes, modal, source, err, clamped
+
+
 def make_preset(
     cfg,
     lut: NCPALut,
@@ -78,7 +100,9 @@ def make_preset(
     command_matrix: Product | None = None,
 ) -> Product:
     """The ``ncpa_preset`` product (module docstring); raises on refusal."""
-    c, err, clamped = lut.coefficients_at(elevation_deg, derotation_deg, sodium_altitude_m)
+    c, slopes, modal, source, err, clamped = lgs_offsets(
+        cfg, lut, elevation_deg, derotation_deg, sodium_altitude_m, command_matrix
+    )
     limit = cfg.ncpa.max_preset_rms_nm * NM
     lgs_rms = rms(c)
     if lgs_rms > limit:
@@ -96,12 +120,6 @@ def make_preset(
                 f"Ref offset of {name} ({ref_rms[name]:.1f} nm RMS) exceeds "
                 f"ncpa.max_preset_rms_nm {cfg.ncpa.max_preset_rms_nm:g} nm: refused"
             )
-    slopes = {name: g @ c for name, g in lut.slope_images.items()}
-    if command_matrix is not None:
-        modal = lgs_modal_images(cfg, lut, command_matrix) @ c
-        source = f"command_matrix {command_matrix.key}"
-    else:
-        modal, source = lut.modal_images @ c, "pupil_dm_fit"
     modal_rms = rms(modal)  # modes of unit RMS: ≈ the RMS of the DM shape
     if modal_rms > limit:
         raise PresetRefused(

@@ -1,10 +1,16 @@
 """The runner's NCPA truth: the aberrations the LGS and Ref WFS see and the science path does not.
 
 * **LGS path**: the configuration's flexure model (``ncpa.lgs_terms``,
-  :func:`morfeo_calib.ncpa.model.lgs_coefficients`) at the true elevation, derotation
-  angle and sodium mean altitude, a pupil-plane OPD common to every LGS WFS;
-* **Ref path**: the differential NCPA (``ncpa.ref_terms``) at each Ref NGS's position in
-  the relay frame (sky position rotated by the asterism rotation).
+  :func:`lgs_coefficients`) at the true elevation, derotation angle and sodium mean
+  altitude, a pupil-plane OPD common to every LGS WFS;
+* **Ref path**: the differential NCPA (``ncpa.ref_terms``, :func:`ref_coefficients`) at
+  each Ref NGS's position in the relay frame (sky position rotated by the asterism
+  rotation).
+
+Both models are written here from their documented form (docs/ncpa.md), independently
+of the pipeline's :mod:`morfeo_calib.ncpa.model` (only the Zernike polynomials of
+:mod:`morfeo_calib.modes.zernike` are shared), so the gate's ``ncpa_lut_*`` checks
+(:mod:`~morfeo_calib.runner.ncpa_checks`) compare the LUT with a second implementation.
 
 Both are static slope biases, computed with the runner's own Shack-Hartmann sampling
 (:mod:`morfeo_calib.runner.sh_model`, finite differences of the OPD on its lenslet-aligned
@@ -30,12 +36,9 @@ import numpy as np
 
 from morfeo_calib.config.conditions import zenith_from_elevation
 from morfeo_calib.modes.zernike import zernike_basis
-from morfeo_calib.ncpa.model import (
-    basis_noll,
-    lgs_coefficients,
-    ngs_field_positions,
-    ref_coefficients,
-)
+
+_NM = 1e-9
+_ARCSEC = math.pi / (180.0 * 3600.0)
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,67 @@ class NCPACondition:
     derotation_deg: float
     sodium_altitude_m: float
     asterism_rotation_deg: float = 0.0
+
+
+def basis_noll(ncpa) -> tuple[int, ...]:
+    """The Zernike basis the NCPA truth is expressed on: Noll 5 … ``ncpa.basis_max_noll``."""
+    return tuple(range(5, int(ncpa.basis_max_noll) + 1))
+
+
+def lgs_coefficients(
+    ncpa,
+    basis,
+    elevation_deg: float,
+    derotation_deg: float,
+    sodium_altitude_m: float,
+    reference_altitude_m: float,
+) -> np.ndarray:
+    """The runner's LGS-path NCPA truth [m RMS] on ``basis`` (Noll indices) at one
+    condition, from ``ncpa.lgs_terms`` (docs/ncpa.md, "Model"): per Zernike
+    ``constant + e_c cos(el) + e_s sin(el) + d_c cos(kρ) + d_s sin(kρ)
+    + s (h − h₀) h₀ / (h · 1 km)`` [nm], ``h₀`` the configured sodium altitude.
+    Written here from the documented model, not taken from :mod:`morfeo_calib.ncpa`."""
+    el, rho = math.radians(elevation_deg), math.radians(derotation_deg)
+    h, h0 = float(sodium_altitude_m), float(reference_altitude_m)
+    out = np.zeros(len(basis))
+    for t in ncpa.lgs_terms:
+        k = t.derotation_order
+        refocus = (h - h0) * h0 / (h * 1000.0)
+        nm = (
+            t.constant_nm
+            + t.elevation_cos_nm * math.cos(el)
+            + t.elevation_sin_nm * math.sin(el)
+            + t.derotation_cos_nm * math.cos(k * rho)
+            + t.derotation_sin_nm * math.sin(k * rho)
+            + t.sodium_per_km_nm * refocus
+        )
+        out[list(basis).index(t.noll)] += nm * _NM
+    return out
+
+
+def ngs_field_positions(cfg, names, rotation_deg: float) -> np.ndarray:
+    """(n, 2) relay-frame positions [rad] of the NGS ``names``: sky position (radius,
+    position angle from +x towards +y) rotated by the asterism rotation."""
+    stars = {s.name: s for s in cfg.ngs}
+    out = []
+    for n in names:
+        pa = math.radians(stars[n].position_angle_deg + rotation_deg)
+        r = stars[n].radius_arcsec * _ARCSEC
+        out.append((r * math.cos(pa), r * math.sin(pa)))
+    return np.asarray(out, dtype=float).reshape(-1, 2)
+
+
+def ref_coefficients(ncpa, basis, positions_rad, technical_fov_arcsec: float) -> np.ndarray:
+    """The runner's Ref differential-NCPA truth [m RMS] (n, len(basis)) at relay-frame
+    ``positions_rad`` (n, 2): per Zernike ``c_x u + c_y v + c_xx u² + c_xy u v + c_yy v²``
+    [nm] of ``(u, v) = (x, y)/r_tech``, ``r_tech`` half the technical field."""
+    p = np.asarray(positions_rad, dtype=float).reshape(-1, 2)
+    u, v = (p / (0.5 * technical_fov_arcsec * _ARCSEC)).T
+    out = np.zeros((p.shape[0], len(basis)))
+    for t in ncpa.ref_terms:
+        poly = t.x_nm * u + t.y_nm * v + t.xx_nm * u**2 + t.xy_nm * u * v + t.yy_nm * v**2
+        out[:, list(basis).index(t.noll)] += poly * _NM
+    return out
 
 
 def _opd_slopes(pm, wfs, coefficients, basis) -> np.ndarray:
@@ -140,17 +204,19 @@ def ncpa_residuals(
     from morfeo_calib.runner.loop import run_loop
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
-    def model(n):
-        opt = RunnerOptions(duration_s=n / products.ho.rate_hz, noise=False)
-        return PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=0, options=opt)
-
-    pm = model(steps)
+    # One model for every run: frozen screens (read at t = 0), noise off, so the runs
+    # differ only in their inputs (the model's state is reset before each).
+    n_max = max(steps, ref_steps if products.truth is not None else steps)
+    opt = RunnerOptions(duration_s=n_max / products.ho.rate_hz, noise=False)
+    pm = PhysicalModel(cfg, zenith_angle_deg=zenith_angle_deg, seed=0, options=opt)
     bias = ncpa_geometric_bias(pm, cond)
     r0, corr = preset_controls(pm, preset)
     out = {}
 
     def final(prods, n, truth, **kw):
-        return run_loop(model(n), prods, n, frozen=True, truth_loop=truth, **kw).final_commands
+        pm.reset_noise()
+        pm.set_sodium_altitude_error(0.0)
+        return run_loop(pm, prods, n, frozen=True, truth_loop=truth, **kw).final_commands
 
     ref = final(products, steps, False)
     out["uncorrected"] = science_ncpa_rms(
@@ -180,29 +246,26 @@ def ncpa_residuals(
 
 
 def gate_ncpa(cfg, store, products, report):
-    """The gate's NCPA check (``ncpa.validation``; :class:`~morfeo_calib.config.models.
-    NCPAValidation`): ``report`` with ``metrics["ncpa"]`` (:func:`ncpa_residuals` [nm],
-    the condition, the LUT used) and the check ``ncpa_preset_residual_ratio``. The LUT is
-    the store's newest version of the configuration's (else built in memory from the
-    model), the command matrix the loop's."""
-    from morfeo_calib.errors import ProductNotFoundError
-    from morfeo_calib.ncpa.lut import NCPALut, lut_head
+    """The gate's closed-loop NCPA check (``ncpa.validation``; :class:`~morfeo_calib.config.
+    models.NCPAValidation`): ``report`` with ``metrics["ncpa"]`` (:func:`ncpa_residuals`
+    [nm], the condition, the LUT and preset used) and the check
+    ``ncpa_preset_residual_ratio``. The preset is the one the RTC would load: made by
+    :func:`~morfeo_calib.ncpa.preset.make_preset` (the code of ``ncpa preset``) from the
+    store's newest version of the configuration's LUT, with the loop's command matrix —
+    never a LUT recomputed here; without a LUT in the store the check is not made
+    (``metrics["ncpa"]["skipped"]``)."""
+    from morfeo_calib.ncpa.lut import NCPALut
     from morfeo_calib.ncpa.preset import make_preset
-    from morfeo_calib.ncpa.stage import build_lut
-    from morfeo_calib.pipeline.build import plan
-    from morfeo_calib.pipeline.registry import default_graph
     from morfeo_calib.runner.checks import check as _check
+    from morfeo_calib.runner.ncpa_checks import head_lut_key
 
     v = cfg.ncpa.validation
-    root = next(
-        it.key
-        for it in plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
-        if it.stage.name == "ncpa_lut"
-    )
-    try:
-        lut = NCPALut.from_product(store.read(lut_head(store, root)))
-    except ProductNotFoundError:
-        lut = build_lut(cfg, products.m2c)
+    metrics = dict(report.metrics)
+    key = head_lut_key(cfg, store)
+    if key is None:
+        metrics["ncpa"] = {"skipped": "no ncpa_lut of this configuration in the store"}
+        return dataclasses.replace(report, metrics=metrics)
+    lut = NCPALut.from_product(store.read(key))
     mc_key = products.keys.get("command_matrix")
     mc = store.read(mc_key) if mc_key else None
     cond = NCPACondition(
@@ -228,13 +291,14 @@ def gate_ncpa(cfg, store, products, report):
         ref_speedup=v.ref_speedup,
     )
     ratio = res["at_preset"] / res["uncorrected"] if res["uncorrected"] > 0 else math.inf
-    metrics = dict(report.metrics)
     metrics["ncpa"] = {
         "residual_nm": res,
         "condition": dataclasses.asdict(cond),
         "lut_key": lut.key,
         "lut_version": lut.version,
+        "preset_key": preset.key,
         "modal_offsets_from": preset.metadata["modal_offsets_from"],
     }
-    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=")
+    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=",
+                   products=(lut.key, mc_key))  # fmt: skip
     return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))

@@ -179,8 +179,12 @@ def wfs_noise_model(
     zenith_angle_deg: float | None = None,
     integration_time_s: float | None = None,
     spot_fwhm_rad: float | None = None,
+    full_window: bool = False,
 ) -> NoiseModel:
-    """Photon + read noise of ``wfs`` per subaperture and frame (module docstring)."""
+    """Photon + read noise of ``wfs`` per subaperture and frame (module docstring);
+    ``full_window``: the CoG over the whole ``min(pixels_per_subap, fov/p)`` window along
+    both axes (an untruncated centroid, as the Ref gain table assumes) instead of the
+    spot-sized window."""
     t_int = 1.0 / wfs.frame_rate_hz if integration_time_s is None else integration_time_s
     if t_int <= 0:
         raise ValueError("integration time must be positive")
@@ -221,6 +225,8 @@ def wfs_noise_model(
     f_across = np.full(nv, fwhm0)
     n_along = cog_window_pixels(f_along, p, max_pix)
     n_across = cog_window_pixels(f_across, p, max_pix)
+    if full_window:
+        n_along = n_across = np.full(nv, max_pix)
     ron = wfs.read_noise_e
     var_along = cog_photon_noise_variance(f_along, n_ph) + cog_read_noise_variance(
         ron, p, n_along, n_across, n_ph

@@ -1,0 +1,228 @@
+"""The gate's algebraic checks of the NCPA look-up table, ``ncpa_lut_*`` (issue 29).
+
+Whenever the store holds the configuration's ``ncpa_lut`` (the newest version of its
+lineage, :func:`~morfeo_calib.ncpa.lut.lut_head`: the one ``ncpa preset`` and the RTC
+load), the gate compares it with the runner's own NCPA truth
+(:func:`~morfeo_calib.runner.ncpa_truth.lgs_coefficients`, written from the documented
+model independently of :mod:`morfeo_calib.ncpa.model`):
+
+* ``ncpa_lut_axes``: the table's axes against the configured nodes (elevations,
+  derotation step, sodium altitudes) — the largest relative node difference, ``inf``
+  when a count differs or the product does not parse as an NCPA LUT (e.g. its
+  coefficients transposed against its axes) — ≤ 1e-9;
+* ``ncpa_lut_nodes``: every node's Zernike coefficients against the truth at that node,
+  the largest ``‖c − t‖`` over the table's RMS ``‖t‖`` (a node replaced by another's, a
+  rolled or flipped table);
+* ``ncpa_lut_el<E>_rot<R>_na<H>km``: at a handful of conditions spread over the axes —
+  the eight corners of the box at 10 % / 90 % of the elevation and sodium spans and 36° /
+  216° of derotation, its centre (50 %, 126°, 50 %) and the gate's own condition (the
+  gate's elevation, ``ncpa.validation``'s derotation and sodium altitude when set, else
+  100° and the configured sodium altitude) — the LGS part of the preset as
+  :func:`~morfeo_calib.ncpa.preset.lgs_offsets` interpolates it from the stored LUT (the
+  code ``ncpa preset`` runs), against the truth at that condition: the largest of the
+  relative residuals of the Zernike coefficients, of the LGS slope offsets (the LUT's
+  slope images times the coefficients, against the runner's own Shack-Hartmann slopes of
+  the true OPD, :mod:`~morfeo_calib.runner.sh_model`), and, at the gate's condition, of
+  the HO modal offsets ``Mc·s`` with the loop's command matrix against ``Mc`` times the
+  runner's slopes — each over the norm of its truth.
+
+Threshold :data:`MAX_RELATIVE_RESIDUAL` = 0.05. Correct mini products (60° gate):
+nodes 0 (the model at its own nodes), conditions 0.0014 – 0.0096 (the trilinear
+interpolation error; the runner's finite-difference slopes add ≤ 0.3 %), so ≥ 5× inside;
+a sign flip gives 2, the table rolled by one derotation node 0.16 – 0.46, the 30° node's
+entries at 60° 0.27 (tests/integration/test_gate_ncpa_mutations.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from morfeo_calib.runner.checks import GateCheck
+from morfeo_calib.runner.checks import check as _check
+from morfeo_calib.runner.ncpa_truth import NCPACondition, basis_noll, lgs_coefficients
+
+#: Largest relative residual of the LUT against the runner's truth (module docstring).
+MAX_RELATIVE_RESIDUAL = 0.05
+#: Largest relative difference of the table's axes from the configured nodes.
+MAX_AXIS_ERROR = 1e-9
+#: Fractions of the elevation span, of 360° of derotation, of the sodium span.
+CORNERS = ((0.1, 0.9), (0.1, 0.6), (0.1, 0.9))
+CENTRE = (0.5, 0.35, 0.5)
+#: Derotation of the gate's condition when ``ncpa.validation`` is not set [deg].
+GATE_DEROTATION_DEG = 100.0
+
+
+def head_lut_key(cfg, store) -> str | None:
+    """Key of the newest ``ncpa_lut`` of ``cfg``'s lineage in ``store`` (what ``ncpa
+    preset`` loads), ``None`` when the store holds none."""
+    from morfeo_calib.ncpa.lut import lut_head
+    from morfeo_calib.pipeline.build import plan
+    from morfeo_calib.pipeline.registry import default_graph
+
+    items = plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
+    root = next(it.key for it in items if it.stage.name == "ncpa_lut")
+    return lut_head(store, root) if store.has(root) else None
+
+
+def gate_condition(cfg, elevation_deg: float) -> NCPACondition:
+    """The NCPA condition of the gate at ``elevation_deg`` (module docstring)."""
+    v = cfg.ncpa.validation
+    if v is not None:
+        return NCPACondition(
+            float(elevation_deg), v.derotation_deg, v.sodium_altitude_m, v.asterism_rotation_deg
+        )
+    return NCPACondition(float(elevation_deg), GATE_DEROTATION_DEG, cfg.lgs.sodium_altitude_m)
+
+
+def conditions(axes, gate: NCPACondition) -> list[tuple[float, float, float]]:
+    """The checked conditions (elevation [deg], derotation [deg], sodium [m]): corners,
+    centre, the gate's (module docstring)."""
+    el, na = axes.elevation_deg, axes.sodium_altitude_m
+
+    def at(fe: float, fr: float, fh: float) -> tuple[float, float, float]:
+        return (
+            float(el[0] + fe * (el[-1] - el[0])),
+            float(360.0 * fr),
+            float(na[0] + fh * (na[-1] - na[0])),
+        )
+
+    out = [at(a, b, c) for a in CORNERS[0] for b in CORNERS[1] for c in CORNERS[2]]
+    out.append(at(*CENTRE))
+    out.append((gate.elevation_deg, gate.derotation_deg, gate.sodium_altitude_m))
+    return out
+
+
+def condition_label(el: float, rot: float, na: float) -> str:
+    return f"ncpa_lut_el{round(el)}_rot{round(rot) % 360}_na{round(na / 1000.0)}km"
+
+
+def axis_error(cfg, axes) -> float:
+    """Largest relative difference of the LUT's axes from the configured nodes (``inf``
+    when a count differs); 0 for a measured table (its axes are the file's)."""
+    ncpa = cfg.ncpa
+    if ncpa.lgs_table_path is not None:
+        return 0.0
+    n_rot = int(round(360.0 / ncpa.derotation_step_deg))
+    pairs = (
+        (axes.elevation_deg, np.asarray(ncpa.elevation_nodes_deg, dtype=float)),
+        (axes.derotation_deg, np.arange(n_rot) * (360.0 / n_rot)),
+        (axes.sodium_altitude_m, np.asarray(ncpa.sodium_altitude_nodes_m, dtype=float)),
+    )
+    err = 0.0
+    for got, want in pairs:
+        if got.shape != want.shape:
+            return math.inf
+        err = max(err, float(np.max(np.abs(got - want) / np.maximum(np.abs(want), 1.0))))
+    return err
+
+
+def _relative(x: np.ndarray, truth: np.ndarray, scale: float | None = None) -> float:
+    d = float(np.linalg.norm(np.asarray(x, dtype=float) - truth))
+    s = float(np.linalg.norm(truth)) if scale is None else scale
+    if s > 0:
+        return d / s
+    return 0.0 if d == 0 else math.inf
+
+
+def runner_lgs_slopes(cfg, basis) -> dict:
+    """Per LGS WFS, the runner's slopes [rad per m RMS] of each unit Zernike of ``basis``
+    (its own sampling at ``validation.oversampling``, lenslet axes, true pupil image)."""
+    from morfeo_calib.modes.zernike import zernike_basis
+    from morfeo_calib.runner.phase_screens import screen_pixel_m
+    from morfeo_calib.runner.sh_model import subaperture_sampling
+
+    px = screen_pixel_m(cfg, int(cfg.validation.oversampling))
+    out = {}
+    for w in cfg.wfs:
+        if w.kind == "lgs":
+            smp = subaperture_sampling(cfg, w, px, "lenslet")
+            z = zernike_basis(list(basis), smp.x, smp.y, 0.5 * cfg.telescope.diameter_m)
+            out[w.name] = np.asarray(smp.slopes(z))
+    return out
+
+
+def truth_table(cfg, axes, basis) -> np.ndarray:
+    """The runner's truth on every node of ``axes``: (n_el, n_rot, n_na, len(basis)) [m]."""
+    out = np.zeros(axes.shape + (len(basis),))
+    for i, e in enumerate(axes.elevation_deg):
+        for j, r in enumerate(axes.derotation_deg):
+            for k, h in enumerate(axes.sodium_altitude_m):
+                out[i, j, k] = _truth(cfg, basis, e, r, h)
+    return out
+
+
+def _truth(cfg, basis, el, rot, na) -> np.ndarray:
+    return lgs_coefficients(cfg.ncpa, basis, el, rot, na, cfg.lgs.sodium_altitude_m)
+
+
+def ncpa_lut_checks(
+    cfg, store, elevation_deg: float, mc: np.ndarray | None = None, mc_key: str | None = None
+) -> tuple[tuple[GateCheck, ...], dict]:
+    """The ``ncpa_lut_*`` checks (module docstring) of the store's head LUT and their
+    figures; none when the store holds no LUT of ``cfg`` or it is a measured table (the
+    runner has no truth of its own for it). ``mc``: the loop's command matrix (HO modes ×
+    LGS slopes, key ``mc_key``): the preset's HO modal offsets are ``Mc·s`` with ``s`` its
+    LGS slope offsets stacked in configuration order (what
+    :func:`~morfeo_calib.ncpa.preset.lgs_modal_images` computes)."""
+    from morfeo_calib.errors import MorfeoError
+    from morfeo_calib.ncpa.lut import NCPALut
+    from morfeo_calib.ncpa.preset import lgs_offsets
+
+    key = head_lut_key(cfg, store)
+    if key is None or cfg.ncpa.lgs_table_path is not None:
+        return (), {}
+    th = MAX_RELATIVE_RESIDUAL
+    try:
+        lut = NCPALut.from_product(store.read(key))
+    except (ValueError, KeyError, IndexError) as exc:
+        return (_check("ncpa_lut_axes", math.inf, MAX_AXIS_ERROR, "<=", products=(key,)),), {
+            "lut_key": key,
+            "error": str(exc),
+        }
+    checks = [_check("ncpa_lut_axes", axis_error(cfg, lut.axes), MAX_AXIS_ERROR, "<=",
+                     products=(key,))]  # fmt: skip
+    basis = basis_noll(cfg.ncpa)
+    if tuple(lut.basis_noll) != basis:
+        checks[0] = _check("ncpa_lut_axes", math.inf, MAX_AXIS_ERROR, "<=", products=(key,))
+        return tuple(checks), {"lut_key": key, "error": f"basis {lut.basis_noll} != {basis}"}
+    truth = truth_table(cfg, lut.axes, basis)
+    scale = float(np.sqrt(np.mean(np.sum(truth**2, axis=-1))))
+    node_err = max(
+        _relative(lut.coefficients[n], truth[n], scale) for n in np.ndindex(*lut.axes.shape)
+    )
+    checks.append(_check("ncpa_lut_nodes", node_err, th, "<=", products=(key,)))
+    g = runner_lgs_slopes(cfg, basis)
+    gate = gate_condition(cfg, elevation_deg)
+    conds = conditions(lut.axes, gate)
+    figures: dict = {"lut_key": key, "lut_version": lut.version, "conditions": {}}
+    for n, (el, rot, na) in enumerate(conds):
+        is_gate = n == len(conds) - 1
+        name = condition_label(el, rot, na)
+        if is_gate and name in figures["conditions"]:
+            name += "_gate"
+        use_mc = is_gate and mc is not None
+        t = _truth(cfg, basis, el, rot, na)
+        try:
+            c, slopes, _, _, _, _ = lgs_offsets(cfg, lut, el, rot, na)
+        except (MorfeoError, ValueError) as exc:
+            figures["conditions"][name] = {"error": str(exc)}
+            checks.append(_check(name, math.inf, th, "<=", products=(key,)))
+            continue
+        s_true = np.concatenate([g[w] @ t for w in g])
+        s_lut = np.concatenate([np.asarray(slopes[w]) for w in g])
+        parts = {"coefficients": _relative(c, t), "slope_offsets": _relative(s_lut, s_true)}
+        if use_mc:
+            assert mc is not None
+            ok = mc.shape[1] == s_lut.size
+            parts["modal_offsets"] = _relative(mc @ s_lut, mc @ s_true) if ok else math.inf
+        figures["conditions"][name] = {
+            "condition": [el, rot, na],
+            "truth_rms_nm": float(np.linalg.norm(t) / 1e-9),
+            **parts,
+        }
+        used = (key, mc_key) if use_mc else (key,)
+        checks.append(_check(name, max(parts.values()), th, "<=", products=used))
+    figures["gate_condition"] = name
+    return tuple(checks), figures
