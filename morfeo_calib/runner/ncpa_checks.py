@@ -27,10 +27,14 @@ model independently of :mod:`morfeo_calib.ncpa.model`):
   runner's slopes — each over the norm of its truth.
 
 Threshold :data:`MAX_RELATIVE_RESIDUAL` = 0.05. Correct mini products (60° gate):
-nodes 0 (the model at its own nodes), conditions 0.0014 – 0.0096 (the trilinear
-interpolation error; the runner's finite-difference slopes add ≤ 0.3 %), so ≥ 5× inside;
-a sign flip gives 2, the table rolled by one derotation node 0.16 – 0.46, the 30° node's
-entries at 60° 0.27 (tests/integration/test_gate_ncpa_mutations.py).
+nodes 0 (the model at its own nodes), conditions 0.0043 – 0.0095 (the trilinear
+interpolation error; the runner's finite-difference slopes add ≤ 0.4 %), so ≥ 5× inside.
+Mutations written into the store (tests/integration/test_gate_ncpa_mutations.py): a sign
+flip 2.0 at every condition (nodes 2.6); the table rolled by one derotation node: nodes
+0.18, conditions up to 0.22; the 30° node's entries at 60°: nodes 0.21, the gate's
+condition 0.22, the centre 0.24; one LGS WFS's slope images with x and y exchanged:
+0.38 – 0.74 at every condition; the coefficients transposed (elevation ↔ sodium) or the
+elevation axis relabelled 10° off: ``ncpa_lut_axes`` ``inf`` / 0.33. Cost on mini: 0.5 s.
 """
 
 from __future__ import annotations

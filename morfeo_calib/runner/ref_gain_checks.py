@@ -36,9 +36,26 @@ bounded scalar minimisation. Checks:
   over adjacent magnitude nodes at every rate — ≤ 1e-6 (a plateau where the leak limit
   binds is allowed);
 * ``ref_gain_lut_optimum_<rate>hz``: at every magnitude node and half-way between nodes,
-  the looked-up gain against the runner's optimum: the largest ``|log₂(g/g_opt)|`` —
-  ≤ :data:`MAX_LOG2_GAIN_ERROR` (module of tests/integration/test_gate_ncpa_mutations.py
-  for the margins).
+  the looked-up gain (:func:`~morfeo_calib.ncpa.gain.lookup_gain`, what ``ncpa
+  ref-gain`` returns) against the runner's optimum: the largest ``|log₂(g/g_opt)|`` —
+  ≤ :data:`MAX_LOG2_GAIN_ERROR` = 0.5 (a factor √2).
+
+Correct mini table: ``|log₂|`` 0.110 – 0.150 over the five rates (the runner's R-band
+photometry gives 10 % fewer photons than the pipeline's, so a read-noise-limited star
+has 10 % more noise and a 7 % lower optimum gain: the faint half of the table sits
+6 – 10 % above the runner's optimum; the bright end, where the TIQSA leak limit binds,
+agrees to 1 %). Mutations written into the store (tests/integration/
+test_gate_ncpa_mutations.py): ×3 1.69 at every rate; reversed in magnitude: order 0.99,
+optimum 5.9 – 6.3; the rate columns rolled 0.76 – 3.9; transposed: axes ``inf``; one
+node's sign: ``ref_gain_lut_sign`` 1. Cost on mini: 0.7 s (15 points × 5 rates).
+
+The runner's own Ref WFS in the closed loop centroid over a spot-sized window
+(:func:`~morfeo_calib.runner.sh_noise.cog_window_pixels`: 2 pixels on mini), the table
+assumes an untruncated centroid over the whole 28 × 28-pixel window; here the runner's
+noise model is evaluated with ``full_window=True``, the table's sensor. With the
+spot-sized window the runner's optimum is 1 – 32 × the table's gain (equal where the
+leak limit binds, R ≤ 14 at 100 Hz): the table is optimal for the sensor it assumes, not
+for the runner's; which centroider the RTC runs is a configuration question.
 """
 
 from __future__ import annotations

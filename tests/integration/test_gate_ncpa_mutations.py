@@ -1,0 +1,174 @@
+"""The gate's checks of the NCPA LUT (``ncpa_lut_*``) and of the Ref gain table
+(``ref_gain_lut_*``) against mutated products (issue 29).
+
+Each mutation is written into the store under the product's own key (checksums valid:
+:meth:`Store.write` recomputes them), the checks read it from there as the gate does
+(:func:`~morfeo_calib.runner.ncpa_checks.ncpa_lut_checks`,
+:func:`~morfeo_calib.runner.ref_gain_checks.ref_gain_checks`), then the original is put
+back. Every mutation must fail a *named* check; the correct products pass them all, with
+their margins asserted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+from morfeo_calib.config.conditions import zenith_from_elevation
+from morfeo_calib.pipeline.build import plan, run_plan
+from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.registry import default_graph
+from morfeo_calib.products.product import Dataset
+from morfeo_calib.products.store import Store
+from morfeo_calib.runner.loop import load_products
+from morfeo_calib.runner.ncpa_checks import MAX_RELATIVE_RESIDUAL, ncpa_lut_checks
+from morfeo_calib.runner.ref_gain_checks import MAX_LOG2_GAIN_ERROR, ref_gain_checks
+
+ELEV = 60.0
+TABLES = ("ncpa_lut", "ref_gain_lut")
+
+
+@pytest.fixture(scope="module")
+def tables_store(mini_cfg, gate_store, tmp_path_factory):
+    """A copy of the session's gate store with the NCPA LUT and the Ref gain table."""
+    store = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("ncpa") / "s"))
+    items = plan(mini_cfg, default_graph(), store, list(TABLES), [{}])
+    run_plan(mini_cfg, items, store, make_executor(workers=1))
+    return store
+
+
+@pytest.fixture(scope="module")
+def products(mini_cfg, tables_store):
+    return load_products(mini_cfg, tables_store, ELEV)
+
+
+def _key(cfg, store, stage: str) -> str:
+    items = plan(cfg, default_graph(), store, [stage], [{}])
+    return next(it.key for it in items if it.stage.name == stage)
+
+
+def run_checks(cfg, store, products):
+    lut, _ = ncpa_lut_checks(cfg, store, ELEV, products.mc, products.keys["command_matrix"])
+    gain, _ = ref_gain_checks(cfg, store, products.truth, zenith_from_elevation(ELEV))
+    return lut + gain
+
+
+def _with_mutation(cfg, store, stage: str, mutate, products):
+    """The checks with ``stage``'s product mutated (``mutate(datasets) -> {name: array}``)
+    in the store under its own key; the original is written back afterwards."""
+    key = _key(cfg, store, stage)
+    original = store.read(key)
+    datasets = dict(original.datasets)
+    for name, data in mutate({k: np.asarray(v.data) for k, v in datasets.items()}).items():
+        old = datasets[name]
+        datasets[name] = Dataset(np.asarray(data, dtype=old.data.dtype), old.units, old.dims)
+    store.write(dataclasses.replace(original, datasets=datasets, provenance={}))
+    try:
+        assert store.read(key).datasets.keys() == original.datasets.keys()
+        return run_checks(cfg, store, products)
+    finally:
+        store.write(original)
+
+
+def _lut_sign(d):
+    return {"coefficients": -d["coefficients"], "modal_offsets": -d["modal_offsets"]}
+
+
+def _lut_transposed(d):  # elevation <-> sodium altitude, the axes datasets left as they are
+    return {n: np.swapaxes(d[n], 0, 2) for n in ("coefficients", "modal_offsets")}
+
+
+def _lut_rolled(d):  # one derotation node along the periodic axis
+    return {n: np.roll(d[n], 1, axis=1) for n in ("coefficients", "modal_offsets")}
+
+
+def _lut_node_30_at_60(d, cfg):
+    nodes = list(cfg.ncpa.elevation_nodes_deg)
+    i30, i60 = nodes.index(30.0), nodes.index(60.0)
+    out = {}
+    for n in ("coefficients", "modal_offsets"):
+        a = d[n].copy()
+        a[i60] = a[i30]
+        out[n] = a
+    return out
+
+
+def _lut_slope_images_x_y(d, cfg):  # LGSWFS1's slope images with x and y exchanged
+    name = f"slope_images/{next(w.name for w in cfg.wfs if w.kind == 'lgs')}"
+    g = d[name]
+    h = g.shape[0] // 2
+    return {name: np.concatenate([g[h:], g[:h]])}
+
+
+def _lut_elevation_axis_shifted(d):  # entries labelled 10° higher than computed
+    return {"axes/elevation_deg": d["axes/elevation_deg"] - 10.0}
+
+
+# (id, stage, mutate(datasets, cfg), checks of which at least one must fail)
+MUTATIONS = [
+    ("lut_sign_flipped", "ncpa_lut", lambda d, c: _lut_sign(d),
+     ["ncpa_lut_nodes", "ncpa_lut_el60_rot100_na90km"]),
+    ("lut_axes_transposed", "ncpa_lut", lambda d, c: _lut_transposed(d), ["ncpa_lut_axes"]),
+    ("lut_rolled_one_derotation_node", "ncpa_lut", lambda d, c: _lut_rolled(d),
+     ["ncpa_lut_nodes", "ncpa_lut_el60_rot100_na90km"]),
+    ("lut_node_30_at_60", "ncpa_lut", _lut_node_30_at_60,
+     ["ncpa_lut_nodes", "ncpa_lut_el60_rot100_na90km"]),
+    ("ref_gain_x3", "ref_gain_lut", lambda d, c: {"gain": 3.0 * d["gain"]},
+     ["ref_gain_lut_optimum_100hz"]),
+    ("ref_gain_transposed", "ref_gain_lut", lambda d, c: {"gain": d["gain"].T},
+     ["ref_gain_lut_axes"]),
+    ("ref_gain_reversed_in_magnitude", "ref_gain_lut", lambda d, c: {"gain": d["gain"][::-1]},
+     ["ref_gain_lut_order"]),
+    # of our own
+    ("lut_slope_images_x_y_swapped", "ncpa_lut", _lut_slope_images_x_y,
+     ["ncpa_lut_el60_rot100_na90km", "ncpa_lut_el36_rot36_na82km"]),
+    ("lut_elevation_axis_shifted_10", "ncpa_lut", lambda d, c: _lut_elevation_axis_shifted(d),
+     ["ncpa_lut_axes"]),
+    ("ref_gain_rates_rolled", "ref_gain_lut", lambda d, c: {"gain": np.roll(d["gain"], 1, 1)},
+     ["ref_gain_lut_optimum_100hz", "ref_gain_lut_optimum_13_9hz"]),
+    ("ref_gain_sign_of_one_node", "ref_gain_lut",
+     lambda d, c: {"gain": np.where(np.arange(d["gain"].size).reshape(d["gain"].shape) == 7,
+                                    -d["gain"], d["gain"])},
+     ["ref_gain_lut_sign"]),
+]  # fmt: skip
+
+
+def test_correct_tables_pass_with_margin(mini_cfg, tables_store, products):
+    checks = run_checks(mini_cfg, tables_store, products)
+    failed = [c.describe() for c in checks if not c.passed]
+    assert not failed, failed
+    names = {c.name for c in checks}
+    assert {"ncpa_lut_axes", "ncpa_lut_nodes", "ref_gain_lut_axes", "ref_gain_lut_sign",
+            "ref_gain_lut_order"} <= names  # fmt: skip
+    conds = [c for c in checks if c.name.startswith("ncpa_lut_el")]
+    assert len(conds) == 10  # 8 corners, the centre, the gate's condition
+    rates = [c for c in checks if c.name.startswith("ref_gain_lut_optimum_")]
+    assert len(rates) == len(mini_cfg.ncpa.ref_gain.frame_rates_hz)
+    # measured: conditions ≤ 0.0096 (interpolation), gains ≤ 0.15 in |log2| (the runner's
+    # photometry 10 % below the pipeline's)
+    assert max(c.value for c in conds) < 0.3 * MAX_RELATIVE_RESIDUAL
+    assert max(c.value for c in rates) < 0.4 * MAX_LOG2_GAIN_ERROR
+    lut_key, gain_key = (_key(mini_cfg, tables_store, s) for s in TABLES)
+    for c in checks:  # every check names the products it read
+        assert (lut_key if c.name.startswith("ncpa_lut") else gain_key) in c.products, c
+    gate = next(c for c in conds if c.name == "ncpa_lut_el60_rot100_na90km")
+    assert products.keys["command_matrix"] in gate.products
+
+
+def test_the_suite_has_a_mutation_of_each_kind():
+    ids = [m[0] for m in MUTATIONS]
+    assert len(set(ids)) == len(ids) and len(ids) >= 10
+
+
+@pytest.mark.parametrize("name,stage,mutate,expected", MUTATIONS, ids=[m[0] for m in MUTATIONS])
+def test_mutation_fails_a_named_check(mini_cfg, tables_store, products, name, stage, mutate,
+                                      expected):  # fmt: skip
+    checks = _with_mutation(mini_cfg, tables_store, stage, lambda d: mutate(d, mini_cfg),
+                            products)  # fmt: skip
+    failed = {c.name for c in checks if not c.passed}
+    assert failed & set(expected), (name, sorted(failed))
+    family = "ncpa_lut" if stage == "ncpa_lut" else "ref_gain_lut"
+    assert all(n.startswith(family) for n in failed), (name, sorted(failed))
