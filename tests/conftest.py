@@ -95,3 +95,21 @@ def gate_store_with(cfg, gate_store, directory: Path, elevations) -> object:
     run_plan(cfg, plan(cfg, default_graph(), store, GATE_STAGES, nodes), store,
              make_executor(workers=2))  # fmt: skip
     return store
+
+
+@pytest.fixture(scope="session")
+def ncpa_store(mini_cfg, gate_store, tmp_path_factory):
+    """A copy of the session's ``gate_store`` with the NCPA LUT and the Ref gain table
+    (``ncpa_lut``, ``ref_gain_lut``), which the gate judges when a store holds them.
+    Tests that alter products work on a copy or put the original back."""
+    import shutil
+
+    from morfeo_calib.pipeline.build import plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+
+    store = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("ncpa") / "s"))
+    items = plan(mini_cfg, default_graph(), store, ["ncpa_lut", "ref_gain_lut"], [{}])
+    run_plan(mini_cfg, items, store, make_executor(workers=1))
+    return store

@@ -351,7 +351,8 @@ def ref_gain_checks(cfg, store, truth, zenith_angle_deg: float):
             var = runner_modal_noise(cfg, r, observed, m, rate, zenith_angle_deg, smp)
             g_opt = runner_optimal_gain(model, var)
             try:
-                g = lookup_gain(p, m, rate)
+                with np.errstate(invalid="ignore"):  # a gain ≤ 0 (ref_gain_lut_sign) → NaN
+                    g = lookup_gain(p, m, rate)
             except (MorfeoError, ValueError):
                 g = math.nan
             err = abs(math.log2(g / g_opt)) if g > 0 and g_opt > 0 else math.inf

@@ -12,17 +12,14 @@ their margins asserted.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 
 import numpy as np
 import pytest
 
 from morfeo_calib.config.conditions import zenith_from_elevation
-from morfeo_calib.pipeline.build import plan, run_plan
-from morfeo_calib.pipeline.executors import make_executor
+from morfeo_calib.pipeline.build import plan
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.product import Dataset
-from morfeo_calib.products.store import Store
 from morfeo_calib.runner.loop import load_products
 from morfeo_calib.runner.ncpa_checks import MAX_RELATIVE_RESIDUAL, ncpa_lut_checks
 from morfeo_calib.runner.ref_gain_checks import MAX_LOG2_GAIN_ERROR, ref_gain_checks
@@ -32,12 +29,10 @@ TABLES = ("ncpa_lut", "ref_gain_lut")
 
 
 @pytest.fixture(scope="module")
-def tables_store(mini_cfg, gate_store, tmp_path_factory):
-    """A copy of the session's gate store with the NCPA LUT and the Ref gain table."""
-    store = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("ncpa") / "s"))
-    items = plan(mini_cfg, default_graph(), store, list(TABLES), [{}])
-    run_plan(mini_cfg, items, store, make_executor(workers=1))
-    return store
+def tables_store(ncpa_store):
+    """The session's store with the NCPA LUT and the Ref gain table (tests/conftest.py);
+    each mutation puts the original product back."""
+    return ncpa_store
 
 
 @pytest.fixture(scope="module")
