@@ -124,6 +124,14 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    are the algebraic checks', ``ref_lut_<pattern>_gain`` and
    ``temporal_filters_ref_response``).
 
+6. **NCPA tables** (:mod:`~morfeo_calib.runner.ncpa_checks`,
+   :mod:`~morfeo_calib.runner.ref_gain_checks`, by default whenever the store holds
+   them): the NCPA LUT at its nodes and at ten conditions over its axes against the
+   runner's own NCPA model (``ncpa_lut_*``), the Ref gain table against the runner's own
+   optimum of its Ref loop, with its sign, order and axes (``ref_gain_lut_*``);
+   1.5 – 2.5 s on mini. The closed-loop NCPA check (``ncpa.validation``, opt-in) runs
+   the preset of the store's LUT.
+
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
 """

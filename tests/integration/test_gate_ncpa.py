@@ -81,3 +81,15 @@ def test_without_a_lut_in_the_store_nothing_is_rebuilt(mini_cfg, gate_store):
     empty = GateReport(checks=(), metrics={}, run={}, thresholds=GateThresholds())
     out = gate_ncpa(cfg, gate_store, products, empty)
     assert out.checks == () and "skipped" in out.metrics["ncpa"]
+
+
+def test_the_default_build_makes_both_tables(mini_cfg, tmp_path):
+    """``make run`` builds every stage (no stage list), so the gate finds and judges the
+    NCPA LUT and the Ref gain table of mini without any extra configuration."""
+    from morfeo_calib.pipeline.build import elevation_nodes, plan
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+
+    items = plan(mini_cfg, default_graph(), Store(tmp_path / "s"), None,
+                 elevation_nodes(mini_cfg))  # fmt: skip
+    assert {"ncpa_lut", "ref_gain_lut"} <= {it.stage.name for it in items}
