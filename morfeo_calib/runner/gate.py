@@ -766,29 +766,11 @@ def validate(
         product_set=load_product_set(cfg, store, elev, products),  # freed after its checks
         lgs_disturbances=lgs_disturbances,
     )
-    report = _ncpa_tables(cfg, store, products, report, elev)
+    from morfeo_calib.runner.ncpa_checks import ncpa_table_checks
+
+    report = ncpa_table_checks(cfg, store, products, report, elev)
     if cfg.ncpa.validation is not None:  # the NCPA closed loop, opt-in (runner/ncpa_truth.py)
         from morfeo_calib.runner.ncpa_truth import gate_ncpa
 
         report = gate_ncpa(cfg, store, products, report)
     return report
-
-
-def _ncpa_tables(cfg, store, products: LoopProducts, report: GateReport, elev: float):
-    """``report`` with the algebraic checks of the NCPA LUT (``ncpa_lut_*``,
-    :mod:`~morfeo_calib.runner.ncpa_checks`) and of the Ref gain table
-    (``ref_gain_lut_*``, :mod:`~morfeo_calib.runner.ref_gain_checks`) when the store
-    holds them, and their figures (``metrics["ncpa_lut"]``, ``metrics["ref_gain_lut"]``)."""
-    from morfeo_calib.runner.ncpa_checks import ncpa_lut_checks
-    from morfeo_calib.runner.ref_gain_checks import ref_gain_checks
-
-    mc_key = products.keys.get("command_matrix")
-    lut, lut_fig = ncpa_lut_checks(cfg, store, elev, products.mc, mc_key)
-    gain, gain_fig = ref_gain_checks(cfg, store, products.truth, zenith_from_elevation(elev))
-    metrics = dict(report.metrics)
-    keys = dict(report.products)
-    for name, fig in (("ncpa_lut", lut_fig), ("ref_gain_lut", gain_fig)):
-        if fig:
-            metrics[name] = fig
-            keys[name] = str(fig.get("lut_key") or fig.get("key"))
-    return replace(report, checks=report.checks + lut + gain, metrics=metrics, products=keys)

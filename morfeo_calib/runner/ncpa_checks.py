@@ -4,12 +4,14 @@ Whenever the store holds the configuration's ``ncpa_lut`` (the newest version of
 lineage, :func:`~morfeo_calib.ncpa.lut.lut_head`: the one ``ncpa preset`` and the RTC
 load), the gate compares it with the runner's own NCPA truth
 (:func:`~morfeo_calib.runner.ncpa_truth.lgs_coefficients`, written from the documented
-model independently of :mod:`morfeo_calib.ncpa.model`):
+model independently of :mod:`morfeo_calib.ncpa.model`; for a measured table,
+``ncpa.lgs_table_path``, the file's nodes with the runner's own trilinear interpolation,
+:class:`Truth`):
 
 * ``ncpa_lut_axes``: the table's axes against the configured nodes (elevations,
-  derotation step, sodium altitudes) — the largest relative node difference, ``inf``
-  when a count differs or the product does not parse as an NCPA LUT (e.g. its
-  coefficients transposed against its axes) — ≤ 1e-9;
+  derotation step, sodium altitudes; a measured table's own) — the largest relative
+  node difference, ``inf`` when a count differs or the product does not parse as an NCPA
+  LUT (e.g. its coefficients transposed against its axes) — ≤ 1e-9;
 * ``ncpa_lut_nodes``: every node's Zernike coefficients against the truth at that node,
   the largest ``‖c − t‖`` over the table's RMS ``‖t‖`` (a node replaced by another's, a
   rolled or flipped table);
@@ -102,17 +104,21 @@ def condition_label(el: float, rot: float, na: float) -> str:
     return f"ncpa_lut_el{round(el)}_rot{round(rot) % 360}_na{round(na / 1000.0)}km"
 
 
-def axis_error(cfg, axes) -> float:
-    """Largest relative difference of the LUT's axes from the configured nodes (``inf``
-    when a count differs); 0 for a measured table (its axes are the file's)."""
+def axis_error(cfg, axes, truth: Truth | None = None) -> float:
+    """Largest relative difference of the LUT's axes from the configured nodes, or from a
+    measured table's (``truth``), ``inf`` when a count differs."""
     ncpa = cfg.ncpa
-    if ncpa.lgs_table_path is not None:
-        return 0.0
-    n_rot = int(round(360.0 / ncpa.derotation_step_deg))
+    if truth is not None and truth.nodes is not None:
+        e, n_rot, h, _ = truth.nodes
+        el_want, na_want = np.asarray(e, float), np.asarray(h, float)
+    else:
+        n_rot = int(round(360.0 / ncpa.derotation_step_deg))
+        el_want = np.asarray(ncpa.elevation_nodes_deg, dtype=float)
+        na_want = np.asarray(ncpa.sodium_altitude_nodes_m, dtype=float)
     pairs = (
-        (axes.elevation_deg, np.asarray(ncpa.elevation_nodes_deg, dtype=float)),
+        (axes.elevation_deg, el_want),
         (axes.derotation_deg, np.arange(n_rot) * (360.0 / n_rot)),
-        (axes.sodium_altitude_m, np.asarray(ncpa.sodium_altitude_nodes_m, dtype=float)),
+        (axes.sodium_altitude_m, na_want),
     )
     err = 0.0
     for got, want in pairs:
@@ -147,35 +153,82 @@ def runner_lgs_slopes(cfg, basis) -> dict:
     return out
 
 
-def truth_table(cfg, axes, basis) -> np.ndarray:
-    """The runner's truth on every node of ``axes``: (n_el, n_rot, n_na, len(basis)) [m]."""
-    out = np.zeros(axes.shape + (len(basis),))
-    for i, e in enumerate(axes.elevation_deg):
-        for j, r in enumerate(axes.derotation_deg):
-            for k, h in enumerate(axes.sodium_altitude_m):
-                out[i, j, k] = _truth(cfg, basis, e, r, h)
+class Truth:
+    """The runner's LGS-path NCPA truth [m RMS] on ``basis`` at any condition: the model
+    ``ncpa.lgs_terms`` (:func:`~morfeo_calib.runner.ncpa_truth.lgs_coefficients`), or for
+    a measured table (``ncpa.lgs_table_path``: the measurement is the truth) the file's
+    nodes, read and checked against its SHA-256 by
+    :func:`~morfeo_calib.ncpa.measured.read_lgs_table`, interpolated here (:func:`trilinear`)."""
+
+    def __init__(self, cfg, basis) -> None:
+        self.cfg, self.basis = cfg, tuple(basis)
+        self.nodes = None
+        if cfg.ncpa.lgs_table_path is not None:
+            from morfeo_calib.ncpa.measured import read_lgs_table
+
+            axes, table = read_lgs_table(cfg.ncpa, self.basis)
+            self.nodes = (axes.elevation_deg, axes.derotation_deg.size,
+                          axes.sodium_altitude_m, table)  # fmt: skip
+
+    def at(self, el: float, rot: float, na: float) -> np.ndarray:
+        if self.nodes is None:
+            h0 = self.cfg.lgs.sodium_altitude_m
+            return lgs_coefficients(self.cfg.ncpa, self.basis, el, rot, na, h0)
+        e, n_rot, h, table = self.nodes
+        return trilinear(e, n_rot, h, table, el, rot, na)
+
+
+def _bracket(nodes: np.ndarray, x: float) -> tuple[int, int, float]:
+    """Lower and upper node and the upper's weight; the edge node beyond the ends."""
+    if nodes.size == 1 or x <= nodes[0]:
+        return 0, 0, 0.0
+    if x >= nodes[-1]:
+        return nodes.size - 1, nodes.size - 1, 0.0
+    i = int(np.searchsorted(nodes, x, side="right")) - 1
+    return i, i + 1, float((x - nodes[i]) / (nodes[i + 1] - nodes[i]))
+
+
+def trilinear(el_nodes, n_rot: int, na_nodes, table, el: float, rot: float, na: float):
+    """The runner's own trilinear interpolation of ``table`` (n_el, n_rot, n_na, k) on
+    increasing elevation and sodium nodes (the edge value beyond them) and ``n_rot``
+    uniform derotation nodes from 0° (periodic)."""
+    i0, i1, wi = _bracket(np.asarray(el_nodes, float), float(el))
+    k0, k1, wk = _bracket(np.asarray(na_nodes, float), float(na))
+    u = (float(rot) % 360.0) / (360.0 / n_rot)
+    j0 = int(math.floor(u)) % n_rot
+    j1, wj = (j0 + 1) % n_rot, u - math.floor(u)
+    out = np.zeros(table.shape[-1])
+    for i, fi in ((i0, 1 - wi), (i1, wi)):
+        for j, fj in ((j0, 1 - wj), (j1, wj)):
+            for k, fk in ((k0, 1 - wk), (k1, wk)):
+                out += fi * fj * fk * table[i, j, k]
     return out
 
 
-def _truth(cfg, basis, el, rot, na) -> np.ndarray:
-    return lgs_coefficients(cfg.ncpa, basis, el, rot, na, cfg.lgs.sodium_altitude_m)
+def truth_table(truth: Truth, axes) -> np.ndarray:
+    """The runner's truth on every node of ``axes``: (n_el, n_rot, n_na, len(basis)) [m]."""
+    out = np.zeros(axes.shape + (len(truth.basis),))
+    for i, e in enumerate(axes.elevation_deg):
+        for j, r in enumerate(axes.derotation_deg):
+            for k, h in enumerate(axes.sodium_altitude_m):
+                out[i, j, k] = truth.at(e, r, h)
+    return out
 
 
 def ncpa_lut_checks(
     cfg, store, elevation_deg: float, mc: np.ndarray | None = None, mc_key: str | None = None
 ) -> tuple[tuple[GateCheck, ...], dict]:
     """The ``ncpa_lut_*`` checks (module docstring) of the store's head LUT and their
-    figures; none when the store holds no LUT of ``cfg`` or it is a measured table (the
-    runner has no truth of its own for it). ``mc``: the loop's command matrix (HO modes ×
-    LGS slopes, key ``mc_key``): the preset's HO modal offsets are ``Mc·s`` with ``s`` its
-    LGS slope offsets stacked in configuration order (what
+    figures; none when the store holds no LUT of ``cfg``. ``mc``: the loop's command
+    matrix (HO modes × LGS slopes, key ``mc_key``): the preset's HO modal offsets are
+    ``Mc·s`` with ``s`` its LGS slope offsets stacked in configuration order (what
     :func:`~morfeo_calib.ncpa.preset.lgs_modal_images` computes)."""
     from morfeo_calib.errors import MorfeoError
     from morfeo_calib.ncpa.lut import NCPALut
     from morfeo_calib.ncpa.preset import lgs_offsets
 
     key = head_lut_key(cfg, store)
-    if key is None or cfg.ncpa.lgs_table_path is not None:
+    if key is None:
         return (), {}
     th = MAX_RELATIVE_RESIDUAL
     try:
@@ -185,13 +238,16 @@ def ncpa_lut_checks(
             "lut_key": key,
             "error": str(exc),
         }
-    checks = [_check("ncpa_lut_axes", axis_error(cfg, lut.axes), MAX_AXIS_ERROR, "<=",
-                     products=(key,))]  # fmt: skip
     basis = basis_noll(cfg.ncpa)
+    source = Truth(cfg, basis)
+    checks = [_check("ncpa_lut_axes", axis_error(cfg, lut.axes, source), MAX_AXIS_ERROR, "<=",
+                     products=(key,))]  # fmt: skip
     if tuple(lut.basis_noll) != basis:
         checks[0] = _check("ncpa_lut_axes", math.inf, MAX_AXIS_ERROR, "<=", products=(key,))
         return tuple(checks), {"lut_key": key, "error": f"basis {lut.basis_noll} != {basis}"}
-    truth = truth_table(cfg, lut.axes, basis)
+    if not math.isfinite(checks[0].value):
+        return tuple(checks), {"lut_key": key, "error": "axes differ from the nodes"}
+    truth = truth_table(source, lut.axes)
     scale = float(np.sqrt(np.mean(np.sum(truth**2, axis=-1))))
     node_err = max(
         _relative(lut.coefficients[n], truth[n], scale) for n in np.ndindex(*lut.axes.shape)
@@ -207,7 +263,7 @@ def ncpa_lut_checks(
         if is_gate and name in figures["conditions"]:
             name += "_gate"
         use_mc = is_gate and mc is not None
-        t = _truth(cfg, basis, el, rot, na)
+        t = source.at(el, rot, na)
         try:
             c, slopes, _, _, _, _ = lgs_offsets(cfg, lut, el, rot, na)
         except (MorfeoError, ValueError) as exc:
@@ -229,4 +285,30 @@ def ncpa_lut_checks(
         used = (key, mc_key) if use_mc else (key,)
         checks.append(_check(name, max(parts.values()), th, "<=", products=used))
     figures["gate_condition"] = name
+    figures["truth"] = "model" if source.nodes is None else "measured_table"
     return tuple(checks), figures
+
+
+def ncpa_table_checks(cfg, store, products, report, elevation_deg: float):
+    """``report`` (a :class:`~morfeo_calib.runner.gate.GateReport`) with the algebraic
+    checks of the NCPA LUT (``ncpa_lut_*``, :func:`ncpa_lut_checks`) and of the Ref gain
+    table (``ref_gain_lut_*``, :mod:`~morfeo_calib.runner.ref_gain_checks`) when the
+    store holds them, their figures (``metrics["ncpa_lut"]``, ``metrics["ref_gain_lut"]``)
+    and their keys (``products``); ``products``: the loop's
+    :class:`~morfeo_calib.runner.loop.LoopProducts` (its ``Mc`` and Ref loop)."""
+    from dataclasses import replace
+
+    from morfeo_calib.config.conditions import zenith_from_elevation
+    from morfeo_calib.runner.ref_gain_checks import ref_gain_checks
+
+    mc_key = products.keys.get("command_matrix")
+    lut, lut_fig = ncpa_lut_checks(cfg, store, elevation_deg, products.mc, mc_key)
+    zenith = zenith_from_elevation(elevation_deg)
+    gain, gain_fig = ref_gain_checks(cfg, store, products.truth, zenith)
+    metrics = dict(report.metrics)
+    keys = dict(report.products)
+    for name, fig in (("ncpa_lut", lut_fig), ("ref_gain_lut", gain_fig)):
+        if fig:
+            metrics[name] = fig
+            keys[name] = str(fig.get("lut_key") or fig.get("key"))
+    return replace(report, checks=report.checks + lut + gain, metrics=metrics, products=keys)

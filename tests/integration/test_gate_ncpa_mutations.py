@@ -167,3 +167,45 @@ def test_mutation_fails_a_named_check(mini_cfg, tables_store, products, name, st
     assert failed & set(expected), (name, sorted(failed))
     family = "ncpa_lut" if stage == "ncpa_lut" else "ref_gain_lut"
     assert all(n.startswith(family) for n in failed), (name, sorted(failed))
+
+
+def test_a_measured_table_is_judged_against_its_file(mini_cfg, tables_store, products, tmp_path):
+    """With ``ncpa.lgs_table_path`` the measurement is the truth: the LUT built from it
+    passes (the runner's own trilinear interpolation of the file's nodes), its sign
+    flipped under its own key fails."""
+    import h5py
+
+    from morfeo_calib.ncpa.measured import file_sha256
+    from morfeo_calib.pipeline.build import run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "table.h5"
+    with h5py.File(path, "w") as f:
+        f["elevation_deg"] = np.array([35.0, 55.0, 75.0])
+        f["derotation_deg"] = np.arange(6) * 60.0
+        f["sodium_altitude_m"] = np.array([88e3, 92e3])
+        f["noll"] = np.array([5, 8])
+        f["coefficients"] = 30e-9 * rng.standard_normal((3, 6, 2, 2))
+    ncpa = mini_cfg.ncpa.model_copy(
+        update={"lgs_terms": (), "lgs_table_path": str(path), "lgs_table_sha256": file_sha256(path)}
+    )
+    cfg = mini_cfg.model_copy(update={"ncpa": ncpa})  # fmt: skip
+    run_plan(cfg, plan(cfg, default_graph(), tables_store, ["ncpa_lut"], [{}]), tables_store,
+             make_executor(workers=1))  # fmt: skip
+    mc, mc_key = products.mc, products.keys["command_matrix"]
+    good, fig = ncpa_lut_checks(cfg, tables_store, ELEV, mc, mc_key)
+    assert fig["truth"] == "measured_table" and len(good) == 12
+    assert all(c.passed for c in good), [c.describe() for c in good if not c.passed]
+    assert max(c.value for c in good) < 0.3 * MAX_RELATIVE_RESIDUAL
+    key = _key(cfg, tables_store, "ncpa_lut")
+    original = tables_store.read(key)
+    ds = dict(original.datasets)
+    ds["coefficients"] = Dataset(-ds["coefficients"].data, "m", ds["coefficients"].dims)
+    tables_store.write(dataclasses.replace(original, datasets=ds, provenance={}))
+    try:
+        bad, _ = ncpa_lut_checks(cfg, tables_store, ELEV, mc, mc_key)
+    finally:
+        tables_store.write(original)
+    failed = {c.name for c in bad if not c.passed}
+    assert "ncpa_lut_nodes" in failed and "ncpa_lut_el60_rot100_na90km" in failed
