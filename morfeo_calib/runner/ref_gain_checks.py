@@ -33,8 +33,8 @@ bounded scalar minimisation. Checks:
   differs (a transposed table) — ≤ 1e-9;
 * ``ref_gain_lut_sign``: the number of gains that are not finite and > 0 — ≤ 0;
 * ``ref_gain_lut_order``: fainter → lower gain: the largest ``ln(g(m_{i+1})/g(m_i))``
-  over adjacent magnitude nodes at every rate — ≤ 1e-6 (a plateau where the leak limit
-  binds is allowed);
+  over adjacent magnitude nodes at every rate — ≤ 0 (steps below 1e-9 count as equal: a
+  plateau where the leak limit binds is allowed); correct mini −0.055;
 * ``ref_gain_lut_optimum_<rate>hz``: at every magnitude node and half-way between nodes,
   the looked-up gain (:func:`~morfeo_calib.ncpa.gain.lookup_gain`, what ``ncpa
   ref-gain`` returns) against the runner's optimum: the largest ``|log₂(g/g_opt)|`` —
@@ -72,8 +72,10 @@ from morfeo_calib.runner.checks import check as _check
 #: Largest |log₂| of the table's gain over the runner's optimum (module docstring).
 MAX_LOG2_GAIN_ERROR = 0.5
 MAX_AXIS_ERROR = 1e-9
-#: Largest log increase of the gain towards a fainter star.
-MAX_ORDER_ERROR = 1e-6
+#: Largest log increase of the gain towards a fainter star; steps below the tolerance
+#: [ln] count as equal gains.
+MAX_ORDER_ERROR = 0.0
+ORDER_TOLERANCE = 1e-9
 _NM = 1e-9
 
 
@@ -336,7 +338,9 @@ def ref_gain_checks(cfg, store, truth, zenith_angle_deg: float):
     if bad:
         order = math.inf
     else:
-        order = float(np.max(np.diff(np.log(gain), axis=0))) if mags.size > 1 else 0.0
+        step = np.diff(np.log(gain), axis=0)
+        step[np.abs(step) < ORDER_TOLERANCE] = 0.0  # equal: a plateau at the leak limit
+        order = float(np.max(step)) if mags.size > 1 else 0.0
     checks.append(_check("ref_gain_lut_order", order, MAX_ORDER_ERROR, "<=", products=(key,)))
     pattern = max(truth.matrices, key=lambda pt: (sum(pt), pt))  # the all-valid pattern
     r, observed = truth.matrices[pattern], truth.observed[pattern]
