@@ -129,7 +129,7 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    them): the NCPA LUT at its nodes and at ten conditions over its axes against the
    runner's own NCPA model (``ncpa_lut_*``), the Ref gain table against the runner's own
    optimum of its Ref loop, with its sign, order and axes (``ref_gain_lut_*``);
-   1.5 – 2.5 s on mini. The closed-loop NCPA check (``ncpa.validation``, opt-in) runs
+   about 2 s on mini. The closed-loop NCPA check (``ncpa.validation``, opt-in) runs
    the preset of the store's LUT.
 
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`

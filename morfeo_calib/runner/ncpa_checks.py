@@ -28,6 +28,13 @@ model independently of :mod:`morfeo_calib.ncpa.model`; for a measured table,
   the HO modal offsets ``Mc·s`` with the loop's command matrix against ``Mc`` times the
   runner's slopes — each over the norm of its truth.
 
+* ``ncpa_lut_pupil_dm_fit``: at the gate's condition, the preset's HO modal offsets
+  without a command matrix (the LUT's pupil-DM fit ``M·c``, what the RTC applies when no
+  command matrix lies within ``ncpa.command_matrix_tolerance_deg``) put on the runner's
+  own DMs through the products' M2C, against the true OPD on-axis — relative residual
+  ≤ :data:`MAX_PUPIL_FIT_RESIDUAL` = 0.3 (the DM fitting error: 0.034 on mini, 18 % at
+  worst for a pure spherical; a sign flip gives 2, zeroed images 1).
+
 Threshold :data:`MAX_RELATIVE_RESIDUAL` = 0.05. Correct mini products (60° gate):
 nodes 0 (the model at its own nodes), conditions 0.0043 – 0.0095 (the trilinear
 interpolation error; the runner's finite-difference slopes add ≤ 0.4 %), so ≥ 5× inside.
@@ -36,7 +43,8 @@ flip 2.0 at every condition (nodes 2.6); the table rolled by one derotation node
 0.18, conditions up to 0.22; the 30° node's entries at 60°: nodes 0.21, the gate's
 condition 0.22, the centre 0.24; one LGS WFS's slope images with x and y exchanged:
 0.38 – 0.74 at every condition; the coefficients transposed (elevation ↔ sodium) or the
-elevation axis relabelled 10° off: ``ncpa_lut_axes`` ``inf`` / 0.33. Cost on mini: 0.5 s.
+elevation axis relabelled 10° off: ``ncpa_lut_axes`` ``inf`` / 0.33. Cost on mini: 1.2 s
+(0.7 s of it the runner model of ``ncpa_lut_pupil_dm_fit``).
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ from morfeo_calib.runner.ncpa_truth import NCPACondition, basis_noll, lgs_coeffi
 
 #: Largest relative residual of the LUT against the runner's truth (module docstring).
 MAX_RELATIVE_RESIDUAL = 0.05
+#: Largest on-axis relative residual of the pupil-DM fit ``M·c`` (module docstring).
+MAX_PUPIL_FIT_RESIDUAL = 0.3
 #: Largest relative difference of the table's axes from the configured nodes.
 MAX_AXIS_ERROR = 1e-9
 #: Fractions of the elevation span, of 360° of derotation, of the sodium span.
@@ -215,14 +225,48 @@ def truth_table(truth: Truth, axes) -> np.ndarray:
     return out
 
 
+def pupil_fit_residual(cfg, m2c: dict, basis, modal: np.ndarray, truth: np.ndarray) -> float:
+    """On-axis relative residual of the HO modal offsets ``modal`` [m, DM modes stacked in
+    configuration order] put on the runner's own DMs (through the products' M2C ``m2c``)
+    against the true pupil-plane OPD of Zernike ``truth`` [m] on its science pupil, piston
+    removed (a model without atmosphere, one direction ring)."""
+    from morfeo_calib.modes.zernike import zernike_basis
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+
+    opt = RunnerOptions(
+        atmosphere=False,
+        duration_s=0.01,
+        subharmonic_levels=0,
+        field_step_arcsec=1e4,
+        oversampling=int(cfg.validation.oversampling),
+    )
+    pm = PhysicalModel(cfg, zenith_angle_deg=0.0, options=opt)
+    commands, start = [], 0
+    for d in cfg.dms:
+        n = m2c[d.name].shape[1]
+        commands.append(np.asarray(m2c[d.name]) @ modal[start : start + n])
+        start += n
+    on_axis = int(np.argmin(np.hypot(*pm.directions.theta.T)))
+    opd = pm.dm_science_opd(np.concatenate(commands))[on_axis]
+    sp = pm.science_pupil
+    z = zernike_basis(list(basis), sp.x, sp.y, 0.5 * cfg.telescope.diameter_m) @ truth
+    return _relative(opd - opd.mean(), z - z.mean())
+
+
 def ncpa_lut_checks(
-    cfg, store, elevation_deg: float, mc: np.ndarray | None = None, mc_key: str | None = None
+    cfg,
+    store,
+    elevation_deg: float,
+    mc: np.ndarray | None = None,
+    mc_key: str | None = None,
+    m2c: dict | None = None,
 ) -> tuple[tuple[GateCheck, ...], dict]:
     """The ``ncpa_lut_*`` checks (module docstring) of the store's head LUT and their
     figures; none when the store holds no LUT of ``cfg``. ``mc``: the loop's command
     matrix (HO modes × LGS slopes, key ``mc_key``): the preset's HO modal offsets are
     ``Mc·s`` with ``s`` its LGS slope offsets stacked in configuration order (what
-    :func:`~morfeo_calib.ncpa.preset.lgs_modal_images` computes)."""
+    :func:`~morfeo_calib.ncpa.preset.lgs_modal_images` computes); ``m2c``: the products'
+    M2C per DM, for ``ncpa_lut_pupil_dm_fit`` (module docstring; skipped without)."""
     from morfeo_calib.errors import MorfeoError
     from morfeo_calib.ncpa.lut import NCPALut
     from morfeo_calib.ncpa.preset import lgs_offsets
@@ -265,7 +309,7 @@ def ncpa_lut_checks(
         use_mc = is_gate and mc is not None
         t = source.at(el, rot, na)
         try:
-            c, slopes, _, _, _, _ = lgs_offsets(cfg, lut, el, rot, na)
+            c, slopes, fit, _, _, _ = lgs_offsets(cfg, lut, el, rot, na)
         except (MorfeoError, ValueError) as exc:
             figures["conditions"][name] = {"error": str(exc)}
             checks.append(_check(name, math.inf, th, "<=", products=(key,)))
@@ -284,6 +328,14 @@ def ncpa_lut_checks(
         }
         used = (key, mc_key) if use_mc else (key,)
         checks.append(_check(name, max(parts.values()), th, "<=", products=used))
+        if is_gate and m2c is not None:  # the preset without a command matrix: M·c
+            try:
+                res = pupil_fit_residual(cfg, m2c, basis, np.asarray(fit), t)
+            except ValueError:
+                res = math.inf
+            figures["pupil_dm_fit"] = res
+            checks.append(_check("ncpa_lut_pupil_dm_fit", res, MAX_PUPIL_FIT_RESIDUAL, "<=",
+                                 products=(key,)))  # fmt: skip
     figures["gate_condition"] = name
     figures["truth"] = "model" if source.nodes is None else "measured_table"
     return tuple(checks), figures
@@ -302,7 +354,7 @@ def ncpa_table_checks(cfg, store, products, report, elevation_deg: float):
     from morfeo_calib.runner.ref_gain_checks import ref_gain_checks
 
     mc_key = products.keys.get("command_matrix")
-    lut, lut_fig = ncpa_lut_checks(cfg, store, elevation_deg, products.mc, mc_key)
+    lut, lut_fig = ncpa_lut_checks(cfg, store, elevation_deg, products.mc, mc_key, products.m2c)
     zenith = zenith_from_elevation(elevation_deg)
     gain, gain_fig = ref_gain_checks(cfg, store, products.truth, zenith)
     metrics = dict(report.metrics)

@@ -45,7 +45,7 @@ def test_gate_reports_the_ncpa_residuals(mini_cfg, ncpa_store):
     assert set(checks["ncpa_preset_residual_ratio"].products) == {key, mc.key}
     # the algebraic table checks ran in the same report, and passed
     tables = [c for c in report.checks if c.name.startswith(("ncpa_lut_", "ref_gain_lut_"))]
-    assert len(tables) >= 12 + 3 + 5 and all(c.passed for c in tables)
+    assert len(tables) >= 13 + 3 + 5 and all(c.passed for c in tables)
     assert report.products["ncpa_lut"] == key and "ref_gain_lut" in report.metrics
     assert "ncpa" in report.to_dict()["metrics"]
     assert mini_cfg.ncpa.validation is None  # the closed loop is opt-in

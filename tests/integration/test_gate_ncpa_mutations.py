@@ -21,7 +21,11 @@ from morfeo_calib.pipeline.build import plan
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.runner.loop import load_products
-from morfeo_calib.runner.ncpa_checks import MAX_RELATIVE_RESIDUAL, ncpa_lut_checks
+from morfeo_calib.runner.ncpa_checks import (
+    MAX_PUPIL_FIT_RESIDUAL,
+    MAX_RELATIVE_RESIDUAL,
+    ncpa_lut_checks,
+)
 from morfeo_calib.runner.ref_gain_checks import MAX_LOG2_GAIN_ERROR, ref_gain_checks
 
 ELEV = 60.0
@@ -46,7 +50,8 @@ def _key(cfg, store, stage: str) -> str:
 
 
 def run_checks(cfg, store, products):
-    lut, _ = ncpa_lut_checks(cfg, store, ELEV, products.mc, products.keys["command_matrix"])
+    mc_key = products.keys["command_matrix"]
+    lut, _ = ncpa_lut_checks(cfg, store, ELEV, products.mc, mc_key, products.m2c)
     gain, _ = ref_gain_checks(cfg, store, products.truth, zenith_from_elevation(ELEV))
     return lut + gain
 
@@ -120,6 +125,8 @@ MUTATIONS = [
     # of our own
     ("lut_slope_images_x_y_swapped", "ncpa_lut", _lut_slope_images_x_y,
      ["ncpa_lut_el60_rot100_na90km", "ncpa_lut_el36_rot36_na82km"]),
+    ("lut_modal_images_sign_flipped", "ncpa_lut", lambda d, c: {
+        "modal_images": -d["modal_images"]}, ["ncpa_lut_pupil_dm_fit"]),
     ("lut_elevation_axis_shifted_10", "ncpa_lut", lambda d, c: _lut_elevation_axis_shifted(d),
      ["ncpa_lut_axes"]),
     ("ref_gain_rates_rolled", "ref_gain_lut", lambda d, c: {"gain": np.roll(d["gain"], 1, 1)},
@@ -136,8 +143,8 @@ def test_correct_tables_pass_with_margin(mini_cfg, tables_store, products):
     failed = [c.describe() for c in checks if not c.passed]
     assert not failed, failed
     names = {c.name for c in checks}
-    assert {"ncpa_lut_axes", "ncpa_lut_nodes", "ref_gain_lut_axes", "ref_gain_lut_sign",
-            "ref_gain_lut_order"} <= names  # fmt: skip
+    assert {"ncpa_lut_axes", "ncpa_lut_nodes", "ncpa_lut_pupil_dm_fit", "ref_gain_lut_axes",
+            "ref_gain_lut_sign", "ref_gain_lut_order"} <= names  # fmt: skip
     conds = [c for c in checks if c.name.startswith("ncpa_lut_el")]
     assert len(conds) == 10  # 8 corners, the centre, the gate's condition
     rates = [c for c in checks if c.name.startswith("ref_gain_lut_optimum_")]
@@ -146,6 +153,8 @@ def test_correct_tables_pass_with_margin(mini_cfg, tables_store, products):
     # photometry 10 % below the pipeline's)
     assert max(c.value for c in conds) < 0.3 * MAX_RELATIVE_RESIDUAL
     assert max(c.value for c in rates) < 0.4 * MAX_LOG2_GAIN_ERROR
+    fit = next(c for c in checks if c.name == "ncpa_lut_pupil_dm_fit")  # measured 0.035
+    assert fit.value < 0.2 * MAX_PUPIL_FIT_RESIDUAL
     lut_key, gain_key = (_key(mini_cfg, tables_store, s) for s in TABLES)
     for c in checks:  # every check names the products it read
         assert (lut_key if c.name.startswith("ncpa_lut") else gain_key) in c.products, c
