@@ -24,7 +24,7 @@ from morfeo_calib.control.filters import gain_ramp
 from morfeo_calib.control.multivariable import analyze_loop_matrix, loop_matrix, loop_matrix_from
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import LOOP_CHECKS, DatasetSpec, GateCoverage, ProductType
 
 
 def compute(ctx: StageContext) -> StageResult:
@@ -77,6 +77,18 @@ STAGE = Stage(
     reads=("loops", "wfs", "validation.max_sensitivity_peak"),
     description="Controllers of the HO, LO and Ref loops, with their closure ramps.",
     estimate=lambda cfg: Estimate(memory_bytes=1e5, flops=1e6),
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        (
+            "temporal_filters_*",
+            "*_worst_mode_sensitivity_peak",
+            "*_unstable_modes",
+            "ref_step_gain_error",
+            *LOOP_CHECKS,
+        ),  # fmt: skip
+        reason="each loop's filter against the configured controller, plant and ramp, its "
+        "loop analysis, and every loop closed with it in the runner",
+    ),
 )
 
 

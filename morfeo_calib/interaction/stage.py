@@ -44,7 +44,7 @@ from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import DatasetSpec, GateCoverage, ProductType
 
 WFS_READS = (
     "telescope",
@@ -210,6 +210,12 @@ STAGE = Stage(
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Synthetic interaction matrices of every (WFS, DM) pair, with sensitivities.",
     estimate=lambda cfg: _estimate(cfg, sum(dm.n_modes for dm in cfg.dms)),
+    gate=GateCoverage(
+        ("not_read_by_rtc",),
+        reason="a factor only: the RTC reads its DM blocks as polc's D_DM (judged there, "
+        "against the runner's own interaction) and its LGS blocks through the degraded "
+        "command matrices",
+    ),
 )
 LAYER_STAGE = Stage(
     name="layer_interaction",
@@ -220,5 +226,10 @@ LAYER_STAGE = Stage(
     conditions=("elevation_deg",),
     description="Synthetic interaction matrices of every (WFS, reconstruction layer) pair.",
     estimate=lambda cfg: _estimate(cfg, sum(ly.n_modes for ly in cfg.reconstruction)),
+    gate=GateCoverage(
+        ("not_read_by_rtc",),
+        reason="a factor only, of the reconstructor and of Mc (its LGS centroids are read by "
+        "mc_factors): the RTC reads the command matrix built from it",
+    ),
 )
 STAGES = (STAGE, LAYER_STAGE)

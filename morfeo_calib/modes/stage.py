@@ -16,7 +16,7 @@ from morfeo_calib.config.models import DeformableMirror
 from morfeo_calib.modes.planes import ModalBasis, modal_basis, plane_models
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import LOOP_CHECKS, DatasetSpec, GateCoverage, ProductType
 
 #: Every DM field but its mis-registration: the bases are those of the ideal (virtual) DMs,
 #: so a new mis-registration estimate does not rebuild them.
@@ -105,6 +105,18 @@ STAGE = Stage(
     reads=READS,
     description="KL / Zernike / zonal modal bases of every DM and layer.",
     estimate=_estimate,
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        (
+            "dm_interaction_*",
+            "reference_model_residual_ratio",
+            "ref_lut_*",
+            "ref_step_gain_error",
+            *LOOP_CHECKS,
+        ),  # fmt: skip
+        reason="the RTC's modes-to-commands M2C: the DM modes' slopes against the runner's "
+        "own DM and SH models, and every loop driving the DMs through it",
+    ),
 )
 
 __all__ = ["STAGE", "bases_from_product"]

@@ -17,7 +17,7 @@ import numpy as np
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import LOOP_CHECKS, DatasetSpec, GateCoverage, ProductType
 from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
 from morfeo_calib.schedule.ngs_cache import lo_node_geometry
 from morfeo_calib.tomography.low_order import lo_sensors
@@ -88,4 +88,11 @@ STAGE = Stage(
     # 2: the Ref patterns keep or drop degenerate KL clusters whole (the LO ones unchanged)
     version=2,
     description="One LO / Ref reconstructor per sensor-validity pattern.",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("lo_lut_*", "ref_lut_*", "ref_step_gain_error", *LOOP_CHECKS),
+        reason="the matrix the RTC applies for each validity pattern (the all-valid one "
+        "included): each entry against the runner's own NGS interaction, and the patterns "
+        "the loop meets applied in closed loop",
+    ),
 )

@@ -24,7 +24,7 @@ from morfeo_calib.ncpa.measured import read_lgs_table
 from morfeo_calib.ncpa.model import basis_noll, lgs_table, modal_images, zernike_slopes
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import DatasetSpec, GateCoverage, ProductType
 
 LUT_READS = (
     "telescope",
@@ -133,6 +133,13 @@ STAGE_LUT = Stage(
     version=1,
     description="LGS-path NCPA LUT over elevation × derotation × sodium altitude.",
     estimate=_lut_estimate,
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("ncpa_lut_*", "ncpa_preset_*"),
+        reason="the presets the RTC loads are interpolated from it: judged at conditions "
+        "over its axes against the runner's own NCPA truth (its newest version, the one "
+        "the presets read)",
+    ),
 )
 
 
@@ -189,6 +196,12 @@ STAGE_GAIN = Stage(
     version=1,
     description="Ref integrator gain per (NGS R magnitude, frame rate).",
     estimate=lambda cfg: Estimate(memory_bytes=1e6, flops=1e8),
+    gate=GateCoverage(
+        ("algebraic",),
+        ("ref_gain_lut_*",),
+        reason="the Ref gain the RTC sets per NGS magnitude and rate, against the runner's "
+        "own optimum of the Ref loop (noise + drift)",
+    ),
 )
 
 STAGES = (STAGE_LUT, STAGE_GAIN)

@@ -134,7 +134,7 @@ class Stage:
     #: not named here is read whole (:mod:`~morfeo_calib.pipeline.holding`)
     input_datasets: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     #: how the validation gate judges this stage's products (every stage declares it:
-    #: tests/unit/runner/test_gate_coverage.py)
+    #: tests/unit/pipeline/test_gate_coverage.py)
     gate: GateCoverage | None = None
 
     def __post_init__(self) -> None:

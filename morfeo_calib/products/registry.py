@@ -127,6 +127,18 @@ class GateCoverage:
         return {"kinds": list(self.kinds), "checks": list(self.checks), "reason": self.reason}
 
 
+#: Check-name patterns of the gate's closed-loop run on the products
+#: (:func:`~morfeo_calib.runner.gate.checks_of` and the paired reference's closed-loop
+#: ratio): each lists the products the loop applied.
+LOOP_CHECKS = (
+    "loop_stable_frames",
+    "field_*",
+    "command_growth",
+    "residual_growth",
+    "reference_residual_ratio",
+)
+
+
 @dataclass(frozen=True)
 class ProductType:
     """A kind of product the pipeline writes (see module docstring for the patterns)."""
@@ -335,6 +347,11 @@ _NO_STAGE = (
             DatasetSpec("wfs/*/residual", "1", ("v", "u"), "(F - M) / sigma", False),
         ),
         closed=False,
+        gate=GateCoverage(
+            ("not_read_by_rtc",),
+            reason="an estimate build applies to the configuration's WFS pupil model: the "
+            "products built with it are judged, the RTC never loads it",
+        ),
     ),
     ProductType(
         "misregistration",
@@ -356,6 +373,12 @@ _NO_STAGE = (
             DatasetSpec("wfs/*/covariance", "SI", ("parameter", "parameter"), "", False),
         ),
         closed=False,
+        gate=GateCoverage(
+            ("not_read_by_rtc",),
+            reason="an estimate build applies to the DM placement: the products built with "
+            "it are judged (dm_interaction_* against the runner's true placement), the RTC "
+            "never loads it",
+        ),
     ),
     ProductType(
         "ncpa_preset",
@@ -372,11 +395,20 @@ _NO_STAGE = (
             DatasetSpec("ref/coefficients/*", "m", ("mode",), "per Ref WFS", False),
             DatasetSpec("ref/slope_offsets/*", "rad", ("slope",), "per Ref WFS", False),
         ),
+        gate=GateCoverage(
+            ("closed_loop",),
+            ("ncpa_preset_*",),
+            reason="the offsets the RTC loads at its condition, run in the runner's HO and "
+            "Ref loops against its own NCPA truth",
+        ),
     ),
     ProductType(
         "validation_report",
         1,
         "Closed-loop validation of products against the independent reference runner (reserved).",
+        gate=GateCoverage(
+            ("not_read_by_rtc",), reason="the gate's own verdict, not a control product"
+        ),
     ),
 )
 

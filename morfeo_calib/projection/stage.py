@@ -42,7 +42,7 @@ from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import LOOP_CHECKS, DatasetSpec, GateCoverage, ProductType
 from morfeo_calib.projection.command import command_matrix, polc_from_command
 from morfeo_calib.projection.fitting import factored_cost, factored_projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
@@ -318,6 +318,12 @@ STAGE = Stage(
     inputs=("modal_bases",),
     conditions=("pfdm_rotation_deg",),
     description="Π_misreg: ideal to physical DM commands.",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("mc_factors", "ref_lut_*", "ref_step_gain_error", *LOOP_CHECKS),
+        reason="Π maps the Ref loop's offsets onto the physical DMs (Π P E) and is a factor "
+        "of Mc: checked in Mc's factors, the Ref patterns' gain and the Ref loop",
+    ),
 )
 PROJECTION_STAGE = Stage(
     "projection",
@@ -327,6 +333,12 @@ PROJECTION_STAGE = Stage(
     inputs=("modal_bases",),
     estimate=_est_projection,
     description="Projection of layer modes onto DM modes (Table 4).",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("mc_factors", "ref_lut_*", "ref_step_gain_error", *LOOP_CHECKS),
+        reason="P maps the Ref loop's layer-mode offsets onto the DM modes (Π P E) and is a "
+        "factor of Mc: checked in Mc's factors, the Ref patterns' gain and the Ref loop",
+    ),
 )
 COMMAND_STAGE = Stage(
     "command_matrix",
@@ -338,6 +350,20 @@ COMMAND_STAGE = Stage(
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Mc = Π · P · R · F_TTF.",
     estimate=_est_mc,
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        (
+            "mc_factors",
+            "polc_h_consistent",
+            "mc_ttf_blind_*",
+            "ho_*",
+            "reference_model_residual_ratio",
+            *LOOP_CHECKS,
+        ),  # fmt: skip
+        reason="the HO command matrix the RTC applies: against its factors, blind to the "
+        "runner's LGS tip/tilt/focus, its model residual against the runner's MMSE, and "
+        "in closed loop",
+    ),
 )
 POLC_STAGE = Stage(
     "polc",
@@ -348,6 +374,12 @@ POLC_STAGE = Stage(
     input_datasets={"command_matrix": ("Mc",), "interaction": DM_BLOCKS},
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("polc_h_consistent", "dm_interaction_*", "ho_*", *LOOP_CHECKS),
+        reason="the RTC's POLC H and D_DM: H against I − Mc D_DM, D_DM against the runner's "
+        "own interaction, and the HO loop closed with both",
+    ),
 )
 DEGRADED_STAGE = Stage(
     "degraded_command_matrix",
@@ -366,6 +398,13 @@ DEGRADED_STAGE = Stage(
     description="Command matrices (and POLC H) with one or two LGS missing, as exact "
     "updates of the nominal one.",
     variant_estimate=_est_degraded,
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("degraded_*",),
+        reason="the command matrix (and H) the RTC switches to when those LGS are lost: "
+        "against its factors and the runner's model with those LGS missing, and in closed "
+        "loop with those WFS dropped (checks degraded_<pattern>_*)",
+    ),
 )
 # The degraded stage first: the build (inputs first, depth first) then runs
 # slope_space_matrix before command_matrix and polc, so that the reconstructor R and the

@@ -17,7 +17,7 @@ import numpy as np
 from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
 from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import LOOP_CHECKS, DatasetSpec, GateCoverage, ProductType
 from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
 from morfeo_calib.schedule.ngs_cache import lo_combiner, lo_node_geometry
 from morfeo_calib.tomography.low_order import LO_MODES, lo_sensors
@@ -135,6 +135,13 @@ LO_STAGE = Stage(
     reads=NGS_READS,
     conditions=("field_rotation_deg",),
     description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("lo_lut_*", *LOOP_CHECKS),
+        reason="the RTC's LO combiner (LO modes to DM commands) and tip-tilt DC weights: "
+        "every LO pattern's closure through the combiner on the runner's own NGS "
+        "interaction, and the LO loop closed",
+    ),
 )
 REF_STAGE = Stage(
     "ref_reconstructor",
@@ -148,4 +155,11 @@ REF_STAGE = Stage(
     # 2: degenerate KL clusters kept or dropped whole (multirate.lut.observable_modes)
     version=2,
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("ref_lut_*", "ref_step_gain_error", *LOOP_CHECKS),
+        reason="its Ref modes per layer set the RTC's layer embedding E of the Ref offsets "
+        "(Π P E): every Ref pattern's gain and sign through it, the Ref loop's step and the "
+        "closed loop",
+    ),
 )

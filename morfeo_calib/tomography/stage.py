@@ -38,7 +38,7 @@ from morfeo_calib.config import derived
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import DatasetSpec, GateCoverage, ProductType
 from morfeo_calib.sensors.noise import noise_covariance
 from morfeo_calib.tomography.degraded import (
     degraded_command_flops,
@@ -365,6 +365,10 @@ TTF_STAGE = Stage(
     input_datasets={"layer_interaction": CENTROIDS},
     conditions=("elevation_deg",),
     description="Low-rank LGS tip-tilt-focus slope filter.",
+    gate=GateCoverage(
+        ("not_read_by_rtc",),
+        reason="a factor only, of the degraded command matrices (F_TTF is inside every Mc)",
+    ),
 )
 RECONSTRUCTOR_STAGE = Stage(
     "reconstructor",
@@ -376,6 +380,10 @@ RECONSTRUCTOR_STAGE = Stage(
     version=2,
     description="MMSE tomographic reconstructor on TTF-filtered LGS slopes.",
     estimate=_est_r,
+    gate=GateCoverage(
+        ("not_read_by_rtc",),
+        reason="a factor only, of Mc = Π P R F_TTF (read by mc_factors): the RTC applies Mc",
+    ),
 )
 SLOPE_SPACE_STAGE = Stage(
     "slope_space_matrix",
@@ -388,6 +396,10 @@ SLOPE_SPACE_STAGE = Stage(
     description="Whitened B̂ = G N⁻¹ Gᵀ (lower blocks), from which every degraded "
     "command matrix is an exact update.",
     estimate=_est_b,
+    gate=GateCoverage(
+        ("not_read_by_rtc",),
+        reason="a factor only, of the degraded command matrices (judged themselves)",
+    ),
 )
 
 STAGES = (
