@@ -32,6 +32,7 @@ def print_report(report: GateReport) -> None:
             "[green]pass[/]" if c.passed else "[bold red]FAIL[/]",
         )
     console.print(t)
+    print_coverage(report)
     m = report.metrics
     if not m:
         console.print("the closed loop was not run: an algebraic check failed")
@@ -41,6 +42,41 @@ def print_report(report: GateReport) -> None:
         f"(open loop {m['field_open_loop_wfe_tt_removed_nm']:.0f} nm), "
         f"total {m['field_wfe_nm']:.0f} nm (open loop {m['field_open_loop_wfe_nm']:.0f} nm)"
     )
+
+
+def _conditions(conds: dict) -> str:
+    def short(v):
+        if isinstance(v, list) and all(isinstance(x, bool) for x in v):
+            return "".join("1" if x else "0" for x in v)
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    return ", ".join(f"{k}={short(v)}" for k, v in conds.items()) or "-"
+
+
+def print_coverage(report: GateReport, shown: int = 4) -> None:
+    """Per product of the node judged: its type, key, conditions and the checks that read
+    it (``shown`` names, then how many more); a product the RTC reads that no declared
+    check judged is marked UNJUDGED (the check ``products_unjudged`` fails)."""
+    if not report.coverage:
+        return
+    t = Table(title="Gate coverage (the checks that read each product)")
+    for col in ("product", "key", "conditions", "checks", "verdict"):
+        t.add_column(col)
+    for key, c in report.coverage.items():
+        names = c["checks"]
+        more = f" +{len(names) - shown} more" if len(names) > shown else ""
+        if c["read_by_rtc"] is False:
+            verdict = "not read by the RTC"
+        else:
+            verdict = "[green]judged[/]" if c["judged"] else "[bold red]UNJUDGED[/]"
+        t.add_row(
+            c["stage"] or c["product"],
+            key[:12],
+            _conditions(c["conditions"]),
+            (", ".join(names[:shown]) + more) or "-",
+            verdict,
+        )
+    console.print(t)
 
 
 def execute(

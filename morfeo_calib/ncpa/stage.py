@@ -135,7 +135,7 @@ STAGE_LUT = Stage(
     estimate=_lut_estimate,
     gate=GateCoverage(
         ("algebraic", "closed_loop"),
-        ("ncpa_lut_*", "ncpa_preset_*"),
+        ("ncpa_lut_*",),
         reason="the presets the RTC loads are interpolated from it: judged at conditions "
         "over its axes against the runner's own NCPA truth (its newest version, the one "
         "the presets read)",

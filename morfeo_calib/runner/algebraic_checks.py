@@ -8,6 +8,9 @@ by product and dataset name, :func:`load_product_set`) against the runner's own
 reference wherever a product claims a physical fact: its own DM → slope interaction,
 its own sampled tip/tilt/focus slope signatures, the configuration's plant.
 
+Every check lists the store keys of the products it read (``GateCheck.products``, the
+gate's coverage report: :mod:`~morfeo_calib.runner.coverage`).
+
 Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 
 * ``shapes`` are verified first (:func:`check_shapes`): a dataset of the wrong shape is a
@@ -47,12 +50,13 @@ Checks (name: what, threshold of :class:`AlgebraicThresholds`):
 * ``temporal_filters_<loop>_stability``: spectral radius of the loop closed on the
   *configuration's* plant ``z^−d`` (``d`` the configured delay rounded to whole frames,
   ≥ 1, as the runner applies it), unit plant gain — < 1 (≤ 1 − 1e-9).
-* ``lo_lut_<pattern>`` (one per LO validity pattern, the all-valid one is the
-  ``lo_reconstructor``): with ``G = R_p D_lo``, ``D_lo`` the runner's own noise-free LO
-  WFS response to the products' combiner columns (slopes of the pattern's sensors, zero
-  elsewhere), the largest of ``|G_ii − 1|`` over the observed, controlled modes and of
-  the tip/tilt cross-talk ``|G_01|, |G_10|`` (the LO modes have different units: only
-  the diagonal and the tip/tilt block are unit-free) — ≤ 0.25. Correct mini products:
+* ``lo_lut_<pattern>`` (one per LO validity pattern, each the ``multirate_lut`` entry
+  the RTC applies, the all-valid one included): with ``G = R_p D_lo``, ``D_lo`` the
+  runner's own noise-free LO WFS response to the products' combiner columns (slopes of
+  the pattern's sensors, zero elsewhere), the largest of ``|G_ii − 1|`` over the
+  observed, controlled modes and of the tip/tilt cross-talk ``|G_01|, |G_10|`` (the LO
+  modes have different units: only the diagonal and the tip/tilt block are unit-free)
+  — ≤ 0.25. Correct mini products:
   0.015 – 0.11 (the plate-scale modes, 10 % apart between the products' LO model and the
   runner's); a tip/tilt swap: 1.0; a sign: 2; ×3: 2; two patterns swapped: ≥ 0.5.
 * ``ref_lut_<pattern>_gain`` / ``_sign``: ``G_p = (R_p D_ref Π P E)[o, o]`` (the Ref
@@ -506,9 +510,13 @@ def ramp_error(ramp: np.ndarray) -> float:
                      np.max(np.maximum(-r, 0.0))))  # fmt: skip
 
 
-def filter_checks(cfg: SystemConfig, filters: dict, th: AlgebraicThresholds) -> list[GateCheck]:
-    """The ``temporal_filters_<loop>_*`` checks (module docstring)."""
+def filter_checks(
+    cfg: SystemConfig, filters: dict, th: AlgebraicThresholds, key: str | None = None
+) -> list[GateCheck]:
+    """The ``temporal_filters_<loop>_*`` checks (module docstring); ``key``: the
+    ``temporal_filters`` product's store key (each check's ``products``)."""
     out = []
+    read = [key]
     for loop, (spec, controller) in config_loops(cfg).items():
         f = filters.get(loop)
         if f is None:
@@ -517,13 +525,14 @@ def filter_checks(cfg: SystemConfig, filters: dict, th: AlgebraicThresholds) -> 
         rate = abs(f.rate_hz - spec.rate_hz) / spec.rate_hz
         delay = abs(f.delay_frames - spec.delay_frames) / max(spec.delay_frames, 1.0)
         out += [
-            check(f"{name}_rate", rate, th.max_plant_claim_error, "<="),
-            check(f"{name}_delay", delay, th.max_plant_claim_error, "<="),
+            check(f"{name}_rate", rate, th.max_plant_claim_error, "<=", products=read),
+            check(f"{name}_delay", delay, th.max_plant_claim_error, "<=", products=read),
             check(f"{name}_response", response_error(f, controller),
-                  th.max_filter_response_error, "<="),
-            check(f"{name}_ramp", ramp_error(f.gain_ramp), th.max_ramp_error, "<="),
+                  th.max_filter_response_error, "<=", products=read),
+            check(f"{name}_ramp", ramp_error(f.gain_ramp), th.max_ramp_error, "<=",
+                  products=read),
             check(f"{name}_stability", closed_loop_radius(f.num, f.den, spec.delay_frames),
-                  th.max_closed_loop_radius, "<="),
+                  th.max_closed_loop_radius, "<=", products=read),
         ]  # fmt: skip
     return out
 
@@ -574,30 +583,41 @@ def _by_pattern(matrices: dict) -> list:
     return sorted(matrices, key=lambda p: _label(p)[::-1])
 
 
-def lo_lut_checks(pm, sensors, matrices, observed, response, th) -> list[GateCheck]:
+def lo_lut_checks(pm, sensors, matrices, observed, response, th, keys=None) -> list[GateCheck]:
     """``lo_lut_<pattern>``: :func:`lo_closure_error` of every pattern's matrix on the
     runner's own ``response`` (stacked LO slopes × LO modes), over the observed modes
-    the combiner controls."""
+    the combiner controls. ``keys``: the product set's keys (each check reads the
+    pattern's ``multirate_lut`` entry and the ``lo_reconstructor``'s combiner)."""
+    keys = keys or {}
     controlled = np.linalg.norm(response, axis=0) > 0
     out = []
     for pattern in _by_pattern(matrices):
         d_p = response * pattern_mask(pm, sensors, pattern)[:, None]
         modes = [i for i in observed[pattern] if controlled[int(i)]]
         err = lo_closure_error(matrices[pattern], d_p, modes)
-        out.append(check(f"lo_lut_{_label(pattern)}", err, th.max_lo_closure_error, "<="))
+        lab = _label(pattern)
+        read = [keys.get(f"multirate_lut/lo/{lab}"), keys.get("lo_reconstructor")]
+        out.append(check(f"lo_lut_{lab}", err, th.max_lo_closure_error, "<=", products=read))
     return out
 
 
-def ref_lut_checks(pm, sensors, matrices, observed, response, th) -> list[GateCheck]:
+def ref_lut_checks(pm, sensors, matrices, observed, response, th, keys=None) -> list[GateCheck]:
     """``ref_lut_<pattern>_gain`` / ``_sign`` (:func:`ref_gain_and_sign`) of every Ref
-    pattern on the runner's own ``response`` (stacked Ref slopes × Ref modes)."""
+    pattern on the runner's own ``response`` (stacked Ref slopes × Ref modes). ``keys``:
+    the product set's keys (each check reads the pattern's ``multirate_lut`` entry and
+    the products of ``Π P E`` and M2C the response went through)."""
+    keys = keys or {}
+    through = [keys.get(n) for n in ("ref_reconstructor", "projection", "virtual_to_physical",
+                                     "modal_basis")]  # fmt: skip
     out = []
     for pattern in _by_pattern(matrices):
         d_p = response * pattern_mask(pm, sensors, pattern)[:, None]
         gain, sign = ref_gain_and_sign(matrices[pattern], d_p, observed[pattern])
         lab = _label(pattern)
-        out += [check(f"ref_lut_{lab}_gain", gain, th.max_ref_gain_error, "<="),
-                check(f"ref_lut_{lab}_sign", sign, th.min_ref_eigenvalue, ">=")]  # fmt: skip
+        read = [keys.get(f"multirate_lut/ref/{lab}"), *through]
+        out += [check(f"ref_lut_{lab}_gain", gain, th.max_ref_gain_error, "<=", products=read),
+                check(f"ref_lut_{lab}_sign", sign, th.min_ref_eigenvalue, ">=",
+                      products=read)]  # fmt: skip
     return out
 
 
@@ -643,10 +663,15 @@ def factor_checks(cfg: SystemConfig, ps: ProductSet, th: AlgebraicThresholds | N
     tol = th.max_mc_factor_error
     if ps.r.dtype == np.float32:  # products computed in float32 (compute.dtype)
         tol = max(tol, th.max_mc_factor_error_float32)
-    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u), tol, "<=")]
+    k = ps.keys.get
+    read = [k(n) for n in ("command_matrix", "reconstructor", "projection",
+                           "virtual_to_physical", "layer_interaction")]  # fmt: skip
+    out = [check("mc_factors", mc_factor_error(ps.mc, ps.r, ps.p, ps.pi, u), tol, "<=",
+                 products=read)]  # fmt: skip
     if ps.h is not None and ps.h.shape == (n_modes, n_modes) and ps.d_dm is not None:
         out.append(check("polc_h_consistent", polc_h_error(ps.h, ps.mc, ps.d_dm),
-                         th.max_h_error, "<="))  # fmt: skip
+                         th.max_h_error, "<=",
+                         products=[k("command_matrix"), k("polc")]))  # fmt: skip
     return tuple(out)
 
 
@@ -676,25 +701,27 @@ def algebraic_checks(
     out = list(factors if factors is not None else factor_checks(cfg, ps, th) or ())
     response = runner_dm_mode_response(cfg, pm, ps.m2c)
     mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, response=response)
-    out += [check(f"dm_interaction_{d}", v, th.max_dm_interaction_mismatch, "<=")
-            for d, v in mis.items()]  # fmt: skip
+    dm_read = [ps.keys.get("polc"), ps.keys.get("modal_basis")]  # D_DM, M2C
+    out += [check(f"dm_interaction_{d}", v, th.max_dm_interaction_mismatch, "<=",
+                  products=dm_read) for d, v in mis.items()]  # fmt: skip
     mis = dm_interaction_mismatch(cfg, pm, ps.m2c, ps.d_dm, per_mode=True, response=response)
     del response
-    out += [check(f"dm_interaction_modes_{d}", v, th.max_dm_mode_mismatch, "<=")
-            for d, v in mis.items()]  # fmt: skip
+    out += [check(f"dm_interaction_modes_{d}", v, th.max_dm_mode_mismatch, "<=",
+                  products=dm_read) for d, v in mis.items()]  # fmt: skip
     rows = _rows(pm, lgs)
     n2 = spectral_norm(ps.mc)
     for w in lgs:
         sig = runner_ttf_signatures(pm, w)[rows]
         leak = ttf_leak(ps.mc, sig, n2)
-        out.append(check(f"mc_ttf_blind_{w}", leak, th.max_ttf_leak, "<="))
-    out += filter_checks(cfg, ps.filters, th)
+        out.append(check(f"mc_ttf_blind_{w}", leak, th.max_ttf_leak, "<=",
+                         products=[ps.keys.get("command_matrix")]))  # fmt: skip
+    out += filter_checks(cfg, ps.filters, th, key=ps.keys.get("temporal_filters"))
     if ps.lo_matrices is not None and ps.lo_combiner is not None:
         sensors = [w.name for w in cfg.wfs if w.kind == "lo"]
         resp = lo_response(pm, sensors, ps.lo_combiner)
-        out += lo_lut_checks(pm, sensors, ps.lo_matrices, ps.lo_observed, resp, th)
+        out += lo_lut_checks(pm, sensors, ps.lo_matrices, ps.lo_observed, resp, th, ps.keys)
     if ps.ref_matrices is not None and ps.ref_to_dm is not None:
         sensors = [w.name for w in cfg.wfs if w.kind == "ref"]
         resp = ref_response(pm, sensors, ps.m2c, ps.ref_to_dm)
-        out += ref_lut_checks(pm, sensors, ps.ref_matrices, ps.ref_observed, resp, th)
+        out += ref_lut_checks(pm, sensors, ps.ref_matrices, ps.ref_observed, resp, th, ps.keys)
     return tuple(out)

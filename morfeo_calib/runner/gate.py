@@ -124,6 +124,28 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    are the algebraic checks', ``ref_lut_<pattern>_gain`` and
    ``temporal_filters_ref_response``).
 
+6. **Coverage** (:mod:`~morfeo_calib.runner.coverage`, issue 29; last, by
+   :func:`with_coverage`): every check lists the store keys of the products it read
+   (``GateCheck.products``; a closed-loop check the products the loop applied — its
+   look-up-table entries only for the validity patterns it met). The products judged
+   are those *of the node validated*: what the pipeline plans for the configuration at
+   the gate's elevation (every stage of the default graph: the HO chain at that node, the
+   node-independent products, every LGS pattern's degraded command matrix, every LUT
+   entry) that the store holds — the build's manifest first, as the loop loads them; a
+   versioned product (``inputs.parent``, the NCPA LUT after a telemetry update) by its
+   newest version, the one the RTC loads — and the store's products of the types no
+   stage writes for this configuration at that elevation (or without one). Products of
+   other nodes or configurations, and superseded versions, are not judged here. Each
+   product's stage (or type) declares how it is judged
+   (:class:`~morfeo_calib.products.registry.GateCoverage`); one the RTC reads that no
+   check matching its declared patterns read — or one of an undeclared stage or type —
+   fails the check ``products_unjudged`` (its ``products`` name them). The report's
+   ``coverage`` (``to_dict()["coverage"]``: key → type, stage, conditions, kinds,
+   judged, checks) lists every product of the node with the checks that read it.
+   The LO and Ref look-up-table checks (``lo_lut_<pattern>``, ``ref_lut_<pattern>_*``)
+   and the loops read the ``multirate_lut`` entries the RTC applies, the all-valid one
+   included (:mod:`~morfeo_calib.runner.loop_products`), never a reconstructor's copy.
+
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
 """
@@ -149,6 +171,7 @@ from morfeo_calib.runner.algebraic_checks import (
 )
 from morfeo_calib.runner.checks import GateCheck  # noqa: F401
 from morfeo_calib.runner.checks import check as _check
+from morfeo_calib.runner.coverage import coverage_checks, loop_keys, node_products
 from morfeo_calib.runner.lgs_disturbances import LGSDisturbance
 from morfeo_calib.runner.loop import LoopProducts, LoopResult, load_products, run_loop
 from morfeo_calib.runner.loop_analysis import loop_analysis_checks
@@ -297,6 +320,9 @@ class GateReport:
     run: dict
     thresholds: GateThresholds
     products: dict[str, str] = field(default_factory=dict)
+    #: per product of the node judged, the checks that read it (:mod:`~morfeo_calib.
+    #: runner.coverage`; empty when the gate ran on products without their store)
+    coverage: dict[str, dict] = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
@@ -332,6 +358,7 @@ class GateReport:
                 "run": self.run,
                 "thresholds": asdict(self.thresholds),
                 "products": self.products,
+                "coverage": self.coverage,
             }
         )
 
@@ -352,19 +379,24 @@ def dm_interaction_mismatch(cfg: SystemConfig, pm: PhysicalModel, products: Loop
     return _dm_mismatch(cfg, pm, products.m2c, products.d_dm)
 
 
-def checks_of(result: LoopResult, steps: int, th: GateThresholds) -> tuple[GateCheck, ...]:
-    """The gate's checks of one loop run."""
+def checks_of(
+    result: LoopResult, steps: int, th: GateThresholds, products: tuple[str, ...] = ()
+) -> tuple[GateCheck, ...]:
+    """The gate's checks of one loop run; ``products``: the store keys of what the loop
+    applied (:func:`~morfeo_calib.runner.coverage.loop_keys`)."""
     f = result.in_field
     strehl = float(np.min(result.strehl_tt_removed[f])) if not result.diverged else 0.0
+    p = products
     return (
-        _check("loop_stable_frames", result.frames_run, steps, ">=", "frame"),
+        _check("loop_stable_frames", result.frames_run, steps, ">=", "frame", p),
         _check("field_residual_ratio_tt_removed", field_residual_ratio(result),
-               th.max_field_residual_ratio, "<="),
-        _check("field_strehl_k_tt_removed_min", strehl, th.min_field_strehl, ">="),
-        _check("command_growth", result.command_growth, th.max_command_growth, "<="),
-        _check("residual_growth", result.residual_growth, th.max_residual_growth, "<="),
+               th.max_field_residual_ratio, "<=", products=p),
+        _check("field_strehl_k_tt_removed_min", strehl, th.min_field_strehl, ">=", products=p),
+        _check("command_growth", result.command_growth, th.max_command_growth, "<=", products=p),
+        _check("residual_growth", result.residual_growth, th.max_residual_growth, "<=",
+               products=p),
         _check("field_tip_tilt_ratio", field_tip_tilt_ratio(result),
-               th.max_field_tip_tilt_ratio, "<="),
+               th.max_field_tip_tilt_ratio, "<=", products=p),
     )  # fmt: skip
 
 
@@ -557,8 +589,9 @@ def validate_products(
         product_set = None  # R and P (5 + 2 GB at full scale) are not needed any more
     elif products.d_dm is not None:
         keys = dict(products.keys)
+        read = (keys.get("polc"), keys.get("modal_basis"))
         pre = tuple(
-            _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=")
+            _check(f"dm_interaction_{dm}", v, th.max_dm_interaction_mismatch, "<=", products=read)
             for dm, v in _dm_mismatch(cfg, pm, products.m2c, products.d_dm).items()
         )
     else:
@@ -598,7 +631,8 @@ def validate_products(
         dist = LGSDisturbance(pm, steps, jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
                               sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
     result = run_loop(pm, products, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
-    checks = pre + analysis + checks_of(result, steps, th)
+    applied = loop_keys(products, result)  # what the loop ran (its LUT patterns included)
+    checks = pre + analysis + checks_of(result, steps, th, applied)
     metrics = metrics_of(result)
     if paired_reference and not inhibited and not result.diverged:
         from morfeo_calib.runner.mmse_reference import runner_statistics
@@ -620,10 +654,12 @@ def validate_products(
             "model_open_loop_nm": model["open_loop_nm"],
             "node_pitch_m": stats.node_pitch_m,
         }
+        static = (products.keys.get("command_matrix"), products.keys.get("modal_basis"))
         checks = checks + (
-            _check("reference_residual_ratio", ratio, th.max_reference_residual_ratio, "<="),
+            _check("reference_residual_ratio", ratio, th.max_reference_residual_ratio, "<=",
+                   products=applied),
             _check("reference_model_residual_ratio", model["ratio"],
-                   th.max_reference_model_residual_ratio, "<="),
+                   th.max_reference_model_residual_ratio, "<=", products=static),
         )  # fmt: skip
     seg = int(th.lo_pattern_segment_frames)
     if seg > 0 and products.lo is not None and not inhibited and not result.diverged:
@@ -736,6 +772,8 @@ def validate(
 
     A malformed product set (a dataset missing or of the wrong shape) raises
     :class:`~morfeo_calib.errors.ProductIntegrityError` naming the product (CLI exit 3).
+    Last, the coverage of the node's products (:func:`with_coverage`, check
+    ``products_unjudged``; module docstring, item 6).
     """
     th = thresholds or GateThresholds.from_config(cfg)
     if steps is not None:
@@ -762,4 +800,16 @@ def validate(
         from morfeo_calib.runner.ncpa_truth import gate_ncpa
 
         report = gate_ncpa(cfg, store, products, report)
-    return report
+    return with_coverage(cfg, store, elev, report)
+
+
+def with_coverage(cfg: SystemConfig, store: Store, elevation_deg: float, report: GateReport):
+    """``report`` with its ``coverage`` section and the check ``products_unjudged``
+    (:mod:`~morfeo_calib.runner.coverage`): the node's products — what the pipeline
+    plans for ``cfg`` at this elevation and the store holds, the newest version of a
+    versioned one, and the store's products of stage-less types for this configuration
+    at this elevation — each with the checks that read it; one the RTC reads that no
+    check declared for it read fails the gate. Run last, after every other check."""
+    nodes = node_products(cfg, store, elevation_deg)
+    section, unjudged = coverage_checks(nodes, report.checks)
+    return replace(report, checks=report.checks + (unjudged,), coverage=section)

@@ -66,11 +66,18 @@ def analyze_products(cfg, products) -> dict[str, ModalLoopAnalysis]:
 
 
 def loop_analysis_checks(cfg, products) -> tuple:
-    """The gate's checks of :func:`analyze_products` (module docstring)."""
+    """The gate's checks of :func:`analyze_products` (module docstring); each lists the
+    products its loop matrix and filter came from (``temporal_filters``, and for the HO
+    loop the command and POLC matrices)."""
     limit = float(cfg.validation.max_sensitivity_peak)
+    k = products.keys.get
     checks = []
     for name, a in analyze_products(cfg, products).items():
+        read = [k("temporal_filters")]
+        if name == "ho":
+            read += [k("command_matrix"), k("polc")]
         checks.append(_check(f"{name}_worst_mode_sensitivity_peak", a.worst_sensitivity_peak,
-                             limit, "<="))  # fmt: skip
-        checks.append(_check(f"{name}_unstable_modes", a.n_unstable, 0, "<=", "mode"))
+                             limit, "<=", products=read))  # fmt: skip
+        checks.append(_check(f"{name}_unstable_modes", a.n_unstable, 0, "<=", "mode",
+                             products=read))  # fmt: skip
     return tuple(checks)

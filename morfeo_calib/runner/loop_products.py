@@ -9,6 +9,12 @@ masked_controller.ControllerSpec`), the POLC ``H`` and ``D_DM`` — with the LO 
 (:class:`~morfeo_calib.runner.truth_loop.TruthProducts`) products when the store holds
 them. Every field is a plain array, a typed spec or a typed sub-product: the loop
 (:mod:`morfeo_calib.runner.loop`) never sees a store.
+
+The LO and Ref matrices of every validity pattern, the all-valid one included, are the
+``multirate_lut`` entries — what the RTC applies — never the ``lo_reconstructor`` /
+``ref_reconstructor`` copy of the all-valid one (those products give the combiner, the
+DC weights and the Ref modes per layer); ``keys["multirate_lut/<loop>/<pattern>"]`` is
+each entry's store key.
 """
 
 from __future__ import annotations
@@ -179,10 +185,9 @@ def load_lo_products(
     lo = _entry(store, planned, "lo_reconstructor", {})
     keys["lo_reconstructor"] = lo.key
     prod = store.read(lo.key)
+    # every pattern's matrix is the multirate_lut entry the RTC applies, the all-valid
+    # one included (not the lo_reconstructor's copy of it)
     mats, observed, _ = _ngs_lut(store, planned, "lo", len(sensors), keys)
-    full = (True,) * len(sensors)
-    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
-    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
     if "lo_focus/num" not in filters.datasets:
         raise ProductNotFoundError("temporal_filters has no lo_focus controller")
     return LOProducts(
@@ -235,10 +240,8 @@ def load_truth_products(
         p = pi @ p
     counts = [int(n) for n in prod.datasets["modes_per_layer"].data]
     e = layer_embedding(counts, [layer.n_modes for layer in cfg.reconstruction])
+    # the multirate_lut entries, the all-valid one included (module docstring)
     mats, observed, _ = _ngs_lut(store, planned, "ref", len(sensors), keys)
-    full = (True,) * len(sensors)
-    mats[full] = np.asarray(prod.datasets["R"].data, dtype=float)
-    observed[full] = tuple(int(k) for k in prod.datasets["observed"].data)
     return TruthProducts(
         sensors=sensors,
         matrices=mats,
@@ -300,6 +303,7 @@ def load_products(
     if lgs_validity is None:  # the interaction the products assume, for the gate's check
         pe = _entry(store, planned, "polc", ho_node)
         d_dm = np.asarray(store.read(pe.key).datasets["D_DM"].data, dtype=float)
+        keys["polc"] = pe.key
     lo_products = truth_products = None
     if ngs_loops:
         try:

@@ -199,9 +199,12 @@ def gate_ncpa(cfg, store, products, report):
         for it in plan(cfg, default_graph(), store, ["ncpa_lut"], [{}])
         if it.stage.name == "ncpa_lut"
     )
+    lut_key: str | None = None  # the stored LUT read (None: built here from the model)
     try:
-        lut = NCPALut.from_product(store.read(lut_head(store, root)))
+        lut_key = lut_head(store, root)
+        lut = NCPALut.from_product(store.read(lut_key))
     except ProductNotFoundError:
+        lut_key = None
         lut = build_lut(cfg, products.m2c)
     mc_key = products.keys.get("command_matrix")
     mc = store.read(mc_key) if mc_key else None
@@ -236,5 +239,11 @@ def gate_ncpa(cfg, store, products, report):
         "lut_version": lut.version,
         "modal_offsets_from": preset.metadata["modal_offsets_from"],
     }
-    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=")
+    from morfeo_calib.runner.coverage import ho_keys, truth_keys
+
+    read = [lut_key, *ho_keys(products.keys)]
+    if products.truth is not None:
+        read += truth_keys(products.keys, ())  # its Ref loop (the LUT entries: lut_* checks)
+    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=",
+                   products=read)  # fmt: skip
     return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))

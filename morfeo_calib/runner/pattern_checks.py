@@ -36,6 +36,7 @@ import numpy as np
 
 from morfeo_calib.runner.checks import GateCheck
 from morfeo_calib.runner.checks import check as _check
+from morfeo_calib.runner.coverage import ho_keys, lo_keys
 from morfeo_calib.runner.loop import LoopProducts, run_loop
 from morfeo_calib.runner.ngs_sensors import PatternSchedule
 from morfeo_calib.runner.physical_model import PhysicalModel
@@ -125,8 +126,10 @@ def lo_pattern_checks(
     else:
         ratios = segment_ratios(pm, names, schedule, r.rate_hz, steps)
     checks = tuple(
-        _check(f"lo_pattern_{lab}_tip_tilt_ratio", v, threshold, "<=") for lab, v in ratios.items()
-    )
+        _check(f"lo_pattern_{lab}_tip_tilt_ratio", v, threshold, "<=",
+               products=ho_keys(products.keys) + lo_keys(products.keys, [lab]))
+        for lab, v in ratios.items()
+    )  # fmt: skip
     figures = {
         "steps": steps,
         "segment_frames": segment,

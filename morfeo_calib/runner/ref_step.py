@@ -48,6 +48,7 @@ from morfeo_calib.control.adapters import from_controller
 from morfeo_calib.control.filters import DelayLine
 from morfeo_calib.runner.checks import GateCheck
 from morfeo_calib.runner.checks import check as _check
+from morfeo_calib.runner.coverage import truth_keys, used_patterns
 from morfeo_calib.runner.loop import LoopProducts, run_loop
 from morfeo_calib.runner.masked_controller import MaskedController
 from morfeo_calib.runner.ngs_sensors import cycle_period
@@ -176,6 +177,7 @@ def ref_step_checks(
     bias = lgs_bias(pm)
     runs: dict[tuple[bool, bool], np.ndarray] = {}
     diverged = False
+    patterns: set[str] = set()  # the Ref patterns the runs applied
     for on in (True, False):
         for biased in (True, False):
             pm.reset_noise()
@@ -190,6 +192,7 @@ def ref_step_checks(
                          science_every=steps, open_loop_every=steps, frozen=True,
                          lgs_slope_bias=bias if biased else None, on_frame=keep)  # fmt: skip
             diverged |= r.diverged or len(out) != CYCLES
+            patterns |= set(used_patterns(r.ngs, "ref"))
             runs[on, biased] = np.array(out) if len(out) == CYCLES else np.zeros((CYCLES, 1))
     if diverged:
         ratio, rms, q = math.nan, math.inf, np.full(CYCLES, math.inf)
@@ -201,7 +204,9 @@ def ref_step_checks(
         q = np.divide(z_on, z_off_k, out=np.full(CYCLES, math.inf), where=z_off_k != 0)
         ratio, rms = fitted_gain_ratio(cfg, q, FIRST_FITTED_CYCLE)
     error = abs(math.log2(ratio)) if rms <= MAX_FIT_RMS else math.inf
-    checks = (_check("ref_step_gain_error", error, math.log2(MAX_GAIN_RATIO), "<="),)
+    read = truth_keys(products.keys, sorted(patterns))  # the Ref loop's products
+    checks = (_check("ref_step_gain_error", error, math.log2(MAX_GAIN_RATIO), "<=",
+                     products=read),)  # fmt: skip
     q_exp = expected_remaining(cfg, CYCLES)
     figures = {
         "z5_amplitude_nm": AMPLITUDE_M * 1e9,
