@@ -79,6 +79,32 @@ def full_build(mini_cfg, tmp_path_factory):
     return store, items, report, trace
 
 
+@pytest.fixture(scope="session")
+def full_gate_store(mini_cfg, gate_store, tmp_path_factory):
+    """A copy of ``gate_store`` with every other stage of mini's node built into it (the
+    degraded command matrices, the NCPA LUT, the Ref gain table: a few seconds): every
+    product of the node. Tests that alter products work on a copy."""
+    import shutil
+
+    from morfeo_calib.pipeline.build import elevation_nodes, plan, run_plan
+    from morfeo_calib.pipeline.executors import make_executor
+    from morfeo_calib.pipeline.registry import default_graph
+    from morfeo_calib.products.store import Store
+
+    store = Store(shutil.copytree(gate_store.root, tmp_path_factory.mktemp("full_gate") / "s"))
+    items = plan(mini_cfg, default_graph(), store, None, elevation_nodes(mini_cfg))
+    run_plan(mini_cfg, items, store, make_executor(workers=1))
+    return store
+
+
+@pytest.fixture(scope="session")
+def full_gate_report(mini_cfg, full_gate_store):
+    """``validate`` of every product of mini's node at its own elevation (60°), seed 0."""
+    from morfeo_calib.runner.gate import validate
+
+    return validate(mini_cfg, full_gate_store, 60.0, seed=0)
+
+
 def gate_store_with(cfg, gate_store, directory: Path, elevations) -> object:
     """A copy of the session's ``gate_store`` in ``directory`` with the gate's products
     (``GATE_STAGES``) added at the elevation nodes ``elevations`` [deg]."""

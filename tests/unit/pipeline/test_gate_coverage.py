@@ -13,6 +13,7 @@ import pytest
 from morfeo_calib.pipeline.registry import default_graph
 from morfeo_calib.products import registry
 from morfeo_calib.products.registry import GateCoverage
+from morfeo_calib.runner.coverage import UNJUDGED
 
 
 def _stage_less_types():
@@ -38,24 +39,6 @@ def test_every_registered_type_is_covered_by_a_stage_or_its_own_declaration():
     assert set(registry.names()) <= by_stage | own
 
 
-def test_a_new_stage_without_a_declaration_is_caught(monkeypatch):
-    """The rule bites on a stage added later (a plugin's, or ``lo_gain`` when it lands)."""
-    import dataclasses
-
-    from morfeo_calib.pipeline import registry as pipeline_registry
-    from morfeo_calib.pipeline.graph import StageGraph
-
-    base = default_graph()
-    new = dataclasses.replace(base["temporal_filters"], name="lo_gain", gate=None)
-    monkeypatch.setattr(
-        pipeline_registry,
-        "default_graph",
-        lambda: StageGraph([*(base[n] for n in base.names()), new]),
-    )
-    g = pipeline_registry.default_graph()
-    assert [n for n in g.names() if g[n].gate is None] == ["lo_gain"]
-
-
 def test_declarations_are_consistent():
     g = default_graph()
     decls = [g[n].gate for n in g.names()] + [pt.gate for pt in _stage_less_types()]
@@ -68,3 +51,39 @@ def test_declarations_are_consistent():
         GateCoverage(("not_read_by_rtc", "algebraic"), ("x",), "both")
     assert GateCoverage(("closed_loop",), ("field_*",), "r").judged_by("field_residual_ratio")
     assert not fnmatch.fnmatchcase("lo_lut_111", "ref_lut_*")
+
+
+def test_declared_patterns_name_checks_that_read_products_of_their_stage(full_gate_report):
+    report = full_gate_report
+    """Every check-name pattern declared for a stage whose products the RTC reads matches
+    a check of the real run (``validate`` of every mini product, the session's
+    ``full_gate_report``) that read one of that stage's products; a type no stage
+    writes, when the store holds products of it, likewise."""
+    g = default_graph()
+    stale = []
+    for name in g.names():
+        gate = g[name].gate
+        if gate is None or not gate.read_by_rtc:
+            continue
+        keys = {k for k, c in report.coverage.items() if c["stage"] == name}
+        assert keys, f"mini's store holds no product of stage {name}"
+        read = [c.name for c in report.checks if keys & set(c.products)]
+        stale += [(name, p) for p in gate.checks if not fnmatch.filter(read, p)]
+    for key, c in report.coverage.items():
+        gate = registry.get(c["product"]).gate
+        if c["stage"] is None and gate is not None and gate.read_by_rtc:
+            read = [x.name for x in report.checks if key in x.products]
+            stale += [(c["product"], p) for p in gate.checks if not fnmatch.filter(read, p)]
+    assert not stale, f"declared patterns that no check of the run matches: {stale}"
+
+
+def test_no_product_the_rtc_reads_is_left_unjudged(full_gate_report):
+    """The rule on the real run: every product of mini's node that the RTC reads was read
+    by a check its declaration names (``products_unjudged`` passes)."""
+    report = full_gate_report
+    bad = {
+        k: c["stage"] for k, c in report.coverage.items() if c["read_by_rtc"] and not c["judged"]
+    }
+    assert not bad, f"unjudged products: {sorted(set(bad.values()))}"
+    (c,) = [c for c in report.checks if c.name == UNJUDGED]
+    assert c.passed and c.value == 0
