@@ -299,6 +299,11 @@ def gate_ncpa(cfg, store, products, report):
         "preset_key": preset.key,
         "modal_offsets_from": preset.metadata["modal_offsets_from"],
     }
+    from morfeo_calib.runner.coverage import ho_keys, truth_keys
+
+    read = [key, *ho_keys(products.keys)]
+    if products.truth is not None:
+        read += truth_keys(products.keys, ())  # its Ref loop (the LUT entries: lut_* checks)
     check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=",
-                   products=(lut.key, mc_key))  # fmt: skip
+                   products=read)  # fmt: skip
     return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))
