@@ -357,10 +357,64 @@ def ncpa_table_checks(cfg, store, products, report, elevation_deg: float):
     lut, lut_fig = ncpa_lut_checks(cfg, store, elevation_deg, products.mc, mc_key, products.m2c)
     zenith = zenith_from_elevation(elevation_deg)
     gain, gain_fig = ref_gain_checks(cfg, store, products.truth, zenith)
+    presets = stored_preset_checks(cfg, store, elevation_deg)
     metrics = dict(report.metrics)
     keys = dict(report.products)
     for name, fig in (("ncpa_lut", lut_fig), ("ref_gain_lut", gain_fig)):
         if fig:
             metrics[name] = fig
             keys[name] = str(fig.get("lut_key") or fig.get("key"))
-    return replace(report, checks=report.checks + lut + gain, metrics=metrics, products=keys)
+    checks = report.checks + lut + gain + presets
+    return replace(report, checks=checks, metrics=metrics, products=keys)
+
+
+def stored_preset_checks(cfg, store, elevation_deg: float) -> tuple[GateCheck, ...]:
+    """The checks of every ``ncpa_preset`` the store holds for ``cfg`` at the gate's
+    elevation (what ``ncpa preset`` wrote for the RTC): ``ncpa_preset_<key>_lut`` — its LGS
+    coefficients and slope offsets against those the preset's own code interpolates from
+    the LUT it names (relative, ≤ 1e-6: the stored preset is the LUT's), and
+    ``ncpa_preset_<key>_truth`` — its LGS coefficients against the runner's own NCPA at its
+    condition (≤ :data:`MAX_RELATIVE_RESIDUAL`). A preset whose LUT is not in the store, or
+    that does not parse, fails with ``inf``."""
+    from morfeo_calib.config.loader import config_sha256
+    from morfeo_calib.errors import MorfeoError
+    from morfeo_calib.ncpa.lut import NCPALut
+    from morfeo_calib.ncpa.preset import lgs_offsets
+
+    sha = config_sha256(cfg)
+    out: list[GateCheck] = []
+    basis = basis_noll(cfg.ncpa)
+    source: Truth | None = None
+    for e in store.entries("ncpa_preset"):
+        c = e.conditions
+        if e.config_sha256 != sha or not math.isclose(
+            float(c.get("elevation_deg", math.nan)), float(elevation_deg), abs_tol=1e-9
+        ):
+            continue  # fmt: skip
+        name = f"ncpa_preset_{e.key[:12]}"
+        el, rot, na = (
+            float(c[k]) for k in ("elevation_deg", "derotation_deg", "sodium_altitude_m")
+        )
+        try:
+            preset = store.read(e.key)
+            lut_key = preset.inputs["ncpa_lut"]
+            lut = NCPALut.from_product(store.read(lut_key))
+            coef, slopes, _, _, _, _ = lgs_offsets(cfg, lut, el, rot, na)
+            stored_c = np.asarray(preset.datasets["lgs/coefficients"].data, float)
+            stored_s = np.concatenate([np.asarray(preset.datasets[f"lgs/slope_offsets/{w}"].data)
+                                       for w in slopes])  # fmt: skip
+            lut_s = np.concatenate([np.asarray(slopes[w]) for w in slopes])
+            consistent = max(_relative(stored_c, coef), _relative(stored_s, lut_s))
+            if source is None:
+                source = Truth(cfg, basis)
+            truth = _relative(stored_c, source.at(el, rot, na)) if tuple(lut.basis_noll) == basis \
+                else math.inf  # fmt: skip
+            read: tuple[str, ...] = (e.key, lut_key)
+        except (KeyError, ValueError, IndexError, MorfeoError):
+            consistent = truth = math.inf
+            read = (e.key,)
+        out += [
+            _check(f"{name}_lut", consistent, 1e-6, "<=", products=read),
+            _check(f"{name}_truth", truth, MAX_RELATIVE_RESIDUAL, "<=", products=read),
+        ]
+    return tuple(out)

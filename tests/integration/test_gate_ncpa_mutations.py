@@ -218,3 +218,32 @@ def test_a_measured_table_is_judged_against_its_file(mini_cfg, tables_store, pro
         tables_store.write(original)
     failed = {c.name for c in bad if not c.passed}
     assert "ncpa_lut_nodes" in failed and "ncpa_lut_el60_rot100_na90km" in failed
+
+
+def test_a_stored_preset_is_judged_against_its_lut_and_the_runners_truth(mini_cfg, tables_store):
+    """What ``ncpa preset`` writes for the RTC at the gate's elevation is judged: equal
+    to the preset of the LUT it names, and close to the runner's own NCPA; a preset
+    flipped under its own key fails both."""
+    from morfeo_calib.ncpa.lut import NCPALut
+    from morfeo_calib.ncpa.preset import make_preset
+    from morfeo_calib.runner.ncpa_checks import head_lut_key, stored_preset_checks
+
+    store = tables_store
+    lut = NCPALut.from_product(store.read(head_lut_key(mini_cfg, store)))
+    preset = make_preset(mini_cfg, lut, ELEV, 100.0, 92000.0)
+    store.write(preset)
+    name = f"ncpa_preset_{preset.key[:12]}"
+    checks = {c.name: c for c in stored_preset_checks(mini_cfg, store, ELEV)}
+    assert checks[f"{name}_lut"].passed and checks[f"{name}_lut"].value < 1e-9
+    assert checks[f"{name}_truth"].passed
+    assert preset.key in checks[f"{name}_truth"].products
+    assert not [c for c in stored_preset_checks(mini_cfg, store, 45.0) if name in c.name]
+    datasets = dict(preset.datasets)
+    old = datasets["lgs/coefficients"]
+    datasets["lgs/coefficients"] = Dataset(-np.asarray(old.data), old.units, old.dims)
+    store.write(dataclasses.replace(preset, datasets=datasets, provenance={}))
+    try:
+        bad = {c.name: c for c in stored_preset_checks(mini_cfg, store, ELEV)}
+        assert not bad[f"{name}_lut"].passed and not bad[f"{name}_truth"].passed
+    finally:
+        store.write(preset)
