@@ -35,7 +35,9 @@ transposes, the reader transposes back).
 ``\\x89HDF\\r\\n\\x1a\\n`` or FITS ``SIMPLE  =``). Every problem — unknown format, missing
 group, dataset or attribute, wrong dtype or shape — raises
 :class:`~morfeo_calib.misregistration.measurement.BadMeasurement` naming the file, the
-pair and the field. :func:`write_measured` writes HDF5 atomically (temporary file in
+pair and the field; an HDF5 file whose structures cannot be read past its header
+(truncated, corrupted) raises :class:`~morfeo_calib.errors.ProductIntegrityError`
+(exit 3) naming the file. :func:`write_measured` writes HDF5 atomically (temporary file in
 the same directory, fsync, ``os.replace``).
 """
 
@@ -49,7 +51,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from morfeo_calib.errors import MorfeoError
+from morfeo_calib.errors import MorfeoError, ProductIntegrityError
 from morfeo_calib.misregistration.demodulation import demodulate
 from morfeo_calib.misregistration.measurement import BadMeasurement, MeasuredInteraction
 
@@ -180,25 +182,34 @@ def _read_hdf5(p: Path) -> list[MeasuredInteraction]:
         fh = h5py.File(p, "r")
     except OSError as exc:
         raise BadMeasurement(f"{p}: cannot open as HDF5 ({exc})") from exc
+    try:
+        with fh:
+            return _read_open_hdf5(fh, p)
+    except OSError as exc:  # HDF5 met corrupted or truncated structures while reading
+        raise ProductIntegrityError(
+            f"{p}: corrupt or truncated HDF5 file, cannot be read ({exc})"
+        ) from None
+
+
+def _read_open_hdf5(fh, p: Path) -> list[MeasuredInteraction]:
     out: list[MeasuredInteraction] = []
-    with fh:
-        fmt = _attr(fh, "format", f"{p}")
-        if isinstance(fmt, bytes):
-            fmt = fmt.decode()
-        if fmt != FORMAT:
-            raise BadMeasurement(f"{p}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
-        version = _as_float(_attr(fh, "version", f"{p}"), f"{p}", "version")
-        if version != VERSION:
-            raise BadMeasurement(f"{p}: unsupported version {version:g} (this reader: {VERSION})")
-        for wfs in sorted(fh):
-            if not isinstance(fh[wfs], h5py.Group):
-                raise BadMeasurement(f"{p}: /{wfs} is not a group (expected /<wfs>/<dm>)")
-            for dm in sorted(fh[wfs]):
-                grp = fh[wfs][dm]
-                where = f"{p}: pair {wfs}/{dm}"
-                if not isinstance(grp, h5py.Group):
-                    raise BadMeasurement(f"{where}: /{wfs}/{dm} is not a group")
-                out.append(_read_group(grp, wfs, dm, where, str(p)))
+    fmt = _attr(fh, "format", f"{p}")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode()
+    if fmt != FORMAT:
+        raise BadMeasurement(f"{p}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
+    version = _as_float(_attr(fh, "version", f"{p}"), f"{p}", "version")
+    if version != VERSION:
+        raise BadMeasurement(f"{p}: unsupported version {version:g} (this reader: {VERSION})")
+    for wfs in sorted(fh):
+        if not isinstance(fh[wfs], h5py.Group):
+            raise BadMeasurement(f"{p}: /{wfs} is not a group (expected /<wfs>/<dm>)")
+        for dm in sorted(fh[wfs]):
+            grp = fh[wfs][dm]
+            where = f"{p}: pair {wfs}/{dm}"
+            if not isinstance(grp, h5py.Group):
+                raise BadMeasurement(f"{where}: /{wfs}/{dm} is not a group")
+            out.append(_read_group(grp, wfs, dm, where, str(p)))
     if not out:
         raise BadMeasurement(f"{p}: no /<wfs>/<dm> group")
     return out

@@ -12,10 +12,13 @@ Layout (h5py; root attributes ``format = "morfeo_calib.subaperture_flux"``,
 Each dataset carries the SHA-256 of its array (little-endian float64, C order) as the
 attribute ``sha256``; the reader recomputes it and refuses a map that no longer matches
 (exit 3, :class:`~morfeo_calib.errors.ProductIntegrityError`), naming the WFS and the
-dataset. A dataset without the attribute (another writer) is read unchecked. Every other
-problem — not HDF5, wrong format or version, a missing dataset, a wrong shape or dtype,
-non-finite values, a non-positive 1σ — raises :class:`~morfeo_calib.pupil.fit.BadFlux`
-(exit 2) naming the file, the WFS and the field. :func:`write_flux` writes atomically.
+dataset. A dataset without the attribute (another writer) is read unchecked. A file HDF5
+cannot read — truncated, or with corrupted internal structures — is an integrity error
+as well (exit 3), naming the file. Every other problem — not HDF5, wrong format, a
+``version`` that is not the integer :data:`VERSION` (a string, 1.7, 2), a missing
+dataset, a wrong shape or dtype, non-finite values, a non-positive 1σ — raises
+:class:`~morfeo_calib.pupil.fit.BadFlux` (exit 2) naming the file, the WFS and the
+field. :func:`write_flux` writes atomically.
 """
 
 from __future__ import annotations
@@ -40,9 +43,36 @@ def _str(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
+def check_version(value, where: str) -> None:
+    """Refuse (:class:`BadFlux`) a ``version`` attribute other than the integer
+    :data:`VERSION`: missing, not a number, not an integer (1.7) or another version."""
+    a = np.asarray(value) if value is not None else None
+    ok = (
+        a is not None
+        and a.size == 1
+        and a.dtype.kind in "iuf"
+        and np.isfinite(float(a.reshape(())))
+        and float(a.reshape(())) == VERSION
+    )
+    if not ok:
+        raise BadFlux(
+            f"{where}: attribute 'version' is {value!r}, expected {VERSION} (the only version "
+            "this reader knows)"
+        )
+
+
 def read_flux(path: str | Path) -> list[FluxMap]:
     """Every WFS's flux map in the file (module docstring)."""
     p = Path(path)
+    try:
+        return _read(p)
+    except OSError as exc:  # HDF5 could not read the file's structures
+        raise ProductIntegrityError(
+            f"{p}: corrupt or truncated HDF5 file, cannot be read ({exc})"
+        ) from None
+
+
+def _read(p: Path) -> list[FluxMap]:
     try:
         with open(p, "rb") as fh:
             head = fh.read(len(HDF5_MAGIC))
@@ -55,9 +85,7 @@ def read_flux(path: str | Path) -> list[FluxMap]:
         fmt = f.attrs.get("format")
         if fmt is None or _str(fmt) != FORMAT:
             raise BadFlux(f"{p}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
-        ver = f.attrs.get("version")
-        if ver is None or int(ver) != VERSION:
-            raise BadFlux(f"{p}: attribute 'version' is {ver!r}, expected {VERSION}")
+        check_version(f.attrs.get("version"), str(p))
         if not len(f.keys()):
             raise BadFlux(f"{p}: no WFS group")
         for name in sorted(f.keys()):

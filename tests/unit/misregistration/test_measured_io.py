@@ -392,3 +392,18 @@ def test_fits_checksum_and_telemetry_checksums(tmp_path):
     corrupt_doubles(p, "LGSWFS1/M4/slopes", 3)
     with pytest.raises(BadMeasurement, match="checksum mismatch: 'slopes'"):
         read_measured(p)
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.8, 0.95])
+def test_a_file_truncated_after_its_header_names_the_file(tmp_path, keep):
+    """Issue 30: an HDF5 file cut after the part h5py opens is refused with its name —
+    exit 3 (integrity) when the cut is met while reading, exit 2 when it cannot open."""
+    from morfeo_calib.errors import ProductIntegrityError
+
+    p = _good_h5(tmp_path / "whole.h5", np.random.default_rng(5))
+    data = p.read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(data[: int(keep * len(data))])
+    with pytest.raises((BadMeasurement, ProductIntegrityError), match=r"cut\.h5") as info:
+        read_measured(cut)
+    assert isinstance(info.value, ProductIntegrityError) or "cannot open" in str(info.value)
