@@ -450,6 +450,15 @@ MisregParameter = Literal[
 ]
 
 
+#: Model error of a SPRINT pair estimate, per parameter, as DM displacement [pitch]: the
+#: bias between the estimator's closed-form model and the runner's independent one
+#: (measured on mini's M4 over random mis-registrations, tests/integration/
+#: test_sprint_coverage.py), added to each pair's covariance.
+MODEL_BIAS_PITCH: dict[MisregParameter, float] = {
+    "shift_x": 3e-4, "shift_y": 3e-4, "rotation": 1e-3, "magnification": 2.5e-3,
+    "anamorphosis_0": 2.5e-3, "anamorphosis_45": 2.5e-3}  # fmt: skip
+
+
 class MisregistrationEstimation(Frozen):
     """SPRINT-style estimation of DM/WFS mis-registrations and when it triggers a rebuild.
 
@@ -470,7 +479,10 @@ class MisregistrationEstimation(Frozen):
     beyond ``huber_sigma`` are down-weighted (Huber IRLS) and any beyond
     ``max_outlier_sigma`` makes the estimate invalid; pairs are combined with a
     systematic floor of ``pair_floor_pitch`` of DM displacement per parameter and must
-    agree within ``max_chi2_sigma``. ``build`` applies an estimate only when it is valid
+    agree within ``max_chi2_sigma``. ``model_bias_pitch``: the model error of a pair
+    estimate per parameter (DM displacement in pitch; shifts ``b·pitch``, the others
+    ``b·pitch/r_max``), added in quadrature to the noise covariance of every pair — the
+    1σ of a noise-free measurement. ``build`` applies an estimate only when it is valid
     and every DM's 1σ displacement is below ``max_std_fraction × update_threshold_pitch``.
     ``estimate_wfs_pupils`` fits the WFS pupil terms in the MCAO combination (default
     off: the pupils are held by pupil-image control).
@@ -491,6 +503,9 @@ class MisregistrationEstimation(Frozen):
     huber_sigma: PositiveFloat = 3.0
     max_outlier_sigma: PositiveFloat = 8.0
     pair_floor_pitch: Annotated[float, Field(ge=0)] = 0.01
+    model_bias_pitch: dict[MisregParameter, Annotated[float, Field(ge=0, le=1)]] = Field(
+        default_factory=lambda: dict(MODEL_BIAS_PITCH)
+    )
     max_std_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
     estimate_wfs_pupils: bool = False
 

@@ -125,7 +125,7 @@ def measure_from_runner(
                     tuple(modes),
                     matrix,
                     zenith_angle_deg,
-                    rms if noise else None,
+                    rms if noise else 0.0,  # noise off: exactly noise-free (a statement)
                     source=f"runner push-pull (seed {seed}, noise {'on' if noise else 'off'})",
                 )
             )

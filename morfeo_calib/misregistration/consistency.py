@@ -44,10 +44,7 @@ from morfeo_calib.misregistration.verdict import chi2_limit
 
 def floor_std(cfg: SystemConfig, dm: str, names: Sequence[str], floor_pitch: float) -> np.ndarray:
     """Per-parameter systematic standard deviation (SI) of ``floor_pitch`` of displacement."""
-    frame = dm_frame(cfg, dm)
-    r_max = float(np.max(np.hypot(frame.actuators[:, 0], frame.actuators[:, 1])))
-    d = floor_pitch * frame.pitch_m
-    return np.array([d if n.startswith("shift") else d / r_max for n in names])
+    return dm_frame(cfg, dm).pitch_std(names, floor_pitch)
 
 
 def floored(cfg: SystemConfig, pairs: Sequence[PairEstimate], floor_pitch: float):

@@ -54,14 +54,29 @@ non-finite values; a divergence (the relative residual grows by more than
 :data:`DIVERGENCE_GROWTH` from one iteration to the next); parameters the probes cannot
 separate (singular ``ΣᵀΣ``); no convergence within ``settings.max_iterations``; an
 element beyond ``settings.max_outlier_sigma``; χ²/dof (``Σ z² / dof``, with the stated
-noise) beyond :func:`~morfeo_calib.misregistration.verdict.chi2_limit`; a probe below
+noise and the model-error floor) above the upper bound of
+:func:`~morfeo_calib.misregistration.verdict.chi2_bounds`; χ²/dof against the stated
+noise alone below its lower bound (an overstated noise); a probe below
 ``settings.min_probe_snr`` at the estimate.
+
+**Noise statement.** ``noise_rms`` absent: the weights use the residual's robust scale,
+the χ² test cannot be made (the residual would define its own noise) and the estimate
+is returned ``unverified`` (``PairEstimate.unverified``; ``build`` does not apply it
+unless accepted). ``noise_rms = 0`` is a statement (noise-free data, e.g. the runner
+with ``--no-noise``): the residual is judged against the model-error floor alone (with
+``model_error_floor = 0`` any residual above rounding fails); the lower bound is not
+tested then.
 
 Uncertainty: to first order the gain normalisation leaves the noise of each column
 orthogonal to its model (``r_j ≈ (I − P_{d_j}) n_j / g_j``), so with ``a² = w/s²`` the
 covariance is the sandwich ``(ΣᵀA Σ)⁻¹ Σᵀ A N A Σ (ΣᵀAΣ)⁻¹``, ``N = σ_j²/g_j²`` the noise
 alone (:func:`_covariance`; spread / reported σ 0.96–1.0 in
-tests/unit/misregistration/test_estimator_calibration.py).
+tests/unit/misregistration/test_estimator_calibration.py), plus the **model error**
+``diag(b²)``: ``settings.model_bias_pitch`` per parameter as DM displacement (shifts
+``b·pitch``, the others ``b·pitch/r_max``) — the bias between this model and the
+runner's independent one, which the noise does not average away (without it 43 % of
+magnification errors fell within 1σ, and a noise-free 1σ was 7–31× too small; with it
+~70 % over random mis-registrations, tests/integration/test_sprint_coverage.py).
 """
 
 from __future__ import annotations
@@ -82,7 +97,7 @@ from morfeo_calib.misregistration.metric import dm_frame
 from morfeo_calib.misregistration.parameters import PairEstimate, check_names, vector, with_vector
 from morfeo_calib.misregistration.probes import probe_m2c
 from morfeo_calib.misregistration.sensitivity import meta_sensitivity, model_matrix, vec
-from morfeo_calib.misregistration.verdict import chi2_limit, huber_weights, outliers, robust_scale
+from morfeo_calib.misregistration.verdict import chi2_bounds, huber_weights, outliers, robust_scale
 from morfeo_calib.modes.planes import ModalBasis, modal_basis, plane_models
 from morfeo_calib.optics.misregistration import Misregistration
 
@@ -195,9 +210,7 @@ def estimate_pair(
     p0 = Misregistration() if initial is None else initial
     m = np.asarray(measured.matrix, dtype=float)
 
-    sigma = measured.noise_per_probe()
-    if sigma is not None and not np.any(sigma > 0):
-        sigma = None  # a stated zero noise: the residual's own scale
+    sigma = measured.noise_per_probe()  # None: no statement; 0 is a statement (noise-free)
     floor, huber = float(s.model_error_floor), float(s.huber_sigma)
     where = f"measured interaction {measured.wfs}/{measured.dm}"
 
@@ -311,8 +324,13 @@ def estimate_pair(
     n_el, n_probes, n_par = m.size, m.shape[1], len(names)
     dof = n_el - n_par - n_probes
     cov = _covariance(ms.gain_free(d), fit, n_par)
+    bias = frame.pitch_std(names, s.model_bias_pitch)
+    cov = cov + np.diag(bias**2)  # the model error (module docstring, "Uncertainty")
     chi2 = _chi2_per_dof(fit, dof) if sigma is not None else None
-    limit = chi2_limit(dof, s.max_chi2_sigma)
+    lower, limit = chi2_bounds(dof, s.max_chi2_sigma)
+    chi2_noise = None
+    if sigma is not None and np.all(sigma > 0):
+        chi2_noise = _chi2_per_dof(fit, dof, noise_only=True)
     n_out, z_max, at = outliers(fit.z, s.max_outlier_sigma)
     problems = []
     snr = probe_snr(_fit(m, d, sigma, 0.0, huber), d)
@@ -335,6 +353,18 @@ def estimate_pair(
             f"floor of {floor:g}: the model does not explain the measurement (a parameter "
             "not estimated, e.g. an anamorphosis, a wrong WFS or elevation label)"
         )
+    if chi2_noise is not None and not chi2_noise >= lower:
+        problems.append(
+            f"χ²/dof {chi2_noise:.4g} against the stated noise alone < {lower:.4g}: the "
+            "residual scatters less than the stated noise_rms says — an overstated noise "
+            "(it would hide a model error)"
+        )
+    unverified = (
+        None
+        if sigma is not None
+        else "no noise statement (noise_rms): the χ² test cannot tell a model error from "
+        "noise"
+    )
     if valid and not np.all(np.isfinite(cov)):
         valid, reason = False, "parameters not separable by these probes (singular ΣᵀΣ)"
     if problems:
@@ -356,6 +386,9 @@ def estimate_pair(
         residual_rms=float(np.sqrt(np.mean(fit.r**2))) if np.all(np.isfinite(fit.r)) else math.nan,
         chi2_per_dof=chi2,
         chi2_limit=limit if sigma is not None else None,
+        chi2_noise_per_dof=chi2_noise,
+        chi2_lower=lower if chi2_noise is not None else None,
+        unverified=unverified,
         probe_snr=np.asarray(snr, dtype=float),
         outliers=n_out,
         max_abs_z=z_max,
@@ -370,12 +403,14 @@ def probe_snr(fit: _Fit, d: np.ndarray) -> np.ndarray:
         return np.sign(fit.g) * np.linalg.norm(d, axis=0) / fit.noise
 
 
-def _chi2_per_dof(fit: _Fit, dof: int) -> float | None:
-    """Σ z² / dof of the final fit (z: residual over noise ⊕ model-error floor)."""
+def _chi2_per_dof(fit: _Fit, dof: int, noise_only: bool = False) -> float | None:
+    """Σ z² / dof of the final fit (z: residual over noise ⊕ model-error floor, or over
+    the noise alone with ``noise_only``)."""
     if dof <= 0 or not np.all(np.isfinite(fit.r)):
         return None
-    with np.errstate(over="ignore", invalid="ignore"):
-        return float(np.sum(fit.z**2)) / dof
+    z = fit.r / fit.noise[None, :] if noise_only else fit.z
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return float(np.sum(z**2)) / dof
 
 
 def _covariance(sig: np.ndarray, fit: _Fit, n_par: int) -> np.ndarray:

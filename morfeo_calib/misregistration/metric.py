@@ -13,8 +13,9 @@ meta-pupil. Both maps are affine, so the largest displacement over the actuators
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +38,19 @@ class DMFrame:
         """Largest ``|F_a(x) − F_b(x)|`` over the actuators, in pitch (module docstring)."""
         d = a.dm_to_beam()(self.actuators) - b.dm_to_beam()(self.actuators)
         return float(np.max(np.hypot(d[:, 0], d[:, 1]))) / self.pitch_m
+
+    def pitch_std(self, names: Sequence[str], pitch: Mapping[Any, float] | float) -> np.ndarray:
+        """SI standard deviations of the parameters ``names`` that each move the DM by
+        ``pitch`` [pitch] (a number, or one per name; a name not given: 0): shifts
+        ``b·pitch_m`` [m], rotation, magnification and anamorphoses ``b·pitch_m / r_max``
+        (``r_max`` the radius of the outermost actuator inside the meta-pupil)."""
+        r_max = float(np.max(np.hypot(self.actuators[:, 0], self.actuators[:, 1])))
+        out = []
+        for n in names:
+            b = float(pitch) if isinstance(pitch, int | float) else float(pitch.get(n, 0.0))
+            d = b * self.pitch_m
+            out.append(d if n.startswith("shift") else d / r_max)
+        return np.array(out, dtype=float)
 
     def step_pitch(
         self, base: Misregistration, names: Sequence[str], step: Sequence[float]

@@ -88,6 +88,10 @@ class PairEstimate:
     or a wrong label; ``None`` without ``noise_rms``; the estimate is invalid beyond
     ``chi2_limit``. ``probe_snr``: each probe's signal over its noise; ``outliers``: how
     many elements lie beyond ``max_outlier_sigma`` (``max_abs_z``: the largest |z|).
+    ``chi2_noise_per_dof``: the same residual over the stated noise alone (no floor),
+    invalid below ``chi2_lower`` (an overstated noise); ``None`` without a positive noise
+    statement. ``unverified``: why the estimate cannot be checked (no noise statement),
+    ``None`` when it can — an unverified estimate is not applied automatically.
     """
 
     wfs: str
@@ -109,6 +113,9 @@ class PairEstimate:
     probe_snr: np.ndarray | None = None
     outliers: int = 0
     max_abs_z: float = math.nan
+    chi2_noise_per_dof: float | None = None
+    chi2_lower: float | None = None
+    unverified: str | None = None
 
     @property
     def values(self) -> np.ndarray:

@@ -125,9 +125,10 @@ def test_unestimated_parameters_keep_the_initial_value(mini_cfg, setup):
 
 
 def test_covariance_scales_with_the_given_noise(mini_cfg, setup, good):
-    """Without a model-error floor the covariance is the noise's, ∝ σ²; with the floor the
-    weights change a little, the propagated noise stays that of the stated σ."""
-    flat = _settings(mini_cfg, model_error_floor=0.0)
+    """Without a model-error floor and model bias the covariance is the noise's, ∝ σ²;
+    with the floor the weights change a little, the propagated noise stays that of the
+    stated σ."""
+    flat = _settings(mini_cfg, model_error_floor=0.0, model_bias_pitch={})
     est = [
         estimate_pair(
             mini_cfg, _with(good, good.matrix, noise_rms=n), basis=setup[1], settings=flat
@@ -138,12 +139,27 @@ def test_covariance_scales_with_the_given_noise(mini_cfg, setup, good):
     # (the Huber weights of the first iterations depend on σ: paths, and the converged
     # points, differ by ≲ the convergence tolerance of 1e-4 pitch)
     np.testing.assert_allclose(b.covariance, 9 * a.covariance, rtol=1e-3, atol=1e-3 * 9 * 3e-7)
-    floored = estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=0.01), basis=setup[1])
+    floored = estimate_pair(
+        mini_cfg,
+        _with(good, good.matrix, noise_rms=0.01),
+        basis=setup[1],
+        settings=_settings(mini_cfg, model_bias_pitch={}),
+    )
     np.testing.assert_allclose(floored.std, a.std, rtol=0.5)
+    # the model bias adds in quadrature, per parameter (shifts b·pitch, angles b·pitch/r_max)
+    biased = estimate_pair(mini_cfg, _with(good, good.matrix, noise_rms=0.01), basis=setup[1])
+    from morfeo_calib.misregistration.metric import dm_frame
+
+    frame = dm_frame(mini_cfg, good.dm)
+    extra = frame.pitch_std(biased.parameters, mini_cfg.misregistration.model_bias_pitch)
+    np.testing.assert_allclose(biased.covariance - floored.covariance, np.diag(extra**2),
+                               rtol=1e-6, atol=1e-3 * float(np.max(extra**2)))  # fmt: skip
     assert np.all(np.linalg.eigvalsh(a.covariance) > 0)
-    # noise-free and no noise_rms given: residual-based σ ≈ 0
+    # noise-free and no noise_rms given: the residual-based noise is ≈ 0, the 1σ is the
+    # model error alone, and without a noise statement the estimate is unverified
     c = estimate_pair(mini_cfg, good, basis=setup[1])
-    assert np.all(c.std < 1e-3 * a.std)
+    np.testing.assert_allclose(c.std, extra, rtol=1e-3)
+    assert c.valid and c.unverified is not None and "no noise statement" in c.unverified
 
 
 def test_step_outside_the_capture_range_is_invalid(mini_cfg, setup, good):
