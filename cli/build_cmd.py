@@ -88,6 +88,7 @@ def execute(
     verify_cache: bool = False,
     cluster: str | None = None,
     workers: int | None = None,
+    accept_unverified: bool = False,
 ) -> BuildReport | ClusterReport | None:
     cfg = load_config(config)
     scheduler = scheduler or cfg.compute.scheduler_address
@@ -97,7 +98,7 @@ def execute(
     # A dry run never creates the store; a missing store simply holds nothing yet.
     store = _EmptyStore() if dry_run and not store_dir.exists() else Store(store_dir)
     if use_estimates and isinstance(store, Store):
-        cfg = apply_estimates(cfg, store)
+        cfg = apply_estimates(cfg, store, accept_unverified)
     items = plan(cfg, graph, store, stages or None, nodes)
     corrupt = []
     if isinstance(store, Store):
@@ -276,18 +277,20 @@ def build_on_cluster(
             started.close()
 
 
-def apply_estimates(cfg, store: Store):
-    """``cfg`` with the store's latest valid mis-registration estimate and pupil
-    registrations applied (printed). The mis-registration estimate is matched against the
-    file's geometry first; the pupil registrations then replace the WFSs' own."""
+def apply_estimates(cfg, store: Store, accept_unverified: bool = False):
+    """``cfg`` with the store's mis-registration estimates (per DM) and pupil registrations
+    (per WFS) applied where they may be (printed: what is applied, from which product,
+    what is superseded or refused). The mis-registration estimates are matched against
+    the file's geometry first; the pupil registrations then replace the WFSs' own.
+    ``accept_unverified``: apply estimates that could not be cross-checked too."""
     from morfeo_calib.misregistration.apply import effective_config
     from morfeo_calib.pupil.apply import effective_config as pupil_config
 
-    cfg, notes = effective_config(cfg, store)
+    cfg, notes = effective_config(cfg, store, accept_unverified=accept_unverified)
     for n in notes:
         tag = "[yellow]misregistration[/]" if n.applied else "misregistration"
         console.print(f"{tag} {n.describe()}")
-    cfg, pupil_notes = pupil_config(cfg, store)
+    cfg, pupil_notes = pupil_config(cfg, store, accept_unverified=accept_unverified)
     for n in pupil_notes:
         tag = "[yellow]pupil[/]" if n.applied else "pupil"
         console.print(f"{tag} {n.describe()}")
@@ -353,13 +356,21 @@ def register(app: typer.Typer) -> None:
             help="Build for the configured DM placement even if the store holds a valid "
             "mis-registration estimate beyond the threshold.",
         ),
+        accept_unverified: bool = typer.Option(
+            False,
+            "--accept-unverified",
+            help="Also apply estimates flagged unverified (a DM seen by a single "
+            "measurement pair, no noise statement, a flux map an error would leave "
+            "unchanged), after a person has checked them.",
+        ),
     ) -> None:
         """Build products: every stage (or STAGE…) at every requested elevation.
 
-        The latest valid ``misregistration`` estimate of the store replaces a DM's
-        configured placement when they differ by more than
-        ``misregistration.update_threshold_pitch``; the geometry-dependent products are
-        then rebuilt."""
+        Per DM, the newest ``misregistration`` estimate of the store that measured it
+        replaces the DM's configured placement when it is valid, verified (or
+        --accept-unverified) and they differ by more than
+        ``misregistration.update_threshold_pitch``; likewise per WFS for
+        ``pupil_registration``. The geometry-dependent products are then rebuilt."""
         execute(
             config,
             store,
@@ -372,4 +383,5 @@ def register(app: typer.Typer) -> None:
             verify_cache=verify_cache,
             cluster=cluster,
             workers=workers,
+            accept_unverified=accept_unverified,
         )

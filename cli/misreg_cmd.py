@@ -124,6 +124,11 @@ def execute(
     outcome, product = estimate_into_store(cfg, store_dir, meas, source=source, bases=bases)
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
+    for d, why in sorted(outcome.unverified.items()):
+        console.print(
+            f"[yellow]unverified[/] {d}: {why}; build applies it only with --accept-unverified",
+            soft_wrap=True,
+        )
     if not outcome.valid:
         raise EstimateInvalid("estimate invalid: " + "; ".join(outcome.reasons))
     console.print("[green]ok[/] valid estimate")

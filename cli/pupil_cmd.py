@@ -110,6 +110,13 @@ def execute(
     Store(store_dir).write(product)
     print_verdicts(verdicts)
     console.print(f"pupil_registration product {product.key} written to {store_dir}")
+    for v in verdicts:
+        if v.valid and v.unverified:
+            console.print(
+                f"[yellow]unverified[/] {v.fit.wfs}: {v.unverified}; build applies it only "
+                "with --accept-unverified",
+                soft_wrap=True,
+            )
     bad = [f"{v.fit.wfs}: {v.reason}" for v in verdicts if not v.valid]
     if bad:
         raise PupilEstimateInvalid("pupil estimate invalid for " + "; ".join(bad))

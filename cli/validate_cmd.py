@@ -50,6 +50,7 @@ def execute(
     seed: int = 0,
     steps: int | None = None,
     report_path: Path | None = None,
+    accept_unverified: bool = False,
 ) -> GateReport:
     """Run the gate; write the report when asked; raise ValidationFailed on a failure.
 
@@ -75,10 +76,10 @@ def execute(
     products = Store(store, create=False)
     # the products build made: the newest mis-registration estimate, when applicable
     configured = load_config(config)
-    cfg, notes = effective_config(configured, products)
+    cfg, notes = effective_config(configured, products, accept_unverified=accept_unverified)
     from morfeo_calib.pupil.apply import effective_config as pupil_config
 
-    cfg, pupil_notes = pupil_config(cfg, products)
+    cfg, pupil_notes = pupil_config(cfg, products, accept_unverified=accept_unverified)
     for n in pupil_notes:
         console.print(f"{'[yellow]pupil[/]' if n.applied else 'pupil'} {n.describe()}")
     applied = [n for n in notes if n.applied]
@@ -139,6 +140,12 @@ def register(app: typer.Typer) -> None:
             None, "--steps", help="Loop frames (default: the config's validation.steps)."
         ),
         report: Path = typer.Option(None, "--report", help="Write the JSON report here."),
+        accept_unverified: bool = typer.Option(
+            False,
+            "--accept-unverified",
+            help="Test the products built with unverified estimates applied (as build "
+            "--accept-unverified made them).",
+        ),
     ) -> None:
         """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""
-        execute(config, store, elevation, seed, steps, report)
+        execute(config, store, elevation, seed, steps, report, accept_unverified)

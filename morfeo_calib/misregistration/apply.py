@@ -1,18 +1,31 @@
-"""Using a SPRINT estimate: the configuration the geometry-dependent products are built for.
+"""Using SPRINT estimates: the configuration the geometry-dependent products are built for.
 
-:func:`effective_config` looks for the **newest** ``misregistration`` product of the
-store made for this configuration's geometry (same telescope, LGS, WFS and DM fields
-apart from the DM mis-registrations: :func:`~morfeo_calib.misregistration.product.
-geometry_sha256`). It is applied only when it is valid (every verdict of
-:mod:`~morfeo_calib.misregistration.verdict` and the cross-pair consistency passed) and
-every DM's 1σ displacement (``dms.<dm>.std_pitch``) is at most
-``misregistration.max_std_fraction × update_threshold_pitch``; otherwise **no**
-estimate is applied and an :class:`EstimateRefused` says why — an older valid estimate
-is never used in place of a newer invalid one (the newer measurement says the older one
-may be stale). For every DM whose estimated placement differs from the one the
+:func:`effective_config` reads the ``misregistration`` products of the store made for
+this configuration's geometry (same telescope, LGS, WFS and DM fields apart from the DM
+mis-registrations: :func:`~morfeo_calib.misregistration.product.geometry_sha256`) and
+decides **per DM**, newest product first: the newest product that estimated a DM (named
+in its pairs or its placements) decides for that DM; older products' estimates of it are
+*superseded* (listed in the note). A DM that the newest products did not measure keeps
+the newest estimate that did — a DM2-only estimate does not undo M4's earlier one.
+
+The deciding estimate of a DM is applied only when
+
+* the product is valid (every verdict of :mod:`~morfeo_calib.misregistration.verdict`
+  and the cross-pair consistency passed) — an older valid estimate is never used in
+  place of a newer invalid one of the same DM (the newer measurement says the older one
+  may be stale);
+* the DM's 1σ displacement (``dms.<dm>.std_pitch``) is at most
+  ``misregistration.max_std_fraction × update_threshold_pitch``;
+* the DM's estimate is **verified** (``dms.<dm>.unverified`` empty: a single
+  measurement pair cannot be cross-checked, a measurement without a noise statement
+  cannot be χ²-tested) — or the user accepts unverified estimates explicitly
+  (``accept_unverified``; ``build --accept-unverified``);
+
+otherwise an :class:`EstimateRefused` for that DM says why and the DM keeps its
+configured placement. A DM whose estimated placement differs from the one the
 configuration assumes (``dms[i].misregistration``) by more than
 ``misregistration.update_threshold_pitch`` (largest actuator displacement inside the
-meta-pupil, in pitches; default 1/10), the estimate replaces it. Product keys hash the
+meta-pupil, in pitches; default 1/10) gets the estimate. Product keys hash the
 configuration slices the stages read, so ``build`` then regenerates exactly the
 geometry-dependent products (interaction matrices, Π_misreg, reconstructors and command
 matrices downstream) and leaves the rest cached.
@@ -37,34 +50,48 @@ from morfeo_calib.products.store import CatalogEntry, Store
 from morfeo_calib.schedule.conditions import dm_misregistration
 
 
+def _superseded(keys: tuple[str, ...]) -> str:
+    return f"; supersedes {', '.join(k[:24] for k in keys)}" if keys else ""
+
+
 @dataclass(frozen=True)
 class AppliedEstimate:
-    """What :func:`effective_config` did for one DM."""
+    """What :func:`effective_config` did for one DM: the estimate of product ``key``
+    (``superseded``: the older products' estimates of this DM it replaces)."""
 
     dm: str
     key: str
     displacement_pitch: float
     applied: bool
     estimate: Misregistration
+    superseded: tuple[str, ...] = ()
 
     def describe(self) -> str:
         verdict = "applied" if self.applied else "below threshold, not applied"
         return (
             f"{self.dm}: estimate {self.key[:24]} differs from the configured placement by "
-            f"{self.displacement_pitch:.3g} pitch ({verdict})"
+            f"{self.displacement_pitch:.3g} pitch ({verdict}){_superseded(self.superseded)}"
         )
 
 
 @dataclass(frozen=True)
 class EstimateRefused:
-    """The newest estimate exists but is not applied (``reason``); none is applied."""
+    """The deciding estimate of ``dm`` (product ``key``) is not applied (``reason``): the DM
+    keeps its configured placement; ``dm`` empty: the whole product."""
 
     key: str
     reason: str
     applied: bool = False
+    dm: str = ""
+    superseded: tuple[str, ...] = ()
 
     def describe(self) -> str:
-        return f"estimate {self.key[:24]} not applied: {self.reason}; no estimate applied"
+        who = f"{self.dm}: " if self.dm else ""
+        tail = f"no estimate applied for {self.dm}" if self.dm else "no estimate applied"
+        return (
+            f"{who}estimate {self.key[:24]} not applied: {self.reason}; {tail}"
+            f"{_superseded(self.superseded)}"
+        )
 
 
 def as_config(m: Misregistration) -> DMMisregistration:
@@ -101,26 +128,45 @@ def latest_estimate(cfg: SystemConfig, store: Store) -> tuple[CatalogEntry, dict
 
 def latest_valid_estimate(cfg: SystemConfig, store: Store) -> CatalogEntry | None:
     """The most recent valid ``misregistration`` product for ``cfg``'s geometry, if any
-    (for the record: :func:`effective_config` applies only the newest, when valid)."""
+    (for the record: :func:`effective_config` decides per DM)."""
     for e, meta in _estimates(cfg, store):
         if meta.get("valid"):
             return e
     return None
 
 
-def refusal(cfg: SystemConfig, meta: dict) -> str | None:
-    """Why an estimate (its product metadata) may not be applied, or ``None``."""
+def covered_dms(meta: dict) -> set[str]:
+    """The DMs a ``misregistration`` product estimated (its pairs' and placements' DMs)."""
+    dms = set(meta.get("dms") or {})
+    dms |= {k.split("/", 1)[1] for k in (meta.get("pairs") or {}) if "/" in k}
+    return dms
+
+
+def refusal(
+    cfg: SystemConfig, meta: dict, dm: str | None = None, accept_unverified: bool = False
+) -> str | None:
+    """Why an estimate (its product metadata) may not be applied — to ``dm``, or to any
+    of its DMs when ``dm`` is None — or ``None``."""
     if not meta.get("valid"):
         return "invalid: " + ("; ".join(meta.get("reasons") or []) or "no reason recorded")
     limit = cfg.misregistration.max_std_fraction * cfg.misregistration.update_threshold_pitch
-    for dm, m in (meta.get("dms") or {}).items():
+    placed = meta.get("dms") or {}
+    for name in [dm] if dm is not None else list(placed):
+        m = placed.get(name)
+        if m is None:
+            return f"{name}: no placement recorded"
         std = m.get("std_pitch")
         if std is None:
-            return f"{dm}: no 1σ recorded (an estimate made before the verdict checks)"
+            return f"{name}: no 1σ recorded (an estimate made before the verdict checks)"
         if not std <= limit:
             return (
-                f"{dm}: 1σ {std:.3g} pitch > {cfg.misregistration.max_std_fraction:g} × the "
+                f"{name}: 1σ {std:.3g} pitch > {cfg.misregistration.max_std_fraction:g} × the "
                 f"update threshold {cfg.misregistration.update_threshold_pitch:g} pitch"
+            )
+        if m.get("unverified") and not accept_unverified:
+            return (
+                f"unverified: {m['unverified']} (apply it with build --accept-unverified "
+                "after checking it)"
             )
     return None
 
@@ -135,35 +181,54 @@ def estimate_placements(store: Store, key: str) -> dict[str, Misregistration]:
     return out
 
 
+def deciding_estimates(
+    cfg: SystemConfig, store: Store
+) -> dict[str, tuple[CatalogEntry, dict, tuple[str, ...]]]:
+    """Per configured DM: the newest product that estimated it, its metadata and the keys
+    of the older products it supersedes (module docstring)."""
+    names = {d.name for d in cfg.dms}
+    out: dict[str, tuple[CatalogEntry, dict, tuple[str, ...]]] = {}
+    for entry, meta in _estimates(cfg, store):
+        for dm in sorted(covered_dms(meta) & names):
+            if dm in out:
+                e, m, older = out[dm]
+                out[dm] = (e, m, (*older, entry.key))
+            else:
+                out[dm] = (entry, meta, ())
+    return out
+
+
 def effective_config(
-    cfg: SystemConfig, store: Store | None
+    cfg: SystemConfig, store: Store | None, *, accept_unverified: bool = False
 ) -> tuple[SystemConfig, list[AppliedEstimate | EstimateRefused]]:
-    """``cfg`` with the newest estimate applied where it exceeds the threshold, when it
-    may be applied (module docstring); the notes say what was done and why."""
+    """``cfg`` with each DM's deciding estimate applied where it may be and exceeds the
+    threshold (module docstring); the notes say, per DM, what was done and why."""
     from morfeo_calib.misregistration.metric import displacement_pitch
 
     if store is None:
         return cfg, []
-    found = latest_estimate(cfg, store)
-    if found is None:
-        return cfg, []
-    entry, meta = found
-    why = refusal(cfg, meta)
-    if why is not None:
-        return cfg, [EstimateRefused(entry.key, why)]
-    placements = estimate_placements(store, entry.key)
+    decided = deciding_estimates(cfg, store)
     threshold = cfg.misregistration.update_threshold_pitch
     notes: list[AppliedEstimate | EstimateRefused] = []
+    placements: dict[str, dict[str, Misregistration]] = {}
     new_dms = []
     truth = dict(cfg.validation.true_dm_misregistration)
     for dm in cfg.dms:
-        est = placements.get(dm.name)
-        if est is None:
+        if dm.name not in decided:
             new_dms.append(dm)
             continue
+        entry, meta, older = decided[dm.name]
+        why = refusal(cfg, meta, dm.name, accept_unverified)
+        if why is not None:
+            notes.append(EstimateRefused(entry.key, why, dm=dm.name, superseded=older))
+            new_dms.append(dm)
+            continue
+        if entry.key not in placements:
+            placements[entry.key] = estimate_placements(store, entry.key)
+        est = placements[entry.key][dm.name]
         d = displacement_pitch(cfg, dm.name, est, dm_misregistration(dm))
         apply = d > threshold
-        notes.append(AppliedEstimate(dm.name, entry.key, d, apply, est))
+        notes.append(AppliedEstimate(dm.name, entry.key, d, apply, est, older))
         if apply:
             truth.setdefault(dm.name, dm.misregistration)
             new_dms.append(dm.model_copy(update={"misregistration": as_config(est)}))

@@ -17,11 +17,15 @@ parameters (:func:`~morfeo_calib.misregistration.combine.combine_pairs`).
 * ``wfs/<wfs>/pupil`` and ``…/covariance`` — per-WFS pupil parameters where estimated.
 
 The metadata say whether the estimate is valid (every pair converged inside the capture
-range, the combination consistent), list invalid pairs with the reason, the degeneracies
+range, the combination consistent), list invalid pairs with the reason, which DMs'
+estimates are **unverified** (``unverified``, and ``dms.<dm>.unverified``: seen by a
+single measurement pair, or measured without a noise statement —
+:func:`unverified_dms`; not applied by ``build`` unless accepted), the degeneracies
 of the combination, the measurement's fingerprint and the *geometry fingerprint* of the
 configuration (everything but the DM mis-registrations) that
 :mod:`~morfeo_calib.misregistration.apply` matches before using the estimate. Products
-have no conditions: the latest valid one applies.
+have no conditions: per DM, the newest one that estimated it decides
+(:mod:`~morfeo_calib.misregistration.apply`).
 """
 
 from __future__ import annotations
@@ -79,6 +83,7 @@ class EstimationOutcome:
     zenith_angle_deg: float
     initial: dict[str, Misregistration] = field(default_factory=dict)
     dm_std_pitch: dict[str, float] = field(default_factory=dict)
+    unverified: dict[str, str] = field(default_factory=dict)  # DM → why it is unchecked
 
 
 def estimate_all(
@@ -155,7 +160,28 @@ def estimate_all(
         z,
         dict(start),
         std_pitch,
+        unverified_dms(pairs, list(dm_est)),
     )
+
+
+def unverified_dms(pairs: Sequence[PairEstimate], dms: Sequence[str]) -> dict[str, str]:
+    """Why each DM's estimate cannot be checked (DM → reason; a verified DM is absent):
+    fewer than two valid measurement pairs see it (no cross-pair consistency), or a
+    pair's own verdict could not be tested (:attr:`PairEstimate.unverified`)."""
+    out = {}
+    for d in dms:
+        own = [p for p in pairs if p.dm == d and p.valid]
+        why = [f"{p.wfs}/{p.dm}: {p.unverified}" for p in own if p.unverified]
+        if len(own) < 2:
+            seen = ", ".join(f"{p.wfs}/{p.dm}" for p in own) or "none"
+            why.insert(
+                0,
+                f"{d} is seen by {len(own)} measurement pair ({seen}): no second pair to "
+                "cross-check it",
+            )
+        if why:
+            out[d] = "; ".join(why)
+    return out
 
 
 def dm_std_pitch(
@@ -238,6 +264,9 @@ def to_product(
             ),
             "outliers": int(p.outliers),
             "parameters": list(p.parameters),
+            "chi2_noise_per_dof": _finite_or_none(p.chi2_noise_per_dof),
+            "chi2_lower": _finite_or_none(p.chi2_lower),
+            "unverified": p.unverified,
         }
     comb = outcome.combined
     dm_meta = {}
@@ -251,6 +280,7 @@ def to_product(
         dm_meta[name] = {k: getattr(m, k) for k in Misregistration.parameter_names()}
         if name in outcome.dm_std_pitch:
             dm_meta[name]["std_pitch"] = _finite_or_none(outcome.dm_std_pitch[name])
+        dm_meta[name]["unverified"] = outcome.unverified.get(name)
     wfs_meta = {}
     if comb is not None:
         for name in comb.wfs_estimated:
@@ -277,6 +307,7 @@ def to_product(
         "stage_version": VERSION,
         "valid": outcome.valid,
         "reasons": list(outcome.reasons),
+        "unverified": [f"{d}: {r}" for d, r in sorted(outcome.unverified.items())],
         "zenith_angle_deg": outcome.zenith_angle_deg,
         "config_name": cfg.name,
         "geometry_sha256": slice_["geometry_sha256"],

@@ -13,7 +13,9 @@ within ``max_chi2_sigma`` standard deviations of 1, 1σ edge displacement at mos
   ``…/residual`` — the normalised residual ``(F − M)/σ`` per lenslet.
 
 Metadata: per WFS the values, 1σ, χ²/dof and its limit, the 1σ edge displacement, valid
-and the reason; the *geometry fingerprint* (telescope and WFS fields without their
+and the reason, and ``unverified`` — why a valid estimate cannot be told from another
+reading of the map (:func:`ambiguity`: a 180°-rotated map, another WFS's lenslets), not
+applied by ``build`` unless accepted; the *geometry fingerprint* (telescope and WFS fields without their
 pupil registrations) that :mod:`~morfeo_calib.pupil.apply` matches, and the flux maps'
 fingerprint. No conditions: the newest product applies.
 
@@ -27,7 +29,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -91,13 +93,15 @@ def edge_std_subap(fit: PupilFit, radius_subap: float) -> float:
 
 @dataclass(frozen=True, eq=False)
 class WFSVerdict:
-    """One WFS's fit and its verdict."""
+    """One WFS's fit and its verdict; ``unverified``: why the map cannot tell its estimate
+    from another reading of it (:func:`ambiguity`), ``None`` when it can."""
 
     fit: PupilFit
     chi2_limit: float
     edge_std_subap: float
     valid: bool
     reason: str | None
+    unverified: str | None = None
 
 
 def verdict(cfg: SystemConfig, fit: PupilFit) -> WFSVerdict:
@@ -119,8 +123,60 @@ def verdict(cfg: SystemConfig, fit: PupilFit) -> WFSVerdict:
     return WFSVerdict(fit, limit, std, reason is None, reason)
 
 
+def _same_lenslets(a, b) -> bool:
+    return a.n_subap == b.n_subap and math.isclose(
+        a.lenslet_rotation_deg, b.lenslet_rotation_deg, abs_tol=1e-9
+    )
+
+
+def ambiguity(cfg: SystemConfig, flux: FluxMap, fit: PupilFit) -> str | None:
+    """Why the map cannot tell its estimate ``fit`` from another reading of it, or None.
+
+    A map is read under the WFS's lenslet geometry, in the orientation of the file. Two
+    errors of that reading leave no trace in the fit when the pupil is symmetric under
+    them: the map **rotated by 180°** (a file written upside down: the annulus and six
+    vanes are symmetric, a shift ``δ`` reads as ``−δ``) — flagged when the rotated map
+    fits within the χ² limit with an edge displacement from ``fit`` above
+    ``pupil.update_threshold_subap``; and **another WFS's map** filed under this name —
+    flagged when another WFS has the same lenslets (number and rotation: the same map
+    fits both exactly as well) or the map fits the other WFS's lenslet geometry within
+    the χ² limit."""
+    st = cfg.pupil
+    sensors = {w.name: w for w in cfg.wfs}
+    w = sensors[flux.wfs]
+    pupil = derived.pupil(cfg)
+    limit = 1.0 + st.max_chi2_sigma * math.sqrt(2.0 / fit.dof)
+    why = []
+    turned = FluxMap(flux.wfs, np.rot90(flux.flux, 2), np.rot90(flux.std, 2), flux.source)
+    alt = fit_pupil(turned, derived.lenslet_grid(cfg, w), pupil, st.parameters)
+    moved = edge_displacement_subap(alt.image, fit.image, 0.5 * w.n_subap)
+    if alt.chi2_per_dof <= limit and moved > st.update_threshold_subap:
+        why.append(
+            f"the map rotated by 180° fits as well (χ²/dof {alt.chi2_per_dof:.3g}) with the "
+            f"pupil edge {moved:.3g} subaperture elsewhere: the map's orientation cannot be "
+            "checked from the map"
+        )
+    twins = []
+    for o in cfg.wfs:
+        if o.name == w.name or o.n_subap != w.n_subap:
+            continue
+        if _same_lenslets(o, w):
+            twins.append(f"{o.name} (same lenslets)")
+            continue
+        other = fit_pupil(flux, derived.lenslet_grid(cfg, o), pupil, st.parameters)
+        if other.converged and other.chi2_per_dof <= limit:
+            twins.append(f"{o.name} (χ²/dof {other.chi2_per_dof:.3g})")
+    if twins:
+        why.append(
+            f"the map fits the lenslets of {', '.join(twins)} as well: a map filed under "
+            "the wrong WFS name would not be noticed"
+        )
+    return "; ".join(why) or None
+
+
 def estimate_all(cfg: SystemConfig, maps: Sequence[FluxMap]) -> list[WFSVerdict]:
-    """Fit every flux map (one per WFS of the configuration) and judge it."""
+    """Fit every flux map (one per WFS of the configuration), judge it and, when valid,
+    say whether it is verified (:func:`ambiguity`)."""
     sensors = {w.name: w for w in cfg.wfs}
     seen = set()
     out = []
@@ -135,7 +191,10 @@ def estimate_all(cfg: SystemConfig, maps: Sequence[FluxMap]) -> list[WFSVerdict]
             raise MorfeoError(f"{m.wfs}: a single-lenslet sensor has no pupil image to register")
         grid = derived.lenslet_grid(cfg, w)
         fit = fit_pupil(m, grid, derived.pupil(cfg), cfg.pupil.parameters)
-        out.append(verdict(cfg, fit))
+        v = verdict(cfg, fit)
+        if v.valid:
+            v = replace(v, unverified=ambiguity(cfg, m, fit))
+        out.append(v)
     return out
 
 
@@ -180,6 +239,7 @@ def to_product(
             "edge_std_subap": _finite(v.edge_std_subap),
             "valid": v.valid,
             "reason": v.reason,
+            "unverified": v.unverified,
         }
     geo = geometry_sha256(cfg)
     fsha = flux_sha256(maps)
@@ -190,6 +250,7 @@ def to_product(
         "stage": PRODUCT,
         "stage_version": VERSION,
         "valid": all(v.valid for v in verdicts),
+        "unverified": [f"{v.fit.wfs}: {v.unverified}" for v in verdicts if v.unverified],
         "config_name": cfg.name,
         "geometry_sha256": geo,
         "flux_sha256": fsha,

@@ -40,10 +40,23 @@ def runner_run(shifted, tmp_path_factory):
 
 
 def test_runner_estimate_is_valid_and_build_applies_it(shifted, runner_run):
+    """Valid, but unverified: LGSWFS1's map (0.3 subaperture off) also fits rotated by
+    180° (−0.3), and LGSWFS4 has the same lenslets (issue 30) — build applies it only
+    when accepted; LGSWFS3 (no shift, LGSWFS6's lenslets) is unverified too."""
     r, store, _ = runner_run
     assert r.returncode == 0, r.stdout + r.stderr
     assert "LGSWFS1" in r.stdout and "valid estimate" in r.stdout
+    assert "unverified" in r.stdout and "--accept-unverified" in r.stdout
+    meta = Store(store, create=False).read(Store(store).entries("pupil_registration")[0].key)
+    why = meta.metadata["wfs"]["LGSWFS1"]["unverified"]
+    assert "rotated by 180°" in why and "LGSWFS4 (same lenslets)" in why
+    assert "LGSWFS6 (same lenslets)" in meta.metadata["wfs"]["LGSWFS3"]["unverified"]
     cfg, notes = effective_config(load_config(shifted), Store(store, create=False))
+    assert cfg == load_config(shifted) and not any(n.applied for n in notes)
+    assert all("unverified" in n.describe() for n in notes)
+    cfg, notes = effective_config(
+        load_config(shifted), Store(store, create=False), accept_unverified=True
+    )
     by = {n.wfs: n for n in notes}
     assert by["LGSWFS1"].applied and not by["LGSWFS3"].applied  # LGSWFS3: below threshold
     reg = cfg.wfs[0].pupil_registration

@@ -88,7 +88,10 @@ def test_sprint_on_closed_loop_telemetry_converges_in_two_passes(mini_cfg, gate_
     assert abs(first.shift_y_m) < 0.03 * SUBAP
     assert abs(math.degrees(first.rotation_rad - TRUE.rotation_rad)) < 0.1
 
-    cfg, notes = effective_config(mini_cfg, store)  # what build now uses
+    # one measurement pair cannot be cross-checked: unverified, applied only when accepted
+    _, notes = effective_config(mini_cfg, store)
+    assert not any(n.applied for n in notes) and "unverified" in notes[0].describe()
+    cfg, notes = effective_config(mini_cfg, store, accept_unverified=True)  # build --accept-…
     assert [n.dm for n in notes if n.applied] == ["M4"]
     second = _closed_loop_estimate(cfg, store, 2, modes, shapes, freqs)
     assert abs(second.shift_x_m - TRUE.shift_x_m) < 0.005 * SUBAP

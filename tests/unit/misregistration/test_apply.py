@@ -25,7 +25,7 @@ from morfeo_calib.optics.misregistration import Misregistration
 from morfeo_calib.products.store import Store
 
 
-def _product(cfg, dms: dict, valid=True, salt=0.0, std_pitch=0.01):
+def _product(cfg, dms: dict, valid=True, salt=0.0, std_pitch=0.01, unverified=None):
     outcome = EstimationOutcome(
         pairs=(),
         combined=None,
@@ -34,6 +34,7 @@ def _product(cfg, dms: dict, valid=True, salt=0.0, std_pitch=0.01):
         reasons=() if valid else ("LGSWFS1/M4: diverged",),
         zenith_angle_deg=30.0,
         dm_std_pitch={} if std_pitch is None else {d: std_pitch for d in dms},
+        unverified=dict(unverified or {}),
     )
     meas = [MeasuredInteraction("LGSWFS1", "M4", (5, 6), np.full((4, 2), 1.0 + salt), 30.0)]
     return to_product(cfg, outcome, meas, source="test")
@@ -141,3 +142,76 @@ def test_stale_products_tell_validate_it_would_test_older_products(mini_cfg, gat
     stale = stale_products(mini_cfg, moved, gate_store, el)
     assert "command_matrix" in stale and "polc" in stale
     assert "modal_basis" not in stale and "reconstructor" not in stale
+
+
+# ---------------------------------------------------------------- issue 30: per DM
+
+
+def _placed(cfg):
+    return {d.name: d.misregistration for d in cfg.dms}
+
+
+def test_a_later_estimate_of_another_dm_keeps_the_earlier_one(mini_cfg, tmp_path):
+    """M4 estimated, then a DM2-only estimate: both are applied, each from its product."""
+    store = Store(tmp_path / "s")
+    first = _product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4)}, salt=1.0)
+    second = _product(mini_cfg, {"DM2": Misregistration(shift_y_m=0.5)}, salt=2.0)
+    store.write(first)
+    store.write(second)
+    cfg, notes = effective_config(mini_cfg, store)
+    by = {n.dm: n for n in notes}
+    assert by["M4"].applied and by["M4"].key == first.key
+    assert by["DM2"].applied and by["DM2"].key == second.key
+    assert _placed(cfg)["M4"].shift_x_m == pytest.approx(0.4)
+    assert _placed(cfg)["DM2"].shift_y_m == pytest.approx(0.5)
+    assert first.key[:24] in by["M4"].describe() and second.key[:24] in by["DM2"].describe()
+    assert set(cfg.validation.true_dm_misregistration) == {"M4", "DM2"}
+
+
+def test_a_newer_estimate_of_the_same_dm_supersedes_and_says_so(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    old = _product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4),
+                              "DM2": Misregistration(shift_y_m=0.5)}, salt=1.0)  # fmt: skip
+    new = _product(mini_cfg, {"M4": Misregistration(shift_x_m=-0.3)}, salt=2.0)
+    store.write(old)
+    store.write(new)
+    cfg, notes = effective_config(mini_cfg, store)
+    by = {n.dm: n for n in notes}
+    assert by["M4"].key == new.key and by["M4"].superseded == (old.key,)
+    assert "supersedes " + old.key[:24] in by["M4"].describe()
+    assert by["DM2"].key == old.key and by["DM2"].superseded == ()
+    assert _placed(cfg)["M4"].shift_x_m == pytest.approx(-0.3)
+    assert _placed(cfg)["DM2"].shift_y_m == pytest.approx(0.5)
+
+
+def test_a_newer_invalid_estimate_blocks_only_its_own_dm(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    old = _product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4),
+                              "DM2": Misregistration(shift_y_m=0.5)}, salt=1.0)  # fmt: skip
+    store.write(old)
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.3)}, valid=False))
+    cfg, notes = effective_config(mini_cfg, store)
+    by = {n.dm: n for n in notes}
+    assert isinstance(by["M4"], EstimateRefused) and "invalid" in by["M4"].reason
+    assert by["M4"].superseded == (old.key,) and "no estimate applied for M4" in by[
+        "M4"
+    ].describe()
+    assert by["DM2"].applied and _placed(cfg)["DM2"].shift_y_m == pytest.approx(0.5)
+    assert _placed(cfg)["M4"] == DMMisregistration()
+
+
+def test_an_unverified_estimate_is_applied_only_when_accepted(mini_cfg, tmp_path):
+    store = Store(tmp_path / "s")
+    why = "M4 is seen by 1 measurement pair (LGSWFS1/M4): no second pair to cross-check it"
+    store.write(_product(mini_cfg, {"M4": Misregistration(shift_x_m=0.4),
+                                    "DM2": Misregistration(shift_y_m=0.5)},
+                         unverified={"M4": why}))  # fmt: skip
+    cfg, notes = effective_config(mini_cfg, store)
+    by = {n.dm: n for n in notes}
+    assert not by["M4"].applied and "unverified: " + why in by["M4"].describe()
+    assert "--accept-unverified" in by["M4"].describe()
+    assert by["DM2"].applied  # DM2 was cross-checked
+    assert _placed(cfg)["M4"] == DMMisregistration()
+    cfg, notes = effective_config(mini_cfg, store, accept_unverified=True)
+    assert all(n.applied for n in notes)
+    assert _placed(cfg)["M4"].shift_x_m == pytest.approx(0.4)
