@@ -24,6 +24,16 @@ class EstimateInvalid(ValidationFailed):
     """The estimation ran but did not give a valid estimate (divergence, capture range)."""
 
 
+def _chi2_cell(p) -> str:
+    """χ²/dof with its upper bound, and against the noise alone with its lower bound."""
+    if p.chi2_per_dof is None:
+        return "– (no noise statement)"
+    cell = f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})"
+    if p.chi2_noise_per_dof is not None and p.chi2_lower is not None:
+        cell += f"; noise alone {p.chi2_noise_per_dof:.3g} (≥ {p.chi2_lower:.3g})"
+    return cell
+
+
 def print_outcome(cfg, outcome) -> None:
     from morfeo_calib.misregistration.parameters import human
 
@@ -41,7 +51,7 @@ def print_outcome(cfg, outcome) -> None:
             p.dm,
             vals,
             str(p.iterations),
-            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})",
+            _chi2_cell(p),
             "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
         )
     console.print(t)
