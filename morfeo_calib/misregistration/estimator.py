@@ -362,8 +362,7 @@ def estimate_pair(
     unverified = (
         None
         if sigma is not None
-        else "no noise statement (noise_rms): the χ² test cannot tell a model error from "
-        "noise"
+        else "no noise statement (noise_rms): the χ² test cannot tell a model error from noise"
     )
     if valid and not np.all(np.isfinite(cov)):
         valid, reason = False, "parameters not separable by these probes (singular ΣᵀΣ)"

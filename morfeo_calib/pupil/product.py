@@ -15,9 +15,10 @@ within ``max_chi2_sigma`` standard deviations of 1, 1σ edge displacement at mos
 Metadata: per WFS the values, 1σ, χ²/dof and its limit, the 1σ edge displacement, valid
 and the reason, and ``unverified`` — why a valid estimate cannot be told from another
 reading of the map (:func:`ambiguity`: a 180°-rotated map, another WFS's lenslets), not
-applied by ``build`` unless accepted; the *geometry fingerprint* (telescope and WFS fields without their
-pupil registrations) that :mod:`~morfeo_calib.pupil.apply` matches, and the flux maps'
-fingerprint. No conditions: the newest product applies.
+applied by ``build`` unless accepted; the *geometry fingerprint* (telescope and WFS
+fields without their pupil registrations) that :mod:`~morfeo_calib.pupil.apply`
+matches, and the flux maps' fingerprint. No conditions: per WFS, the newest product
+holding its map decides (:mod:`~morfeo_calib.pupil.apply`).
 
 **Edge displacement** (:func:`edge_displacement_subap`): the largest distance, in
 subapertures, between where two registrations image the pupil's outer edge (sampled

@@ -193,9 +193,7 @@ def test_a_newer_invalid_estimate_blocks_only_its_own_dm(mini_cfg, tmp_path):
     cfg, notes = effective_config(mini_cfg, store)
     by = {n.dm: n for n in notes}
     assert isinstance(by["M4"], EstimateRefused) and "invalid" in by["M4"].reason
-    assert by["M4"].superseded == (old.key,) and "no estimate applied for M4" in by[
-        "M4"
-    ].describe()
+    assert by["M4"].superseded == (old.key,) and "no estimate applied for M4" in by["M4"].describe()
     assert by["DM2"].applied and _placed(cfg)["DM2"].shift_y_m == pytest.approx(0.5)
     assert _placed(cfg)["M4"] == DMMisregistration()
 
