@@ -134,3 +134,21 @@ def test_missing_file_and_both_sources_are_usage_errors(tmp_path):
         "--measured", str(tmp_path / "nope.h5"), "--from-runner",
     )  # fmt: skip
     assert r.returncode == 2 and "exactly one" in r.stderr
+
+
+def test_one_pair_without_a_noise_statement_is_stored_unverified(measured, tmp_path):
+    """Issue 30: LGSWFS1/M4 alone, no noise_rms: valid (exit 0) but nothing cross-checks
+    it — the product says why, and build does not apply it unless accepted."""
+    from morfeo_calib.misregistration.apply import effective_config
+
+    path = tmp_path / "one.h5"
+    write_measured(path, _altered(measured, lambda a: a))
+    store = tmp_path / "store"
+    r = _estimate(path, store)
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = " ".join(r.stdout.split())
+    assert "unverified M4" in out and "--accept-unverified" in out
+    why = _only_estimate(store).metadata["dms"]["M4"]["unverified"]
+    assert "seen by 1 measurement pair" in why and "no noise statement" in why
+    cfg, notes = effective_config(load_config(MINI), Store(store))
+    assert cfg == load_config(MINI) and "unverified" in notes[0].describe()
