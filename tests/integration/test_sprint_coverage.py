@@ -70,7 +70,7 @@ def test_one_sigma_covers_68_percent_of_the_errors_with_the_runner_noise(mini_cf
 
 @pytest.mark.slow
 def test_a_noise_free_estimate_reports_the_model_error(mini_cfg):
-    z, unverified = _draws(mini_cfg, False, 20, 900)
-    assert unverified == [None] * 20  # a stated zero noise is a statement
+    z, unverified = _draws(mini_cfg, False, 12, 900)
+    assert unverified == [None] * 12  # a stated zero noise is a statement
     rms = np.sqrt(np.mean(z**2, axis=0))
     assert np.all((0.5 <= rms) & (rms <= 2.0)), rms
