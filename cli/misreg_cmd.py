@@ -25,6 +25,16 @@ class EstimateInvalid(ValidationFailed):
     """The estimation ran but did not give a valid estimate (divergence, capture range)."""
 
 
+def _chi2_cell(p) -> str:
+    """χ²/dof with its upper bound, and against the noise alone with its lower bound."""
+    if p.chi2_per_dof is None:
+        return "– (no noise statement)"
+    cell = f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})"
+    if p.chi2_noise_per_dof is not None and p.chi2_lower is not None:
+        cell += f"; noise alone {p.chi2_noise_per_dof:.3g} (≥ {p.chi2_lower:.3g})"
+    return cell
+
+
 def print_outcome(cfg, outcome) -> None:
     from morfeo_calib.misregistration.parameters import human
 
@@ -42,7 +52,7 @@ def print_outcome(cfg, outcome) -> None:
             p.dm,
             vals,
             str(p.iterations),
-            "–" if p.chi2_per_dof is None else f"{p.chi2_per_dof:.3g} (≤ {p.chi2_limit:.3g})",
+            _chi2_cell(p),
             "[green]yes[/]" if p.valid else f"[bold red]no[/] {p.reason}",
         )
     console.print(t)
@@ -137,6 +147,11 @@ def execute(
     outcome, product = estimate_into_store(cfg, store_dir, meas, source=source, bases=bases)
     print_outcome(cfg, outcome)
     console.print(f"misregistration product {product.key} written to {store_dir}")
+    for d, why in sorted(outcome.unverified.items()):
+        console.print(
+            f"[yellow]unverified[/] {d}: {why}; build applies it only with --accept-unverified",
+            soft_wrap=True,
+        )
     if not outcome.valid:
         raise EstimateInvalid("estimate invalid: " + "; ".join(outcome.reasons))
     console.print("[green]ok[/] valid estimate")
