@@ -18,6 +18,7 @@ from pydantic import ValidationError
 
 from morfeo_calib.config.models import SystemConfig
 from morfeo_calib.config.validators import physical_problems
+from morfeo_calib.config.yaml_checks import node_problems
 from morfeo_calib.errors import ConfigError, ConfigProblem
 from morfeo_calib.products.canonical import canonical_json
 
@@ -38,6 +39,14 @@ class _Loader(yaml.SafeLoader):
     """
 
 
+# No implicit timestamps or ``=`` values: ``2026-12-18`` and ``=`` are strings, as in
+# YAML 1.2 (no field is a date; an explicit ``!!timestamp`` is refused with the other
+# tags, config/yaml_checks.py).
+_NOT_IMPLICIT = {"tag:yaml.org,2002:timestamp", "tag:yaml.org,2002:value"}
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag not in _NOT_IMPLICIT]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
@@ -48,6 +57,8 @@ _Loader.add_implicit_resolver(
 def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False) -> dict:
     seen: dict[Any, int] = {}
     for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue  # ``<<: *base``: its keys may be overridden here (flatten_mapping)
         key = loader.construct_object(key_node, deep=deep)
         if key in seen:
             raise yaml.constructor.ConstructorError(
@@ -71,7 +82,7 @@ def _expanded_size(node: yaml.Node | None, memo: dict[int, int] | None = None) -
     memo = {} if memo is None else memo
     if id(node) in memo:
         return memo[id(node)]
-    memo[id(node)] = 1  # a cycle (not possible from the safe composer) counts once
+    memo[id(node)] = 1  # a cycle (an alias inside its anchor) counts once: refused later
     n = 1
     if isinstance(node, yaml.MappingNode):
         n += sum(_expanded_size(k, memo) + _expanded_size(v, memo) for k, v in node.value)
@@ -79,6 +90,21 @@ def _expanded_size(node: yaml.Node | None, memo: dict[int, int] | None = None) -
         n += sum(_expanded_size(v, memo) for v in node.value)
     memo[id(node)] = n
     return n
+
+
+def _checked_value(node: yaml.Node | None, source: str) -> Any:
+    """The Python value of the composed document (the text is not parsed again), once
+    :func:`~morfeo_calib.config.yaml_checks.node_problems` finds nothing to refuse."""
+    if node is None:
+        return None
+    loader = _Loader("")
+    try:
+        problems = node_problems(node, loader)
+        if problems:
+            raise ConfigError(problems, source)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def _as_tuples(data: Any) -> Any:
@@ -176,7 +202,7 @@ def parse_config(text: str, source: str = "<string>") -> SystemConfig:
                 ],
                 source,
             )
-        data = yaml.load(text, Loader=_Loader)
+        data = _checked_value(node, source)
     except RecursionError:
         raise ConfigError(
             [ConfigProblem((), "the document is nested too deeply", has_value=False)], source
@@ -185,6 +211,11 @@ def parse_config(text: str, source: str = "<string>") -> SystemConfig:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
         problem = getattr(exc, "problem", None) or str(exc)
+        if isinstance(exc, yaml.reader.ReaderError):  # a control character, say
+            line = text.count("\n", 0, exc.position) + 1
+            c = exc.character
+            char = f"U+{c:04X}" if isinstance(c, int) else repr(c)
+            problem = f"the character {char} is not allowed in YAML ({exc.reason})"
         raise ConfigError(
             [ConfigProblem((), f"malformed YAML: {problem}", has_value=False, line=line)],
             source,
