@@ -101,7 +101,14 @@ def execute(
     items = plan(cfg, graph, store, stages or None, nodes)
     corrupt = []
     if isinstance(store, Store):
-        for item, problems in recheck_cached(items, store, full=verify_cache):
+        checked = recheck_cached(items, store, full=verify_cache, record=not dry_run)
+        if checked.changed_intact:
+            n = len(checked.changed_intact)
+            console.print(
+                f"{n} cached product{'s' * (n != 1)} changed on disk since written (size or "
+                "modification time, or none recorded): re-hashed, intact"
+            )
+        for item, problems in checked.corrupt:
             corrupt.append(item.key)
             err_console.print(
                 f"[bold yellow]warning:[/] cached {escape(item.stage.name)} product is corrupt, "
@@ -345,7 +352,8 @@ def register(app: typer.Typer) -> None:
             False,
             "--verify-cache",
             help="Re-hash every payload of the cached products before trusting them (by "
-            "default only their header checksums and catalog entries are checked).",
+            "default their size and modification time, header checksums and catalog "
+            "entries are checked, and a file whose size or time changed is re-hashed).",
         ),
         ignore_estimates: bool = typer.Option(
             False,

@@ -264,26 +264,46 @@ def record_manifest(
         store.record_manifest(sha, node, node_keys(cfg, graph, targets, node))
 
 
+@dataclass
+class CacheCheck:
+    """What :func:`recheck_cached` found: the cached items that failed (marked to be
+    rebuilt) with what was wrong, and the keys whose file had changed on disk (size or
+    modification time) but re-hashed intact."""
+
+    corrupt: list[tuple[PlanItem, list[str]]] = field(default_factory=list)
+    changed_intact: list[str] = field(default_factory=list)
+
+
 def recheck_cached(
-    items: list[PlanItem], store: Store, full: bool = False
-) -> list[tuple[PlanItem, list[str]]]:
+    items: list[PlanItem], store: Store, full: bool = False, record: bool = True
+) -> CacheCheck:
     """Check every cached product of the plan before trusting it (:meth:`Store.check`).
 
-    Cheap by default (header checksum and catalog entry, no payload read); ``full``
-    re-hashes the payloads too. A product that fails is marked to be rebuilt (its
-    ``cached`` becomes false); returns those items with what was wrong, so that the caller
-    can name the files.
+    Cheap by default: the file's size and modification time against those recorded when
+    it was written, its header checksum and catalog entry; a file whose size or time
+    changed is re-hashed whole. ``full`` re-hashes every payload. A product that fails is
+    marked to be rebuilt (its ``cached`` becomes false) and listed with what was wrong,
+    so that the caller can name the files. With ``record``, the new size and time of a
+    changed file that re-hashed intact are recorded (it is not re-hashed next time).
     """
     cached = [it for it in items if it.cached]
+    keys = [it.key for it in cached]
+    changed = store.changed_files(keys)  # before the check: what was verified
     # in a child process: HDF5 may hang or crash on a damaged file
-    found = store.check_isolated([it.key for it in cached], full=full)
-    bad = []
+    found = store.check_isolated(keys, full=full)
+    out = CacheCheck()
     for item in cached:
         problems = found.get(item.key, [])
         if problems:
             item.cached = False
-            bad.append((item, [p.format() for p in problems]))
-    return bad
+            out.corrupt.append((item, [p.format() for p in problems]))
+    intact = {
+        k: stamp for k, (_, stamp) in changed.items() if stamp is not None and not found.get(k)
+    }
+    out.changed_intact = sorted(intact)
+    if record and intact:
+        store.record_stamps(intact)
+    return out
 
 
 Listener = Callable[[str, PlanItem, dict[str, Any]], None]

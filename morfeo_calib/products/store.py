@@ -32,7 +32,7 @@ import multiprocessing
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TypedDict
 
@@ -40,6 +40,7 @@ import numpy as np
 
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
 from morfeo_calib.products.canonical import canonical_json
+from morfeo_calib.products.file_stamp import FileStamp, stamp_change
 from morfeo_calib.products.hdf5io import (
     BLOCK_BYTES,
     HEADER_ATTR,
@@ -80,7 +81,9 @@ class CatalogEntry:
     ``path`` is relative to the store root (POSIX separators); ``datasets`` maps each
     dataset name to its sha256 at the time of writing, ``header_sha256`` is the file's
     header checksum (:func:`~morfeo_calib.products.hdf5io.header_digest`; empty in
-    entries written before it existed, which then fail verification).
+    entries written before it existed, which then fail verification). ``file_size``
+    [bytes] and ``file_mtime_ns`` [ns] are the file's stamp once written
+    (:mod:`~morfeo_calib.products.file_stamp`; ``None`` in older entries).
     """
 
     key: str
@@ -93,9 +96,18 @@ class CatalogEntry:
     config_sha256: str
     datasets: dict
     header_sha256: str = ""
+    file_size: int | None = None
+    file_mtime_ns: int | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    @property
+    def stamp(self) -> FileStamp | None:
+        """The file's recorded size and modification time (``None`` when not recorded)."""
+        if self.file_size is None or self.file_mtime_ns is None:
+            return None
+        return FileStamp(self.file_size, self.file_mtime_ns)
 
     @classmethod
     def from_json(cls, doc: Mapping) -> CatalogEntry:
@@ -110,7 +122,17 @@ class CatalogEntry:
             config_sha256=str(doc["config_sha256"]),
             datasets={str(k): str(v) for k, v in dict(doc["datasets"]).items()},
             header_sha256=str(doc.get("header_sha256", "")),
+            file_size=_opt_int(doc.get("file_size")),
+            file_mtime_ns=_opt_int(doc.get("file_mtime_ns")),
         )
+
+
+def _opt_int(x) -> int | None:
+    if x is None:
+        return None
+    if not isinstance(x, int) or isinstance(x, bool):
+        raise ValueError(f"a file stamp must be an integer (got {x!r})")
+    return x
 
 
 def _is_number(x) -> bool:
@@ -268,6 +290,7 @@ class Store:
                     del entries[product.key]
                     self._save_catalog(entries)
                 written = staged.commit()
+                stamp = FileStamp.of(final)
                 a = written.attrs
                 entries[product.key] = CatalogEntry(
                     key=product.key,
@@ -280,6 +303,8 @@ class Store:
                     config_sha256=product.config_sha256,
                     datasets=dict(written.checksums),
                     header_sha256=a[HEADER_ATTR],
+                    file_size=stamp.size,
+                    file_mtime_ns=stamp.mtime_ns,
                 )
                 self._save_catalog(entries)
         finally:
@@ -376,10 +401,12 @@ class Store:
     def check(self, key: str, full: bool = False) -> list[VerifyProblem]:
         """Whether the cached product ``key`` can be trusted (empty list when it can).
 
-        Cheap by default: the file opens, its header checksum (root attributes, dataset
-        names, shapes and attributes) matches the file and the catalog, and the catalog
-        entry matches the file — no payload is read. ``full`` also re-hashes every
-        payload (:meth:`verify`).
+        Cheap by default: the file has the size and modification time recorded when it
+        was written, it opens, its header checksum (root attributes, dataset names,
+        shapes and attributes) matches the file and the catalog, and the catalog entry
+        matches the file — no payload is read. A file whose size or time changed (or
+        has none recorded) is re-hashed whole, as with ``full`` (:meth:`verify`); the
+        reason is then the first problem reported when it fails.
         """
         if full:
             return self.verify([key])
@@ -389,6 +416,11 @@ class Store:
         path = self.root / e.path
         if not path.is_file():
             return [VerifyProblem(str(path), None, "listed in the catalog but missing", key)]
+        changed, _ = stamp_change(e.stamp, path)
+        if changed is not None:
+            problems = self.verify([key])
+            why = VerifyProblem(str(path), None, f"the file changed since written: {changed}", key)
+            return [why, *problems] if problems else []
         try:
             info = inspect_file(path)
         except (ProductIntegrityError, ProductNotFoundError) as exc:
@@ -646,6 +678,40 @@ class Store:
                 where = str(self.root / e.path) if e is not None else str(self.root)
                 out[key] = [VerifyProblem(where, None, f"{one}: the file is corrupt", key)]
         return out
+
+    def changed_files(self, keys: Iterable[str]) -> dict[str, tuple[str, FileStamp | None]]:
+        """Key → (why, stamp now) for each catalogued file of ``keys`` whose size or
+        modification time differs from the recorded ones (or has none recorded)."""
+        catalog = self._load_catalog()
+        out = {}
+        for key in keys:
+            e = catalog.get(key)
+            if e is not None:
+                why, now = stamp_change(e.stamp, self.root / e.path)
+                if why is not None:
+                    out[key] = (why, now)
+        return out
+
+    def record_stamps(self, stamps: Mapping[str, FileStamp]) -> list[str]:
+        """Record ``stamps`` (key → the stamp a file had when it was verified whole) in
+        the catalog, for the files that still have them; returns the keys recorded."""
+        done = []
+        with self._locked():
+            entries = self._load_catalog()
+            for key, stamp in stamps.items():
+                e = entries.get(key)
+                if e is None:
+                    continue
+                try:
+                    if FileStamp.of(self.root / e.path) != stamp:
+                        continue  # changed again since it was verified
+                except OSError:
+                    continue
+                entries[key] = replace(e, file_size=stamp.size, file_mtime_ns=stamp.mtime_ns)
+                done.append(key)
+            if done:
+                self._save_catalog(entries)
+        return done
 
     def orphans(self) -> list[Path]:
         """Product files under their final name that the catalog does not list."""

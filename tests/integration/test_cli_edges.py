@@ -187,13 +187,12 @@ def test_build_rechecks_cached_products_and_records_a_manifest(tmp_path):
     assert r.returncode == 0 and "1 built" in r.stdout
     assert "corrupt" in r.stderr and str(path) in r.stderr
     assert st.verify() == []
-    # a payload change under an intact header: the cheap check trusts it, --verify-cache not
+    # a payload change under an intact header: caught by the file's changed modification
+    # time (issue 30; a forged one: tests/integration/test_build_cache_trust.py)
     with h5py.File(path, "r+") as f:
         name = next(n for n in _datasets(f) if f[n].dtype.kind == "f" and f[n].size)
         f[name][...] = f[name][()] * 2 + 1
     r = invoke(*args)
-    assert r.returncode == 0 and "0 built" in r.stdout
-    r = invoke(*args, "--verify-cache")
     assert r.returncode == 0 and "1 built" in r.stdout and "sha256 mismatch" in r.stderr
     assert st.verify() == []
 

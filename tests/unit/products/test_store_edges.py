@@ -150,8 +150,9 @@ def test_cheap_check_catches_truncation_and_header_changes(store):
     assert store.check("a1") == []
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    [p] = store.check("a1")
-    assert p.path == str(path)
+    problems = store.check("a1")
+    assert problems and all(p.path == str(path) for p in problems)
+    assert "size is" in problems[0].message  # its stamp (issue 30), then what is wrong
     path.write_bytes(data)
     assert store.check("a1") == [] and store.check("a1", full=True) == []
 
