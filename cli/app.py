@@ -87,7 +87,11 @@ def run(
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point. ``SIGXFSZ`` is ignored: a write past the file-size
+    limit raises ``OSError(EFBIG)`` (exit 5) instead of killing the process."""
+    from morfeo_calib.products.file_limits import ignore_sigxfsz
+
+    ignore_sigxfsz()
     app()
 
 

@@ -78,6 +78,7 @@ import morfeo_calib
 from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError, StoreIOError
 from morfeo_calib.products import registry
 from morfeo_calib.products.canonical import canonical_json
+from morfeo_calib.products.file_limits import check_file_size_limit, file_size_bound
 from morfeo_calib.products.product import Dataset, Product, canonical_dtype
 
 #: Target size of one HDF5 chunk (see the measurements in the module docstring).
@@ -347,6 +348,7 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
     check_free_space(final.parent, sum(ds.data.nbytes for ds in product.datasets.values()))
     tmp = tmp_path_for(final)
     attrs = root_attributes(product, pt.schema_version)
+    check_file_size_limit(final, _file_size_bound(product, attrs), "product")
     _quiet_h5py_dealloc()
     checksums: dict[str, str] = {}
     metas: dict[str, dict] = {}
@@ -392,6 +394,17 @@ def stage_product(product: Product, path: str | os.PathLike) -> StagedWrite:
             ) from None
         raise
     return StagedWrite(tmp, final, attrs, checksums)
+
+
+def _file_size_bound(product: Product, attrs: dict) -> int:
+    """:func:`~morfeo_calib.products.file_limits.file_size_bound` of the file that
+    :func:`stage_product` writes for ``product`` (root attributes ``attrs``)."""
+    shapes = []
+    for ds in product.datasets.values():
+        itemsize = canonical_dtype(ds.data.dtype).itemsize
+        shapes.append((tuple(ds.data.shape), itemsize, chunk_shape(ds.data.shape, itemsize)))
+    encoded = [canonical_json(v) if k in _ROOT_JSON else str(v) for k, v in attrs.items()]
+    return file_size_bound(shapes, [*encoded, "0" * 64])  # and the header digest
 
 
 _hook_lock = threading.Lock()

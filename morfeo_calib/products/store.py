@@ -38,8 +38,9 @@ from typing import TypedDict
 
 import numpy as np
 
-from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError
+from morfeo_calib.errors import ProductIntegrityError, ProductNotFoundError, StoreIOError
 from morfeo_calib.products.canonical import canonical_json
+from morfeo_calib.products.file_limits import check_file_size_limit
 from morfeo_calib.products.file_stamp import FileStamp, stamp_change
 from morfeo_calib.products.hdf5io import (
     BLOCK_BYTES,
@@ -248,17 +249,7 @@ class Store:
             "version": CATALOG_VERSION,
             "entries": {k: entries[k].to_json() for k in sorted(entries)},
         }
-        tmp = tmp_path_for(self.catalog_path)
-        try:
-            with open(tmp, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, indent=1, sort_keys=True, allow_nan=False)
-                fh.write("\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, self.catalog_path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        _write_json_atomically(self.catalog_path, doc, "catalog", sort_keys=True)
         fsync_path(self.root)
 
     # ------------------------------------------------------------------ writing
@@ -533,17 +524,7 @@ class Store:
                 "nodes": {k: dict(sorted(v.items())) for k, v in sorted(nodes.items())},
             }
             path.parent.mkdir(exist_ok=True)
-            tmp = tmp_path_for(path)
-            try:
-                with open(tmp, "w", encoding="utf-8") as fh:
-                    json.dump(doc, fh, indent=1, allow_nan=False)
-                    fh.write("\n")
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, path)
-            except BaseException:
-                tmp.unlink(missing_ok=True)
-                raise
+            _write_json_atomically(path, doc, "manifest")
             fsync_path(path.parent)
 
     def manifest(self, config_sha256: str, node: Mapping) -> dict[tuple[str, str], str]:
@@ -737,6 +718,27 @@ class Store:
                     p.unlink()
                     removed.append(p)
         return removed
+
+
+def _write_json_atomically(path: Path, doc: dict, what: str, sort_keys: bool = False) -> None:
+    """Write ``doc`` as JSON to a fsynced temporary renamed onto ``path``; an OS refusal
+    (disk full, the file-size limit) leaves ``path`` as it was (:class:`StoreIOError`)."""
+    text = json.dumps(doc, indent=1, sort_keys=sort_keys, allow_nan=False) + "\n"
+    data = text.encode("utf-8")
+    check_file_size_limit(path, len(data), what)
+    tmp = tmp_path_for(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise StoreIOError(f"{path}: cannot write the {what} ({exc.strerror or exc})") from None
+        raise
 
 
 def _verify_child(root: str, keys, conn, full=None) -> None:
