@@ -14,7 +14,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from morfeo_calib.errors import EXIT_INTEGRITY, EXIT_USAGE
+from morfeo_calib.errors import EXIT_INTEGRITY, EXIT_USAGE, EXIT_VALIDATION_FAILED
 from morfeo_calib.products.canonical import canonical_json
 from morfeo_calib.products.hdf5io import inspect_file, verify_file
 from morfeo_calib.products.store import Store, diff
@@ -174,6 +174,10 @@ def verify(
     )
 
 
+#: ``store diff``: the products differ (as ``diff`` and ``cmp`` do: 0 same, 1 different).
+EXIT_DIFFERENT = EXIT_VALIDATION_FAILED
+
+
 @app.command("diff")
 @handles_errors
 def diff_cmd(
@@ -181,7 +185,8 @@ def diff_cmd(
     b: Annotated[str, typer.Argument(help="Second product: file, or key (prefix) in --store.")],
     store: StoreOpt = _DEFAULT_STORE,
 ) -> None:
-    """Per-dataset max absolute and max relative difference between two products."""
+    """Per-dataset max absolute and max relative difference between two products; exit
+    0 when every dataset is equal (values, shape, dtype, units), 1 when any differs."""
     pa, pb = _resolve(a, store), _resolve(b, store)
     rows = diff(pa, pb)
     t = Table(title=escape(f"A = {pa}\nB = {pb}"))
@@ -200,8 +205,10 @@ def diff_cmd(
             "" if r.max_rel is None else f"{r.max_rel:.3e}",
         )
     console.print(t)
-    n_diff = sum(r.status != "equal" for r in rows)
+    n_diff = sum(r.differs for r in rows)
     console.print(f"{len(rows)} dataset{'s' * (len(rows) != 1)}, {n_diff} differing")
+    if n_diff:
+        raise typer.Exit(EXIT_DIFFERENT)
 
 
 @app.command("export")

@@ -3,7 +3,8 @@
 Exit codes (documented in README.md and docs/cli.md):
 
 * ``0`` — success;
-* ``1`` — a validation ran and failed (closed-loop gate, invalid estimate);
+* ``1`` — a validation ran and failed (closed-loop gate, invalid estimate); ``store
+  diff``: the products differ;
 * ``2`` — usage or configuration error (bad YAML, unknown key, unphysical value);
 * ``3`` — product integrity error (checksum mismatch, unknown product type, newer schema);
 * ``4`` — a stage failed while computing (a numerical failure or a bug: nothing written);

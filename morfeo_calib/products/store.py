@@ -824,6 +824,14 @@ class DatasetDiff:
     max_abs: float | None = None
     max_rel: float | None = None
 
+    @property
+    def differs(self) -> bool:
+        """Whether the dataset differs: in values, shape or presence, or in its dtype or
+        units although the values are equal."""
+        return (
+            self.status != "equal" or self.dtype_a != self.dtype_b or self.units_a != self.units_b
+        )
+
 
 class _Sides(TypedDict):
     """The :class:`DatasetDiff` fields that describe each side of a comparison."""

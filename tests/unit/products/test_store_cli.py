@@ -134,8 +134,31 @@ def test_diff(store, tmp_path, make_product):
     p.datasets["D"] = Dataset(p.datasets["D"].data + 1e-3, "rad/m", ("slope", "mode"))
     write_product(p, other)
     r = invoke("diff", "a1b2", other, "--store", store.root)
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 1, r.output  # issue 30: differing products exit 1, as diff(1)
     assert "different" in r.output and "1.000e-03" in r.output
     assert "3 datasets, 1 differing" in r.output
     r = invoke("diff", "a1b2", "ffee", "--store", store.root)
-    assert "only_b" in r.output and "4 datasets, 4 differing" in r.output
+    assert r.exit_code == 1 and "only_b" in r.output and "4 datasets, 4 differing" in r.output
+
+
+def test_diff_exits_0_for_equal_products_and_1_for_units_or_dtype(store, tmp_path, make_product):
+    """Equal: the same file, or a rewrite of the same datasets (another key, another
+    time). Values equal but units or dtype changed: the products differ."""
+    a = store.root / store.resolve("a1b2").path
+    r = invoke("diff", "a1b2", "a1b2", "--store", store.root)
+    assert r.exit_code == 0 and "0 differing" in r.output, r.output
+    twin = tmp_path / "twin.h5"
+    write_product(make_product(key="twin", seed=1), twin)
+    r = invoke("diff", a, twin, "--store", store.root)
+    assert r.exit_code == 0, r.output
+    for name, change in (("units", "m"), ("dtype", np.float32)):
+        p = make_product(key=name, seed=1)
+        d = p.datasets["D"]
+        p.datasets["D"] = (
+            Dataset(d.data, change, d.dims) if name == "units"
+            else Dataset(d.data.astype(change), d.units, d.dims)
+        )  # fmt: skip
+        path = tmp_path / f"{name}.h5"
+        write_product(p, path)
+        r = invoke("diff", a, path, "--store", store.root)
+        assert r.exit_code == 1 and "1 differing" in r.output, (name, r.output)
