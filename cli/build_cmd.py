@@ -49,6 +49,12 @@ def _cond(item: PlanItem) -> str:
     )
 
 
+def _sig(x: float) -> str:
+    """Three significant figures, in plain notation down to 1e-4 (a small stage's cost
+    is not shown as 0)."""
+    return f"{x:.3g}" if x == 0 or abs(x) >= 1e-4 else f"{x:.1e}"
+
+
 def print_plan(items: list[PlanItem]) -> None:
     t = Table(title="Build plan")
     for col in ("stage", "conditions", "key", "status", "memory [MiB]", "GFLOP"):
@@ -61,8 +67,8 @@ def print_plan(items: list[PlanItem]) -> None:
             _cond(it),
             it.key[:12],
             status,
-            f"{it.estimate.memory_bytes / 2**20:.1f}",
-            f"{it.estimate.flops / 1e9:.2f}",
+            _sig(it.estimate.memory_bytes / 2**20),
+            _sig(it.estimate.flops / 1e9),
         )
         if not it.cached:
             mem = max(mem, it.estimate.memory_bytes)

@@ -15,13 +15,20 @@ from __future__ import annotations
 import numpy as np
 
 from morfeo_calib.multirate.lut import all_patterns, fast_pattern
-from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
 from morfeo_calib.schedule.ngs_cache import lo_node_geometry
 from morfeo_calib.tomography.low_order import lo_sensors
-from morfeo_calib.tomography.ngs_stage import NGS_READS, conditioning, layer_m2c, layer_variances
+from morfeo_calib.tomography.ngs_stage import (
+    NGS_READS,
+    conditioning,
+    layer_m2c,
+    layer_variances,
+    lo_estimate,
+    ref_estimate,
+)
 from morfeo_calib.tomography.truth import ref_reconstructor, ref_sensors
 
 
@@ -75,6 +82,17 @@ MULTIRATE_LUT = ProductType(
     ),
 )
 
+
+def _estimate(cfg, conditions) -> Estimate:
+    """The reconstructor of this pattern's valid sensors (after the 10× rule)."""
+    validity = tuple(bool(v) for v in conditions["validity"])
+    if conditions["loop"] == "lo":
+        eff = fast_pattern(validity, [w.frame_rate_hz for w in lo_sensors(cfg)])
+        return lo_estimate(cfg, list(eff))
+    eff = fast_pattern(validity, [w.frame_rate_hz for w in ref_sensors(cfg)])
+    return ref_estimate(cfg, list(eff))
+
+
 STAGE = Stage(
     "multirate_lut",
     MULTIRATE_LUT,
@@ -85,6 +103,7 @@ STAGE = Stage(
     inputs=("modal_bases",),
     conditions=("loop", "validity", "field_rotation_deg"),
     variants=_variants,
+    variant_estimate=_estimate,
     # 2: the Ref patterns keep or drop degenerate KL clusters whole (the LO ones unchanged)
     version=2,
     description="One LO / Ref reconstructor per sensor-validity pattern.",

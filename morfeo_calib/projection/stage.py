@@ -40,6 +40,7 @@ from morfeo_calib.modes.influence import influence_matrix
 from morfeo_calib.modes.low_order import plane_grid_samples
 from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
+from morfeo_calib.pipeline.cost_models import ACTUATORS_PER_SAMPLE, SAMPLES_PER_ACTUATOR
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
 from morfeo_calib.products.registry import DatasetSpec, ProductType
@@ -262,6 +263,34 @@ def _est_degraded(cfg, conditions) -> Estimate:
     return Estimate(degraded_memory(cfg, present), degraded_flops(cfg, present))
 
 
+def _est_v2p(cfg, conditions) -> Estimate:
+    """Every DM's ``Π`` (modes × modes, all held); a mis-registered DM (at these
+    conditions) also samples its ideal and physical modes on a quarter-pitch grid (sparse
+    influence times ``M2C``) and fits one onto the other (weighted least squares over the
+    modes)."""
+    held = work = flops = 0.0
+    for dm in cfg.dms:
+        nm = dm.n_modes
+        held, flops = held + 8.0 * nm * nm, flops + float(nm * nm)
+        if dm_placement(cfg, dm, conditions).is_identity:
+            continue
+        n_act = len(derived.dm_actuator_positions(cfg, dm))
+        pts = SAMPLES_PER_ACTUATOR * n_act
+        work = max(work, 16.0 * pts * nm + 12.0 * ACTUATORS_PER_SAMPLE * pts)
+        flops += 4.0 * pts * ACTUATORS_PER_SAMPLE * nm + 2.0 * pts * nm * nm + nm**3 / 3
+    return Estimate(held + work, flops)
+
+
+def _est_polc(cfg) -> Estimate:
+    """The inputs ``Mc`` (DM modes × LGS slopes) and the stacked ``D_DM``, their float64
+    copies, ``Mc D_DM``, ``H`` and the loop analysis's eigen-decomposition (complex
+    eigenvectors); ``2 r² m`` for the product, ``≈ 10 r³`` for the eigenvalues and
+    ``≈ 25 r³`` for the eigenvectors."""
+    m, _, r, b = lgs_sizes(cfg)
+    memory = b * 2 * r * m + 8.0 * (2 * r * m + 3 * r * r) + 32.0 * r * r
+    return Estimate(float(memory), float(2 * r * r * m + 35 * r**3))
+
+
 def _est_mc(cfg) -> Estimate:
     m, n, k, b = lgs_sizes(cfg)
     return Estimate(float(b * (m * n + k * n + k * m)), float(2 * k * n * m))
@@ -318,6 +347,7 @@ STAGE = Stage(
     inputs=("modal_bases",),
     conditions=("pfdm_rotation_deg",),
     description="Π_misreg: ideal to physical DM commands.",
+    variant_estimate=_est_v2p,
 )
 PROJECTION_STAGE = Stage(
     "projection",
@@ -348,6 +378,7 @@ POLC_STAGE = Stage(
     input_datasets={"command_matrix": ("Mc",), "interaction": DM_BLOCKS},
     conditions=("elevation_deg", "pfdm_rotation_deg"),
     description="Pseudo-open-loop matrix H = I − Mc D_DM and the HO loop analysis.",
+    estimate=_est_polc,
 )
 DEGRADED_STAGE = Stage(
     "degraded_command_matrix",

@@ -14,14 +14,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from morfeo_calib.config import derived
 from morfeo_calib.modes.stage import DM_GEOMETRY_READS, bases_from_product
-from morfeo_calib.pipeline.stage import Stage, StageContext, StageResult
+from morfeo_calib.pipeline.cost_models import ACTUATORS_PER_SAMPLE, least_squares, plane_fit
+from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.products.registry import DatasetSpec, ProductType
 from morfeo_calib.schedule.conditions import field_rotation_deg, ngs_frame
 from morfeo_calib.schedule.ngs_cache import lo_combiner, lo_node_geometry
 from morfeo_calib.tomography.low_order import LO_MODES, lo_sensors
-from morfeo_calib.tomography.truth import ref_interaction, ref_reconstructor, ref_sensors
+from morfeo_calib.tomography.truth import (
+    ref_interaction,
+    ref_mode_counts,
+    ref_reconstructor,
+    ref_sensors,
+)
 
 
 def conditioning(r: np.ndarray, observed) -> dict:
@@ -105,6 +112,46 @@ def _ref(ctx: StageContext) -> StageResult:
     )
 
 
+def _slopes(cfg, sensors) -> int:
+    return sum(derived.n_slopes(cfg, w) for w in sensors)
+
+
+def lo_estimate(cfg, validity=None) -> Estimate:
+    """LO reconstructor of the sensors valid in ``validity`` (all when ``None``): the
+    weighted least-squares solve over their slopes, and ``R`` written at the width of
+    every LO slope (float64); with all sensors valid (the ``lo_reconstructor`` product),
+    the combiner too: fits of the LO modes (3 on the lowest DM, the plate-scale
+    quadratics on the others) on each DM."""
+    sensors = lo_sensors(cfg)
+    valid = [w for w, ok in zip(sensors, validity or [True] * len(sensors), strict=True) if ok]
+    k = len(LO_MODES)
+    memory, flops = least_squares(max(_slopes(cfg, valid), 1), k)
+    memory += 8.0 * k * _slopes(cfg, sensors)
+    if validity is None:
+        for dm in cfg.dms:
+            m, f = plane_fit(len(derived.dm_actuator_positions(cfg, dm)), 3)
+            memory, flops = max(memory, m), flops + f
+    return Estimate(memory, flops)
+
+
+def ref_estimate(cfg, validity=None) -> Estimate:
+    """Ref reconstructor of the sensors valid in ``validity`` (all when ``None``): the
+    layers' modal bases held, the Ref interaction (slopes × kept layer modes, about
+    :data:`~morfeo_calib.pipeline.cost_models.ACTUATORS_PER_SAMPLE` actuators per slope
+    sample through the bases), its MMSE solve and ``R`` at the width of every Ref
+    slope."""
+    sensors = ref_sensors(cfg)
+    valid = [w for w, ok in zip(sensors, validity or [True] * len(sensors), strict=True) if ok]
+    s, n = max(_slopes(cfg, valid), 1), sum(ref_mode_counts(cfg))
+    item = 4 if cfg.compute.dtype == "float32" else 8
+    bases = sum(
+        8 * len(derived.layer_grid_positions(cfg, ly)) * ly.n_modes for ly in cfg.reconstruction
+    )
+    memory, flops = least_squares(s, n, item)
+    memory += 8.0 * n * _slopes(cfg, sensors)
+    return Estimate(bases + memory, flops + 2.0 * s * n * ACTUATORS_PER_SAMPLE)
+
+
 LO_RECONSTRUCTOR = ProductType(
     "lo_reconstructor",
     1,
@@ -135,6 +182,7 @@ LO_STAGE = Stage(
     reads=NGS_READS,
     conditions=("field_rotation_deg",),
     description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
+    estimate=lo_estimate,
 )
 REF_STAGE = Stage(
     "ref_reconstructor",
@@ -148,4 +196,5 @@ REF_STAGE = Stage(
     # 2: degenerate KL clusters kept or dropped whole (multirate.lut.observable_modes)
     version=2,
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
+    estimate=ref_estimate,
 )

@@ -247,6 +247,15 @@ def _est_r(cfg) -> Estimate:
     return Estimate(float(memory), float(m * n * n + n**3 / 3 + 2 * n * n * m))
 
 
+def _est_ttf(cfg) -> Estimate:
+    """The LGS centroid blocks held (slopes × 3), the filter's basis ``U`` (slopes × 3 per
+    LGS, dense) and the removed signals (its transpose), float64; one 3-column QR per LGS
+    and the two dense matrices formed."""
+    m = sum(lgs_slope_counts(cfg))
+    c = 3 * len(lgs_slope_counts(cfg))
+    return Estimate(8.0 * (3 * m + 2 * m * c), 2.0 * m * 9 * 2 + 2.0 * m * c)
+
+
 def slope_space_memory(cfg) -> float:
     """Peak bytes of :func:`_slope_space`: the input ``R`` throughout; at WFS ``w``, the
     rows of ``D`` not yet used (those of ``w`` dropped once stacked), ``G_w``, one WFS of
@@ -365,6 +374,7 @@ TTF_STAGE = Stage(
     input_datasets={"layer_interaction": CENTROIDS},
     conditions=("elevation_deg",),
     description="Low-rank LGS tip-tilt-focus slope filter.",
+    estimate=_est_ttf,
 )
 RECONSTRUCTOR_STAGE = Stage(
     "reconstructor",
