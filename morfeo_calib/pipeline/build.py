@@ -289,8 +289,11 @@ def recheck_cached(
     cached = [it for it in items if it.cached]
     keys = [it.key for it in cached]
     changed = store.changed_files(keys)  # before the check: what was verified
-    # in a child process: HDF5 may hang or crash on a damaged file
-    found = store.check_isolated(keys, full=full)
+    # in a child process (HDF5 may hang or crash on a damaged file), given the time to
+    # re-hash what is re-hashed: 120 s plus 20 s per GB, as store verify
+    rehashed = store.file_bytes(keys if full else list(changed))
+    timeout_s = 120.0 + 20.0 * rehashed / 1e9
+    found = store.check_isolated(keys, full=full, timeout_s=timeout_s)
     out = CacheCheck()
     for item in cached:
         problems = found.get(item.key, [])

@@ -673,6 +673,17 @@ class Store:
                     out[key] = (why, now)
         return out
 
+    def file_bytes(self, keys: Iterable[str]) -> int:
+        """Total size [bytes] of the catalogued files of ``keys`` (those that exist)."""
+        catalog = self._load_catalog()
+        total = 0
+        for key in keys:
+            e = catalog.get(key)
+            if e is not None:
+                with contextlib.suppress(OSError):
+                    total += (self.root / e.path).stat().st_size
+        return total
+
     def record_stamps(self, stamps: Mapping[str, FileStamp]) -> list[str]:
         """Record ``stamps`` (key → the stamp a file had when it was verified whole) in
         the catalog, for the files that still have them; returns the keys recorded."""
