@@ -49,6 +49,12 @@ def _cond(item: PlanItem) -> str:
     )
 
 
+def _sig(x: float) -> str:
+    """Three significant figures, in plain notation down to 1e-4 (a small stage's cost
+    is not shown as 0)."""
+    return f"{x:.3g}" if x == 0 or abs(x) >= 1e-4 else f"{x:.1e}"
+
+
 def print_plan(items: list[PlanItem]) -> None:
     t = Table(title="Build plan")
     for col in ("stage", "conditions", "key", "status", "memory [MiB]", "GFLOP"):
@@ -61,8 +67,8 @@ def print_plan(items: list[PlanItem]) -> None:
             _cond(it),
             it.key[:12],
             status,
-            f"{it.estimate.memory_bytes / 2**20:.1f}",
-            f"{it.estimate.flops / 1e9:.2f}",
+            _sig(it.estimate.memory_bytes / 2**20),
+            _sig(it.estimate.flops / 1e9),
         )
         if not it.cached:
             mem = max(mem, it.estimate.memory_bytes)
@@ -104,7 +110,14 @@ def execute(
     items = plan(cfg, graph, store, stages or None, nodes)
     corrupt = []
     if isinstance(store, Store):
-        for item, problems in recheck_cached(items, store, full=verify_cache):
+        checked = recheck_cached(items, store, full=verify_cache, record=not dry_run)
+        if checked.changed_intact:
+            n = len(checked.changed_intact)
+            console.print(
+                f"{n} cached product{'s' * (n != 1)} changed on disk since written (size or "
+                "modification time, or none recorded): re-hashed, intact"
+            )
+        for item, problems in checked.corrupt:
             corrupt.append(item.key)
             err_console.print(
                 f"[bold yellow]warning:[/] cached {escape(item.stage.name)} product is corrupt, "
@@ -350,7 +363,8 @@ def register(app: typer.Typer) -> None:
             False,
             "--verify-cache",
             help="Re-hash every payload of the cached products before trusting them (by "
-            "default only their header checksums and catalog entries are checked).",
+            "default their size and modification time, header checksums and catalog "
+            "entries are checked, and a file whose size or time changed is re-hashed).",
         ),
         ignore_estimates: bool = typer.Option(
             False,
