@@ -184,6 +184,8 @@ FIELD_DOCS: dict[str, str] = {
     "invalidates the estimate.",
     "MisregistrationEstimation.pair_floor_pitch": "Systematic floor of pair combination "
     "[actuator pitch].",
+    "MisregistrationEstimation.model_bias_pitch": "Model error of a pair estimate per "
+    "parameter, added to its noise covariance [actuator pitch].",
     "MisregistrationEstimation.max_std_fraction": "Largest 1σ displacement applied, as a "
     "fraction of the update threshold.",
     "MisregistrationEstimation.estimate_wfs_pupils": "Fit the WFS pupil terms too.",
