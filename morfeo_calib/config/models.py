@@ -562,6 +562,15 @@ class Validation(Frozen):
     #: The Ref loop's accelerated step response (runner/ref_step.py): four short runs
     #: (Ref loop on/off × an LGS-path astigmatism on/off) that measure its sign and gain.
     ref_step_check: bool = True
+    #: The degraded command matrices (runner/degraded_checks.py, runner/degraded_loop.py):
+    #: every stored LGS validity pattern is checked algebraically and against the runner's
+    #: own model; these patterns also run in closed loop with their WFSs inhibited
+    #: (``one_missing``: one LGS lost; ``all``; ``none``), for ``degraded_steps`` frames
+    #: each (default: ``steps``); the model ratio of each pattern at most
+    #: ``max_degraded_model_residual_ratio``.
+    degraded_patterns: Literal["one_missing", "all", "none"] = "one_missing"
+    degraded_steps: Annotated[int, Field(ge=20, le=1_000_000)] | None = None
+    max_degraded_model_residual_ratio: PositiveFloat = 1.40
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
@@ -584,6 +593,10 @@ class Validation(Frozen):
             out.pop("true_wfs_pupil", None)
         if isinstance(out, dict) and self.ref_step_check:
             out.pop("ref_step_check", None)
+        if isinstance(out, dict):  # the degraded pass's settings, left out at their defaults
+            for name in ("degraded_patterns", "degraded_steps", "max_degraded_model_residual_ratio"):
+                if name in out and getattr(self, name) == Validation.model_fields[name].default:
+                    out.pop(name)
         return out
 
 

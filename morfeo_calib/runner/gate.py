@@ -720,6 +720,7 @@ def validate(
     thresholds: GateThresholds | None = None,
     options: RunnerOptions | None = None,
     lgs_disturbances: bool = True,
+    degraded_patterns: str | None = None,
 ) -> GateReport:
     """Validate the store's products for ``cfg`` at ``elevation_deg`` (default: the
     configuration's own, 90° − zenith angle): the algebraic checks, then (when they pass)
@@ -733,6 +734,12 @@ def validate(
     ``duration_s`` is raised to cover the run; default: ``validation.oversampling``), and a
     DM its ``dm_misregistration`` names takes that placement instead
     (:func:`runner_options`).
+
+    Then the degraded command matrices stored at the node
+    (:func:`~morfeo_calib.runner.degraded_loop.gate_degraded`): every pattern's algebraic
+    and model checks, and the closed loop of the patterns ``degraded_patterns`` selects
+    (default ``validation.degraded_patterns``: ``one_missing``), on a model of their own
+    built once the nominal loop's is released.
 
     A malformed product set (a dataset missing or of the wrong shape) raises
     :class:`~morfeo_calib.errors.ProductIntegrityError` naming the product (CLI exit 3).
@@ -758,6 +765,12 @@ def validate(
         product_set=load_product_set(cfg, store, elev, products),  # freed after its checks
         lgs_disturbances=lgs_disturbances,
     )
+    if report.run.get("loop_run", True):  # the degraded patterns (runner/degraded_loop.py)
+        from morfeo_calib.runner.degraded_loop import gate_degraded
+
+        report = gate_degraded(cfg, store, elev, products, report, seed=seed, thresholds=th,
+                               options=runner_options(cfg, base), selection=degraded_patterns,
+                               lgs_disturbances=lgs_disturbances)  # fmt: skip
     if cfg.ncpa.validation is not None:  # the NCPA check, opt-in (runner/ncpa_truth.py)
         from morfeo_calib.runner.ncpa_truth import gate_ncpa
 

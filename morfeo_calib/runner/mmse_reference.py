@@ -279,17 +279,30 @@ def mmse_reconstructor(
     ``(MᵀAᵀQAM + εI)⁻¹ Mᵀ K F (F C_ss F + (I − F))⁻¹`` (the best the DMs can do driven
     through those modes; the actuator-space reconstructor is ``M R*``)."""
     u = st.ttf
-    n = st.css.shape[0]
-    f = np.eye(n) - u @ u.T
-    cf = f @ st.css @ f + u @ u.T
-    w = np.linalg.solve(cf, (st.k @ f).T).T  # K F (F C F + (I − F))⁻¹ (cf symmetric)
     m = np.eye(st.b.shape[0]) if basis is None else np.asarray(basis, dtype=float)
     if m.shape[0] != st.b.shape[0]:
         raise ValueError(f"basis has {m.shape[0]} actuators, the DMs {st.b.shape[0]}")
+    # F C F + U Uᵀ with F = I − U Uᵀ, from the rank-3-per-LGS U (no dense F products)
+    cu = st.css @ u
+    cf = st.css - u @ cu.T - cu @ u.T + u @ ((u.T @ cu) @ u.T) + u @ u.T
+    km = m.T @ st.k  # the modes' K first: Mᵀ K F (F C F + (I − F))⁻¹
+    km -= (km @ u) @ u.T
+    w = np.linalg.solve(cf, km.T).T  # (cf symmetric)
     b = m.T @ st.b @ m
     eps = fit_regularisation * float(np.linalg.eigvalsh(b)[-1])
-    r = np.linalg.solve(b + eps * np.eye(b.shape[0]), m.T @ w)
+    r = np.linalg.solve(b + eps * np.eye(b.shape[0]), w)
     return r - (r @ u) @ u.T  # exactly blind to the TT/focus signatures
+
+
+def modal_statistics(st: RunnerStatistics, basis: np.ndarray) -> RunnerStatistics:
+    """``st`` in the modes of ``basis`` ``M`` (n_actuators, n_modes): ``k → Mᵀ k``,
+    ``b → Mᵀ b M``. :func:`mmse_reconstructor` of it (no basis) is the modal optimum of
+    ``st`` with ``basis``, and :func:`expected_residual` of it takes modal
+    reconstructors (n_modes, n_lgs_slopes) — the same figures, at the modes' size."""
+    from dataclasses import replace
+
+    m = np.asarray(basis, dtype=float)
+    return replace(st, k=m.T @ st.k, b=m.T @ st.b @ m)
 
 
 def expected_residual(st: RunnerStatistics, r: np.ndarray) -> float:

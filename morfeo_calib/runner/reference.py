@@ -122,6 +122,7 @@ def mmse_reference_products(
     products: LoopProducts,
     statistics=None,
     reconstructor: np.ndarray | None = None,
+    interaction: np.ndarray | None = None,
 ) -> LoopProducts:
     """The gate's paired reference since issue 18's second round: the runner's own MMSE
     (:mod:`~morfeo_calib.runner.mmse_reference`: its layers, Cn², von Kármán covariance,
@@ -133,7 +134,9 @@ def mmse_reference_products(
 
     ``statistics``: the model's :class:`~morfeo_calib.runner.mmse_reference.
     RunnerStatistics` when already computed, ``reconstructor`` its modal ``R*`` (the
-    gate's model check computes both)."""
+    gate's model check computes both); ``interaction`` the runner's zonal push-pull
+    :func:`measured_interaction` when already measured (the degraded patterns' runs share
+    one, measured with every WFS on)."""
     from morfeo_calib.runner.mmse_reference import mmse_reconstructor, runner_statistics
 
     b = products.m2c_blockdiag()
@@ -141,7 +144,7 @@ def mmse_reference_products(
     if r is None:
         st = runner_statistics(pm) if statistics is None else statistics
         r = mmse_reconstructor(st, b)
-    d = measured_interaction(pm) @ b
+    d = (measured_interaction(pm) if interaction is None else interaction) @ b
     return replace(
         products,
         mc=r,
