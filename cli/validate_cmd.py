@@ -10,7 +10,7 @@ from rich.table import Table
 
 from morfeo_calib.config import load_config
 from morfeo_calib.config.conditions import configured_elevation
-from morfeo_calib.errors import ValidationFailed
+from morfeo_calib.errors import MorfeoError, ValidationFailed
 from morfeo_calib.products.store import Store
 
 from .common import MAX_SEED, check_number, check_writable_file, console, handles_errors
@@ -50,11 +50,13 @@ def execute(
     seed: int = 0,
     steps: int | None = None,
     report_path: Path | None = None,
+    degraded_patterns: str | None = None,
 ) -> GateReport:
     """Run the gate; write the report when asked; raise ValidationFailed on a failure.
 
     Thresholds, run length and the runner's true DM placement come from the
-    configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
+    configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps,
+    ``degraded_patterns`` (``--degraded-patterns``) its ``degraded_patterns``.
     """
     from morfeo_calib.config.models import Validation
     from morfeo_calib.misregistration.apply import (
@@ -70,6 +72,12 @@ def execute(
     lo = getattr(bounds.get("Ge"), "ge", 1)
     hi = getattr(bounds.get("Le"), "le", 10**6)
     check_number("--steps", steps, lo, hi)
+    from morfeo_calib.runner.degraded_checks import SELECTIONS
+
+    if degraded_patterns is not None and degraded_patterns not in SELECTIONS:
+        raise MorfeoError(
+            f"--degraded-patterns {degraded_patterns!r} is not one of {', '.join(SELECTIONS)}"
+        )
     if report_path is not None:
         check_writable_file("--report", report_path)
     products = Store(store, create=False)
@@ -111,7 +119,7 @@ def execute(
     for n in notes:
         if isinstance(n, EstimateRefused):
             console.print(f"[yellow]misregistration[/] {n.describe()}")
-    report = validate(cfg, products, elevation, seed, steps)
+    report = validate(cfg, products, elevation, seed, steps, degraded_patterns=degraded_patterns)
     print_report(report)
     if report_path is not None:
         from morfeo_calib.runner.report import write_figures, write_report
@@ -139,6 +147,13 @@ def register(app: typer.Typer) -> None:
             None, "--steps", help="Loop frames (default: the config's validation.steps)."
         ),
         report: Path = typer.Option(None, "--report", help="Write the JSON report here."),
+        degraded_patterns: str = typer.Option(
+            None,
+            "--degraded-patterns",
+            help="LGS validity patterns run in closed loop with their WFSs inhibited: "
+            "one_missing, all or none (default: the config's validation.degraded_patterns; "
+            "every stored pattern is checked algebraically whatever this says).",
+        ),
     ) -> None:
         """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""
-        execute(config, store, elevation, seed, steps, report)
+        execute(config, store, elevation, seed, steps, report, degraded_patterns)
