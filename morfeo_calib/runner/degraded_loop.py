@@ -23,6 +23,7 @@ before the next: the peak memory is that of one gate loop plus one pattern's mat
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -162,6 +163,7 @@ def degraded_pass(
     checks: list[GateCheck] = []
     figures: dict = {}
     for pattern, key in found:
+        t0 = time.perf_counter()
         dm = read_degraded(store, pattern, key)
         blocks, sizes = inputs.slope_space(dm, lgs)
         if dm.mc.shape != (b.shape[1], sum(sizes)) or len(sizes) != len(pattern):
@@ -185,6 +187,7 @@ def degraded_pass(
             th=dth,
         )
         del blocks, dm
+        fig["checks_wall_s"] = time.perf_counter() - t0
         checks += alg
         fig["closed_loop"] = selected(pattern, selection) and all(c.passed for c in alg)
         if fig["closed_loop"]:
@@ -195,7 +198,7 @@ def degraded_pass(
                                             interaction=d_zonal,
                                             lgs_disturbances=lgs_disturbances)  # fmt: skip
             checks += loop
-            fig.update(run)
+            fig.update(run, loop_wall_s=time.perf_counter() - t0 - fig["checks_wall_s"])
         figures[_label(pattern)] = fig
         del r_opt
     return tuple(checks), figures
