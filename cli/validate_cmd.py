@@ -125,7 +125,8 @@ def execute(
         from morfeo_calib.runner.report import write_figures, write_report
 
         write_report(report, report_path)
-        figs = write_figures(report, report_path.with_suffix("")) if report.metrics else []
+        stem = report_path.with_suffix("")
+        figs = write_figures(report, stem) if "directions" in report.metrics else []
         console.print(f"report written to {report_path}" + "".join(f", {f}" for f in figs))
     if not report.passed:
         raise ValidationFailed(

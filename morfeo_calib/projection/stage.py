@@ -42,7 +42,7 @@ from morfeo_calib.modes.planes import plane_models
 from morfeo_calib.modes.stage import bases_from_product
 from morfeo_calib.pipeline.stage import Estimate, Stage, StageContext, StageResult
 from morfeo_calib.products.product import Dataset, Product
-from morfeo_calib.products.registry import DatasetSpec, ProductType
+from morfeo_calib.products.registry import DatasetSpec, GateCoverage, ProductType
 from morfeo_calib.projection.command import command_matrix, polc_from_command
 from morfeo_calib.projection.fitting import factored_cost, factored_projection_from_config
 from morfeo_calib.projection.misreg import virtual_to_physical
@@ -366,6 +366,17 @@ DEGRADED_STAGE = Stage(
     description="Command matrices (and POLC H) with one or two LGS missing, as exact "
     "updates of the nominal one.",
     variant_estimate=_est_degraded,
+    gate=GateCoverage(
+        ("algebraic", "closed_loop"),
+        ("degraded_*",),
+        "every stored pattern against its recorded factors (the exact update of the nominal "
+        "PiPR with the slope-space matrix, TTF basis and noise whitening), its H, and the "
+        "runner's own model with those LGS missing (zero weight on their WFS, TT/focus "
+        "blindness, model residual over the runner's optimum of the pattern); the selected "
+        "patterns (validation.degraded_patterns) in closed loop with those WFSs inhibited, "
+        "beside the runner's MMSE of the same pattern (runner/degraded_checks.py, "
+        "runner/degraded_loop.py)",
+    ),
 )
 # The degraded stage first: the build (inputs first, depth first) then runs
 # slope_space_matrix before command_matrix and polc, so that the reconstructor R and the

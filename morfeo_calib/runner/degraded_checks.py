@@ -129,7 +129,7 @@ def read_degraded(store, pattern, key: str) -> DegradedMatrix:
 
     prod = store.read(key)
     h = _array(prod, "command_matrix", "H") if "H" in prod.datasets else None
-    mc = _array(prod, "command_matrix", "Mc", stored_dtype=True)
+    mc = _array(prod, "command_matrix", "Mc", stored_dtype=True)  # float32 at full scale
     return DegradedMatrix(tuple(pattern), key, mc, h, dict(prod.inputs))
 
 
@@ -201,14 +201,16 @@ def degraded_factor_error(
         uw = np.asarray(u[off[w] : off[w + 1], 3 * w : 3 * w + 3], dtype=float)
         y[at : at + n] -= uw @ (uw.T @ y[at : at + n])
         at += n
-    expected = np.asarray(q[:, k_rows], dtype=float) @ y
+    v = np.zeros_like(z)  # Q_K F_K z = Q v: v_K = F_K z_K, v_M = W_M⁻¹ Ŝ⁻¹ B̂_MK W_K F_K z_K
+    v[k_rows] = y
     if lost:
         s_hat = np.eye(m_rows.size) - slope_space_block(blocks, lost, lost, sizes)
         g = slope_space_block(blocks, lost, kept, sizes) @ (whitening_matrix(noise_parts, kept) @ y)
         t = sla.cho_solve(sla.cho_factor(s_hat, lower=True), g)
-        t = sla.solve_triangular(whitening_matrix(noise_parts, lost), t, lower=True)
-        expected += np.asarray(q[:, m_rows], dtype=float) @ t
-    got = np.asarray(mc, dtype=float) @ z
+        v[m_rows] = sla.solve_triangular(whitening_matrix(noise_parts, lost), t, lower=True)
+    # one pass over Q and Mc in their stored precision (no copy of either)
+    expected = np.asarray(q @ v.astype(q.dtype, copy=False), dtype=float)
+    got = np.asarray(mc @ z.astype(mc.dtype, copy=False), dtype=float)
     scale = float(np.linalg.norm(expected))
     if not (scale > 0 and math.isfinite(scale)):
         return math.inf
@@ -291,9 +293,10 @@ def pattern_algebraic_checks(
     stats,
     modal_key: str | None,
     th: DegradedThresholds,
-) -> tuple[tuple[GateCheck, ...], dict, np.ndarray]:
+) -> tuple[tuple[GateCheck, ...], dict, np.ndarray | None]:
     """The ``degraded_<p>_*`` algebraic and model checks of one stored matrix (module
-    docstring), its figures, and the runner's optimum ``R*`` of the pattern."""
+    docstring), its figures, and the runner's optimum ``R*`` of the pattern (``stats``
+    ``None``: no model check, no ``R*``)."""
     name = f"degraded_{dm.label}"
     own = (dm.key,)
     tol = th.max_factor_error
@@ -313,9 +316,11 @@ def pattern_algebraic_checks(
                          products=(dm.key, polc_key)))  # fmt: skip
     out.append(check(f"{name}_ttf_blind", ttf_blind(pm, dm.mc, lgs, dm.pattern),
                      th.max_ttf_leak, "<=", products=own))  # fmt: skip
-    ratio, prod_nm, opt_nm, r_opt = pattern_model_ratio(stats, dm.mc, sizes, dm.pattern)
-    out.append(check(f"{name}_model_residual_ratio", ratio, th.max_model_ratio, "<=",
-                     products=(dm.key, modal_key)))  # fmt: skip
-    figures = {"key": dm.key, "missing": dm.n_missing, "factor_error": err,
-               "model_residual_nm": prod_nm, "model_optimum_nm": opt_nm}  # fmt: skip
+    figures: dict = {"key": dm.key, "missing": dm.n_missing, "factor_error": err}
+    r_opt = None
+    if stats is not None:  # the runner's statistics (validation.paired_reference)
+        ratio, prod_nm, opt_nm, r_opt = pattern_model_ratio(stats, dm.mc, sizes, dm.pattern)
+        out.append(check(f"{name}_model_residual_ratio", ratio, th.max_model_ratio, "<=",
+                         products=(dm.key, modal_key)))  # fmt: skip
+        figures.update(model_residual_nm=prod_nm, model_optimum_nm=opt_nm)
     return tuple(out), figures, r_opt

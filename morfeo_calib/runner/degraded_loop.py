@@ -80,7 +80,7 @@ class _Inputs:
             from morfeo_calib.runner.algebraic_checks import _array
 
             prod = self.store.read(key, only=(dataset,))
-            self._cache[(key, dataset)] = _array(prod, name, dataset)
+            self._cache[(key, dataset)] = _array(prod, name, dataset, stored_dtype=True)
         return self._cache[(key, dataset)]
 
     def slope_space(self, dm: DegradedMatrix, lgs: list[str]) -> tuple[dict, list[int]]:
@@ -139,7 +139,8 @@ def gate_degraded(
                                     lgs_disturbances=lgs_disturbances)  # fmt: skip
     metrics = {**report.metrics, "degraded": {"selection": selection, "steps": steps,
                                               "patterns": figures}}  # fmt: skip
-    return replace(report, checks=report.checks + checks, metrics=metrics)
+    keys = {**report.products, **{f"command_matrix/{_label(p)}": k for p, k in found}}
+    return replace(report, checks=report.checks + checks, metrics=metrics, products=keys)
 
 
 def degraded_pass(
@@ -156,7 +157,9 @@ def degraded_pass(
     lgs = [w.name for w in cfg.wfs if w.kind == "lgs"]
     dth = degraded_thresholds(cfg)
     b = nominal.m2c_blockdiag()
-    stats = modal_statistics(runner_statistics(pm), b)  # in the products' modes
+    stats = None  # the runner's statistics: as costly as the nominal paired reference's
+    if cfg.validation.paired_reference:
+        stats = modal_statistics(runner_statistics(pm), b)  # in the products' modes
     noise = noise_covariance(cfg, "lgs", zenith_from_elevation(elevation_deg)).parts
     inputs = _Inputs(store)
     d_zonal = None
@@ -191,7 +194,7 @@ def degraded_pass(
         checks += alg
         fig["closed_loop"] = selected(pattern, selection) and all(c.passed for c in alg)
         if fig["closed_loop"]:
-            if d_zonal is None:  # measured once, every WFS on
+            if d_zonal is None and r_opt is not None:  # measured once, every WFS on
                 d_zonal = measured_interaction(pm)
             loop, run = pattern_loop_checks(cfg, store, elevation_deg, pm, pattern, seed=seed,
                                             th=th, steps=steps, stats=stats, r_opt=r_opt,
@@ -217,7 +220,8 @@ def pattern_loop_checks(
     """The closed loop of one pattern: the store's degraded products (its ``Mc``, ``H``;
     the node's modal basis, filters and NGS loops) with the pattern's missing LGS WFS
     inhibited, then the runner's MMSE of the same pattern (``r_opt``, full width) on the
-    same screens, noise and disturbances; the WFSs are restored afterwards."""
+    same screens, noise and disturbances (``r_opt`` ``None``: no paired reference, as
+    without ``validation.paired_reference``); the WFSs are restored afterwards."""
     from morfeo_calib.runner.gate import _ratio, checks_of, config_plant
     from morfeo_calib.runner.lgs_disturbances import LGSDisturbance
     from morfeo_calib.runner.loop import load_products, run_loop
@@ -243,7 +247,7 @@ def pattern_loop_checks(
     try:
         result = run(products)
         ref = None
-        if not result.diverged:
+        if not result.diverged and r_opt is not None:
             ref_products = mmse_reference_products(cfg, pm, products, stats, r_opt, interaction)
             ref = run(ref_products)
             del ref_products
@@ -254,9 +258,10 @@ def pattern_loop_checks(
     del products
     out = [replace(c, name=f"degraded_{lab}_{c.name}", products=keys)
            for c in checks_of(result, steps, th)]  # fmt: skip
-    ratio = math.inf if ref is None else _ratio(result, ref)
-    out.append(_check(f"degraded_{lab}_reference_residual_ratio", ratio,
-                      th.max_reference_residual_ratio, "<=", products=keys))  # fmt: skip
+    if r_opt is not None:  # the paired reference of the same pattern
+        ratio = math.inf if ref is None else _ratio(result, ref)
+        out.append(_check(f"degraded_{lab}_reference_residual_ratio", ratio,
+                          th.max_reference_residual_ratio, "<=", products=keys))  # fmt: skip
     figures = {
         "field_wfe_tt_removed_nm": math.inf
         if result.diverged

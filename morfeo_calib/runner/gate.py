@@ -765,12 +765,13 @@ def validate(
         product_set=load_product_set(cfg, store, elev, products),  # freed after its checks
         lgs_disturbances=lgs_disturbances,
     )
-    if report.run.get("loop_run", True):  # the degraded patterns (runner/degraded_loop.py)
-        from morfeo_calib.runner.degraded_loop import gate_degraded
+    from morfeo_calib.runner.degraded_loop import gate_degraded  # (runner/degraded_loop.py)
 
-        report = gate_degraded(cfg, store, elev, products, report, seed=seed, thresholds=th,
-                               options=runner_options(cfg, base), selection=degraded_patterns,
-                               lgs_disturbances=lgs_disturbances)  # fmt: skip
+    # every stored pattern's algebraic checks; their loops only after the nominal's
+    selection = degraded_patterns if report.run.get("loop_run", True) else "none"
+    report = gate_degraded(cfg, store, elev, products, report, seed=seed, thresholds=th,
+                           options=runner_options(cfg, base), selection=selection,
+                           lgs_disturbances=lgs_disturbances)  # fmt: skip
     if cfg.ncpa.validation is not None:  # the NCPA check, opt-in (runner/ncpa_truth.py)
         from morfeo_calib.runner.ncpa_truth import gate_ncpa
 

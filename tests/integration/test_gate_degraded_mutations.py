@@ -182,3 +182,15 @@ def test_validate_runs_the_one_missing_patterns_and_names_the_degraded_check(
     assert {c.name for c in bad.failed} >= {f"degraded_{_label(P1)}_factors",
                                             f"degraded_{_label(P2)}_factors"}  # fmt: skip
     assert all(c.name.startswith("degraded_") for c in bad.failed)
+
+
+def test_cli_refuses_an_unknown_pattern_selection(mini_path, tmp_path):
+    from typer.testing import CliRunner
+
+    from morfeo_calib.cli.app import app
+
+    res = CliRunner().invoke(app, ["validate", "--config", str(mini_path), "--store",
+                                   str(tmp_path), "--degraded-patterns", "some"])  # fmt: skip
+    assert res.exit_code == 2, res.output
+    assert "--degraded-patterns" in res.output and "one_missing" in res.output
+    assert "Traceback" not in res.output
