@@ -151,9 +151,10 @@ def register(app: typer.Typer) -> None:
         degraded_patterns: str = typer.Option(
             None,
             "--degraded-patterns",
-            help="LGS validity patterns run in closed loop with their WFSs inhibited: "
-            "one_missing, all or none (default: the config's validation.degraded_patterns; "
-            "every stored pattern is checked algebraically whatever this says).",
+            help="Degraded LGS patterns run in closed loop with their WFSs inhibited: "
+            "rotate (one one-missing pattern, the seed's), one_missing, all or none "
+            "(default: the config's validation.degraded_patterns; every stored pattern is "
+            "checked algebraically whatever this says).",
         ),
     ) -> None:
         """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""

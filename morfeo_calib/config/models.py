@@ -523,6 +523,15 @@ class PupilEstimation(Frozen):
 # ------------------------------------------------------------------ validation gate
 
 
+#: The degraded-pattern settings of ``validation``, left out of dumps at their defaults.
+_DEGRADED_FIELDS = (
+    "degraded_patterns",
+    "degraded_steps",
+    "max_degraded_model_residual_ratio",
+    "max_degraded_two_missing_model_residual_ratio",
+)
+
+
 class Validation(Frozen):
     """Thresholds and run length of the closed-loop validation gate (``validate``).
 
@@ -565,12 +574,15 @@ class Validation(Frozen):
     #: The degraded command matrices (runner/degraded_checks.py, runner/degraded_loop.py):
     #: every stored LGS validity pattern is checked algebraically and against the runner's
     #: own model; these patterns also run in closed loop with their WFSs inhibited
-    #: (``one_missing``: one LGS lost; ``all``; ``none``), for ``degraded_steps`` frames
-    #: each (default: ``steps``); the model ratio of each pattern at most
-    #: ``max_degraded_model_residual_ratio``.
-    degraded_patterns: Literal["one_missing", "all", "none"] = "one_missing"
+    #: (``rotate``: one one-LGS-missing pattern per run, the seed's, so that a campaign
+    #: of seeds runs each; ``one_missing``: every one-missing pattern; ``all``; ``none``),
+    #: for ``degraded_steps`` frames each (default: ``steps``); the model ratio of each
+    #: pattern at most ``max_degraded_model_residual_ratio`` (one LGS missing) or
+    #: ``max_degraded_two_missing_model_residual_ratio`` (two; numbers in runner/gate.py).
+    degraded_patterns: Literal["rotate", "one_missing", "all", "none"] = "rotate"
     degraded_steps: Annotated[int, Field(ge=20, le=1_000_000)] | None = None
-    max_degraded_model_residual_ratio: PositiveFloat = 1.40
+    max_degraded_model_residual_ratio: PositiveFloat = 1.355
+    max_degraded_two_missing_model_residual_ratio: PositiveFloat = 1.55
     reference_tikhonov: PositiveFloat = 1e-2
     #: The runner's sampling: pupil pixel D / (oversampling · pupil_samples); 1 halves
     #: the linear sampling (about a quarter of the memory of 2) for a full-scale gate.
@@ -594,7 +606,7 @@ class Validation(Frozen):
         if isinstance(out, dict) and self.ref_step_check:
             out.pop("ref_step_check", None)
         if isinstance(out, dict):  # the degraded pass's settings, left out at their defaults
-            for name in ("degraded_patterns", "degraded_steps", "max_degraded_model_residual_ratio"):
+            for name in _DEGRADED_FIELDS:
                 if name in out and getattr(self, name) == Validation.model_fields[name].default:
                     out.pop(name)
         return out

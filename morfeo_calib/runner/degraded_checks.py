@@ -66,8 +66,9 @@ from morfeo_calib.runner.pattern_checks import pattern_label
 #: Gaussian probe vectors of the factor check (its relative error estimate spreads by
 #: about ``√(2/N_PROBES)`` of itself: 0.5 for 8 — immaterial against 1e-6 vs O(1)).
 N_PROBES = 8
-#: The selections of patterns run in closed loop (``validation.degraded_patterns``).
-SELECTIONS = ("one_missing", "all", "none")
+#: The selections of patterns run in closed loop (``validation.degraded_patterns``;
+#: :func:`~morfeo_calib.runner.degraded_loop.looped_patterns`).
+SELECTIONS = ("rotate", "one_missing", "all", "none")
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,12 @@ class DegradedThresholds:
     max_h_error: float = 1e-6
     max_missing_weight: float = 1e-12
     max_ttf_leak: float = 5e-3
-    max_model_ratio: float = 1.40
+    max_model_ratio: float = 1.355
+    max_model_ratio_two_missing: float = 1.55
+
+    def model_ratio_limit(self, n_missing: int) -> float:
+        """The model-ratio limit of a pattern with ``n_missing`` LGS lost."""
+        return self.max_model_ratio if n_missing <= 1 else self.max_model_ratio_two_missing
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,7 +326,8 @@ def pattern_algebraic_checks(
     r_opt = None
     if stats is not None:  # the runner's statistics (validation.paired_reference)
         ratio, prod_nm, opt_nm, r_opt = pattern_model_ratio(stats, dm.mc, sizes, dm.pattern)
-        out.append(check(f"{name}_model_residual_ratio", ratio, th.max_model_ratio, "<=",
+        out.append(check(f"{name}_model_residual_ratio", ratio,
+                         th.model_ratio_limit(dm.n_missing), "<=",
                          products=(dm.key, modal_key)))  # fmt: skip
         figures.update(model_residual_nm=prod_nm, model_optimum_nm=opt_nm)
     return tuple(out), figures, r_opt

@@ -10,9 +10,10 @@ runner.gate.checks_of`, prefixed): ``degraded_<p>_loop_stable_frames``,
 ``_command_growth``, ``_residual_growth``, ``_field_tip_tilt_ratio``, and
 ``degraded_<p>_reference_residual_ratio`` (the products' field residual over the paired
 reference's, same seed, screens, noise and LGS-only disturbances, the same WFSs
-inhibited). Which patterns run: ``validation.degraded_patterns`` (``one_missing``, the
-default; ``all``; ``none``) — the algebraic and model checks judge every stored pattern
-whatever the selection. Run length ``validation.degraded_steps`` (default: the gate's
+inhibited). Which patterns run: ``validation.degraded_patterns`` (:func:`looped_patterns`:
+``rotate``, the default, one one-LGS-missing pattern per gate run, the seed's;
+``one_missing``; ``all``; ``none``) — the algebraic and model checks judge every stored
+pattern whatever the selection. Run length ``validation.degraded_steps`` (default: the gate's
 ``steps``).
 
 One runner model serves every pattern (the WFSs inhibited and restored around each run,
@@ -44,17 +45,30 @@ from morfeo_calib.runner.degraded_checks import (
 
 
 def degraded_thresholds(cfg: SystemConfig) -> DegradedThresholds:
-    """:class:`DegradedThresholds` with the configuration's model-ratio limit."""
+    """:class:`DegradedThresholds` with the configuration's model-ratio limits."""
     v = cfg.validation
-    return DegradedThresholds(max_model_ratio=float(v.max_degraded_model_residual_ratio))
+    return DegradedThresholds(
+        max_model_ratio=float(v.max_degraded_model_residual_ratio),
+        max_model_ratio_two_missing=float(v.max_degraded_two_missing_model_residual_ratio),
+    )
 
 
-def selected(pattern, selection: str) -> bool:
-    """Whether ``selection`` (:data:`SELECTIONS`) runs ``pattern`` in closed loop."""
+def looped_patterns(patterns, selection: str, seed: int = 0) -> list:
+    """The patterns of ``patterns`` that ``selection`` (:data:`SELECTIONS`) runs in closed
+    loop: ``rotate``, one one-LGS-missing pattern, the ``seed``'s (index ``seed`` modulo
+    their number, in the plan's order: a campaign over seeds runs each in turn);
+    ``one_missing``, every one-missing pattern; ``all``; ``none``."""
     if selection not in SELECTIONS:
         raise ValueError(f"degraded_patterns must be one of {SELECTIONS}, got {selection!r}")
-    missing = sum(not v for v in pattern)
-    return selection == "all" or (selection == "one_missing" and missing == 1)
+    patterns = [tuple(p) for p in patterns]
+    if selection == "all":
+        return patterns
+    one = [p for p in patterns if sum(not v for v in p) == 1]
+    if selection == "one_missing":
+        return one
+    if selection == "rotate" and one:
+        return [one[int(seed) % len(one)]]
+    return []
 
 
 class _Inputs:
@@ -123,7 +137,7 @@ def gate_degraded(
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
     selection = cfg.validation.degraded_patterns if selection is None else selection
-    selected((), selection)  # validates the name
+    looped_patterns([], selection)  # validates the name
     found = stored_patterns(cfg, store, elevation_deg)
     if not found:
         return report
@@ -165,6 +179,7 @@ def degraded_pass(
     d_zonal = None
     checks: list[GateCheck] = []
     figures: dict = {}
+    looped = looped_patterns([p for p, _ in found], selection, seed)
     for pattern, key in found:
         t0 = time.perf_counter()
         dm = read_degraded(store, pattern, key)
@@ -189,21 +204,21 @@ def degraded_pass(
             modal_key=nominal.keys.get("modal_basis"),
             th=dth,
         )
-        del blocks, dm
+        del blocks
         fig["checks_wall_s"] = time.perf_counter() - t0
         checks += alg
-        fig["closed_loop"] = selected(pattern, selection) and all(c.passed for c in alg)
+        fig["closed_loop"] = pattern in looped and all(c.passed for c in alg)
         if fig["closed_loop"]:
             if d_zonal is None and r_opt is not None:  # measured once, every WFS on
                 d_zonal = measured_interaction(pm)
-            loop, run = pattern_loop_checks(cfg, store, elevation_deg, pm, pattern, seed=seed,
-                                            th=th, steps=steps, stats=stats, r_opt=r_opt,
-                                            interaction=d_zonal,
+            loop, run = pattern_loop_checks(cfg, pattern_products(nominal, dm), pm, pattern,
+                                            seed=seed, th=th, steps=steps, stats=stats,
+                                            r_opt=r_opt, interaction=d_zonal,
                                             lgs_disturbances=lgs_disturbances)  # fmt: skip
             checks += loop
             fig.update(run, loop_wall_s=time.perf_counter() - t0 - fig["checks_wall_s"])
         figures[_label(pattern)] = fig
-        del r_opt
+        del r_opt, dm
     return tuple(checks), figures
 
 
@@ -213,22 +228,36 @@ def _label(pattern) -> str:
     return pattern_label(pattern)
 
 
+def pattern_products(nominal, dm: DegradedMatrix):
+    """The loop products of a degraded pattern: the stored ``Mc`` and ``H`` of ``dm`` with
+    the node's modal basis, filters and NGS loops (those of ``nominal``, which
+    :func:`~morfeo_calib.runner.loop.load_products` would load again for the pattern)."""
+    keys = {k: v for k, v in nominal.keys.items() if k != "polc"}
+    keys["command_matrix"] = dm.key
+    h = None if dm.h is None or nominal.law != "polc" else dm.h
+    if nominal.law == "polc" and h is None:
+        raise ProductIntegrityError(
+            f"product command_matrix (key {dm.key}, lgs_validity {dm.label}) has no dataset 'H'"
+        )
+    return replace(nominal, mc=np.asarray(dm.mc, dtype=float), h=h, d_dm=None, keys=keys)
+
+
 def pattern_loop_checks(
-    cfg, store, elevation_deg, pm, pattern, *, seed, th, steps, stats, r_opt, interaction,
+    cfg, products, pm, pattern, *, seed, th, steps, stats, r_opt, interaction,
     lgs_disturbances,
 ) -> tuple[tuple[GateCheck, ...], dict]:  # fmt: skip
-    """The closed loop of one pattern: the store's degraded products (its ``Mc``, ``H``;
-    the node's modal basis, filters and NGS loops) with the pattern's missing LGS WFS
+    """The closed loop of one pattern: its ``products`` (:func:`pattern_products`: the
+    stored ``Mc``, ``H``; the node's modal basis, filters and NGS loops) with the missing LGS WFS
     inhibited, then the runner's MMSE of the same pattern (``r_opt``, full width) on the
     same screens, noise and disturbances (``r_opt`` ``None``: no paired reference, as
     without ``validation.paired_reference``); the WFSs are restored afterwards."""
     from morfeo_calib.runner.gate import _ratio, checks_of, config_plant
     from morfeo_calib.runner.lgs_disturbances import LGSDisturbance
-    from morfeo_calib.runner.loop import load_products, run_loop
+    from morfeo_calib.runner.loop import run_loop
     from morfeo_calib.runner.reference import mmse_reference_products
 
     lab = _label(pattern)
-    products = config_plant(cfg, load_products(cfg, store, elevation_deg, list(pattern)))
+    products = config_plant(cfg, products)
     lost = [w.name for w, ok in zip([w for w in cfg.wfs if w.kind == "lgs"], pattern,
                                     strict=True) if not ok]  # fmt: skip
     v = cfg.validation
@@ -238,8 +267,13 @@ def pattern_loop_checks(
         pm.set_sodium_altitude_error(0.0)
         dist = None
         if lgs_disturbances:
-            dist = LGSDisturbance(pm, steps, jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
-                                  sodium_differential_m=v.sodium_differential_m, seed=seed)  # fmt: skip
+            dist = LGSDisturbance(
+                pm,
+                steps,
+                jitter_rms_arcsec=v.lgs_jitter_rms_arcsec,
+                sodium_differential_m=v.sodium_differential_m,
+                seed=seed,
+            )
         return run_loop(pm, prods, steps, settle_frames=th.settle_frames, lgs_disturbance=dist)
 
     for name in lost:
@@ -269,6 +303,6 @@ def pattern_loop_checks(
         "reference_field_wfe_tt_removed_nm": math.inf
         if ref is None or ref.diverged
         else ref.field_mean(ref.wfe_tt_removed_nm),
-        "time_s": result.time_s,
+        "frames_run": result.frames_run,
     }
     return tuple(out), figures
