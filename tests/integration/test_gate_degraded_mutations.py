@@ -162,17 +162,20 @@ def test_nominal_with_the_lost_columns_zeroed_fails(mini_cfg, base, tmp_path):
 
 
 @pytest.mark.slow
-def test_validate_runs_the_one_missing_patterns_and_names_the_degraded_check(
-    mini_cfg, base, tmp_path
-):
+def test_validate_judges_every_pattern_and_loops_the_seeds_one(mini_cfg, base, tmp_path):
+    # default selection ``rotate``: the seed's one-missing pattern in closed loop (seed 1:
+    # the second in the plan's order, LGSWFS2 lost), every pattern judged algebraically
     store, nominal, pm, found = base
-    good = validate(mini_cfg, store, ELEV, seed=0, degraded_patterns="one_missing")
+    good = validate(mini_cfg, store, ELEV, seed=1)
     names = {c.name for c in good.checks}
     for p in found:
         assert f"degraded_{_label(p)}_model_residual_ratio" in names
         looped = f"degraded_{_label(p)}_reference_residual_ratio" in names
-        assert looped == (sum(not v for v in p) == 1)
+        assert looped == (p == P2), p
+    loop = [c for c in good.checks if c.name.startswith(f"degraded_{_label(P2)}_loop")]
+    assert loop and found[P2] in loop[0].products
     assert good.passed, good.summary()
+    assert good.products[f"command_matrix/{_label(P14)}"] == found[P14]
     k1, k2 = found[P1], found[P2]
     swap = {k1: {n: _read(store, k2, n) for n in ("Mc", "H")},
             k2: {n: _read(store, k1, n) for n in ("Mc", "H")}}  # fmt: skip
