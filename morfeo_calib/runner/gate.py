@@ -124,6 +124,65 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    are the algebraic checks', ``ref_lut_<pattern>_gain`` and
    ``temporal_filters_ref_response``).
 
+6. **Degraded patterns** (:mod:`~morfeo_calib.runner.degraded_checks`,
+   :mod:`~morfeo_calib.runner.degraded_loop`; issue 29): every degraded command matrix
+   stored at the node (mini: 6 one-LGS-missing + 15 two-missing patterns) is judged, after
+   the nominal products, by ``degraded_<pattern>_factors`` (its ``Mc`` against the exact
+   update of its recorded inputs, probed), ``_missing_wfs_weight``, ``_polc_h_consistent``,
+   ``_ttf_blind`` and ``_model_residual_ratio`` (the runner's statistics without those LGS,
+   against the runner's optimum of the same pattern). Correct mini products at 30/45/60/85°:
+   factors ≤ 2.3e-15, missing weight 0, H ≤ 9.1e-16, TT/focus leak ≤ 4.4e-4; model ratio
+   1.2485 – 1.3287 with one LGS missing (30° lowest, 45° highest: the nominal's curve) →
+   ``validation.max_degraded_model_residual_ratio`` 1.355, as the nominal's (margin ≥ 2.0 %,
+   below 1.1 × the minimum: a matrix 10 % worse fails at every elevation of the sweep);
+   1.271 – 1.497 with two (two opposite LGS of the ring at 30° the highest) →
+   ``max_degraded_two_missing_model_residual_ratio`` 1.55 (margin ≥ 3.4 %; a matrix is
+   rejected 3.5 – 22 % above its correct model residual, by pattern and elevation).
+   Mutations at 60°, written under their own keys with valid checksums
+   (tests/integration/test_gate_degraded_mutations.py): the ``011111`` and ``101111``
+   matrices swapped: ``_factors`` 0.92, ``_missing_wfs_weight`` 0.45, model ratio 1.62; the
+   nominal ``Mc`` and ``H`` under the ``011011`` key: 0.86, 0.57, 1.59; LGSWFS3's block of
+   ``011111`` sign-flipped, ``H`` rebuilt to match: 0.86 and 2.44 (``H`` consistent); the
+   nominal ``Mc`` with the lost columns zeroed (``H`` consistent, blind to the lost WFS):
+   ``_factors`` 0.45 – 0.72, model ratio 1.49 (``011111``), 1.57 (``001111``), 1.59
+   (``011011``) — all rejected; ``Mc_K`` × 1.1 or × 0.9 with ``H`` to match: ``_factors``
+   0.1 (the model ratio alone, 1.352 and 1.301, would not reject them).
+
+   Closed loop (``validation.degraded_patterns``): the selected patterns run with their
+   WFSs inhibited for ``degraded_steps`` frames (default ``steps``), each beside the
+   runner's MMSE of the same pattern on the same screens, noise and disturbances, judged by
+   the standard checks (``degraded_<pattern>_loop_stable_frames``, ``_field_residual_ratio_
+   tt_removed``, ``_field_strehl_k_tt_removed_min``, ``_command_growth``,
+   ``_residual_growth``, ``_field_tip_tilt_ratio``) and
+   ``degraded_<pattern>_reference_residual_ratio``, at the nominal loop's thresholds (none
+   loosened). Default ``rotate``: one one-missing pattern per gate run, the seed's
+   (index seed mod 6 on mini), so that a campaign of seeds runs each;
+   ``one_missing`` (every one-missing pattern), ``all``, ``none`` behind the flag
+   (``validate --degraded-patterns``). Correct mini products, 400 frames, one-missing
+   patterns (seeds 0 – 2 × 30/45/60/85°, a different pattern each, and the six at 60°,
+   seed 0): residual ratio 0.34 – 0.62 (≤ 0.85), Strehl minimum 0.020 – 0.41 (≥ 0.02
+   scaled by airmass: 0.0012 at 30°), command growth 0.92 – 1.14 and
+   residual growth 0.91 – 1.18 (≤ 2), tip-tilt ratio 0.16 – 0.80 (≤ 1), reference ratio
+   0.87 – 1.31 (≤ 1.5), every frame stable. Shorter runs are noisier (200 frames, the six
+   patterns at 60°, seed 0: reference ratio up to 1.42), hence ``degraded_steps`` defaults
+   to ``steps`` and the default runs one pattern, not six short ones.
+
+   Cost on mini, in CPU seconds of the gate process (measured at a load average of 6 – 13
+   on two shared cores, where wall times ran 3 – 7 × longer; the nominal gate alone ran
+   20 s wall at a load of 1.7): the runner's statistics 2.4 s, once;
+   the algebraic and model checks 0.4 – 0.65 s per pattern, 13.5 – 15.5 s for all 21; one
+   pattern's closed loop with its paired reference (2 × 400 frames) 9 – 18 s. The default
+   gate at 60° (nominal products, the 21 patterns' checks, one pattern's loops): 47.7 s
+   (``none``: 36.4 s); ``one_missing`` adds five loop pairs, ≈ +45 – 90 s; ``all`` twenty,
+   ≈ +180 – 360 s. One model serves every pattern (WFSs inhibited and restored, noise
+   restarted), each pattern's matrices and results are released before the next: the peak
+   is one loop's plus one pattern's matrices; without ``validation.paired_reference``
+   (full scale) neither the runner's statistics nor the paired loop is computed. Full
+   scale (not measured here): per pattern a Cholesky of ``Ŝ`` (|M|³/3: 0.09 TFLOP with one
+   LGS lost, 0.7 with two), the ``B̂`` rows of the lost WFS read (1 / 2 GB in float32,
+   held in float64) and one product with the stored ``Mc`` and ``PiPR`` (no copy of
+   either); the closed loop of each looped pattern costs one nominal gate loop.
+
 More checks (e.g. a multivariable loop analysis) slot in as further :class:`GateCheck`
 entries of group 1 or 2.
 """
