@@ -131,9 +131,10 @@ def gate_degraded(
     ``metrics["degraded"]``; unchanged when the store holds no degraded matrix at this
     node. ``nominal``: the gate's :class:`~morfeo_calib.runner.loop.LoopProducts` (its
     modal basis and the node's ``polc`` ``D_DM``); ``thresholds`` the gate's
-    :class:`~morfeo_calib.runner.gate.GateThresholds`; ``options`` its runner options;
+    :class:`~morfeo_calib.runner.gate.GateThresholds` (the Strehl limit is scaled to
+    this elevation's airmass here, as for the nominal loop); ``options`` its runner options;
     ``selection`` overrides ``validation.degraded_patterns``."""
-    from morfeo_calib.runner.gate import GateThresholds
+    from morfeo_calib.runner.gate import GateThresholds, strehl_threshold_at
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
     selection = cfg.validation.degraded_patterns if selection is None else selection
@@ -142,6 +143,9 @@ def gate_degraded(
     if not found:
         return report
     th = thresholds or GateThresholds.from_config(cfg)
+    # the Strehl limit at this elevation's airmass, as the nominal loop's
+    th = replace(th, min_field_strehl=strehl_threshold_at(cfg, th.min_field_strehl,
+                                                          elevation_deg))  # fmt: skip
     steps = int(cfg.validation.degraded_steps or th.steps)
     base = options or RunnerOptions(oversampling=int(cfg.validation.oversampling))
     rate = float(cfg.loops.ho.rate_hz)

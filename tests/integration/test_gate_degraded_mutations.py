@@ -174,6 +174,9 @@ def test_validate_judges_every_pattern_and_loops_the_seeds_one(mini_cfg, base, t
         assert looped == (p == P2), p
     loop = [c for c in good.checks if c.name.startswith(f"degraded_{_label(P2)}_loop")]
     assert loop and found[P2] in loop[0].products
+    by_name = {c.name: c for c in good.checks}  # the same (airmass-scaled) limits
+    for name in ("field_strehl_k_tt_removed_min", "reference_residual_ratio"):
+        assert by_name[f"degraded_{_label(P2)}_{name}"].threshold == by_name[name].threshold
     assert good.passed, good.summary()
     assert good.products[f"command_matrix/{_label(P14)}"] == found[P14]
     k1, k2 = found[P1], found[P2]
