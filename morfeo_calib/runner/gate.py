@@ -159,11 +159,11 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    (index seed mod 6 on mini), so that a campaign of seeds runs each;
    ``one_missing`` (every one-missing pattern), ``all``, ``none`` behind the flag
    (``validate --degraded-patterns``). Correct mini products, 400 frames, one-missing
-   patterns (seeds 0 – 2 × 30/45/60/85°, a different pattern each, and the six at 60°,
-   seed 0): residual ratio 0.34 – 0.62 (≤ 0.85), Strehl minimum 0.020 – 0.41 (≥ 0.02
-   scaled by airmass: 0.0012 at 30°), command growth 0.92 – 1.14 and
-   residual growth 0.91 – 1.18 (≤ 2), tip-tilt ratio 0.16 – 0.80 (≤ 1), reference ratio
-   0.87 – 1.31 (≤ 1.5), every frame stable. Shorter runs are noisier (200 frames, the six
+   patterns (seeds 0 – 3 × 30/45/60/85°, a different pattern each, and the six at 60°,
+   seed 0): residual ratio 0.31 – 0.73 (≤ 0.85), Strehl minimum 0.017 – 0.48 (≥ 0.02
+   scaled by airmass, :func:`strehl_threshold_at`: 0.0011 at 30°, where the minimum
+   falls), command growth 0.92 – 1.16 and residual growth 0.87 – 1.18 (≤ 2), tip-tilt
+   ratio 0.14 – 0.80 (≤ 1), reference ratio 0.87 – 1.31 (≤ 1.5), every frame stable. Shorter runs are noisier (200 frames, the six
    patterns at 60°, seed 0: reference ratio up to 1.42), hence ``degraded_steps`` defaults
    to ``steps`` and the default runs one pattern, not six short ones.
 
@@ -171,10 +171,10 @@ margin (``to_dict``: ``margin``, ``relative_margin``):
    on two shared cores, where wall times ran 3 – 7 × longer; the nominal gate alone ran
    20 s wall at a load of 1.7): the runner's statistics 2.4 s, once;
    the algebraic and model checks 0.4 – 0.65 s per pattern, 13.5 – 15.5 s for all 21; one
-   pattern's closed loop with its paired reference (2 × 400 frames) 9 – 18 s. The default
-   gate at 60° (nominal products, the 21 patterns' checks, one pattern's loops): 47.7 s
-   (``none``: 36.4 s); ``one_missing`` adds five loop pairs, ≈ +45 – 90 s; ``all`` twenty,
-   ≈ +180 – 360 s. One model serves every pattern (WFSs inhibited and restored, noise
+   pattern's closed loop with its paired reference (2 × 400 frames) 8 – 19 s. The default
+   gate at 60° (nominal products, the 21 patterns' checks, one pattern's loops): 47.7 –
+   48.7 s CPU (150 s wall at a load of 8; ``none``: 36.4 s CPU); ``one_missing`` adds five
+   loop pairs, ≈ +40 – 95 s; ``all`` twenty, ≈ +160 – 380 s. One model serves every pattern (WFSs inhibited and restored, noise
    restarted), each pattern's matrices and results are released before the next: the peak
    is one loop's plus one pattern's matrices; without ``validation.paired_reference``
    (full scale) neither the runner's statistics nor the paired loop is computed. Full
