@@ -10,7 +10,7 @@ from rich.table import Table
 
 from morfeo_calib.config import load_config
 from morfeo_calib.config.conditions import configured_elevation
-from morfeo_calib.errors import ValidationFailed
+from morfeo_calib.errors import MorfeoError, ValidationFailed
 from morfeo_calib.products.store import Store
 
 from .common import MAX_SEED, check_number, check_writable_file, console, handles_errors
@@ -87,11 +87,13 @@ def execute(
     steps: int | None = None,
     report_path: Path | None = None,
     accept_unverified: bool = False,
+    degraded_patterns: str | None = None,
 ) -> GateReport:
     """Run the gate; write the report when asked; raise ValidationFailed on a failure.
 
     Thresholds, run length and the runner's true DM placement come from the
-    configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps.
+    configuration's ``validation`` section; ``steps`` (``--steps``) overrides its steps,
+    ``degraded_patterns`` (``--degraded-patterns``) its ``degraded_patterns``.
     """
     from morfeo_calib.config.models import Validation
     from morfeo_calib.misregistration.apply import (
@@ -107,6 +109,12 @@ def execute(
     lo = getattr(bounds.get("Ge"), "ge", 1)
     hi = getattr(bounds.get("Le"), "le", 10**6)
     check_number("--steps", steps, lo, hi)
+    from morfeo_calib.runner.degraded_checks import SELECTIONS
+
+    if degraded_patterns is not None and degraded_patterns not in SELECTIONS:
+        raise MorfeoError(
+            f"--degraded-patterns {degraded_patterns!r} is not one of {', '.join(SELECTIONS)}"
+        )
     if report_path is not None:
         check_writable_file("--report", report_path)
     products = Store(store, create=False)
@@ -148,13 +156,14 @@ def execute(
     for n in notes:
         if isinstance(n, EstimateRefused):
             console.print(f"[yellow]misregistration[/] {n.describe()}")
-    report = validate(cfg, products, elevation, seed, steps)
+    report = validate(cfg, products, elevation, seed, steps, degraded_patterns=degraded_patterns)
     print_report(report)
     if report_path is not None:
         from morfeo_calib.runner.report import write_figures, write_report
 
         write_report(report, report_path)
-        figs = write_figures(report, report_path.with_suffix(""), cfg) if report.metrics else []
+        stem = report_path.with_suffix("")
+        figs = write_figures(report, stem, cfg) if "directions" in report.metrics else []
         console.print(f"report written to {report_path}" + "".join(f", {f}" for f in figs))
     if not report.passed:
         raise ValidationFailed(
@@ -182,6 +191,14 @@ def register(app: typer.Typer) -> None:
             help="Test the products built with unverified estimates applied (as build "
             "--accept-unverified made them).",
         ),
+        degraded_patterns: str = typer.Option(
+            None,
+            "--degraded-patterns",
+            help="Degraded LGS patterns run in closed loop with their WFSs inhibited: "
+            "rotate (one one-missing pattern, the seed's), one_missing, all or none "
+            "(default: the config's validation.degraded_patterns; every stored pattern is "
+            "checked algebraically whatever this says).",
+        ),
     ) -> None:
         """Run the store's HO products in closed loop on the runner; exit 1 if a check fails."""
-        execute(config, store, elevation, seed, steps, report, accept_unverified)
+        execute(config, store, elevation, seed, steps, report, accept_unverified, degraded_patterns)

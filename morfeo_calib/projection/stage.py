@@ -433,8 +433,13 @@ DEGRADED_STAGE = Stage(
         ("algebraic", "closed_loop"),
         ("degraded_*",),
         reason="the command matrix (and H) the RTC switches to when those LGS are lost: "
-        "against its factors and the runner's model with those LGS missing, and in closed "
-        "loop with those WFS dropped (checks degraded_<pattern>_*)",
+        "every stored pattern against its recorded factors (the exact update of the nominal "
+        "PiPR with the slope-space matrix, TTF basis and noise whitening), its H, and the "
+        "runner's own model with those LGS missing (zero weight on their WFS, TT/focus "
+        "blindness, model residual over the runner's optimum of the pattern); the selected "
+        "patterns (validation.degraded_patterns) in closed loop with those WFSs inhibited, "
+        "beside the runner's MMSE of the same pattern (runner/degraded_checks.py, "
+        "runner/degraded_loop.py)",
     ),
 )
 # The degraded stage first: the build (inputs first, depth first) then runs
