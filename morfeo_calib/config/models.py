@@ -39,6 +39,10 @@ OMITTED_AT_DEFAULT: dict[str, object] = {
     "actuator_min_influence": 0.01,
     "actuator_positions_m": None,
     "ref_step_check": True,
+    "ngs_centroiding": {
+        "window_pixels": {},
+        "sky_mag_arcsec2": {"V": 21.71, "R": 20.93, "I": 19.65, "J": 16.5, "H": 14.4, "K": 13.0},
+    },
 }
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -152,6 +156,30 @@ class NaturalGuideStar(Frozen):
 
 
 # ---------------------------------------------------------------------------- sensors
+
+
+class NGSCentroiding(Frozen):
+    """The NGS WFSs' slope computer: a centre of gravity in a fixed window around the spot
+    (seed Sec. "NGS WFS Slope Calculation"; noise model in
+    :mod:`morfeo_calib.sensors.windowed_cog`).
+
+    ``window_pixels``: NGS WFS name → side of the square CoG window [pixels]; a WFS not
+    listed uses ``clip(ceil(2·FWHM/p), 2, min(pixels_per_subap, fov/p))`` with the noise
+    model's spot FWHM (LO: about 3 pixels). ``sky_mag_arcsec2``: sky surface brightness
+    per band [mag arcsec⁻²] whose photon noise enters each window pixel; defaults: Cerro
+    Paranal, dark time, zenith (V, R, I: Patat 2003, A&A 400, 1183; J, H, K: Cuby et al.
+    2000, The Messenger 101, 2), assumed for Armazones.
+    """
+
+    window_pixels: dict[str, Annotated[int, Field(ge=1)]] = {}
+    sky_mag_arcsec2: dict[Band, Finite] = {
+        "V": 21.71,
+        "R": 20.93,
+        "I": 19.65,
+        "J": 16.5,
+        "H": 14.4,
+        "K": 13.0,
+    }
 
 
 class PupilRegistration(Frozen):
@@ -772,6 +800,7 @@ class SystemConfig(Frozen):
     lgs: LGSAsterism = LGSAsterism()
     ngs: tuple[NaturalGuideStar, ...] = ()
     wfs: tuple[WavefrontSensor, ...] = Field(min_length=1)
+    ngs_centroiding: NGSCentroiding = NGSCentroiding()
     dms: tuple[DeformableMirror, ...] = Field(min_length=1)
     projection: Projection = Projection()
     loops: Loops = Loops()
@@ -788,4 +817,6 @@ class SystemConfig(Frozen):
         out = handler(self)
         if isinstance(out, dict) and self.pupil == PupilEstimation():
             out.pop("pupil", None)
+        if isinstance(out, dict) and self.ngs_centroiding == NGSCentroiding():
+            out.pop("ngs_centroiding", None)
         return out

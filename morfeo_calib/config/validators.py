@@ -564,10 +564,37 @@ def _ncpa(cfg: SystemConfig) -> Iterator[ConfigProblem]:
         )
 
 
+def _ngs_centroiding(cfg: SystemConfig) -> Iterator[ConfigProblem]:
+    """Every CoG window names an NGS WFS and fits in its pixels and field stop; every NGS
+    WFS band has a sky brightness."""
+    c = cfg.ngs_centroiding
+    sensors = {w.name: w for w in cfg.wfs}
+    for name, n in c.window_pixels.items():
+        loc = ("ngs_centroiding", "window_pixels", name)
+        w = sensors.get(name)
+        if w is None or w.kind == "lgs":
+            known = sorted(v.name for v in cfg.wfs if v.kind != "lgs")
+            yield ConfigProblem(loc, f"not an NGS WFS; NGS WFSs: {known}", n)
+            continue
+        most = min(w.pixels_per_subap, max(2, int(round(w.fov_arcsec / w.pixel_scale_arcsec))))
+        if n > most:
+            yield ConfigProblem(
+                loc, f"larger than the subaperture's pixels / field stop ({most} px)", n
+            )
+    for w in cfg.wfs:
+        if w.kind != "lgs" and w.band not in c.sky_mag_arcsec2:
+            yield ConfigProblem(
+                ("ngs_centroiding", "sky_mag_arcsec2"),
+                f"no sky brightness for band {w.band} of {w.name}",
+                sorted(c.sky_mag_arcsec2),
+            )
+
+
 CHECKS = (
     _atmosphere,
     _lgs,
     _ngs,
+    _ngs_centroiding,
     _wfs,
     _modes,
     _projection,

@@ -86,6 +86,7 @@ STAGE = Stage(
     conditions=("loop", "validity", "field_rotation_deg"),
     variants=_variants,
     # 2: the Ref patterns keep or drop degenerate KL clusters whole (the LO ones unchanged)
-    version=2,
+    # 3: NGS slope noise of the windowed CoG (ngs_centroiding)
+    version=3,
     description="One LO / Ref reconstructor per sensor-validity pattern.",
 )

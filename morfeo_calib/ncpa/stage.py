@@ -184,9 +184,18 @@ STAGE_GAIN = Stage(
     name="ref_gain_lut",
     product_type=REF_GAIN_LUT,
     compute=_gain,
-    reads=("telescope", "ngs", "wfs", "atmosphere", "loops.ref", "ncpa.ref_gain"),
+    reads=(
+        "telescope",
+        "ngs",
+        "wfs",
+        "ngs_centroiding",
+        "atmosphere",
+        "loops.ref",
+        "ncpa.ref_gain",
+    ),
     inputs=("ref_reconstructor",),
-    version=1,
+    # 2: NGS slope noise of the windowed CoG (ngs_centroiding)
+    version=2,
     description="Ref integrator gain per (NGS R magnitude, frame rate).",
     estimate=lambda cfg: Estimate(memory_bytes=1e6, flops=1e8),
 )

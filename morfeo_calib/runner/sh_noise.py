@@ -14,7 +14,8 @@ realisations (:class:`NoiseModel`).
 * read noise ``σ² = σ_e² · p² · n_⊥ · n_∥(n_∥² − 1)/12 / N²`` [rad²]: the CoG over an
   n_∥ × n_⊥ pixel window of pixel p [rad], each pixel with σ_e electrons rms
   (Rousset 1999; the discrete sum Σ x_i² over n_⊥ rows of n_∥ pixels). The window side
-  along an axis is ``clip(ceil(2·FWHM/p), 2, min(pixels_per_subap, fov/p))``;
+  along an axis is ``clip(ceil(2·FWHM/p), 2, min(pixels_per_subap, fov/p))``, or for an
+  NGS WFS the window ``ngs_centroiding.window_pixels`` configures for it;
 * LGS elongation: seen from a subaperture at distance b from the launch telescope
   (``config.derived.launch_positions_m``), a sodium layer of thickness ΔH along the
   line of sight (``lgs.sodium_thickness_m`` × airmass, taken as the FWHM of the
@@ -221,6 +222,9 @@ def wfs_noise_model(
     f_across = np.full(nv, fwhm0)
     n_along = cog_window_pixels(f_along, p, max_pix)
     n_across = cog_window_pixels(f_across, p, max_pix)
+    given = cfg.ngs_centroiding.window_pixels.get(wfs.name) if wfs.kind != "lgs" else None
+    if given is not None:  # the slope computer's configured NGS window
+        n_along = n_across = np.full(nv, int(given))
     ron = wfs.read_noise_e
     var_along = cog_photon_noise_variance(f_along, n_ph) + cog_read_noise_variance(
         ron, p, n_along, n_across, n_ph

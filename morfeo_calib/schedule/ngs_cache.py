@@ -109,6 +109,7 @@ def _geometry_key(cfg: SystemConfig, field_rotation_deg: float) -> str:
         "telescope": cfg.telescope.model_dump(mode="json"),
         "lo_wfs": _dump(w for w in cfg.wfs if w.kind == "lo"),
         "ngs": _dump(cfg.ngs),
+        "ngs_centroiding": cfg.ngs_centroiding.model_dump(mode="json"),
         "field_rotation_deg": repr(float(field_rotation_deg)),
     }
     return hashlib.sha256(canonical_json(doc).encode()).hexdigest()

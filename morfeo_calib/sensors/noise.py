@@ -25,6 +25,15 @@ LGS spot elongation (Béchet et al. 2010 style)
     elongation frame, rotated into (x, y): ``C = R(α) diag(·) R(α)ᵀ``; read noise (fixed
     window) is isotropic and adds to both axes.
 
+NGS slope noise (LO and Ref WFSs)
+    The NGS slope computer is a CoG in a small window around the spot
+    (``ngs_centroiding.window_pixels``, :func:`ngs_window_pixels`), not over the whole
+    subaperture: photon, sky and read noise of that window's pixels only, with the pixel
+    and truncation effects and the CoG gain of :mod:`morfeo_calib.sensors.windowed_cog`.
+    Sky per pixel: ``ngs_photons(μ_sky, band, A, t, η) · p²`` with ``μ_sky`` the band's
+    ``ngs_centroiding.sky_mag_arcsec2`` and ``p`` the pixel scale [arcsec].
+    The formulas above (whole window of ``pixels_per_subap``) apply to the LGS WFSs.
+
 NGS photometry
     Photo-electrons ``N = F₀ · 10^(−0.4 m) · A · η · t`` with the band's zero point
     ``F₀`` [photons s⁻¹ m⁻² at m = 0], collecting area ``A``, throughput ``η`` and
@@ -42,6 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+
+from morfeo_calib.sensors.windowed_cog import default_window_pixels, windowed_cog_noise
 
 PLANCK = 6.62607015e-34  #: J s
 JANSKY = 1e-26  #: W m⁻² Hz⁻¹
@@ -352,9 +363,34 @@ def wfs_slope_noise(
     else:
         area = grid.pitch**2 * frac
     n_ph = ngs_photons(star.magnitudes[wfs.band], wfs.band, 1.0, t_int, wfs.throughput) * area
-    ph, read = cog_noise_variance(n_ph, fwhm, pix, wfs.pixels_per_subap, wfs.read_noise_e)
-    var = ph + read
+    # sky photo-electrons per pixel: surface brightness × pixel solid angle [arcsec²]
+    sky_mag = cfg.ngs_centroiding.sky_mag_arcsec2[wfs.band]
+    sky = ngs_photons(sky_mag, wfs.band, 1.0, t_int, wfs.throughput) * wfs.pixel_scale_arcsec**2
+    n_win = ngs_window_pixels(cfg, wfs, fwhm)
+    var = np.array(
+        [
+            windowed_cog_noise(
+                float(n), fwhm, pix, n_win, wfs.read_noise_e, float(sky * a)
+            ).variance
+            for n, a in zip(n_ph, area, strict=True)
+        ]
+    )
     return SlopeNoise(var, var.copy(), np.zeros_like(var))
+
+
+def ngs_window_pixels(cfg, wfs, spot_fwhm_rad: float | None = None) -> int:
+    """Side [pixels] of the CoG window of NGS WFS ``wfs``: ``ngs_centroiding.window_pixels``
+    or :func:`~morfeo_calib.sensors.windowed_cog.default_window_pixels` of the spot FWHM
+    (:func:`default_spot_fwhm_rad` unless given), at most the subaperture's pixels and
+    field stop."""
+    from morfeo_calib.units import ARCSEC
+
+    given = cfg.ngs_centroiding.window_pixels.get(wfs.name)
+    if given is not None:
+        return int(given)
+    fwhm = spot_fwhm_rad or default_spot_fwhm_rad(cfg, wfs)
+    most = min(wfs.pixels_per_subap, max(2, int(round(wfs.fov_arcsec / wfs.pixel_scale_arcsec))))
+    return default_window_pixels(fwhm, wfs.pixel_scale_arcsec * ARCSEC, most)
 
 
 def noise_covariance(

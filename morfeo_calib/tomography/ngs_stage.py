@@ -42,6 +42,7 @@ NGS_READS = (
     "telescope",
     "ngs",
     "wfs",
+    "ngs_centroiding",
     *DM_GEOMETRY_READS,
     "atmosphere.seeing_arcsec",
     "atmosphere.r0_m",
@@ -134,6 +135,8 @@ LO_STAGE = Stage(
     _lo,
     reads=NGS_READS,
     conditions=("field_rotation_deg",),
+    # 2: NGS slope noise of the windowed CoG (ngs_centroiding), not the whole subaperture
+    version=2,
     description="LO reconstructor (tip-tilt, plate scale, rotation, focus) and combiner.",
 )
 REF_STAGE = Stage(
@@ -146,6 +149,7 @@ REF_STAGE = Stage(
     inputs=("modal_bases",),
     conditions=("field_rotation_deg",),
     # 2: degenerate KL clusters kept or dropped whole (multirate.lut.observable_modes)
-    version=2,
+    # 3: NGS slope noise of the windowed CoG (ngs_centroiding)
+    version=3,
     description="Ref (truth-sensing) reconstructor, ~50 modes per layer.",
 )
