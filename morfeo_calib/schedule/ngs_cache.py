@@ -20,7 +20,8 @@ values are exactly those of :func:`~morfeo_calib.tomography.low_order.lo_interac
 :func:`~morfeo_calib.tomography.low_order.lo_weights` and
 :func:`~morfeo_calib.tomography.low_order.lo_tip_tilt_variances` on
 :func:`~morfeo_calib.schedule.conditions.ngs_frame` (same calls, same inputs: bit for
-bit; tested). The key is the content of what they read (telescope, WFS, NGS) and the
+bit; tested). The key is the content of what they read (telescope, WFS, NGS, NGS
+centroiding windows and sky) and the
 field rotation's exact value. Nothing of it is field-rotation independent in general:
 the 2×2 LO WFS's lenslets turn over the pupil's spiders, which changes its illuminated
 fractions (noise) and focus gradients, and the full-aperture sensors' tilt columns turn

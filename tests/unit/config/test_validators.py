@@ -366,3 +366,30 @@ def test_seed_lo_and_ref_integration_times_are_accepted():
             w["frame_rate_hz"] = 1e3 / t
 
     parse_config(mutated_yaml(MINI, mutate), "mini.yaml")
+
+
+def test_ngs_centroiding_windows_name_ngs_wfs_and_fit_their_pixels():
+    def lgs_window(d):
+        d["ngs_centroiding"] = {"window_pixels": {d["wfs"][0]["name"]: 3}}
+
+    probs = problems_after(lgs_window)
+    assert [p.path for p in probs] == ["ngs_centroiding.window_pixels.LGSWFS1"]
+    assert "not an NGS WFS" in probs[0].message
+
+    def too_big(d):
+        d["ngs_centroiding"] = {"window_pixels": {"LOWFS1": 10_000}}
+
+    probs = problems_after(too_big)
+    assert [p.path for p in probs] == ["ngs_centroiding.window_pixels.LOWFS1"]
+    assert "larger than" in probs[0].message
+
+    def no_sky(d):
+        d["ngs_centroiding"] = {"sky_mag_arcsec2": {"V": 21.7}}
+
+    assert "ngs_centroiding.sky_mag_arcsec2" in paths(no_sky)
+
+    def fine(d):
+        d["ngs_centroiding"] = {"window_pixels": {"LOWFS1": 5, "REFWFS1": 6}}
+
+    cfg = parse_config(mutated_yaml(MINI, fine), "mini.yaml")
+    assert cfg.ngs_centroiding.window_pixels == {"LOWFS1": 5, "REFWFS1": 6}
