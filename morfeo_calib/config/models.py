@@ -163,7 +163,8 @@ class NGSCentroiding(Frozen):
     (seed Sec. "NGS WFS Slope Calculation"; noise model in
     :mod:`morfeo_calib.sensors.windowed_cog`).
 
-    ``window_pixels``: NGS WFS name → side of the square CoG window [pixels]; a WFS not
+    ``window_pixels``: NGS WFS name → side of the square CoG window [pixels, ≥ 2: a
+    one-pixel CoG does not respond to the spot]; a WFS not
     listed uses ``clip(ceil(2·FWHM/p), 2, min(pixels_per_subap, fov/p))`` with the noise
     model's spot FWHM (LO: about 3 pixels). ``sky_mag_arcsec2``: sky surface brightness
     per band [mag arcsec⁻²] whose photon noise enters each window pixel; defaults: Cerro
@@ -171,7 +172,7 @@ class NGSCentroiding(Frozen):
     2000, The Messenger 101, 2), assumed for Armazones.
     """
 
-    window_pixels: dict[str, Annotated[int, Field(ge=1)]] = {}
+    window_pixels: dict[str, Annotated[int, Field(ge=2)]] = {}
     sky_mag_arcsec2: dict[Band, Finite] = {
         "V": 21.71,
         "R": 20.93,
