@@ -98,7 +98,12 @@ def _psds():
     }
 
 
-CASES = [(p, fam) for p in _psds() for fam in FAMILIES]
+#: The project's LO tip-tilt IIR in the default run, the integrator behind ``test-heavy``.
+CASES = [
+    pytest.param(p, fam, marks=pytest.mark.heavy) if fam == "integrator" else (p, fam)
+    for p in _psds()
+    for fam in FAMILIES
+]
 
 
 @pytest.mark.slow

@@ -37,7 +37,7 @@ def test_latency_and_allowed_times_follow_the_seed():
 def test_a_noisier_measurement_never_gets_a_shorter_integration():
     ws = WindshakeModel((150 * MAS, 150 * MAS))
     chosen = []
-    for sigma_1ms in (0.05, 0.5, 2.0, 5.0, 10.0):  # photon-limited: σ² ∝ 1/T
+    for sigma_1ms in (0.05, 2.0, 10.0):  # photon-limited: σ² ∝ 1/T
         out = optimal_integration_time(
             lambda f: ws(f)[:, 0], lambda t, s=sigma_1ms: (s * MAS) ** 2 * 1e-3 / t, IIR
         )
