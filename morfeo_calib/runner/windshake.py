@@ -208,6 +208,52 @@ def band_variance(psd: PSDFunction, f_lo: float, f_hi: float, n: int = 20001) ->
     return trapezoid(psd(f), f, axis=0)
 
 
+# --------------------------------------------------------------------- in the runner
+
+
+class TiltedScreen:
+    """A runner layer screen (``window_opd(t)``, ``grid``) with a tip-tilt plane added:
+    ``OPD + θx(t)·x + θy(t)·y`` [m] on the layer's window grid, ``θ(t) = series[k]``
+    [rad] with ``k = round(t · rate_hz)`` (held beyond the series' end). A plane is a
+    tilt at every altitude, so every beam from infinity — NGS, science — sees this tip-tilt
+    (plus a piston), exactly: the telescope's windshake, which no controller is told of.
+    An LGS beam crosses a layer at altitude ``h`` compressed by ``1 − h/H`` and sees the
+    tilt scaled by that factor (M2 windshake would reach it unscaled; the LGS tip-tilt is
+    filtered by ``F_TTF`` in either case)."""
+
+    def __init__(self, screen, series_rad: np.ndarray, rate_hz: float):
+        self.screen = screen
+        self.grid = screen.grid
+        self.series = np.asarray(series_rad, dtype=float)
+        if self.series.ndim != 2 or self.series.shape[1] != 2 or rate_hz <= 0:
+            raise ValueError("series must be (n, 2) [rad] at a positive rate")
+        self.rate_hz = float(rate_hz)
+        self._x, self._y = self.grid.coordinates()
+
+    def __getattr__(self, name: str):
+        # everything else (layer, duration_s, …) is the wrapped screen's
+        if name == "screen":
+            raise AttributeError(name)
+        return getattr(self.screen, name)
+
+    def tilt_at(self, t: float) -> np.ndarray:
+        k = min(max(int(round(t * self.rate_hz)), 0), len(self.series) - 1)
+        return self.series[k]
+
+    def window_opd(self, t: float) -> np.ndarray:
+        tx, ty = self.tilt_at(t)
+        return self.screen.window_opd(t) + tx * self._x + ty * self._y
+
+
+def add_windshake(pm, series_rad: np.ndarray, rate_hz: float) -> None:
+    """Give the runner's physical model ``pm`` the tip-tilt disturbance ``series_rad``
+    ((n, 2) [rad] at ``rate_hz``) on its lowest layer (:class:`TiltedScreen`), in place."""
+    if not pm.screens:
+        raise ValueError("the physical model has no atmosphere to carry the windshake")
+    k = min(range(len(pm.screens)), key=lambda i: pm.screens[i].layer.height_m)
+    pm.screens[k] = TiltedScreen(pm.screens[k], series_rad, rate_hz)
+
+
 # ------------------------------------------------------------------------------ files
 
 

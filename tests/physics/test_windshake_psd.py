@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy import integrate, signal
 
+from morfeo_calib.config import derived
 from morfeo_calib.runner.windshake import (
     PSDFileError,
     TabulatedPSD,
@@ -154,3 +155,33 @@ def test_bad_psd_files_are_refused_with_a_reason(tmp_path):
         TabulatedPSD(np.array([1.0, 1.0]), np.array([1.0, 1.0]))
     with pytest.raises(ValueError, match="mode"):
         VibrationLine(10.0, 1e-7, "focus")  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_the_runner_sees_the_windshake_in_every_sensor_and_the_science(mini_cfg):
+    """On the lowest layer, a field-uniform tilt: every NGS slope (the runner's own SH
+    model) carries the injected angle at its time, along its lenslet axes (an LGS beam
+    would see a tilt above the ground compressed by its cone)."""
+    from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
+    from morfeo_calib.runner.windshake import add_windshake
+
+    pm = PhysicalModel(mini_cfg, seed=0, options=RunnerOptions(duration_s=0.02))
+    calm = PhysicalModel(mini_cfg, seed=0, options=RunnerOptions(duration_s=0.02))
+    series = np.array([[0.0, 0.0], [0.0, 0.0], [50 * MAS, -20 * MAS]])
+    add_windshake(pm, series, RATE)
+    assert [s.layer.height_m for s in pm.screens] == [s.layer.height_m for s in calm.screens]
+    t = 2 / RATE
+    np.testing.assert_array_equal(pm.geometric_slopes(0.0), calm.geometric_slopes(0.0))
+    d = pm.geometric_slopes(t) - calm.geometric_slopes(t)
+    layer = min(s.layer.height_m for s in calm.screens)
+    for w in mini_cfg.wfs:
+        sl = d[pm.slope_slices[w.name]]
+        n = sl.size // 2
+        # an LGS beam crosses the layer compressed by 1 − h/H: a tilt scaled by it
+        k = 1.0 - layer / derived.lgs_range_m(mini_cfg) if w.kind == "lgs" else 1.0
+        rho = math.radians(w.lenslet_rotation_deg)  # slopes along the lenslet axes
+        tx, ty = 50 * MAS, -20 * MAS
+        u = k * (math.cos(rho) * tx + math.sin(rho) * ty)
+        v = k * (-math.sin(rho) * tx + math.cos(rho) * ty)
+        np.testing.assert_allclose(sl[:n], u, rtol=1e-6)
+        np.testing.assert_allclose(sl[n:], v, rtol=1e-6)
