@@ -22,7 +22,10 @@ Model (per axis; x shown, y identical by symmetry)
 
       with ``Var A = Σ u_i² (n_ij + b + σ_e²)`` and ``Var β = Σ (n_ij + b + σ_e²)``.
       The first term alone is the usual first-order (Rousset 1999) form: for an
-      untruncated, well-sampled spot and no read noise it is ``(σ² + p²/12)/N``.
+      untruncated, well-sampled spot and no read noise it is ``(σ² + p²/12)/N``. The
+      relative correction ``3 Var β/N_w² − 2 Σu²κ₃/(Var A · N_w)`` is capped at
+      ``3/MIN_FLUX_SNR²``, its value at the validity floor: below the floor the series
+      diverges (heavy tails), the capped value is a lower bound and stays continuous.
     * CoG gain (response to a small spot shift δ): ``g = dE[c]/dδ = Σ_k u_k f_k'/F``
       with ``f_k' = [φ((u_k − p/2)/σ) − φ((u_k + p/2)/σ)]/σ`` (``g → 1`` for a large
       window; ``< 1`` for a truncating one).
@@ -119,7 +122,9 @@ def windowed_cog_noise(
     var_a = var_a_ph + var_a_sky + var_a_ron
     var_b = n_w + n * n * (sky_e_per_pixel + read_noise_e**2)
     kappa3 = var_a_ph + var_a_sky
-    raw = var_a / n_w**2 * (1.0 + 3.0 * var_b / n_w**2) - 2.0 * kappa3 / n_w**3
+    # relative second-order correction, held at its value at the validity floor below it
+    corr = 3.0 * var_b / n_w**2 - 2.0 * kappa3 / (var_a * n_w)
+    raw = var_a / n_w**2 * (1.0 + min(corr, 3.0 / MIN_FLUX_SNR**2))
     dens = lambda x: np.exp(-0.5 * (x / sig) ** 2) / math.sqrt(2 * math.pi)  # noqa: E731
     df = (dens(u - pixel_rad / 2) - dens(u + pixel_rad / 2)) / sig
     gain = float(np.sum(u * df) / big_f)
