@@ -195,6 +195,10 @@ FIELD_DOCS: dict[str, str] = {
     "[subapertures].",
     "PupilEstimation.update_threshold_subap": "Apply when the pupil edge moves by more "
     "[subapertures].",
+    "NGSCentroiding.window_pixels": "Centroid window side per NGS WFS name [pixels] "
+    "(unlisted: about two spot FWHM).",
+    "NGSCentroiding.sky_mag_arcsec2": "Sky surface brightness per band [mag/arcsec²] of the "
+    "NGS noise model.",
     # ------------------------------------------------------------------ validation
     "Validation.steps": "Closed-loop frames of the gate's run (HO rate).",
     "Validation.settle_frames": "Frames discarded before averaging (none: automatic).",
@@ -221,6 +225,14 @@ FIELD_DOCS: dict[str, str] = {
     "Validation.oversampling": "Runner sampling over pupil_samples.",
     "Validation.lgs_jitter_rms_arcsec": "LGS uplink jitter RMS per axis [arcsec].",
     "Validation.sodium_differential_m": "Differential sodium altitude ramp [m].",
+    "Validation.degraded_patterns": "Degraded LGS patterns run in closed loop: rotate, "
+    "one_missing, all or none.",
+    "Validation.degraded_steps": "Closed-loop frames of each degraded pattern's run "
+    "(none: steps).",
+    "Validation.max_degraded_model_residual_ratio": "Largest model residual over the "
+    "runner's optimum with one LGS missing.",
+    "Validation.max_degraded_two_missing_model_residual_ratio": "Largest model residual over "
+    "the runner's optimum with two LGS missing.",
     "Validation.true_dm_misregistration": "The runner's true DM placement by DM name.",
     "Validation.true_wfs_pupil": "The runner's true pupil image by WFS name.",
     # -------------------------------------------------------------------- schedule
@@ -306,6 +318,7 @@ FIELD_DOCS: dict[str, str] = {
     "SystemConfig.schedule": "Elevation- and time-indexed matrix updates.",
     "SystemConfig.ncpa": "NCPA LUTs, presets and Ref gain table.",
     "SystemConfig.pupil": "WFS pupil-image registration estimation.",
+    "SystemConfig.ngs_centroiding": "Windowed centre of gravity of the NGS slope computer.",
 }
 
 

@@ -105,7 +105,8 @@ STAGE = Stage(
     variants=_variants,
     variant_estimate=_estimate,
     # 2: the Ref patterns keep or drop degenerate KL clusters whole (the LO ones unchanged)
-    version=2,
+    # 3: NGS slope noise of the windowed CoG (ngs_centroiding)
+    version=3,
     description="One LO / Ref reconstructor per sensor-validity pattern.",
     gate=GateCoverage(
         ("algebraic", "closed_loop"),
