@@ -779,7 +779,7 @@ class RefGainTable(Frozen):
 
 
 class NCPAValidation(Frozen):
-    """The gate's NCPA check (:func:`morfeo_calib.runner.ncpa_truth.gate_ncpa`): the runner's
+    """The gate's NCPA check (:func:`morfeo_calib.runner.ncpa_checks.gate_ncpa`): the runner's
     truth carries the configured NCPA at this condition; the gate reports the science-path
     NCPA residual uncorrected, at preset and after the (sped-up) Ref loop, and checks the
     preset's against ``max_preset_residual_ratio`` of the uncorrected one."""

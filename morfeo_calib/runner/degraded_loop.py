@@ -134,7 +134,7 @@ def gate_degraded(
     :class:`~morfeo_calib.runner.gate.GateThresholds` (the Strehl limit is scaled to
     this elevation's airmass here, as for the nominal loop); ``options`` its runner options;
     ``selection`` overrides ``validation.degraded_patterns``."""
-    from morfeo_calib.runner.gate import GateThresholds, strehl_threshold_at
+    from morfeo_calib.runner.loop_verdicts import GateThresholds, strehl_threshold_at
     from morfeo_calib.runner.physical_model import PhysicalModel, RunnerOptions
 
     selection = cfg.validation.degraded_patterns if selection is None else selection
@@ -255,9 +255,10 @@ def pattern_loop_checks(
     inhibited, then the runner's MMSE of the same pattern (``r_opt``, full width) on the
     same screens, noise and disturbances (``r_opt`` ``None``: no paired reference, as
     without ``validation.paired_reference``); the WFSs are restored afterwards."""
-    from morfeo_calib.runner.gate import _ratio, checks_of, config_plant
     from morfeo_calib.runner.lgs_disturbances import LGSDisturbance
     from morfeo_calib.runner.loop import run_loop
+    from morfeo_calib.runner.loop_verdicts import checks_of, config_plant
+    from morfeo_calib.runner.loop_verdicts import residual_ratio as _ratio
     from morfeo_calib.runner.reference import mmse_reference_products
 
     lab = _label(pattern)

@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from morfeo_calib.config.conditions import zenith_from_elevation
 from morfeo_calib.modes.zernike import zernike_basis
 
 _NM = 1e-9
@@ -243,67 +242,3 @@ def ncpa_residuals(
             pm, final(fast, ref_steps, True, geometric_bias=bias, modal_offset=r0), ref_f
         )
     return {k: v / 1e-9 for k, v in out.items()}
-
-
-def gate_ncpa(cfg, store, products, report):
-    """The gate's closed-loop NCPA check (``ncpa.validation``; :class:`~morfeo_calib.config.
-    models.NCPAValidation`): ``report`` with ``metrics["ncpa"]`` (:func:`ncpa_residuals`
-    [nm], the condition, the LUT and preset used) and the check
-    ``ncpa_preset_residual_ratio``. The preset is the one the RTC would load: made by
-    :func:`~morfeo_calib.ncpa.preset.make_preset` (the code of ``ncpa preset``) from the
-    store's newest version of the configuration's LUT, with the loop's command matrix —
-    never a LUT recomputed here; without a LUT in the store the check is not made
-    (``metrics["ncpa"]["skipped"]``)."""
-    from morfeo_calib.ncpa.lut import NCPALut
-    from morfeo_calib.ncpa.preset import make_preset
-    from morfeo_calib.runner.checks import check as _check
-    from morfeo_calib.runner.ncpa_checks import head_lut_key
-
-    v = cfg.ncpa.validation
-    metrics = dict(report.metrics)
-    key = head_lut_key(cfg, store)
-    if key is None:
-        metrics["ncpa"] = {"skipped": "no ncpa_lut of this configuration in the store"}
-        return dataclasses.replace(report, metrics=metrics)
-    lut = NCPALut.from_product(store.read(key))
-    mc_key = products.keys.get("command_matrix")
-    mc = store.read(mc_key) if mc_key else None
-    cond = NCPACondition(
-        v.elevation_deg, v.derotation_deg, v.sodium_altitude_m, v.asterism_rotation_deg
-    )
-    preset = make_preset(
-        cfg,
-        lut,
-        cond.elevation_deg,
-        cond.derotation_deg,
-        cond.sodium_altitude_m,
-        cond.asterism_rotation_deg,
-        command_matrix=mc,
-    )
-    res = ncpa_residuals(
-        cfg,
-        products,
-        preset,
-        cond,
-        zenith_angle_deg=zenith_from_elevation(v.elevation_deg),
-        steps=v.steps,
-        ref_steps=v.ref_steps,
-        ref_speedup=v.ref_speedup,
-    )
-    ratio = res["at_preset"] / res["uncorrected"] if res["uncorrected"] > 0 else math.inf
-    metrics["ncpa"] = {
-        "residual_nm": res,
-        "condition": dataclasses.asdict(cond),
-        "lut_key": lut.key,
-        "lut_version": lut.version,
-        "preset_key": preset.key,
-        "modal_offsets_from": preset.metadata["modal_offsets_from"],
-    }
-    from morfeo_calib.runner.coverage import ho_keys, truth_keys
-
-    read = [key, *ho_keys(products.keys)]
-    if products.truth is not None:
-        read += truth_keys(products.keys, ())  # its Ref loop (the LUT entries: lut_* checks)
-    check = _check("ncpa_preset_residual_ratio", ratio, v.max_preset_residual_ratio, "<=",
-                   products=read)  # fmt: skip
-    return dataclasses.replace(report, metrics=metrics, checks=report.checks + (check,))

@@ -14,8 +14,7 @@ from morfeo_calib.ncpa.preset import make_preset
 from morfeo_calib.products.product import Dataset
 from morfeo_calib.runner.gate import GateReport, GateThresholds, validate
 from morfeo_calib.runner.loop import load_products
-from morfeo_calib.runner.ncpa_checks import head_lut_key
-from morfeo_calib.runner.ncpa_truth import gate_ncpa
+from morfeo_calib.runner.ncpa_checks import gate_ncpa, head_lut_key
 
 
 def _with_validation(cfg, **kw):

@@ -31,7 +31,7 @@ def test_write_read_and_catalog_entry(tmp_path, make_product):
     assert e.inputs == {"pupil": "p1", "dm": "d1"}
     assert e.config_sha256 == "c" * 64
     assert e.datasets == dataset_checksums(path)
-    assert e.created_utc.endswith("+00:00")
+    assert e.created_utc.endswith("Z")
     doc = json.loads((tmp_path / "st" / "catalog.json").read_text())
     assert doc["format"] == "morfeo_calib.catalog" and list(doc["entries"]) == ["abc"]
     q = store.read("abc")
