@@ -83,8 +83,10 @@ def _read(p: Path) -> list[FluxMap]:
     out = []
     try:
         fh = h5py.File(p, "r")
-    except OSError as exc:  # truncated or corrupt: the file's fault, not the OS's
-        raise BadFlux(f"{p}: not a readable HDF5 file ({exc})") from None
+    except OSError as exc:  # an HDF5 file, truncated or corrupt: the file's fault
+        raise ProductIntegrityError(
+            f"{p}: corrupt or truncated HDF5 file, cannot be read ({exc})"
+        ) from None
     with fh as f:
         fmt = f.attrs.get("format")
         if fmt is None or _str(fmt) != FORMAT:

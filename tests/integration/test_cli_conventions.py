@@ -42,6 +42,15 @@ def test_json_is_a_flag_printing_to_stdout_on_every_command():
 
 
 def test_shell_completion_script_is_offered():
-    res = CliRunner().invoke(app, ["--show-completion", "bash"])
-    assert res.exit_code == 0
-    assert "complete" in res.output
+    """In a process of its own: the completion machinery reads the process's environment
+    and typer's global state, which other tests in a worker may have touched."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("morfeo-calib")
+    env = {"PATH": str(exe.parent), "HOME": str(Path.home()), "LANG": "C.UTF-8"}
+    res = subprocess.run([str(exe), "--show-completion", "bash"], capture_output=True,
+                         text=True, env=env, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "complete" in res.stdout
