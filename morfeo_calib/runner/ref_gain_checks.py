@@ -49,13 +49,12 @@ test_gate_ncpa_mutations.py): ×3 1.69 at every rate; reversed in magnitude: ord
 optimum 5.9 – 6.3; the rate columns rolled 0.76 – 3.9; transposed: axes ``inf``; one
 node's sign: ``ref_gain_lut_sign`` 1. Cost on mini: 0.7 s (15 points × 5 rates).
 
-The runner's own Ref WFS in the closed loop centroid over a spot-sized window
-(:func:`~morfeo_calib.runner.sh_noise.cog_window_pixels`: 2 pixels on mini), the table
-assumes an untruncated centroid over the whole 28 × 28-pixel window; here the runner's
-noise model is evaluated with ``full_window=True``, the table's sensor. With the
-spot-sized window the runner's optimum is 1 – 32 × the table's gain (equal where the
-leak limit binds, R ≤ 14 at 100 Hz): the table is optimal for the sensor it assumes, not
-for the runner's; which centroider the RTC runs is a configuration question.
+The runner's noise model is evaluated for the centroid the slope computer runs: the
+configured NGS window (``ngs_centroiding.window_pixels``) or the spot-sized default
+(:func:`~morfeo_calib.runner.sh_noise.cog_window_pixels`, about two FWHM), the window the
+table's noise model (``sensors/windowed_cog.py``) assumes since issue 31; an untruncated
+centroid over the whole 28 × 28-pixel subaperture (the table's model before) would charge
+the read noise of every pixel and put its optimum 1 – 32 × lower.
 """
 
 from __future__ import annotations
@@ -284,7 +283,7 @@ def runner_modal_noise(
         )
         c2 = cfg.model_copy(update={"ngs": stars})
         nm = wfs_noise_model(c2, w, samplings[w.name], zenith_angle_deg=zenith_angle_deg,
-                             integration_time_s=1.0 / rate_hz, full_window=True)  # fmt: skip
+                             integration_time_s=1.0 / rate_hz)  # fmt: skip
         var.append(nm.variance())
     v = np.concatenate(var)
     r = np.asarray(r_matrix, dtype=float)
