@@ -49,10 +49,11 @@ test_gate_ncpa_mutations.py): ×3 1.69 at every rate; reversed in magnitude: ord
 optimum 5.9 – 6.3; the rate columns rolled 0.76 – 3.9; transposed: axes ``inf``; one
 node's sign: ``ref_gain_lut_sign`` 1. Cost on mini: 0.7 s (15 points × 5 rates).
 
-The runner's noise model is evaluated for the centroid the slope computer runs: the
-configured NGS window (``ngs_centroiding.window_pixels``) or the spot-sized default
-(:func:`~morfeo_calib.runner.sh_noise.cog_window_pixels`, about two FWHM), the window the
-table's noise model (``sensors/windowed_cog.py``) assumes since issue 31; an untruncated
+The runner's noise model is evaluated for the centroid the slope computer runs: its
+window as the configuration defines it (``ngs_centroiding.window_pixels``, else about two
+spot FWHM: :func:`~morfeo_calib.sensors.noise.ngs_window_pixels` — a fact of the RTC's
+configuration, not of the table under test), the window the table's noise model
+(``sensors/windowed_cog.py``) assumes since issue 31; an untruncated
 centroid over the whole 28 × 28-pixel subaperture (the table's model before) would charge
 the read noise of every pixel and put its optimum 1 – 32 × lower.
 """
@@ -269,6 +270,7 @@ def runner_modal_noise(
     window) through the Ref matrix ``r_matrix`` (Ref modes × Ref slopes, config order),
     mean over ``observed``; ``samplings``: :func:`ref_samplings` (made when not given)."""
     from morfeo_calib.runner.sh_noise import wfs_noise_model
+    from morfeo_calib.sensors.noise import ngs_window_pixels
 
     samplings = samplings or ref_samplings(cfg)
     var = []
@@ -283,7 +285,8 @@ def runner_modal_noise(
         )
         c2 = cfg.model_copy(update={"ngs": stars})
         nm = wfs_noise_model(c2, w, samplings[w.name], zenith_angle_deg=zenith_angle_deg,
-                             integration_time_s=1.0 / rate_hz)  # fmt: skip
+                             integration_time_s=1.0 / rate_hz,
+                             window_pixels=ngs_window_pixels(c2, w))  # fmt: skip
         var.append(nm.variance())
     v = np.concatenate(var)
     r = np.asarray(r_matrix, dtype=float)

@@ -181,11 +181,12 @@ def wfs_noise_model(
     integration_time_s: float | None = None,
     spot_fwhm_rad: float | None = None,
     full_window: bool = False,
+    window_pixels: int | None = None,
 ) -> NoiseModel:
     """Photon + read noise of ``wfs`` per subaperture and frame (module docstring);
     ``full_window``: the CoG over the whole ``min(pixels_per_subap, fov/p)`` window along
     both axes (an untruncated centroid, as the Ref gain table assumes) instead of the
-    spot-sized window."""
+    spot-sized window; ``window_pixels``: a given square window (the slope computer's)."""
     t_int = 1.0 / wfs.frame_rate_hz if integration_time_s is None else integration_time_s
     if t_int <= 0:
         raise ValueError("integration time must be positive")
@@ -227,6 +228,7 @@ def wfs_noise_model(
     n_along = cog_window_pixels(f_along, p, max_pix)
     n_across = cog_window_pixels(f_across, p, max_pix)
     given = cfg.ngs_centroiding.window_pixels.get(wfs.name) if wfs.kind != "lgs" else None
+    given = window_pixels if window_pixels is not None else given
     if given is not None:  # the slope computer's configured NGS window
         n_along = n_across = np.full(nv, int(given))
     elif full_window:
