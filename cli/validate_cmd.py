@@ -60,8 +60,11 @@ def print_coverage(report: GateReport, shown: int = 4) -> None:
     if not report.coverage:
         return
     t = Table(title="Gate coverage (the checks that read each product)")
-    for col in ("product", "key", "conditions", "checks", "verdict"):
-        t.add_column(col)
+    t.add_column("product")
+    t.add_column("key", no_wrap=True, min_width=12)  # the key prefix stays whole
+    t.add_column("conditions")
+    t.add_column("checks", ratio=1)
+    t.add_column("verdict", no_wrap=True)
     for key, c in report.coverage.items():
         names = c["checks"]
         more = f" +{len(names) - shown} more" if len(names) > shown else ""

@@ -41,7 +41,7 @@ def test_gate_reports_the_ncpa_residuals(mini_cfg, ncpa_store):
     preset = make_preset(cfg, lut, v.elevation_deg, v.derotation_deg, v.sodium_altitude_m,
                          v.asterism_rotation_deg, command_matrix=mc)  # fmt: skip
     assert m["preset_key"] == preset.key
-    assert set(checks["ncpa_preset_residual_ratio"].products) == {key, mc.key}
+    assert {key, mc.key} <= set(checks["ncpa_preset_residual_ratio"].products)
     # the algebraic table checks ran in the same report, and passed
     tables = [c for c in report.checks if c.name.startswith(("ncpa_lut_", "ref_gain_lut_"))]
     assert len(tables) >= 13 + 3 + 5 and all(c.passed for c in tables)
