@@ -49,7 +49,10 @@ def test_shell_completion_script_is_offered():
     from pathlib import Path
 
     exe = Path(sys.executable).with_name("morfeo-calib")
-    env = {"PATH": str(exe.parent), "HOME": str(Path.home()), "LANG": "C.UTF-8"}
+    # the shell named on the command line, not detected from the parent process (which
+    # is `sh` under make): typer's documented switch for that
+    env = {"PATH": str(exe.parent), "HOME": str(Path.home()), "LANG": "C.UTF-8",
+           "_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION": "1"}  # fmt: skip
     res = subprocess.run([str(exe), "--show-completion", "bash"], capture_output=True,
                          text=True, env=env, timeout=120)  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
