@@ -234,8 +234,7 @@ def acquisition_statistics(model, r_mag: float, draws: int, lo_fov_arcsec: float
     is ``too faint`` when fewer than ``min_valid_fraction`` of the fits are valid."""
     rng = np.random.default_rng(seed)
     pix = model.pixel_scale_arcsec
-    fwhm_px = 0.98 * model.wavelength_nm * 1e-9 / model.r0_m / (math.pi / 180 / 3600) / pix
-    read = math.sqrt(int(model.valid.sum())) * model.read_noise_e
+    fwhm_px, read = model.seeing_fwhm_px, model.coadded_read_noise_e
     errors, inside = [], 0
     for _ in range(draws):
         r, t = offset_range_arcsec * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)

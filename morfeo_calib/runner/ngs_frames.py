@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from morfeo_calib.sensors.noise import ngs_photons
+from morfeo_calib.units import ARCSEC
 
-ARCSEC = math.pi / 180.0 / 3600.0
 #: Oversampling of the detector pixels on the PSF grid.
 OVERSAMPLING = 3
 #: Side of the PSF grid in detector pixels (≥ 2× the window: no wrap-around).
@@ -100,6 +100,17 @@ class NGSFrameModel:
         r = np.hypot(x, y)
         lit = (r <= 1.0) & (r >= self.obstruction)
         return lit.reshape(n, m, n, m).mean(axis=(1, 3)).ravel()
+
+    @property
+    def seeing_fwhm_px(self) -> float:
+        """Expected spot FWHM [pixels]: the seeing's ``0.98 λ / r₀`` at the sensing
+        wavelength (the subaperture's diffraction is negligible beside it)."""
+        return 0.98 * self.wavelength_nm * 1e-9 / self.r0_m / ARCSEC / self.pixel_scale_arcsec
+
+    @property
+    def coadded_read_noise_e(self) -> float:
+        """Read noise of a pixel of the co-added frame [e⁻ RMS]: ``√n_valid · σ_e``."""
+        return math.sqrt(int(self.valid.sum())) * self.read_noise_e
 
     @property
     def valid(self) -> np.ndarray:

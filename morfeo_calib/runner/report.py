@@ -25,8 +25,7 @@ from pathlib import Path
 
 from morfeo_calib.runner.gate import GateReport
 from morfeo_calib.runner.science import K_BAND_M
-
-ARCSEC = math.pi / 180.0 / 3600.0
+from morfeo_calib.units import ARCSEC
 
 
 def write_report(report: GateReport, path: str | Path) -> Path:

@@ -47,7 +47,7 @@ def test_brighter_stars_are_acquired_better_and_a_too_faint_one_is_said_so(ref_w
 def test_a_frame_without_a_star_is_not_acquired(ref_wfs):
     rng = np.random.default_rng(0)
     sky = ref_wfs.valid.sum() * ref_wfs.sky_electrons_per_pixel()
-    read = math.sqrt(ref_wfs.valid.sum()) * ref_wfs.read_noise_e
+    read = ref_wfs.coadded_read_noise_e
     for _ in range(10):
         frame = rng.poisson(np.full((28, 28), sky)) + rng.normal(0, read, (28, 28))
         fit = acq.fit_spot(frame, 6.1, read)
@@ -84,7 +84,7 @@ def _brute_force_centre(image, fit, read):
 @pytest.mark.slow
 def test_fitted_centres_agree_with_a_brute_force_fit_within_five_hundredths_of_a_pixel(ref_wfs):
     rng = np.random.default_rng(7)
-    read = math.sqrt(ref_wfs.valid.sum()) * ref_wfs.read_noise_e
+    read = ref_wfs.coadded_read_noise_e
     for truth in ([0.2, -0.3], [-0.6, 0.1], [0.05, 0.7]):
         image = ref_wfs.coadded(np.array(truth), 20.5, rng)
         fit = acq.fit_spot(image, 6.1, read)

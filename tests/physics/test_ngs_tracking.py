@@ -27,9 +27,7 @@ def model():
 def _run(model, seconds, position, flux_factor, seed, settings=None):
     """Push ``seconds`` of frames; ``position(t)`` [arcsec], ``flux_factor(t)``."""
     rng = np.random.default_rng(seed)
-    fwhm_px = 0.98 * model.wavelength_nm * 1e-9 / model.r0_m / (math.pi / 180 / 3600)
-    fwhm_px /= model.pixel_scale_arcsec
-    read = math.sqrt(model.valid.sum()) * model.read_noise_e
+    fwhm_px, read = model.seeing_fwhm_px, model.coadded_read_noise_e
     tr = SpotTracker(RATE, fwhm_px, read, settings or TrackerSettings())
     for k in range(int(seconds * RATE)):
         t = k / RATE
